@@ -1,0 +1,98 @@
+//! CrowdSim speed: ORCA agent-steps/s at 10, 100 and 1,000 agents, full environment steps/s with
+//! rendering at 10 pedestrians, and the time to render one 126×126 frame.
+//!
+//! Reference in the same run: `python3 benches/rvo2_reference.py` times RVO2's C++ `doStep` on the
+//! same scenarios (RVO2 ~0.7 M agent-steps/s on one core here, per the issue); CrowdNav's Python
+//! environment steps at ~2.5 k/s.
+
+use std::hint::black_box;
+use std::sync::Arc;
+
+use cptrl::sim::{
+    Baseline, BaselineController, Controller, Env, Orca, OrcaAgent, OrcaParams, ScenarioConfig,
+    Vec2, World,
+};
+use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// `n` agents spread at CrowdSim's density (10 in a 6 m-radius disc), each walking to a random
+/// point; the same layout as `rvo2_reference.py`'s.
+fn crowd(n: usize) -> Vec<OrcaAgent> {
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let half = 6.0 * (n as f64 / 10.0).sqrt();
+    (0..n)
+        .map(|_| {
+            let p = Vec2::new(rng.random_range(-half..half), rng.random_range(-half..half));
+            let g = Vec2::new(rng.random_range(-half..half), rng.random_range(-half..half));
+            OrcaAgent {
+                position: p,
+                velocity: Vec2::zeros(),
+                pref_velocity: (g - p).normalize(),
+                radius_m: 0.31,
+                max_speed_mps: 1.0,
+            }
+        })
+        .collect()
+}
+
+fn orca(c: &mut Criterion) {
+    let mut group = c.benchmark_group("orca");
+    for n in [10, 100, 1000] {
+        let mut agents = crowd(n);
+        let (mut solver, mut vel, params) = (Orca::new(), Vec::new(), OrcaParams::default());
+        group.throughput(Throughput::Elements(n as u64));
+        group.bench_function(format!("agent_steps_{n}"), |b| {
+            b.iter(|| {
+                solver.new_velocities(&agents, &params, 0.25, &mut vel);
+                for (a, v) in agents.iter_mut().zip(&vel) {
+                    a.velocity = *v;
+                    a.position += *v * 0.25;
+                }
+            })
+        });
+    }
+    group.finish();
+}
+
+fn env(c: &mut Criterion) {
+    let cfg = Arc::new(ScenarioConfig::default());
+    let mut group = c.benchmark_group("env");
+    group.throughput(Throughput::Elements(1));
+    let mut env = Env::new(Arc::clone(&cfg)).unwrap();
+    let mut policy = BaselineController::new(Baseline::Random);
+    let mut seed = 0;
+    group.bench_function("step_rendered_10_peds", |b| {
+        b.iter(|| {
+            let a = policy.act(&env);
+            if env.step(a).unwrap().termination.is_some() {
+                seed += 1;
+                env.reset(seed).unwrap();
+            }
+        })
+    });
+    let mut world = World::new(Arc::clone(&cfg)).unwrap();
+    group.bench_function("step_unrendered_10_peds", |b| {
+        b.iter(|| {
+            if world.step(black_box(5)).unwrap().termination.is_some() {
+                seed += 1;
+                world.reset(seed).unwrap();
+            }
+        })
+    });
+    let mut renderer = cptrl::sim::Renderer::new(cfg.observation, cfg.arena);
+    let mut discs = Vec::new();
+    let mut frame = vec![0.0; renderer.frame_len()];
+    world.reset(3).unwrap();
+    group.bench_function("render_frame_126", |b| {
+        b.iter(|| {
+            let scene = world.scene(&mut discs);
+            renderer.render(&scene, &mut frame);
+            black_box(&frame);
+        })
+    });
+    group.finish();
+}
+
+criterion_group!(benches, orca, env);
+criterion_main!(benches);

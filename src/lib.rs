@@ -1,0 +1,7 @@
+//! cptrl — Deep CPT-RL: crowd-navigation agents that weigh risk the way people do.
+//!
+//! Modules by domain (see `docs/ARCHITECTURE.md` for the map and its invariants):
+//! [`sim`] is CrowdSim (ORCA pedestrians, rendering), [`cli`] the command line at the binary's edge.
+
+pub mod cli;
+pub mod sim;

@@ -1,0 +1,414 @@
+//! The scenario: every constant of the paper's modified CrowdSim as a documented, validated,
+//! serde-(de)serialisable field. `ScenarioConfig::default()` is the paper's set-up (§5.1).
+
+use std::fmt;
+use std::str::FromStr;
+
+use serde::{Deserialize, Serialize};
+
+use super::SimError;
+use super::geom::Arena;
+use super::orca::OrcaParams;
+
+/// How many pedestrians an episode has: fixed, or drawn uniformly (inclusive) from a range by the
+/// episode's seed — the paper trains with 10 and tests out of distribution with 11–15.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum PedCount {
+    Fixed(u32),
+    Range { min: u32, max: u32 },
+}
+
+impl Default for PedCount {
+    fn default() -> Self {
+        PedCount::Fixed(10)
+    }
+}
+
+impl PedCount {
+    pub fn bounds(&self) -> (u32, u32) {
+        match *self {
+            PedCount::Fixed(n) => (n, n),
+            PedCount::Range { min, max } => (min, max),
+        }
+    }
+}
+
+impl FromStr for PedCount {
+    type Err = SimError;
+
+    /// Parses `10` or `11-15`.
+    fn from_str(s: &str) -> Result<Self, SimError> {
+        let bad = || {
+            SimError::Config(format!(
+                "pedestrian count {s:?}: expected N or A-B with A <= B"
+            ))
+        };
+        match s.split_once('-') {
+            None => s.trim().parse().map(PedCount::Fixed).map_err(|_| bad()),
+            Some((a, b)) => {
+                let (min, max) = (
+                    a.trim().parse().map_err(|_| bad())?,
+                    b.trim().parse().map_err(|_| bad())?,
+                );
+                if min > max {
+                    return Err(bad());
+                }
+                Ok(if min == max {
+                    PedCount::Fixed(min)
+                } else {
+                    PedCount::Range { min, max }
+                })
+            }
+        }
+    }
+}
+
+impl fmt::Display for PedCount {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match *self {
+            PedCount::Fixed(n) => write!(f, "{n}"),
+            PedCount::Range { min, max } => write!(f, "{min}-{max}"),
+        }
+    }
+}
+
+/// The robot's discrete action set: stand still, or one of `speeds_mps` at one of `headings`
+/// evenly spaced directions in `[0, 2π)`, measured counter-clockwise from the observation frame's
+/// +x axis (so heading index `headings/4` points up, toward the goal in the default frame).
+/// Action 0 is "stand still"; action `1 + h·speeds + s` is heading `h` at speed `s`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ActionSet {
+    /// Paper: 0.25, 0.5, 0.75, 1.0 m/s.
+    pub speeds_mps: Vec<f64>,
+    /// Paper: 8.
+    pub headings: usize,
+}
+
+impl Default for ActionSet {
+    fn default() -> Self {
+        Self {
+            speeds_mps: vec![0.25, 0.5, 0.75, 1.0],
+            headings: 8,
+        }
+    }
+}
+
+/// Where the observation window sits and how it turns.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FrameMode {
+    /// Centred on the arena, rotated once per episode so the start is at the bottom and the goal
+    /// at the top. With the default 12 m window the whole arena is always in view.
+    ArenaCentred,
+    /// Centred on the robot and rotated every step so the direction to the goal points up.
+    RobotCentred,
+}
+
+/// Grey levels in [0, 1] of what the observation shows. Drawn in this order (later on top):
+/// free floor, outside the walls, goal, pedestrians, robot.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Intensities {
+    pub free: f32,
+    pub outside: f32,
+    pub goal: f32,
+    pub pedestrian: f32,
+    pub robot: f32,
+}
+
+impl Default for Intensities {
+    fn default() -> Self {
+        Self {
+            free: 0.0,
+            outside: 0.25,
+            goal: 0.5,
+            pedestrian: 1.0,
+            robot: 0.75,
+        }
+    }
+}
+
+/// The pixel observation: `frames` stacked grayscale images of `width_px × height_px`.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ObservationConfig {
+    /// Paper: 126 (50 % larger than Atari's 84, "to ensure proper representation of agent and goal edges").
+    pub width_px: usize,
+    pub height_px: usize,
+    /// Stacked frames, oldest first (paper: 4). At reset the first frame is repeated.
+    pub frames: usize,
+    /// Width of the window in metres; pixels are square, so the height is
+    /// `window_m · height_px / width_px`. Default 12 m: the 6 m-radius arena exactly.
+    pub window_m: f64,
+    pub frame: FrameMode,
+    pub intensities: Intensities,
+}
+
+impl Default for ObservationConfig {
+    fn default() -> Self {
+        Self {
+            width_px: 126,
+            height_px: 126,
+            frames: 4,
+            window_m: 12.0,
+            frame: FrameMode::ArenaCentred,
+            intensities: Intensities::default(),
+        }
+    }
+}
+
+impl ObservationConfig {
+    /// Floats in one observation, `frames · height · width`.
+    pub fn len(&self) -> usize {
+        self.frames * self.height_px * self.width_px
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// A CrowdSim scenario. Defaults are the paper's (§5.1) or, where it is silent, CrowdNav's.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ScenarioConfig {
+    pub arena: Arena,
+    /// Robot disc radius (m). CrowdNav: 0.3.
+    pub robot_radius_m: f64,
+    /// Start and goal lie opposite each other on this circle (m), at a uniform random angle:
+    /// 5 m gives the paper's start–goal distance of 10 m.
+    pub start_goal_radius_m: f64,
+    /// The goal is reached when the robot's centre comes this close (m). CrowdNav: the robot radius.
+    pub goal_tolerance_m: f64,
+    pub peds: PedCount,
+    /// Pedestrian disc radius (m). CrowdNav: 0.3.
+    pub ped_radius_m: f64,
+    /// Preferred (and ORCA's maximum) pedestrian speed (m/s). Paper: 1.0.
+    pub ped_pref_speed_mps: f64,
+    /// A pedestrian within this distance of its goal gets a new one (m). CrowdNav: its radius.
+    pub ped_goal_tolerance_m: f64,
+    /// Minimum free gap between a spawned pedestrian and the robot's start disc (m): 1 m keeps the
+    /// first second of every episode collision-free whatever the policy does.
+    pub spawn_gap_robot_m: f64,
+    /// Minimum free gap between spawned pedestrians (m), so ORCA starts from a valid state.
+    pub spawn_gap_ped_m: f64,
+    pub orca: OrcaParams,
+    /// Simulation step (s). CrowdNav: 0.25.
+    pub dt_s: f64,
+    /// Episode time limit (s). CrowdNav: 25.
+    pub time_limit_s: f64,
+    /// Time penalty per second of episode (paper eq. 3 reads it per step; per second reproduces the
+    /// arithmetic of its Tables 1–2: reward ≈ 0.1·progress − 0.02·time).
+    pub c_time_per_s: f64,
+    /// Progress reward per metre toward the goal: 0.1 makes a full 10 m run worth 1.0.
+    pub c_progress_per_m: f64,
+    pub actions: ActionSet,
+    pub observation: ObservationConfig,
+}
+
+impl Default for ScenarioConfig {
+    fn default() -> Self {
+        Self {
+            arena: Arena::default(),
+            robot_radius_m: 0.3,
+            start_goal_radius_m: 5.0,
+            goal_tolerance_m: 0.3,
+            peds: PedCount::default(),
+            ped_radius_m: 0.3,
+            ped_pref_speed_mps: 1.0,
+            ped_goal_tolerance_m: 0.3,
+            spawn_gap_robot_m: 1.0,
+            spawn_gap_ped_m: 0.1,
+            orca: OrcaParams::default(),
+            dt_s: 0.25,
+            time_limit_s: 25.0,
+            c_time_per_s: 0.02,
+            c_progress_per_m: 0.1,
+            actions: ActionSet::default(),
+            observation: ObservationConfig::default(),
+        }
+    }
+}
+
+/// Upper bounds that keep a hostile config from exhausting memory or time.
+const MAX_PEDS: u32 = 1_000;
+const MAX_OBS_SIDE_PX: usize = 1024;
+const MAX_FRAMES: usize = 16;
+const MAX_STEPS: f64 = 100_000.0;
+
+impl ScenarioConfig {
+    /// Checks every field and the relations between them; the error names the field.
+    pub fn validate(&self) -> Result<(), SimError> {
+        fn positive(name: &str, v: f64) -> Result<(), SimError> {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(SimError::Config(format!(
+                    "{name} must be a positive finite number, got {v}"
+                )))
+            }
+        }
+        fn non_negative(name: &str, v: f64) -> Result<(), SimError> {
+            if v.is_finite() && v >= 0.0 {
+                Ok(())
+            } else {
+                Err(SimError::Config(format!(
+                    "{name} must be a non-negative finite number, got {v}"
+                )))
+            }
+        }
+        positive("arena size", self.arena.inner_radius_m())?;
+        positive("robot_radius_m", self.robot_radius_m)?;
+        positive("start_goal_radius_m", self.start_goal_radius_m)?;
+        positive("goal_tolerance_m", self.goal_tolerance_m)?;
+        positive("ped_radius_m", self.ped_radius_m)?;
+        positive("ped_pref_speed_mps", self.ped_pref_speed_mps)?;
+        positive("ped_goal_tolerance_m", self.ped_goal_tolerance_m)?;
+        non_negative("spawn_gap_robot_m", self.spawn_gap_robot_m)?;
+        non_negative("spawn_gap_ped_m", self.spawn_gap_ped_m)?;
+        positive("orca.neighbor_dist_m", self.orca.neighbor_dist_m)?;
+        positive("orca.time_horizon_s", self.orca.time_horizon_s)?;
+        positive("orca.time_horizon_obst_s", self.orca.time_horizon_obst_s)?;
+        non_negative("orca.radius_margin_m", self.orca.radius_margin_m)?;
+        positive("dt_s", self.dt_s)?;
+        positive("time_limit_s", self.time_limit_s)?;
+        non_negative("c_time_per_s", self.c_time_per_s)?;
+        non_negative("c_progress_per_m", self.c_progress_per_m)?;
+        if self.time_limit_s / self.dt_s > MAX_STEPS {
+            return Err(SimError::Config(format!(
+                "time_limit_s / dt_s must be at most {MAX_STEPS} steps"
+            )));
+        }
+        if self.start_goal_radius_m + self.robot_radius_m > self.arena.inner_radius_m() {
+            return Err(SimError::Config(format!(
+                "start_goal_radius_m + robot_radius_m ({}) must fit inside the arena ({} m)",
+                self.start_goal_radius_m + self.robot_radius_m,
+                self.arena.inner_radius_m()
+            )));
+        }
+        let (min, max) = self.peds.bounds();
+        if min > max || max > MAX_PEDS {
+            return Err(SimError::Config(format!(
+                "peds must be a count or range within 0..={MAX_PEDS}, got {}",
+                self.peds
+            )));
+        }
+        let a = &self.actions;
+        if a.headings == 0 || a.headings > 360 || a.speeds_mps.is_empty() || a.speeds_mps.len() > 64
+        {
+            return Err(SimError::Config(
+                "actions need 1..=360 headings and 1..=64 speeds".into(),
+            ));
+        }
+        for &s in &a.speeds_mps {
+            positive("actions.speeds_mps[]", s)?;
+        }
+        let o = &self.observation;
+        if o.width_px == 0
+            || o.height_px == 0
+            || o.width_px > MAX_OBS_SIDE_PX
+            || o.height_px > MAX_OBS_SIDE_PX
+        {
+            return Err(SimError::Config(format!(
+                "observation width_px and height_px must be in 1..={MAX_OBS_SIDE_PX}"
+            )));
+        }
+        if o.frames == 0 || o.frames > MAX_FRAMES {
+            return Err(SimError::Config(format!(
+                "observation.frames must be in 1..={MAX_FRAMES}"
+            )));
+        }
+        positive("observation.window_m", o.window_m)?;
+        let i = &o.intensities;
+        for (name, v) in [
+            ("free", i.free),
+            ("outside", i.outside),
+            ("goal", i.goal),
+            ("pedestrian", i.pedestrian),
+            ("robot", i.robot),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(SimError::Config(format!(
+                    "observation.intensities.{name} must be in [0, 1], got {v}"
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// Number of discrete actions: 1 (stand still) + headings × speeds. Paper: 33.
+    pub fn num_actions(&self) -> usize {
+        1 + self.actions.headings * self.actions.speeds_mps.len()
+    }
+
+    /// The steps of a full-length episode: `ceil(time_limit / dt)`.
+    pub fn max_steps(&self) -> u32 {
+        (self.time_limit_s / self.dt_s - 1e-9).ceil() as u32
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_papers_and_valid() {
+        let c = ScenarioConfig::default();
+        c.validate().unwrap();
+        assert_eq!(c.num_actions(), 33);
+        assert_eq!(c.max_steps(), 100);
+        assert_eq!(2.0 * c.start_goal_radius_m, 10.0);
+    }
+
+    #[test]
+    fn ped_counts_parse_and_print() {
+        assert_eq!("10".parse::<PedCount>().unwrap(), PedCount::Fixed(10));
+        assert_eq!(
+            "11-15".parse::<PedCount>().unwrap(),
+            PedCount::Range { min: 11, max: 15 }
+        );
+        assert_eq!("7-7".parse::<PedCount>().unwrap(), PedCount::Fixed(7));
+        assert!("15-11".parse::<PedCount>().is_err());
+        assert!("x".parse::<PedCount>().is_err());
+        assert_eq!(PedCount::Range { min: 11, max: 15 }.to_string(), "11-15");
+    }
+
+    #[test]
+    fn config_round_trips_through_json_and_fills_defaults() {
+        let c: ScenarioConfig = serde_json::from_str(
+            r#"{"peds": {"min": 11, "max": 15}, "arena": {"shape": "square", "half_side_m": 7.0}}"#,
+        )
+        .unwrap();
+        assert_eq!(c.peds, PedCount::Range { min: 11, max: 15 });
+        assert_eq!(c.dt_s, 0.25);
+        let back: ScenarioConfig =
+            serde_json::from_str(&serde_json::to_string(&c).unwrap()).unwrap();
+        assert_eq!(back, c);
+        assert!(
+            serde_json::from_str::<ScenarioConfig>(r#"{"dt": 1}"#).is_err(),
+            "unknown fields are refused"
+        );
+    }
+
+    #[test]
+    fn invalid_fields_are_named() {
+        let mut c = ScenarioConfig {
+            dt_s: -1.0,
+            ..Default::default()
+        };
+        assert!(c.validate().unwrap_err().to_string().contains("dt_s"));
+        c.dt_s = 0.25;
+        c.start_goal_radius_m = 5.9;
+        assert!(
+            c.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("start_goal_radius_m")
+        );
+        c.start_goal_radius_m = 5.0;
+        c.observation.frames = 0;
+        assert!(c.validate().unwrap_err().to_string().contains("frames"));
+    }
+}

@@ -1,0 +1,427 @@
+//! The crowd world: spawning from a seed, one step of robot and pedestrians, termination and
+//! reward. State is explicit and owned; every random draw comes from the world's own generator,
+//! seeded by the scenario seed, so a seed and an action sequence replay bit for bit.
+
+use std::sync::Arc;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::SimError;
+use super::config::{FrameMode, ScenarioConfig};
+use super::geom::{Arena, Vec2, first_contact_s};
+use super::orca::{Orca, OrcaAgent};
+use super::render::{Disc, Frame, Scene};
+
+/// Spawn attempts per pedestrian before the scenario is declared too crowded.
+const SPAWN_ATTEMPTS: usize = 10_000;
+
+/// How an episode ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Termination {
+    Goal,
+    Collision,
+    Timeout,
+}
+
+/// What one step did.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StepResult {
+    /// `−C_time·Δt + C_progress·(d_{t−1} − d_t)`.
+    pub reward: f64,
+    /// Set when this step ended the episode.
+    pub termination: Option<Termination>,
+}
+
+/// One pedestrian: moved by ORCA toward its goal, blind to the robot.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Pedestrian {
+    pub position: Vec2,
+    pub velocity: Vec2,
+    pub goal: Vec2,
+}
+
+/// The per-episode record (paper Tables 1–2 are statistics of these).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeOutcome {
+    pub seed: u64,
+    pub peds: u32,
+    pub steps: u32,
+    /// Episode duration T (s); a goal or collision ends it at the instant of contact.
+    pub time_s: f64,
+    /// Total (undiscounted) reward.
+    pub reward: f64,
+    /// `d_0 − d_T` (m), with `d_T = 0` on reaching the goal.
+    pub progress_m: f64,
+    /// Average velocity toward the goal, `progress / T` (paper eq. 5).
+    pub velocity_mps: f64,
+    pub outcome: Termination,
+    /// Reached the goal without a collision.
+    pub success: bool,
+}
+
+/// Every agent's position after each step, for replay.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Trajectory {
+    pub start: Vec2,
+    pub goal: Vec2,
+    pub robot_radius_m: f64,
+    pub ped_radius_m: f64,
+    /// Entry 0 is the state at reset.
+    pub steps: Vec<TrajectoryStep>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrajectoryStep {
+    pub time_s: f64,
+    /// The action that led here (`None` at reset).
+    pub action: Option<usize>,
+    pub robot: Vec2,
+    pub peds: Vec<Vec2>,
+}
+
+/// A CrowdSim episode in progress.
+#[derive(Debug)]
+pub struct World {
+    cfg: Arc<ScenarioConfig>,
+    rng: ChaCha8Rng,
+    seed: u64,
+    start: Vec2,
+    goal: Vec2,
+    robot: Vec2,
+    peds: Vec<Pedestrian>,
+    arena_frame: Frame,
+    time_s: f64,
+    steps: u32,
+    reward: f64,
+    dist_m: f64,
+    done: Option<Termination>,
+    record: bool,
+    trajectory: Trajectory,
+    orca: Orca,
+    orca_agents: Vec<OrcaAgent>,
+    new_velocities: Vec<Vec2>,
+}
+
+impl World {
+    /// A world for this scenario; call [`World::reset`] before stepping.
+    pub fn new(cfg: Arc<ScenarioConfig>) -> Result<Self, SimError> {
+        cfg.validate()?;
+        let mut world = Self {
+            cfg,
+            rng: ChaCha8Rng::seed_from_u64(0),
+            seed: 0,
+            start: Vec2::zeros(),
+            goal: Vec2::zeros(),
+            robot: Vec2::zeros(),
+            peds: Vec::new(),
+            arena_frame: Frame::identity(),
+            time_s: 0.0,
+            steps: 0,
+            reward: 0.0,
+            dist_m: 0.0,
+            done: None,
+            record: false,
+            trajectory: Trajectory::default(),
+            orca: Orca::new(),
+            orca_agents: Vec::new(),
+            new_velocities: Vec::new(),
+        };
+        world.reset(0)?;
+        Ok(world)
+    }
+
+    /// Keep every agent's position per step from the next reset on.
+    pub fn set_recording(&mut self, on: bool) {
+        self.record = on;
+    }
+
+    /// Starts the episode of `seed`: pedestrian count (when a range), robot start and goal, then
+    /// each pedestrian's position and goal, drawn in that order from the seed's generator.
+    pub fn reset(&mut self, seed: u64) -> Result<(), SimError> {
+        let cfg = Arc::clone(&self.cfg);
+        self.rng = ChaCha8Rng::seed_from_u64(seed);
+        self.seed = seed;
+        let (min, max) = cfg.peds.bounds();
+        let n = self.rng.random_range(min..=max) as usize;
+        let angle = self.rng.random_range(0.0..std::f64::consts::TAU);
+        self.start = cfg.start_goal_radius_m * Vec2::new(angle.cos(), angle.sin());
+        self.goal = -self.start;
+        self.robot = self.start;
+        self.arena_frame = Frame::looking_along(Vec2::zeros(), self.goal - self.start);
+        self.peds.clear();
+        let min_robot = cfg.robot_radius_m + cfg.ped_radius_m + cfg.spawn_gap_robot_m;
+        let min_ped = 2.0 * cfg.ped_radius_m + cfg.spawn_gap_ped_m;
+        for i in 0..n {
+            let position = (0..SPAWN_ATTEMPTS)
+                .map(|_| sample_inside(&cfg.arena, cfg.ped_radius_m, &mut self.rng))
+                .find(|p| {
+                    (p - self.start).norm() >= min_robot
+                        && self.peds.iter().all(|q| (p - q.position).norm() >= min_ped)
+                })
+                .ok_or(SimError::Crowded {
+                    placed: i,
+                    wanted: n,
+                })?;
+            let goal = sample_inside(&cfg.arena, cfg.ped_radius_m, &mut self.rng);
+            self.peds.push(Pedestrian {
+                position,
+                velocity: Vec2::zeros(),
+                goal,
+            });
+        }
+        self.time_s = 0.0;
+        self.steps = 0;
+        self.reward = 0.0;
+        self.dist_m = (self.goal - self.robot).norm();
+        self.done = None;
+        self.trajectory = Trajectory {
+            start: self.start,
+            goal: self.goal,
+            robot_radius_m: cfg.robot_radius_m,
+            ped_radius_m: cfg.ped_radius_m,
+            steps: Vec::new(),
+        };
+        self.record_step(None);
+        Ok(())
+    }
+
+    /// Replaces the pedestrians right after a reset (positions, velocities and goals in the world
+    /// frame): for hand-built situations and for replaying a scene observed elsewhere.
+    pub fn set_pedestrians(&mut self, peds: Vec<Pedestrian>) {
+        self.peds = peds;
+        self.trajectory.steps.clear();
+        self.record_step(None);
+    }
+
+    /// The robot's velocity (m/s) for `action`, in the observation frame.
+    pub fn action_velocity(&self, action: usize) -> Result<Vec2, SimError> {
+        let a = &self.cfg.actions;
+        if action >= self.cfg.num_actions() {
+            return Err(SimError::Action {
+                action,
+                actions: self.cfg.num_actions(),
+            });
+        }
+        if action == 0 {
+            return Ok(Vec2::zeros());
+        }
+        let (heading, speed) = (
+            (action - 1) / a.speeds_mps.len(),
+            (action - 1) % a.speeds_mps.len(),
+        );
+        let theta = std::f64::consts::TAU * heading as f64 / a.headings as f64;
+        Ok(a.speeds_mps[speed] * Vec2::new(theta.cos(), theta.sin()))
+    }
+
+    /// Advances one step with the robot taking `action`.
+    pub fn step(&mut self, action: usize) -> Result<StepResult, SimError> {
+        if self.done.is_some() {
+            return Err(SimError::EpisodeOver);
+        }
+        let cfg = Arc::clone(&self.cfg);
+        let dt = cfg.dt_s;
+        let robot_vel = self.frame().dir_to_world(self.action_velocity(action)?);
+
+        self.orca_agents.clear();
+        self.orca_agents.extend(self.peds.iter().map(|p| {
+            let to_goal = p.goal - p.position;
+            let d = to_goal.norm();
+            let pref = if d > cfg.ped_pref_speed_mps {
+                to_goal * (cfg.ped_pref_speed_mps / d)
+            } else {
+                to_goal
+            };
+            OrcaAgent {
+                position: p.position,
+                velocity: p.velocity,
+                pref_velocity: pref,
+                radius_m: cfg.ped_radius_m + cfg.orca.radius_margin_m,
+                max_speed_mps: cfg.ped_pref_speed_mps,
+            }
+        }));
+        self.orca
+            .new_velocities(&self.orca_agents, &cfg.orca, dt, &mut self.new_velocities);
+
+        // Events during the step, from the straight-line motion of every agent.
+        let reach = cfg.robot_radius_m + cfg.ped_radius_m;
+        let t_goal = first_contact_s(self.robot - self.goal, robot_vel, cfg.goal_tolerance_m, dt);
+        let t_hit = self
+            .peds
+            .iter()
+            .zip(&self.new_velocities)
+            .filter_map(|(p, v)| first_contact_s(self.robot - p.position, robot_vel - v, reach, dt))
+            .min_by(f64::total_cmp);
+
+        for (p, &v) in self.peds.iter_mut().zip(&self.new_velocities) {
+            p.velocity = v;
+            p.position += v * dt;
+            cfg.arena
+                .reflect(&mut p.position, &mut p.velocity, cfg.ped_radius_m);
+            if (p.goal - p.position).norm() < cfg.ped_goal_tolerance_m {
+                p.goal = sample_inside(&cfg.arena, cfg.ped_radius_m, &mut self.rng);
+            }
+        }
+
+        // A collision at the same instant as arrival counts: contact is the worse reading.
+        let event = match (t_goal, t_hit) {
+            (Some(g), Some(h)) if g < h => Some((g, Termination::Goal)),
+            (_, Some(h)) => Some((h, Termination::Collision)),
+            (Some(g), None) => Some((g, Termination::Goal)),
+            (None, None) => None,
+        };
+        let (elapsed, termination) = match event {
+            Some((t, kind)) => {
+                self.robot += robot_vel * t;
+                (t, Some(kind))
+            }
+            None => {
+                let mut vel = robot_vel;
+                self.robot += robot_vel * dt;
+                cfg.arena
+                    .reflect(&mut self.robot, &mut vel, cfg.robot_radius_m);
+                // Wall bounces bend the straight paths the swept test assumed; end-state overlap
+                // is the backstop for that rare case.
+                let overlap = self
+                    .peds
+                    .iter()
+                    .any(|p| (p.position - self.robot).norm() < reach);
+                (dt, overlap.then_some(Termination::Collision))
+            }
+        };
+        self.time_s += elapsed;
+        self.steps += 1;
+        let dist = if termination == Some(Termination::Goal) {
+            0.0
+        } else {
+            (self.goal - self.robot).norm()
+        };
+        let reward = -cfg.c_time_per_s * elapsed + cfg.c_progress_per_m * (self.dist_m - dist);
+        self.dist_m = dist;
+        self.reward += reward;
+        let termination =
+            termination.or_else(|| (self.steps >= cfg.max_steps()).then_some(Termination::Timeout));
+        self.done = termination;
+        self.record_step(Some(action));
+        Ok(StepResult {
+            reward,
+            termination,
+        })
+    }
+
+    fn record_step(&mut self, action: Option<usize>) {
+        if self.record {
+            self.trajectory.steps.push(TrajectoryStep {
+                time_s: self.time_s,
+                action,
+                robot: self.robot,
+                peds: self.peds.iter().map(|p| p.position).collect(),
+            });
+        }
+    }
+
+    /// The observation frame now: fixed for the episode when arena-centred, following the robot
+    /// when robot-centred.
+    pub fn frame(&self) -> Frame {
+        match self.cfg.observation.frame {
+            FrameMode::ArenaCentred => self.arena_frame,
+            FrameMode::RobotCentred => Frame::looking_along(self.robot, self.goal - self.robot),
+        }
+    }
+
+    /// What the renderer draws.
+    pub fn scene<'a>(&self, peds: &'a mut Vec<Disc>) -> Scene<'a> {
+        peds.clear();
+        peds.extend(self.peds.iter().map(|p| Disc {
+            centre: p.position,
+            radius_m: self.cfg.ped_radius_m,
+        }));
+        Scene {
+            frame: self.frame(),
+            robot: Disc {
+                centre: self.robot,
+                radius_m: self.cfg.robot_radius_m,
+            },
+            goal: Disc {
+                centre: self.goal,
+                radius_m: self.cfg.goal_tolerance_m,
+            },
+            peds,
+        }
+    }
+
+    pub fn config(&self) -> &Arc<ScenarioConfig> {
+        &self.cfg
+    }
+
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+
+    pub fn robot(&self) -> Vec2 {
+        self.robot
+    }
+
+    pub fn goal(&self) -> Vec2 {
+        self.goal
+    }
+
+    pub fn start(&self) -> Vec2 {
+        self.start
+    }
+
+    pub fn pedestrians(&self) -> &[Pedestrian] {
+        &self.peds
+    }
+
+    pub fn time_s(&self) -> f64 {
+        self.time_s
+    }
+
+    pub fn termination(&self) -> Option<Termination> {
+        self.done
+    }
+
+    /// The trajectory recorded since the last reset (empty unless recording).
+    pub fn trajectory(&self) -> &Trajectory {
+        &self.trajectory
+    }
+
+    /// The episode's record, once it has ended.
+    pub fn outcome(&self) -> Option<EpisodeOutcome> {
+        let outcome = self.done?;
+        let progress_m = 2.0 * self.cfg.start_goal_radius_m - self.dist_m;
+        Some(EpisodeOutcome {
+            seed: self.seed,
+            peds: self.peds.len() as u32,
+            steps: self.steps,
+            time_s: self.time_s,
+            reward: self.reward,
+            progress_m,
+            velocity_mps: if self.time_s > 0.0 {
+                progress_m / self.time_s
+            } else {
+                0.0
+            },
+            outcome,
+            success: outcome == Termination::Goal,
+        })
+    }
+}
+
+/// A uniform point whose disc of radius `margin_m` lies inside the arena.
+fn sample_inside(arena: &Arena, margin_m: f64, rng: &mut ChaCha8Rng) -> Vec2 {
+    match *arena {
+        Arena::Circle { radius_m } => {
+            let r = (radius_m - margin_m) * rng.random::<f64>().sqrt();
+            let theta = rng.random_range(0.0..std::f64::consts::TAU);
+            r * Vec2::new(theta.cos(), theta.sin())
+        }
+        Arena::Square { half_side_m } => {
+            let h = half_side_m - margin_m;
+            Vec2::new(rng.random_range(-h..=h), rng.random_range(-h..=h))
+        }
+    }
+}

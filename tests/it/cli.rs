@@ -1,0 +1,125 @@
+//! The `cptrl` binary as a user runs it.
+
+use std::io::Write;
+use std::process::{Command, Stdio};
+
+fn cptrl() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_cptrl"))
+}
+
+#[test]
+fn sim_run_prints_the_outcome_and_writes_pictures_and_trajectories() {
+    let dir = tempdir();
+    let (png, traj) = (dir.join("ep.png"), dir.join("traj.json"));
+    let out = cptrl()
+        .args([
+            "sim", "run", "--seed", "5", "--peds", "11-15", "--policy", "greedy", "--render",
+        ])
+        .arg(&png)
+        .arg("--trajectory")
+        .arg(&traj)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let outcome: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!((11..=15).contains(&outcome["peds"].as_u64().unwrap()));
+    let steps = outcome["steps"].as_u64().unwrap() as usize;
+    let t: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&traj).unwrap()).unwrap();
+    assert_eq!(
+        t["steps"].as_array().unwrap().len(),
+        steps + 1,
+        "reset plus one entry per step"
+    );
+    let bytes = std::fs::read(&png).unwrap();
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+}
+
+#[test]
+fn bad_arguments_exit_non_zero_with_a_message() {
+    let out = cptrl()
+        .args(["sim", "run", "--peds", "15-11"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("15-11"));
+    let dir = tempdir();
+    let cfg = dir.join("bad.json");
+    std::fs::write(&cfg, r#"{"dt_s": 0}"#).unwrap();
+    let out = cptrl()
+        .args(["sim", "run", "--config"])
+        .arg(&cfg)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("dt_s"));
+}
+
+#[test]
+fn orca_replay_reads_states_and_prints_velocities() {
+    let case = r#"{"agents": [{"position": [0, 0], "velocity": [0, 0], "pref_velocity": [3, 4], "radius_m": 0.3, "max_speed_mps": 1}]}"#;
+    let mut child = cptrl()
+        .args(["orca", "replay"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    writeln!(child.stdin.take().unwrap(), "{case}\n{case}").unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success());
+    let lines: Vec<serde_json::Value> = String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 2);
+    let v = &lines[0]["velocities"][0];
+    assert!(
+        (v[0].as_f64().unwrap() - 0.6).abs() < 1e-6 && (v[1].as_f64().unwrap() - 0.8).abs() < 1e-6
+    );
+}
+
+#[test]
+fn orca_circle_completes() {
+    // Small symmetric circles deadlock in the middle, in RVO2 as here; 100 agents on 60 m do not.
+    let out = cptrl()
+        .args(["orca", "circle", "-n", "100", "--radius", "60"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let last = String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .last()
+        .unwrap()
+        .to_owned();
+    let last: serde_json::Value = serde_json::from_str(&last).unwrap();
+    // Every agent ends within its 1.5 m radius of the antipode of where it started.
+    for (i, p) in last["positions"].as_array().unwrap().iter().enumerate() {
+        let a = i as f64 * std::f64::consts::TAU / 100.0;
+        let (gx, gy) = (-60.0 * a.cos(), -60.0 * a.sin());
+        let d =
+            ((p[0].as_f64().unwrap() - gx).powi(2) + (p[1].as_f64().unwrap() - gy).powi(2)).sqrt();
+        assert!(d <= 1.5, "agent {i} is {d} m from its goal");
+    }
+}
+
+/// A fresh directory under the target dir (kept for inspection; cargo clean removes it).
+fn tempdir() -> std::path::PathBuf {
+    static N: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!(
+        "cli-{}-{}",
+        std::process::id(),
+        N.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+    ));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
