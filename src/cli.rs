@@ -10,6 +10,8 @@ use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use serde::{Deserialize, Serialize};
 
+use crate::risk::Objective;
+use crate::risk::report::{RiskRequest, SampleInput, report};
 use crate::sim::orca::CircleExample;
 use crate::sim::{
     Baseline, BaselineController, Env, Orca, OrcaAgent, OrcaParams, PedCount, ScenarioConfig, Vec2,
@@ -35,6 +37,16 @@ enum Command {
     /// The ORCA pedestrian model on its own, for comparison with other implementations.
     #[command(subcommand)]
     Orca(OrcaCommand),
+    /// Risk measures and statistics of samples read from a file or stdin: one number per line, or
+    /// JSON `{"samples": [...], "reference": ..., "measure": {...}}`; prints a JSON report.
+    Risk {
+        /// Input file (default: stdin).
+        #[arg(long)]
+        input: Option<PathBuf>,
+        /// Measure to evaluate: mean, cvar:ALPHA, cpt or exp:BETA (overrides the JSON's).
+        #[arg(long)]
+        measure: Option<Objective>,
+    },
 }
 
 #[derive(Debug, Subcommand)]
@@ -128,7 +140,43 @@ fn run(cli: Cli) -> Result<()> {
             steps,
         }) => orca_circle(agents, radius, steps),
         Command::Orca(OrcaCommand::Replay) => orca_replay(),
+        Command::Risk { input, measure } => risk(input, measure),
     }
+}
+
+fn risk(input: Option<PathBuf>, measure: Option<Objective>) -> Result<()> {
+    let text = match &input {
+        Some(p) => {
+            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?
+        }
+        None => std::io::read_to_string(std::io::stdin().lock()).context("reading stdin")?,
+    };
+    let mut request: RiskRequest = if text.trim_start().starts_with('{') {
+        serde_json::from_str(&text).context("parsing the JSON request")?
+    } else {
+        let samples = text
+            .lines()
+            .enumerate()
+            .filter(|(_, l)| !l.trim().is_empty())
+            .map(|(n, l)| {
+                l.trim()
+                    .parse()
+                    .map(SampleInput::Reward)
+                    .with_context(|| format!("line {}: {:?} is not a number", n + 1, l.trim()))
+            })
+            .collect::<Result<_>>()?;
+        RiskRequest {
+            samples,
+            reference: None,
+            measure: None,
+            bootstrap: Default::default(),
+        }
+    };
+    if measure.is_some() {
+        request.measure = measure;
+    }
+    println!("{}", serde_json::to_string_pretty(&report(&request)?)?);
+    Ok(())
 }
 
 /// Reads a scenario file, or the defaults.

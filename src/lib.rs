@@ -4,4 +4,6 @@
 //! [`sim`] is CrowdSim (ORCA pedestrians, rendering), [`cli`] the command line at the binary's edge.
 
 pub mod cli;
+pub mod risk;
 pub mod sim;
+pub mod train;

@@ -123,3 +123,47 @@ fn tempdir() -> std::path::PathBuf {
     std::fs::create_dir_all(&dir).unwrap();
     dir
 }
+
+#[test]
+fn risk_reports_measures_of_piped_samples() {
+    let mut child = cptrl()
+        .args(["risk", "--measure", "cvar:0.25"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    write!(child.stdin.take().unwrap(), "3\n-1\n4\n1\n-5\n9\n2\n6\n").unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success());
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    // Hand-worked: the lowest quarter of (−5, −1, 1, 2, 3, 4, 6, 9) is (−5, −1).
+    assert_eq!(r["measure"]["value"], -3.0);
+    assert_eq!(r["mean"]["mean"], 2.375);
+
+    let mut child = cptrl()
+        .arg("risk")
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    write!(
+        child.stdin.take().unwrap(),
+        r#"{{"samples": [100, -100], "reference": 0}}"#
+    )
+    .unwrap();
+    let r: serde_json::Value =
+        serde_json::from_slice(&child.wait_with_output().unwrap().stdout).unwrap();
+    // Tversky & Kahneman (1992): (100, ½; −100, ½) ≈ −34.5743.
+    assert!((r["measure"]["value"].as_f64().unwrap() + 34.5743).abs() < 5e-4);
+
+    let mut child = cptrl()
+        .arg("risk")
+        .stdin(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    write!(child.stdin.take().unwrap(), "1\nnot-a-number\n").unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("line 2"));
+}

@@ -1,0 +1,471 @@
+//! Simultaneous-perturbation stochastic approximation with Adam: the inner loop of the paper's
+//! Algorithm 2, generic over what it optimises.
+//!
+//! Each update draws M Rademacher perturbations `Δ` and, for each, a set of episode seeds; it
+//! evaluates the noisy objective at `Γ(θ ± δₙΔ)` — with the *same* seeds for the + and − sides
+//! (common random numbers), so their difference measures the parameter change rather than the
+//! luck of the draw — forms `ĝ = (f⁺ − f⁻)/(2δₙ)·Δ` (eq. 2; `1/Δₖ = Δₖ` for ±1), averages the M
+//! estimates and takes an Adam step *up* the gradient, projected onto the box Θ. Every random
+//! draw of an update happens before its 2·M evaluations, which then run in parallel; the result
+//! does not depend on the thread count, and the whole state serialises for a bit-identical resume.
+
+use std::time::Instant;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::TrainError;
+
+/// Adam's settings (Kingma & Ba 2015; their defaults but for the step size).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AdamConfig {
+    /// Step size α.
+    pub lr: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+}
+
+impl Default for AdamConfig {
+    /// α = 0.01 suits a re-initialised policy head whose weights start at ±1/√fan_in.
+    fn default() -> Self {
+        Self {
+            lr: 0.01,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+        }
+    }
+}
+
+/// SPSA's settings.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SpsaConfig {
+    /// Perturbation size at update 0, `δ₀`; `δₙ = δ₀/(n+1)^γ`.
+    pub delta0: f64,
+    /// Decay exponent of the perturbation size (Spall 1998's practical 0.101).
+    pub gamma: f64,
+    /// Perturbations averaged per update (the paper's M).
+    pub perturbations: usize,
+    /// Episodes (seeds) per objective estimate (the paper's m).
+    pub episodes: usize,
+    /// Share seeds between the + and − evaluations of a perturbation (common random numbers).
+    pub common_random_numbers: bool,
+    /// Projection box Θ = [lo, hi]^d.
+    pub bounds: (f64, f64),
+    pub adam: AdamConfig,
+}
+
+impl Default for SpsaConfig {
+    fn default() -> Self {
+        Self {
+            delta0: 0.05,
+            gamma: 0.101,
+            perturbations: 8,
+            episodes: 32,
+            common_random_numbers: true,
+            bounds: (-10.0, 10.0),
+            adam: AdamConfig::default(),
+        }
+    }
+}
+
+impl SpsaConfig {
+    pub fn validate(&self) -> Result<(), TrainError> {
+        let bad = |what: String| Err(TrainError::Config(what));
+        if !(self.delta0.is_finite() && self.delta0 > 0.0) {
+            return bad(format!("spsa.delta0 must be positive, got {}", self.delta0));
+        }
+        if !(0.0..=1.0).contains(&self.gamma) {
+            return bad(format!("spsa.gamma must be in [0, 1], got {}", self.gamma));
+        }
+        if !(1..=4096).contains(&self.perturbations) || !(1..=100_000).contains(&self.episodes) {
+            return bad(
+                "spsa.perturbations must be in 1..=4096 and spsa.episodes in 1..=100000".into(),
+            );
+        }
+        let (lo, hi) = self.bounds;
+        if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+            return bad(format!(
+                "spsa.bounds must be finite with lo < hi, got ({lo}, {hi})"
+            ));
+        }
+        let a = &self.adam;
+        if !(a.lr > 0.0
+            && a.lr.is_finite()
+            && (0.0..1.0).contains(&a.beta1)
+            && (0.0..1.0).contains(&a.beta2)
+            && a.eps > 0.0)
+        {
+            return bad("adam needs lr > 0, beta1 and beta2 in [0, 1), eps > 0".into());
+        }
+        Ok(())
+    }
+
+    /// `δₙ`.
+    pub fn delta(&self, iteration: u64) -> f64 {
+        self.delta0 / ((iteration + 1) as f64).powf(self.gamma)
+    }
+}
+
+/// Everything needed to continue an optimisation exactly where it stopped.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SpsaState {
+    pub theta: Vec<f64>,
+    /// Adam's first and second moment estimates.
+    pub m: Vec<f64>,
+    pub v: Vec<f64>,
+    /// Updates done so far.
+    pub iteration: u64,
+    rng: ChaCha8Rng,
+}
+
+impl SpsaState {
+    /// Starts at `theta` (projected onto the box) with the update stream seeded by `seed`.
+    pub fn new(theta: Vec<f64>, seed: u64) -> Self {
+        let d = theta.len();
+        Self {
+            theta,
+            m: vec![0.0; d],
+            v: vec![0.0; d],
+            iteration: 0,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+}
+
+/// What one update did, for learning curves (paper Figure 3).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct UpdateRecord {
+    pub iteration: u64,
+    pub delta: f64,
+    /// Objective estimates at θ + δΔ and θ − δΔ, averaged over the perturbations.
+    pub f_plus: f64,
+    pub f_minus: f64,
+    pub grad_norm: f64,
+    pub step_norm: f64,
+    pub wall_s: f64,
+}
+
+/// Draws one update's perturbations and seeds: `(Δ, seeds⁺, seeds⁻)` per perturbation.
+type Draw = (Vec<f64>, Vec<u64>, Vec<u64>);
+
+/// The SPSA gradient estimate at `state.theta`, without stepping; `f(θ, seeds)` is the noisy
+/// objective. Returns the averaged gradient and the mean objective values at θ ± δΔ.
+pub fn gradient<F>(cfg: &SpsaConfig, state: &mut SpsaState, f: &F) -> (Vec<f64>, f64, f64)
+where
+    F: Fn(&[f64], &[u64]) -> f64 + Sync,
+{
+    let d = state.theta.len();
+    let delta = cfg.delta(state.iteration);
+    let draws: Vec<Draw> = (0..cfg.perturbations)
+        .map(|_| {
+            let rng = &mut state.rng;
+            let sign: Vec<f64> = (0..d)
+                .map(|_| if rng.random::<bool>() { 1.0 } else { -1.0 })
+                .collect();
+            let plus: Vec<u64> = (0..cfg.episodes).map(|_| rng.random()).collect();
+            let minus = if cfg.common_random_numbers {
+                plus.clone()
+            } else {
+                (0..cfg.episodes).map(|_| rng.random()).collect()
+            };
+            (sign, plus, minus)
+        })
+        .collect();
+    let (lo, hi) = cfg.bounds;
+    let theta = &state.theta;
+    let at = |sign: &[f64], s: f64| -> Vec<f64> {
+        theta
+            .iter()
+            .zip(sign)
+            .map(|(t, k)| (t + s * delta * k).clamp(lo, hi))
+            .collect()
+    };
+    // 2·M independent evaluations; collect() keeps their order whatever the thread count.
+    let values: Vec<(f64, f64)> = draws
+        .par_iter()
+        .map(|(sign, plus, minus)| {
+            let (fp, fm) = rayon::join(|| f(&at(sign, 1.0), plus), || f(&at(sign, -1.0), minus));
+            (fp, fm)
+        })
+        .collect();
+    let mut grad = vec![0.0; d];
+    for ((sign, _, _), (fp, fm)) in draws.iter().zip(&values) {
+        let scale = (fp - fm) / (2.0 * delta * cfg.perturbations as f64);
+        for (g, k) in grad.iter_mut().zip(sign) {
+            *g += scale * k;
+        }
+    }
+    let m = cfg.perturbations as f64;
+    let (fp, fm) = values
+        .iter()
+        .fold((0.0, 0.0), |(a, b), (p, q)| (a + p / m, b + q / m));
+    (grad, fp, fm)
+}
+
+/// One update of Algorithm 2's Stage 2: SPSA gradient, Adam ascent step, projection.
+pub fn update<F>(cfg: &SpsaConfig, state: &mut SpsaState, f: &F) -> UpdateRecord
+where
+    F: Fn(&[f64], &[u64]) -> f64 + Sync,
+{
+    let started = Instant::now();
+    let delta = cfg.delta(state.iteration);
+    let (grad, f_plus, f_minus) = gradient(cfg, state, f);
+    let a = &cfg.adam;
+    let t = (state.iteration + 1) as i32;
+    let (c1, c2) = (1.0 - a.beta1.powi(t), 1.0 - a.beta2.powi(t));
+    let (lo, hi) = cfg.bounds;
+    let mut step_sq = 0.0;
+    for (((theta, m), v), g) in state
+        .theta
+        .iter_mut()
+        .zip(&mut state.m)
+        .zip(&mut state.v)
+        .zip(&grad)
+    {
+        *m = a.beta1 * *m + (1.0 - a.beta1) * g;
+        *v = a.beta2 * *v + (1.0 - a.beta2) * g * g;
+        let new = (*theta + a.lr * (*m / c1) / ((*v / c2).sqrt() + a.eps)).clamp(lo, hi);
+        step_sq += (new - *theta) * (new - *theta);
+        *theta = new;
+    }
+    state.iteration += 1;
+    UpdateRecord {
+        iteration: state.iteration,
+        delta,
+        f_plus,
+        f_minus,
+        grad_norm: grad.iter().map(|g| g * g).sum::<f64>().sqrt(),
+        step_norm: step_sq.sqrt(),
+        wall_s: started.elapsed().as_secs_f64(),
+    }
+}
+
+/// How Algorithm 2's step 4 bounds the re-initialised head: `Uniform(−b, b)`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum InitBound {
+    /// `b = fan_in^{−1/2}`: the conventional reading (PyTorch's default for linear layers).
+    #[default]
+    FanIn,
+    /// `b = |θ₋₁|^{−1/2}`, the paper's formula read literally (the number of head parameters).
+    ParamCount,
+}
+
+/// Fresh head parameters for a layer of `len` parameters with `fan_in` inputs.
+pub fn reinitialise(len: usize, fan_in: usize, rule: InitBound, rng: &mut ChaCha8Rng) -> Vec<f64> {
+    let b = match rule {
+        InitBound::FanIn => 1.0 / (fan_in.max(1) as f64).sqrt(),
+        InitBound::ParamCount => 1.0 / (len.max(1) as f64).sqrt(),
+    };
+    (0..len).map(|_| rng.random_range(-b..=b)).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A deterministic "noise" of the seed, standing in for the luck of an episode draw.
+    fn luck(seed: u64) -> f64 {
+        let mut r = ChaCha8Rng::seed_from_u64(seed);
+        r.random_range(-1.0..1.0)
+    }
+
+    fn noisy_quadratic(theta: &[f64], seeds: &[u64]) -> f64 {
+        let target = [1.0, -2.0, 0.5, 3.0];
+        let noise: f64 = seeds.iter().map(|&s| luck(s)).sum::<f64>() / seeds.len() as f64;
+        -theta
+            .iter()
+            .zip(target)
+            .map(|(t, c)| (t - c) * (t - c))
+            .sum::<f64>()
+            + 0.5 * noise
+    }
+
+    fn run(
+        cfg: &SpsaConfig,
+        state: &mut SpsaState,
+        f: &(impl Fn(&[f64], &[u64]) -> f64 + Sync),
+        n: usize,
+    ) {
+        for _ in 0..n {
+            update(cfg, state, f);
+        }
+    }
+
+    #[test]
+    fn converges_on_a_noisy_quadratic() {
+        let cfg = SpsaConfig {
+            delta0: 0.1,
+            perturbations: 4,
+            episodes: 8,
+            adam: AdamConfig {
+                lr: 0.05,
+                ..AdamConfig::default()
+            },
+            ..SpsaConfig::default()
+        };
+        let mut s = SpsaState::new(vec![0.0; 4], 1);
+        run(&cfg, &mut s, &noisy_quadratic, 400);
+        let err: f64 = s
+            .theta
+            .iter()
+            .zip([1.0, -2.0, 0.5, 3.0])
+            .map(|(t, c)| (t - c).abs())
+            .fold(0.0, f64::max);
+        assert!(err < 0.1, "theta {:?}", s.theta);
+    }
+
+    #[test]
+    fn climbs_a_noisy_rosenbrock_valley() {
+        // Maximise −Rosenbrock(x, y); optimum (1, 1), value 0. Start at (−1, 1), value −4.
+        let f = |t: &[f64], seeds: &[u64]| {
+            let (x, y) = (t[0], t[1]);
+            -((1.0 - x).powi(2) + 100.0 * (y - x * x).powi(2)) + 0.01 * luck(seeds[0])
+        };
+        let cfg = SpsaConfig {
+            delta0: 0.01,
+            perturbations: 8,
+            episodes: 1,
+            adam: AdamConfig {
+                lr: 0.01,
+                ..AdamConfig::default()
+            },
+            ..SpsaConfig::default()
+        };
+        let mut s = SpsaState::new(vec![-1.0, 1.0], 3);
+        run(&cfg, &mut s, &f, 3000);
+        let dist = ((s.theta[0] - 1.0).powi(2) + (s.theta[1] - 1.0).powi(2)).sqrt();
+        assert!(dist < 0.1, "theta {:?}", s.theta);
+    }
+
+    #[test]
+    fn the_box_projection_holds() {
+        let cfg = SpsaConfig {
+            bounds: (-0.5, 0.5),
+            adam: AdamConfig {
+                lr: 0.1,
+                ..AdamConfig::default()
+            },
+            ..SpsaConfig::default()
+        };
+        let mut s = SpsaState::new(vec![0.0; 4], 2);
+        run(&cfg, &mut s, &noisy_quadratic, 100);
+        // The optimum (1, −2, 0.5, 3) is outside the box: θ ends on its faces.
+        assert_eq!(s.theta[0], 0.5);
+        assert_eq!(s.theta[1], -0.5);
+        assert_eq!(s.theta[3], 0.5);
+    }
+
+    #[test]
+    fn resuming_from_a_saved_state_continues_bit_identically() {
+        let cfg = SpsaConfig::default();
+        let mut straight = SpsaState::new(vec![0.1, -0.2, 0.3, 0.0], 9);
+        run(&cfg, &mut straight, &noisy_quadratic, 20);
+        let mut first = SpsaState::new(vec![0.1, -0.2, 0.3, 0.0], 9);
+        run(&cfg, &mut first, &noisy_quadratic, 8);
+        let saved = serde_json::to_string(&first).unwrap();
+        drop(first);
+        let mut resumed: SpsaState = serde_json::from_str(&saved).unwrap();
+        run(&cfg, &mut resumed, &noisy_quadratic, 12);
+        assert_eq!(resumed, straight);
+    }
+
+    #[test]
+    fn results_do_not_depend_on_the_thread_count() {
+        let cfg = SpsaConfig::default();
+        let go = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let mut s = SpsaState::new(vec![0.0; 4], 4);
+                run(&cfg, &mut s, &noisy_quadratic, 10);
+                s
+            })
+        };
+        assert_eq!(go(1), go(3));
+    }
+
+    /// Common random numbers, on an episode-like objective: each seed has its own difficulty
+    /// (a level shift) and its own optimum. At the optimum of the mean the true gradient is zero,
+    /// so the estimate's spread is all noise. With shared seeds the level shifts cancel in
+    /// `f⁺ − f⁻` and only the (small) seed-dependence of the slope remains: by hand the variance of
+    /// the first component is ~0.52 without CRN and ~0.015 with it (measured: printed below).
+    #[test]
+    fn common_random_numbers_cut_gradient_variance() {
+        let c = [1.0, -2.0, 0.5, 3.0];
+        let episodic = |theta: &[f64], seeds: &[u64]| {
+            seeds
+                .iter()
+                .map(|&s| {
+                    let dist: f64 = (0..4)
+                        .map(|k| {
+                            (theta[k] - c[k] - 0.3 * luck(s.wrapping_add(k as u64 + 1))).powi(2)
+                        })
+                        .sum();
+                    0.5 * luck(s) - dist
+                })
+                .sum::<f64>()
+                / seeds.len() as f64
+        };
+        let spread = |crn: bool| {
+            let cfg = SpsaConfig {
+                common_random_numbers: crn,
+                perturbations: 1,
+                delta0: 0.05,
+                gamma: 0.0,
+                ..SpsaConfig::default()
+            };
+            let mut s = SpsaState::new(c.to_vec(), 11);
+            let g: Vec<f64> = (0..400)
+                .map(|_| gradient(&cfg, &mut s, &episodic).0[0])
+                .collect();
+            let mean = g.iter().sum::<f64>() / g.len() as f64;
+            g.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (g.len() - 1) as f64
+        };
+        let (with, without) = (spread(true), spread(false));
+        eprintln!(
+            "gradient variance: with CRN {with:.4}, without {without:.4}, ratio {:.1}",
+            without / with
+        );
+        assert!(without > 10.0 * with, "with CRN {with}, without {without}");
+    }
+
+    #[test]
+    fn reinitialisation_is_bounded_by_the_rule() {
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let w = reinitialise(33 * 512, 512, InitBound::FanIn, &mut rng);
+        let b = 1.0 / 512f64.sqrt();
+        assert!(w.iter().all(|x| x.abs() <= b));
+        assert!(w.iter().any(|x| x.abs() > 0.9 * b), "fills the range");
+        let w = reinitialise(100, 10, InitBound::ParamCount, &mut rng);
+        assert!(w.iter().all(|x| x.abs() <= 0.1));
+    }
+
+    #[test]
+    fn bad_settings_are_named() {
+        let e = SpsaConfig {
+            delta0: 0.0,
+            ..SpsaConfig::default()
+        }
+        .validate()
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("delta0"));
+        assert!(
+            SpsaConfig {
+                bounds: (1.0, -1.0),
+                ..SpsaConfig::default()
+            }
+            .validate()
+            .is_err()
+        );
+    }
+}
