@@ -4,6 +4,7 @@
 //! [`sim`] is CrowdSim (ORCA pedestrians, rendering), [`cli`] the command line at the binary's edge.
 
 pub mod cli;
+pub mod policy;
 pub mod risk;
 pub mod sim;
 pub mod train;

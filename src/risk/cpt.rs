@@ -184,7 +184,12 @@ impl CptParams {
             w_prev = w;
         }
         let (mut gains, mut w_prev) = (0.0, 0.0);
-        for (k, &x) in outcomes.iter().rev().enumerate().take_while(|(_, x)| **x > 0.0) {
+        for (k, &x) in outcomes
+            .iter()
+            .rev()
+            .enumerate()
+            .take_while(|(_, x)| **x > 0.0)
+        {
             let w = self.gains.weight((k + 1) as f64 / m);
             gains += self.utility.gain(x) * (w - w_prev);
             w_prev = w;

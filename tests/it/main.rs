@@ -1,5 +1,7 @@
 //! Integration tests: one binary, one module per area.
 
 mod cli;
+mod fixtures;
 mod orca_rvo2;
+mod policy;
 mod world;

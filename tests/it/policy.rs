@@ -1,0 +1,208 @@
+//! The model contract and inference through tract, checked against the plain reference forward
+//! pass (an independent implementation) on models built in the test.
+
+use cptrl::policy::build::{HeadStyle, Naming};
+use cptrl::policy::contract::{DEFAULT_MAX_BYTES, META_SCENARIO, ModelFile, set_meta};
+use cptrl::policy::{Lineage, Policy, PolicyError};
+use cptrl::risk::Objective;
+use proptest::prelude::*;
+use prost::Message;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tract_onnx::pb;
+
+use crate::fixtures::{tiny_model, tiny_proto, tiny_scenario, tiny_weights};
+
+fn random_obs(n: usize, seed: u64) -> Vec<f32> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..n * 4 * 32 * 32).map(|_| rng.random::<f32>()).collect()
+}
+
+fn close(a: &[f32], b: &[f32], tol: f32) -> bool {
+    a.len() == b.len()
+        && a.iter()
+            .zip(b)
+            .all(|(x, y)| (x - y).abs() <= tol * (1.0 + y.abs()))
+}
+
+#[test]
+fn tract_agrees_with_the_reference_forward_pass_in_every_export_style() {
+    let weights = tiny_weights(3);
+    let obs = random_obs(5, 1);
+    for naming in [Naming::Cptrl, Naming::PyTorch] {
+        for head in [HeadStyle::Gemm, HeadStyle::MatMulAdd] {
+            let policy = Policy::from_bytes(&tiny_model(3, naming, head)).unwrap();
+            let out = policy.engine.run(&obs, 5).unwrap();
+            for k in 0..5 {
+                let (logits, value, features) = weights.forward(&obs[k * 4096..(k + 1) * 4096]);
+                assert!(
+                    close(&out.logits[k * 33..(k + 1) * 33], &logits, 1e-4),
+                    "{naming:?} {head:?} logits"
+                );
+                assert!((out.value[k] - value).abs() < 1e-4);
+                assert!(close(&out.features[k * 32..(k + 1) * 32], &features, 1e-4));
+            }
+            // The head applied outside the graph gives the graph's logits.
+            assert!(
+                close(&policy.head.logits(&out.features), &out.logits, 1e-5),
+                "{naming:?} {head:?} head"
+            );
+        }
+    }
+}
+
+#[test]
+fn the_contract_reads_shapes_head_and_scenario() {
+    let f = ModelFile::parse(
+        &tiny_model(1, Naming::PyTorch, HeadStyle::Gemm),
+        DEFAULT_MAX_BYTES,
+    )
+    .unwrap();
+    assert_eq!(
+        (f.frames, f.height_px, f.width_px, f.actions, f.features),
+        (4, 32, 32, 33, 32)
+    );
+    assert!(f.head.transposed && f.head.weight.starts_with("onnx::Gemm"));
+    assert!(f.scenario_from_metadata);
+    assert_eq!(f.scenario, tiny_scenario());
+    assert_eq!(f.sha256.len(), 64);
+    let (w, b) = f.head_params().unwrap();
+    assert_eq!(w, tiny_weights(1).policy.0.data);
+    assert_eq!(b, tiny_weights(1).policy.1.data);
+    let f = ModelFile::parse(
+        &tiny_model(1, Naming::Cptrl, HeadStyle::MatMulAdd),
+        DEFAULT_MAX_BYTES,
+    )
+    .unwrap();
+    assert!(!f.head.transposed);
+    assert_eq!(
+        f.head_params().unwrap().0,
+        tiny_weights(1).policy.0.data,
+        "read back in [A, F] order"
+    );
+}
+
+#[test]
+fn a_new_head_round_trips_through_the_file() {
+    for head in [HeadStyle::Gemm, HeadStyle::MatMulAdd] {
+        let parent = Policy::from_bytes(&tiny_model(2, Naming::Cptrl, head)).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let w: Vec<f32> = (0..33 * 32).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let b: Vec<f32> = (0..33).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let lineage = Lineage {
+            parent_sha256: Some(parent.file.sha256.clone()),
+            objective: Some(Objective::paper_cpt()),
+            stage: "stage2".into(),
+            settings: None,
+        };
+        let bytes = parent.file.with_head(&w, &b, &lineage).unwrap();
+        let child = Policy::from_bytes(&bytes).unwrap();
+        assert_eq!(child.file.head_params().unwrap(), (w.clone(), b.clone()));
+        assert_eq!(child.file.lineage, lineage);
+        let obs = random_obs(3, 9);
+        let out = child.engine.run(&obs, 3).unwrap();
+        assert!(close(&child.head.logits(&out.features), &out.logits, 1e-5));
+        // Only the head changed: the features are the parent's.
+        assert_eq!(out.features, parent.engine.run(&obs, 3).unwrap().features);
+    }
+}
+
+#[track_caller]
+fn refused(proto: &pb::ModelProto) -> String {
+    match ModelFile::parse(&proto.encode_to_vec(), DEFAULT_MAX_BYTES) {
+        Err(e) => e.to_string(),
+        Ok(_) => panic!("accepted a broken model"),
+    }
+}
+
+fn graph(p: &mut pb::ModelProto) -> &mut pb::GraphProto {
+    p.graph.as_mut().unwrap()
+}
+
+#[test]
+fn non_conforming_files_are_refused_with_the_reason() {
+    assert!(
+        ModelFile::parse(b"definitely not protobuf \xff\xff", DEFAULT_MAX_BYTES)
+            .unwrap_err()
+            .to_string()
+            .contains("not an ONNX model")
+    );
+    let bytes = tiny_model(1, Naming::Cptrl, HeadStyle::Gemm);
+    assert!(matches!(
+        ModelFile::parse(&bytes, 1000),
+        Err(PolicyError::TooLarge { limit: 1000, .. })
+    ));
+
+    let mut p = tiny_proto(1);
+    graph(&mut p).output.retain(|o| o.name != "value");
+    assert!(refused(&p).contains("missing output \"value\""));
+
+    let mut p = tiny_proto(1);
+    graph(&mut p).input[0] = cptrl::policy::build::value_info("obs", &[4, 32, 32]);
+    if let Some(pb::type_proto::Value::TensorType(t)) = graph(&mut p).input[0]
+        .r#type
+        .as_mut()
+        .unwrap()
+        .value
+        .as_mut()
+    {
+        t.shape.as_mut().unwrap().dim[0].value =
+            Some(pb::tensor_shape_proto::dimension::Value::DimValue(1));
+    }
+    assert!(refused(&p).contains("fixed batch size"));
+
+    let mut p = tiny_proto(1);
+    graph(&mut p).node[1].op_type = "Softplus".into();
+    assert!(refused(&p).contains("unsupported op \"Softplus\""));
+
+    let mut p = tiny_proto(1);
+    let head = graph(&mut p)
+        .node
+        .iter_mut()
+        .find(|n| n.output[0] == "logits")
+        .unwrap();
+    head.op_type = "Relu".into();
+    head.input.truncate(1);
+    assert!(refused(&p).contains("must be Gemm or MatMul+Add"));
+
+    let mut p = tiny_proto(1);
+    set_meta(
+        &mut p,
+        META_SCENARIO,
+        r#"{"observation": {"width_px": 64, "height_px": 64}}"#.into(),
+    );
+    assert!(refused(&p).contains("64x64"));
+
+    let mut p = tiny_proto(1);
+    let scenario = serde_json::json!({"observation": {"width_px": 32, "height_px": 32}, "actions": {"headings": 4}});
+    set_meta(&mut p, META_SCENARIO, scenario.to_string());
+    assert!(
+        refused(&p).contains("17"),
+        "33 logits against a 17-action set"
+    );
+
+    let mut p = tiny_proto(1);
+    let w = graph(&mut p)
+        .initializer
+        .iter_mut()
+        .find(|t| t.name == "head.weight")
+        .unwrap();
+    w.raw_data.truncate(100);
+    assert!(refused(&p).contains("head.weight"));
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(48))]
+
+    /// Corrupted bytes are refused or loaded, never a panic.
+    #[test]
+    fn hostile_bytes_never_panic(flips in proptest::collection::vec((0usize..200_000, any::<u8>()), 1..20), cut in 0usize..200_000) {
+        let mut bytes = tiny_model(5, Naming::Cptrl, HeadStyle::Gemm);
+        for (at, v) in flips {
+            let n = bytes.len();
+            bytes[at % n] ^= v;
+        }
+        bytes.truncate(cut.max(1));
+        let _ = Policy::from_bytes(&bytes);
+    }
+}
