@@ -5,11 +5,17 @@ use std::io::{BufRead, BufWriter, Write};
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use serde::{Deserialize, Serialize};
 
+use crate::eval::{self, EvalConfig};
+use crate::fsio;
+use crate::policy::build::{self, CnnSpec, CnnWeights, HeadStyle, Naming};
+use crate::policy::contract::{DEFAULT_MAX_BYTES, ModelFile, standard_metadata};
+use crate::policy::{ActionMode, Lineage, Policy};
 use crate::risk::Objective;
 use crate::risk::report::{RiskRequest, SampleInput, report};
 use crate::sim::orca::CircleExample;
@@ -17,6 +23,8 @@ use crate::sim::{
     Baseline, BaselineController, Env, Orca, OrcaAgent, OrcaParams, PedCount, ScenarioConfig, Vec2,
     picture, run_episode,
 };
+use crate::train::spsa::{AdamConfig, SpsaConfig};
+use crate::train::stage2::{self, Stage2Config};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -37,6 +45,13 @@ enum Command {
     /// The ORCA pedestrian model on its own, for comparison with other implementations.
     #[command(subcommand)]
     Orca(OrcaCommand),
+    /// Policy files: inspect one, or write an untrained conforming network.
+    #[command(subcommand)]
+    Policy(PolicyCommand),
+    /// Stage 2 of Algorithm 2: re-initialise the policy head and optimise it for a risk measure.
+    Stage2(Stage2Args),
+    /// Evaluates a policy on seeded episodes and prints the Table 1/2 statistics as JSON.
+    Evaluate(EvaluateArgs),
     /// Risk measures and statistics of samples read from a file or stdin: one number per line, or
     /// JSON `{"samples": [...], "reference": ..., "measure": {...}}`; prints a JSON report.
     Risk {
@@ -92,6 +107,86 @@ enum OrcaCommand {
     Replay,
 }
 
+#[derive(Debug, Subcommand)]
+enum PolicyCommand {
+    /// Validates a file against the model contract and prints what it declares.
+    Inspect { file: PathBuf },
+    /// Writes a randomly initialised network of the paper's architecture (or a smaller input).
+    Random {
+        #[arg(long)]
+        out: PathBuf,
+        /// Observation side in pixels (paper: 126; the paper's kernels need at least 36).
+        #[arg(long, default_value_t = 126)]
+        size: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+#[derive(Debug, clap::Args)]
+struct Stage2Args {
+    /// The Stage 1 policy (ONNX).
+    #[arg(long)]
+    policy: PathBuf,
+    /// mean, cvar:ALPHA, cpt (the paper's) or exp:BETA.
+    #[arg(long, default_value = "cpt")]
+    objective: Objective,
+    /// Where to write the retrained policy (ONNX).
+    #[arg(long)]
+    out: PathBuf,
+    /// Updates N.
+    #[arg(long, default_value_t = 1500)]
+    updates: u64,
+    /// Perturbations M averaged per update.
+    #[arg(long, default_value_t = 4)]
+    perturbations: usize,
+    /// Episodes m per objective estimate.
+    #[arg(long, default_value_t = 32)]
+    episodes: usize,
+    /// Initial perturbation size δ₀.
+    #[arg(long, default_value_t = 0.02)]
+    delta0: f64,
+    /// Adam step size.
+    #[arg(long, default_value_t = 0.01)]
+    lr: f64,
+    /// Pedestrians per training episode: N or A-B.
+    #[arg(long, default_value = "10")]
+    peds: PedCount,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// sample (the stochastic policy, as optimised) or greedy.
+    #[arg(long, default_value = "sample")]
+    mode: ActionMode,
+    /// Resumable state; an existing file for the same policy and settings is resumed.
+    /// Default: OUT with `.checkpoint.json` appended.
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    #[arg(long, default_value_t = 10)]
+    checkpoint_every: u64,
+    /// Writes the learning curve (one JSON object per update) here.
+    #[arg(long)]
+    curve: Option<PathBuf>,
+}
+
+#[derive(Debug, clap::Args)]
+struct EvaluateArgs {
+    #[arg(long)]
+    policy: PathBuf,
+    #[arg(long, default_value_t = 5000)]
+    episodes: usize,
+    /// N, or A-B drawn uniformly by each seed.
+    #[arg(long, default_value = "10")]
+    peds: PedCount,
+    /// Episode i uses seed SEED_BASE + i: the same seeds for every model and condition.
+    #[arg(long, default_value_t = 1_000_000)]
+    seed_base: u64,
+    #[arg(long, default_value = "sample")]
+    mode: ActionMode,
+    /// Writes every episode outcome as a JSON line.
+    #[arg(long)]
+    episodes_out: Option<PathBuf>,
+}
+
 /// One line of `cptrl orca replay` input.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -141,7 +236,170 @@ fn run(cli: Cli) -> Result<()> {
         }) => orca_circle(agents, radius, steps),
         Command::Orca(OrcaCommand::Replay) => orca_replay(),
         Command::Risk { input, measure } => risk(input, measure),
+        Command::Stage2(args) => stage2(args),
+        Command::Policy(PolicyCommand::Inspect { file }) => policy_inspect(&file),
+        Command::Policy(PolicyCommand::Random { out, size, seed }) => {
+            policy_random(&out, size, seed)
+        }
+        Command::Evaluate(args) => evaluate(args),
     }
+}
+
+fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(len);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(&format!("{{elapsed_precise}} [{{bar:30}}] {{pos}}/{{len}} {what} ({{per_sec}}, ETA {{eta}}) {{msg}}"))
+            .expect("valid template"),
+    );
+    bar
+}
+
+fn policy_inspect(path: &std::path::Path) -> Result<()> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let f = ModelFile::parse(&bytes, DEFAULT_MAX_BYTES)?;
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&serde_json::json!({
+            "sha256": f.sha256,
+            "bytes": bytes.len(),
+            "observation": [f.frames, f.height_px, f.width_px],
+            "actions": f.actions,
+            "features": f.features,
+            "head": f.head,
+            "scenario_from_metadata": f.scenario_from_metadata,
+            "scenario": f.scenario,
+            "lineage": f.lineage,
+        }))?
+    );
+    Ok(())
+}
+
+fn policy_random(out: &std::path::Path, size: usize, seed: u64) -> Result<()> {
+    if !(36..=512).contains(&size) {
+        bail!("--size must be in 36..=512 (the paper's kernels need 36 pixels), got {size}");
+    }
+    let spec = CnnSpec {
+        height_px: size,
+        width_px: size,
+        ..CnnSpec::paper()
+    };
+    let mut scenario = ScenarioConfig::default();
+    scenario.observation.height_px = size;
+    scenario.observation.width_px = size;
+    let lineage = Lineage {
+        stage: "untrained".into(),
+        ..Lineage::default()
+    };
+    let proto = build::to_onnx(
+        &CnnWeights::random(&spec, seed),
+        Naming::Cptrl,
+        HeadStyle::Gemm,
+        &standard_metadata(&scenario, &lineage),
+    );
+    fsio::write_atomic(out, &prost::Message::encode_to_vec(&proto))
+        .with_context(|| format!("writing {}", out.display()))?;
+    Ok(())
+}
+
+fn stage2(a: Stage2Args) -> Result<()> {
+    let policy = Policy::load(&a.policy)?;
+    let cfg = Stage2Config {
+        objective: a.objective,
+        updates: a.updates,
+        spsa: SpsaConfig {
+            delta0: a.delta0,
+            perturbations: a.perturbations,
+            episodes: a.episodes,
+            adam: AdamConfig {
+                lr: a.lr,
+                ..AdamConfig::default()
+            },
+            ..Stage2Config::default().spsa
+        },
+        peds: a.peds,
+        seed: a.seed,
+        mode: a.mode,
+        checkpoint_every: a.checkpoint_every,
+        ..Stage2Config::default()
+    };
+    let checkpoint = a.checkpoint.clone().unwrap_or_else(|| {
+        let mut p = a.out.clone().into_os_string();
+        p.push(".checkpoint.json");
+        p.into()
+    });
+    let bar = progress_bar(cfg.updates, "updates");
+    let cancel = AtomicBool::new(false);
+    let run = stage2::run(&policy, &cfg, Some(&checkpoint), &cancel, |p| {
+        if p.update == p.resumed_from + 1 && p.resumed_from > 0 {
+            bar.println(format!("resumed from update {}", p.resumed_from));
+        }
+        bar.set_position(p.update);
+        bar.set_message(format!("{} {:.4}", cfg.objective, p.point.objective));
+    })?;
+    bar.finish();
+    fsio::write_atomic(&a.out, &stage2::export(&policy, &run)?)
+        .with_context(|| format!("writing {}", a.out.display()))?;
+    if let Some(path) = &a.curve {
+        let lines: String = run
+            .curve
+            .iter()
+            .map(|p| serde_json::to_string(p).expect("serialises") + "\n")
+            .collect();
+        fsio::write_atomic(path, lines.as_bytes())
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    let last = run.curve.last().map(|p| p.objective);
+    println!(
+        "{}",
+        serde_json::json!({ "out": a.out, "updates": run.state.iteration, "objective": cfg.objective.label(), "final_estimate": last })
+    );
+    Ok(())
+}
+
+fn evaluate(a: EvaluateArgs) -> Result<()> {
+    let policy = Policy::load(&a.policy)?;
+    let cfg = EvalConfig {
+        episodes: a.episodes,
+        peds: a.peds,
+        seed_base: a.seed_base,
+        mode: a.mode,
+        ..EvalConfig::default()
+    };
+    let mut sink = match &a.episodes_out {
+        Some(p) => Some(BufWriter::new(
+            File::create(p).with_context(|| format!("creating {}", p.display()))?,
+        )),
+        None => None,
+    };
+    let bar = progress_bar(cfg.episodes as u64, "episodes");
+    let mut write_error = None;
+    let summary = eval::evaluate(&policy, &cfg, &AtomicBool::new(false), |chunk| {
+        bar.inc(chunk.len() as u64);
+        if let Some(w) = sink.as_mut() {
+            for o in chunk {
+                if let Err(e) = serde_json::to_writer(&mut *w, o)
+                    .map_err(std::io::Error::from)
+                    .and_then(|_| writeln!(w))
+                {
+                    write_error.get_or_insert(e);
+                }
+            }
+        }
+    })?;
+    bar.finish_and_clear();
+    if let Some(e) = write_error {
+        bail!("writing episodes: {e}");
+    }
+    if let Some(mut w) = sink {
+        w.flush()?;
+    }
+    println!(
+        "{}",
+        serde_json::to_string_pretty(
+            &serde_json::json!({ "policy": policy.file.sha256, "config": cfg, "summary": summary })
+        )?
+    );
+    Ok(())
 }
 
 fn risk(input: Option<PathBuf>, measure: Option<Objective>) -> Result<()> {

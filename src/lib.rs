@@ -4,6 +4,8 @@
 //! [`sim`] is CrowdSim (ORCA pedestrians, rendering), [`cli`] the command line at the binary's edge.
 
 pub mod cli;
+pub mod eval;
+pub mod fsio;
 pub mod policy;
 pub mod risk;
 pub mod sim;

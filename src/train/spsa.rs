@@ -6,7 +6,7 @@
 //! (common random numbers), so their difference measures the parameter change rather than the
 //! luck of the draw — forms `ĝ = (f⁺ − f⁻)/(2δₙ)·Δ` (eq. 2; `1/Δₖ = Δₖ` for ±1), averages the M
 //! estimates and takes an Adam step *up* the gradient, projected onto the box Θ. Every random
-//! draw of an update happens before its 2·M evaluations, which then run in parallel; the result
+//! draw of an update happens before its 2·M evaluations, which are handed over as one batch; the result
 //! does not depend on the thread count, and the whole state serialises for a bit-identical resume.
 
 use std::time::Instant;
@@ -151,71 +151,98 @@ pub struct UpdateRecord {
     pub wall_s: f64,
 }
 
-/// Draws one update's perturbations and seeds: `(Δ, seeds⁺, seeds⁻)` per perturbation.
-type Draw = (Vec<f64>, Vec<u64>, Vec<u64>);
+/// One point at which the noisy objective is wanted: parameters and the episode seeds.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Probe {
+    pub theta: Vec<f64>,
+    pub seeds: Vec<u64>,
+}
 
-/// The SPSA gradient estimate at `state.theta`, without stepping; `f(θ, seeds)` is the noisy
-/// objective. Returns the averaged gradient and the mean objective values at θ ± δΔ.
-pub fn gradient<F>(cfg: &SpsaConfig, state: &mut SpsaState, f: &F) -> (Vec<f64>, f64, f64)
-where
-    F: Fn(&[f64], &[u64]) -> f64 + Sync,
-{
+/// A noisy objective `f(θ, seeds)`, evaluated a batch of probes at a time so an implementation
+/// can run all 2·M·m episodes of an update together.
+pub trait NoisyObjective {
+    /// One value per probe, in probe order.
+    fn evaluate(&self, probes: &[Probe]) -> Result<Vec<f64>, TrainError>;
+}
+
+/// A plain function as a [`NoisyObjective`], its probes evaluated in parallel.
+pub struct Parallel<F>(pub F);
+
+impl<F: Fn(&[f64], &[u64]) -> f64 + Sync> NoisyObjective for Parallel<F> {
+    fn evaluate(&self, probes: &[Probe]) -> Result<Vec<f64>, TrainError> {
+        // collect() keeps probe order whatever the thread count.
+        Ok(probes
+            .par_iter()
+            .map(|p| (self.0)(&p.theta, &p.seeds))
+            .collect())
+    }
+}
+
+/// The SPSA gradient estimate at `state.theta`, without stepping. Returns the averaged gradient
+/// and the mean objective values at θ ± δΔ.
+pub fn gradient(
+    cfg: &SpsaConfig,
+    state: &mut SpsaState,
+    f: &impl NoisyObjective,
+) -> Result<(Vec<f64>, f64, f64), TrainError> {
     let d = state.theta.len();
     let delta = cfg.delta(state.iteration);
-    let draws: Vec<Draw> = (0..cfg.perturbations)
-        .map(|_| {
-            let rng = &mut state.rng;
-            let sign: Vec<f64> = (0..d)
-                .map(|_| if rng.random::<bool>() { 1.0 } else { -1.0 })
-                .collect();
-            let plus: Vec<u64> = (0..cfg.episodes).map(|_| rng.random()).collect();
-            let minus = if cfg.common_random_numbers {
-                plus.clone()
-            } else {
-                (0..cfg.episodes).map(|_| rng.random()).collect()
-            };
-            (sign, plus, minus)
-        })
-        .collect();
     let (lo, hi) = cfg.bounds;
-    let theta = &state.theta;
-    let at = |sign: &[f64], s: f64| -> Vec<f64> {
-        theta
-            .iter()
-            .zip(sign)
-            .map(|(t, k)| (t + s * delta * k).clamp(lo, hi))
-            .collect()
-    };
-    // 2·M independent evaluations; collect() keeps their order whatever the thread count.
-    let values: Vec<(f64, f64)> = draws
-        .par_iter()
-        .map(|(sign, plus, minus)| {
-            let (fp, fm) = rayon::join(|| f(&at(sign, 1.0), plus), || f(&at(sign, -1.0), minus));
-            (fp, fm)
-        })
-        .collect();
+    let mut signs = Vec::with_capacity(cfg.perturbations);
+    let mut probes = Vec::with_capacity(2 * cfg.perturbations);
+    for _ in 0..cfg.perturbations {
+        let rng = &mut state.rng;
+        let sign: Vec<f64> = (0..d)
+            .map(|_| if rng.random::<bool>() { 1.0 } else { -1.0 })
+            .collect();
+        let plus: Vec<u64> = (0..cfg.episodes).map(|_| rng.random()).collect();
+        let minus = if cfg.common_random_numbers {
+            plus.clone()
+        } else {
+            (0..cfg.episodes).map(|_| rng.random()).collect()
+        };
+        for (s, seeds) in [(1.0, plus), (-1.0, minus)] {
+            let theta = state
+                .theta
+                .iter()
+                .zip(&sign)
+                .map(|(t, k)| (t + s * delta * k).clamp(lo, hi))
+                .collect();
+            probes.push(Probe { theta, seeds });
+        }
+        signs.push(sign);
+    }
+    let values = f.evaluate(&probes)?;
+    if values.len() != probes.len() || values.iter().any(|v| !v.is_finite()) {
+        return Err(TrainError::Objective(format!(
+            "{} probes gave {:?}",
+            probes.len(),
+            values
+        )));
+    }
     let mut grad = vec![0.0; d];
-    for ((sign, _, _), (fp, fm)) in draws.iter().zip(&values) {
-        let scale = (fp - fm) / (2.0 * delta * cfg.perturbations as f64);
+    for (sign, pair) in signs.iter().zip(values.chunks_exact(2)) {
+        let scale = (pair[0] - pair[1]) / (2.0 * delta * cfg.perturbations as f64);
         for (g, k) in grad.iter_mut().zip(sign) {
             *g += scale * k;
         }
     }
     let m = cfg.perturbations as f64;
     let (fp, fm) = values
-        .iter()
-        .fold((0.0, 0.0), |(a, b), (p, q)| (a + p / m, b + q / m));
-    (grad, fp, fm)
+        .chunks_exact(2)
+        .fold((0.0, 0.0), |(a, b), p| (a + p[0] / m, b + p[1] / m));
+    Ok((grad, fp, fm))
 }
 
 /// One update of Algorithm 2's Stage 2: SPSA gradient, Adam ascent step, projection.
-pub fn update<F>(cfg: &SpsaConfig, state: &mut SpsaState, f: &F) -> UpdateRecord
-where
-    F: Fn(&[f64], &[u64]) -> f64 + Sync,
-{
+pub fn update(
+    cfg: &SpsaConfig,
+    state: &mut SpsaState,
+    f: &impl NoisyObjective,
+) -> Result<UpdateRecord, TrainError> {
     let started = Instant::now();
     let delta = cfg.delta(state.iteration);
-    let (grad, f_plus, f_minus) = gradient(cfg, state, f);
+    let (grad, f_plus, f_minus) = gradient(cfg, state, f)?;
     let a = &cfg.adam;
     let t = (state.iteration + 1) as i32;
     let (c1, c2) = (1.0 - a.beta1.powi(t), 1.0 - a.beta2.powi(t));
@@ -235,7 +262,7 @@ where
         *theta = new;
     }
     state.iteration += 1;
-    UpdateRecord {
+    Ok(UpdateRecord {
         iteration: state.iteration,
         delta,
         f_plus,
@@ -243,7 +270,7 @@ where
         grad_norm: grad.iter().map(|g| g * g).sum::<f64>().sqrt(),
         step_norm: step_sq.sqrt(),
         wall_s: started.elapsed().as_secs_f64(),
-    }
+    })
 }
 
 /// How Algorithm 2's step 4 bounds the re-initialised head: `Uniform(−b, b)`.
@@ -290,11 +317,12 @@ mod tests {
     fn run(
         cfg: &SpsaConfig,
         state: &mut SpsaState,
-        f: &(impl Fn(&[f64], &[u64]) -> f64 + Sync),
+        f: impl Fn(&[f64], &[u64]) -> f64 + Sync,
         n: usize,
     ) {
+        let f = Parallel(f);
         for _ in 0..n {
-            update(cfg, state, f);
+            update(cfg, state, &f).unwrap();
         }
     }
 
@@ -311,7 +339,7 @@ mod tests {
             ..SpsaConfig::default()
         };
         let mut s = SpsaState::new(vec![0.0; 4], 1);
-        run(&cfg, &mut s, &noisy_quadratic, 400);
+        run(&cfg, &mut s, noisy_quadratic, 400);
         let err: f64 = s
             .theta
             .iter()
@@ -339,7 +367,7 @@ mod tests {
             ..SpsaConfig::default()
         };
         let mut s = SpsaState::new(vec![-1.0, 1.0], 3);
-        run(&cfg, &mut s, &f, 3000);
+        run(&cfg, &mut s, f, 3000);
         let dist = ((s.theta[0] - 1.0).powi(2) + (s.theta[1] - 1.0).powi(2)).sqrt();
         assert!(dist < 0.1, "theta {:?}", s.theta);
     }
@@ -355,7 +383,7 @@ mod tests {
             ..SpsaConfig::default()
         };
         let mut s = SpsaState::new(vec![0.0; 4], 2);
-        run(&cfg, &mut s, &noisy_quadratic, 100);
+        run(&cfg, &mut s, noisy_quadratic, 100);
         // The optimum (1, −2, 0.5, 3) is outside the box: θ ends on its faces.
         assert_eq!(s.theta[0], 0.5);
         assert_eq!(s.theta[1], -0.5);
@@ -366,13 +394,13 @@ mod tests {
     fn resuming_from_a_saved_state_continues_bit_identically() {
         let cfg = SpsaConfig::default();
         let mut straight = SpsaState::new(vec![0.1, -0.2, 0.3, 0.0], 9);
-        run(&cfg, &mut straight, &noisy_quadratic, 20);
+        run(&cfg, &mut straight, noisy_quadratic, 20);
         let mut first = SpsaState::new(vec![0.1, -0.2, 0.3, 0.0], 9);
-        run(&cfg, &mut first, &noisy_quadratic, 8);
+        run(&cfg, &mut first, noisy_quadratic, 8);
         let saved = serde_json::to_string(&first).unwrap();
         drop(first);
         let mut resumed: SpsaState = serde_json::from_str(&saved).unwrap();
-        run(&cfg, &mut resumed, &noisy_quadratic, 12);
+        run(&cfg, &mut resumed, noisy_quadratic, 12);
         assert_eq!(resumed, straight);
     }
 
@@ -386,7 +414,7 @@ mod tests {
                 .unwrap();
             pool.install(|| {
                 let mut s = SpsaState::new(vec![0.0; 4], 4);
-                run(&cfg, &mut s, &noisy_quadratic, 10);
+                run(&cfg, &mut s, noisy_quadratic, 10);
                 s
             })
         };
@@ -425,7 +453,7 @@ mod tests {
             };
             let mut s = SpsaState::new(c.to_vec(), 11);
             let g: Vec<f64> = (0..400)
-                .map(|_| gradient(&cfg, &mut s, &episodic).0[0])
+                .map(|_| gradient(&cfg, &mut s, &Parallel(episodic)).unwrap().0[0])
                 .collect();
             let mean = g.iter().sum::<f64>() / g.len() as f64;
             g.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (g.len() - 1) as f64

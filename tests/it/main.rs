@@ -4,4 +4,5 @@ mod cli;
 mod fixtures;
 mod orca_rvo2;
 mod policy;
+mod stage2;
 mod world;
