@@ -23,6 +23,7 @@ use crate::sim::{
     Baseline, BaselineController, Env, Orca, OrcaAgent, OrcaParams, PedCount, ScenarioConfig, Vec2,
     picture, run_episode,
 };
+use crate::train::ppo::{self, PpoConfig, Preset};
 use crate::train::spsa::{AdamConfig, SpsaConfig};
 use crate::train::stage2::{self, Stage2Config};
 
@@ -48,6 +49,8 @@ enum Command {
     /// Policy files: inspect one, or write an untrained conforming network.
     #[command(subcommand)]
     Policy(PolicyCommand),
+    /// Stage 1: trains the CNN policy with PPO and writes it as a conforming ONNX file.
+    Train(TrainArgs),
     /// Stage 2 of Algorithm 2: re-initialise the policy head and optimise it for a risk measure.
     Stage2(Stage2Args),
     /// Evaluates a policy on seeded episodes and prints the Table 1/2 statistics as JSON.
@@ -121,6 +124,32 @@ enum PolicyCommand {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+}
+
+#[derive(Debug, clap::Args)]
+struct TrainArgs {
+    /// Network and observation size: cpu (64×64, sized for 2 cores), paper (126×126), tiny.
+    #[arg(long, default_value = "cpu")]
+    preset: Preset,
+    /// Environment steps to train for.
+    #[arg(long, default_value_t = 2_000_000)]
+    steps: u64,
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// PPO settings (JSON, see `train::ppo::PpoConfig`); --preset/--steps/--seed override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Resumable state; an existing file for the same settings is resumed.
+    /// Default: OUT with `.checkpoint.json` appended.
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    #[arg(long, default_value_t = 5)]
+    checkpoint_every: u64,
+    /// Learning curve, one JSON object per update. Default: OUT with `.curve.jsonl` appended.
+    #[arg(long)]
+    curve: Option<PathBuf>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -237,6 +266,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Orca(OrcaCommand::Replay) => orca_replay(),
         Command::Risk { input, measure } => risk(input, measure),
         Command::Stage2(args) => stage2(args),
+        Command::Train(args) => train(args),
         Command::Policy(PolicyCommand::Inspect { file }) => policy_inspect(&file),
         Command::Policy(PolicyCommand::Random { out, size, seed }) => {
             policy_random(&out, size, seed)
@@ -301,6 +331,69 @@ fn policy_random(out: &std::path::Path, size: usize, seed: u64) -> Result<()> {
     Ok(())
 }
 
+/// `path` with `suffix` appended to its file name.
+fn sibling(path: &std::path::Path, suffix: &str) -> PathBuf {
+    let mut p = path.to_path_buf().into_os_string();
+    p.push(suffix);
+    p.into()
+}
+
+fn train(a: TrainArgs) -> Result<()> {
+    let mut cfg: PpoConfig = match &a.config {
+        Some(p) => serde_json::from_str(
+            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        )
+        .with_context(|| format!("parsing {}", p.display()))?,
+        None => PpoConfig::default(),
+    };
+    cfg.preset = a.preset;
+    cfg.total_steps = a.steps;
+    cfg.seed = a.seed;
+    let checkpoint = a
+        .checkpoint
+        .clone()
+        .unwrap_or_else(|| sibling(&a.out, ".checkpoint.json"));
+    let curve = a
+        .curve
+        .clone()
+        .unwrap_or_else(|| sibling(&a.out, ".curve.jsonl"));
+    let bar = progress_bar(cfg.updates() * (cfg.envs * cfg.window) as u64, "steps");
+    let run = ppo::train(
+        &cfg,
+        Some(&checkpoint),
+        a.checkpoint_every,
+        &AtomicBool::new(false),
+        |p| {
+            bar.set_position(p.point.env_steps);
+            let fmt = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.3}"));
+            bar.set_message(format!(
+                "reward {} success {} entropy {:.2}{}",
+                fmt(p.point.mean_reward),
+                fmt(p.point.success_rate),
+                p.point.entropy,
+                p.point
+                    .eval_mean_reward
+                    .map_or(String::new(), |r| format!(" | held-out reward {r:.3}"))
+            ));
+        },
+    )?;
+    bar.finish();
+    let lines: String = run
+        .curve
+        .iter()
+        .map(|p| serde_json::to_string(p).expect("serialises") + "\n")
+        .collect();
+    fsio::write_atomic(&curve, lines.as_bytes())
+        .with_context(|| format!("writing {}", curve.display()))?;
+    fsio::write_atomic(&a.out, &ppo::export_run(&run)?)
+        .with_context(|| format!("writing {}", a.out.display()))?;
+    println!(
+        "{}",
+        serde_json::json!({ "out": a.out, "updates": run.update, "env_steps": run.curve.last().map(|p| p.env_steps), "curve": curve })
+    );
+    Ok(())
+}
+
 fn stage2(a: Stage2Args) -> Result<()> {
     let policy = Policy::load(&a.policy)?;
     let cfg = Stage2Config {
@@ -322,11 +415,10 @@ fn stage2(a: Stage2Args) -> Result<()> {
         checkpoint_every: a.checkpoint_every,
         ..Stage2Config::default()
     };
-    let checkpoint = a.checkpoint.clone().unwrap_or_else(|| {
-        let mut p = a.out.clone().into_os_string();
-        p.push(".checkpoint.json");
-        p.into()
-    });
+    let checkpoint = a
+        .checkpoint
+        .clone()
+        .unwrap_or_else(|| sibling(&a.out, ".checkpoint.json"));
     let bar = progress_bar(cfg.updates, "updates");
     let cancel = AtomicBool::new(false);
     let run = stage2::run(&policy, &cfg, Some(&checkpoint), &cancel, |p| {

@@ -1,6 +1,8 @@
-//! Training: the Stage 2 optimiser ([`spsa`]: SPSA gradients averaged over perturbations, Adam)
+//! Training: Stage 1 PPO ([`ppo`], on the burn network of [`net`]), the Stage 2 optimiser ([`spsa`]: SPSA gradients averaged over perturbations, Adam)
 //! and Stage 2 of Algorithm 2 on a real policy ([`stage2`]).
 
+pub mod net;
+pub mod ppo;
 pub mod spsa;
 pub mod stage2;
 

@@ -167,3 +167,72 @@ fn risk_reports_measures_of_piped_samples() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("line 2"));
 }
+
+/// The whole two-stage workflow from the command line, tiny: train, inspect, retrain the head,
+/// evaluate the child.
+#[test]
+fn train_then_stage2_then_evaluate() {
+    let dir = tempdir();
+    let (stage1, stage2) = (dir.join("s1.onnx"), dir.join("s2.onnx"));
+    let out = cptrl()
+        .args(["train", "--preset", "tiny", "--steps", "512", "--out"])
+        .arg(&stage1)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(dir.join("s1.onnx.curve.jsonl").exists());
+    let out = cptrl()
+        .args(["policy", "inspect"])
+        .arg(&stage1)
+        .output()
+        .unwrap();
+    let info: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(info["lineage"]["stage"], "stage1");
+    let out = cptrl()
+        .args([
+            "stage2",
+            "--objective",
+            "cvar:0.25",
+            "--updates",
+            "2",
+            "--perturbations",
+            "2",
+            "--episodes",
+            "3",
+            "--policy",
+        ])
+        .arg(&stage1)
+        .arg("--out")
+        .arg(&stage2)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = cptrl()
+        .args(["evaluate", "--episodes", "6", "--peds", "11-15", "--policy"])
+        .arg(&stage2)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["summary"]["rewards"]["episodes"], 6);
+    let out = cptrl()
+        .args(["policy", "inspect"])
+        .arg(&stage2)
+        .output()
+        .unwrap();
+    let info: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(info["lineage"]["stage"], "stage2");
+    assert_eq!(info["lineage"]["objective"]["alpha"], 0.25);
+}

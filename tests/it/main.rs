@@ -4,5 +4,6 @@ mod cli;
 mod fixtures;
 mod orca_rvo2;
 mod policy;
+mod ppo;
 mod stage2;
 mod world;

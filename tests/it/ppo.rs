@@ -1,0 +1,48 @@
+//! Stage 1 end to end on a trivial scenario: PPO must improve on its random start.
+
+use std::sync::atomic::AtomicBool;
+
+use cptrl::policy::Policy;
+use cptrl::sim::PedCount;
+use cptrl::train::ppo::{self, PpoConfig, Preset};
+
+/// With no pedestrians, walking up earns up to 1 − 0.02·9.7 ≈ 0.8; a uniform random policy
+/// earns about −0.5 (it dawdles until the 25 s timeout). A few dozen small updates must move the
+/// policy clearly toward the goal.
+#[test]
+fn ppo_improves_on_an_empty_arena_and_exports_a_conforming_policy() {
+    let cfg = PpoConfig {
+        preset: Preset::Tiny,
+        total_steps: 16 * 16 * 40,
+        envs: 16,
+        window: 16,
+        minibatch: 64,
+        lr: 1e-3,
+        peds: PedCount::Fixed(0),
+        eval_every: 0,
+        ..PpoConfig::default()
+    };
+    let run = ppo::train(&cfg, None, 10, &AtomicBool::new(false), |_| {}).unwrap();
+    assert_eq!(run.curve.len(), 40);
+    let progress_rate = |points: &[ppo::CurvePoint]| {
+        // Reward per environment step, over the rollouts of these updates: robust to how many
+        // episodes happened to finish.
+        let total: f64 = points
+            .iter()
+            .filter_map(|p| p.mean_reward.map(|r| r * p.episodes as f64))
+            .sum();
+        let episodes: usize = points.iter().map(|p| p.episodes).sum();
+        total / episodes.max(1) as f64
+    };
+    let (early, late) = (
+        progress_rate(&run.curve[..5]),
+        progress_rate(&run.curve[35..]),
+    );
+    assert!(
+        late > early + 0.2,
+        "mean episode reward {early:.3} -> {late:.3}"
+    );
+    let policy = Policy::from_bytes(&ppo::export_run(&run).unwrap()).unwrap();
+    assert_eq!(policy.file.lineage.stage, "stage1");
+    assert_eq!((policy.file.height_px, policy.file.features), (32, 32));
+}
