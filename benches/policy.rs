@@ -57,6 +57,19 @@ fn policy(c: &mut Criterion) {
             b.iter(|| policy.engine.run(black_box(&obs), batch).unwrap())
         });
     }
+    #[cfg(feature = "ort")]
+    if std::env::var_os("ORT_DYLIB_PATH").is_some() {
+        let bytes = prost::Message::encode_to_vec(&policy.file.proto);
+        let ort =
+            cptrl::policy::engine(cptrl::policy::EngineKind::Ort, &policy.file, &bytes).unwrap();
+        for batch in [1usize, 64] {
+            let obs = vec![0.5f32; batch * 4 * 126 * 126];
+            group.throughput(Throughput::Elements(batch as u64));
+            group.bench_function(format!("ort_batch_{batch}"), |b| {
+                b.iter(|| ort.run(black_box(&obs), batch).unwrap())
+            });
+        }
+    }
     let features = vec![0.3f32; 64 * 512];
     group.throughput(Throughput::Elements(64));
     group.bench_function("nalgebra_head_batch_64", |b| {

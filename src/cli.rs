@@ -15,7 +15,7 @@ use crate::eval::{self, EvalConfig};
 use crate::fsio;
 use crate::policy::build::{self, CnnSpec, CnnWeights, HeadStyle, Naming};
 use crate::policy::contract::{DEFAULT_MAX_BYTES, ModelFile, standard_metadata};
-use crate::policy::{ActionMode, Lineage, Policy};
+use crate::policy::{ActionMode, EngineKind, Lineage, Policy};
 use crate::risk::Objective;
 use crate::risk::report::{RiskRequest, SampleInput, report};
 use crate::sim::orca::CircleExample;
@@ -192,6 +192,9 @@ struct Stage2Args {
     checkpoint: Option<PathBuf>,
     #[arg(long, default_value_t = 10)]
     checkpoint_every: u64,
+    /// Inference engine: tract, or ort (needs the `ort` feature and ORT_DYLIB_PATH).
+    #[arg(long, env = "CPTRL_ENGINE", default_value = "tract")]
+    engine: EngineKind,
     /// Writes the learning curve (one JSON object per update) here.
     #[arg(long)]
     curve: Option<PathBuf>,
@@ -214,6 +217,9 @@ struct EvaluateArgs {
     /// Writes every episode outcome as a JSON line.
     #[arg(long)]
     episodes_out: Option<PathBuf>,
+    /// Inference engine: tract, or ort (needs the `ort` feature and ORT_DYLIB_PATH).
+    #[arg(long, env = "CPTRL_ENGINE", default_value = "tract")]
+    engine: EngineKind,
 }
 
 /// One line of `cptrl orca replay` input.
@@ -395,7 +401,7 @@ fn train(a: TrainArgs) -> Result<()> {
 }
 
 fn stage2(a: Stage2Args) -> Result<()> {
-    let policy = Policy::load(&a.policy)?;
+    let policy = Policy::load(&a.policy, a.engine)?;
     let cfg = Stage2Config {
         objective: a.objective,
         updates: a.updates,
@@ -449,7 +455,7 @@ fn stage2(a: Stage2Args) -> Result<()> {
 }
 
 fn evaluate(a: EvaluateArgs) -> Result<()> {
-    let policy = Policy::load(&a.policy)?;
+    let policy = Policy::load(&a.policy, a.engine)?;
     let cfg = EvalConfig {
         episodes: a.episodes,
         peds: a.peds,

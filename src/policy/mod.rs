@@ -6,6 +6,8 @@ pub mod build;
 pub mod contract;
 pub mod engine;
 pub mod head;
+#[cfg(feature = "ort")]
+pub mod ort_engine;
 
 use std::path::Path;
 use std::sync::Arc;
@@ -39,21 +41,76 @@ pub struct Policy {
     pub head: Head,
 }
 
+/// Which inference engine runs a policy.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EngineKind {
+    /// tract: pure Rust, always built.
+    #[default]
+    Tract,
+    /// onnxruntime, loaded from `ORT_DYLIB_PATH`; needs the `ort` cargo feature.
+    Ort,
+}
+
+impl std::str::FromStr for EngineKind {
+    type Err = PolicyError;
+
+    fn from_str(s: &str) -> Result<Self, PolicyError> {
+        match s {
+            "tract" => Ok(EngineKind::Tract),
+            "ort" | "onnxruntime" => Ok(EngineKind::Ort),
+            _ => Err(PolicyError::Input(format!(
+                "engine {s:?}: expected tract or ort"
+            ))),
+        }
+    }
+}
+
+/// Builds the engine `kind` for a validated file.
+pub fn engine(
+    kind: EngineKind,
+    file: &ModelFile,
+    bytes: &[u8],
+) -> Result<Arc<dyn InferenceEngine>, PolicyError> {
+    match kind {
+        EngineKind::Tract => Ok(Arc::new(TractEngine::new(file)?)),
+        #[cfg(feature = "ort")]
+        EngineKind::Ort => Ok(Arc::new(ort_engine::OrtEngine::new(
+            file,
+            bytes,
+            rayon::current_num_threads(),
+        )?)),
+        #[cfg(not(feature = "ort"))]
+        EngineKind::Ort => {
+            let _ = bytes;
+            Err(PolicyError::Engine(
+                "this cptrl was built without the `ort` feature (cargo build --features ort)"
+                    .into(),
+            ))
+        }
+    }
+}
+
 impl Policy {
     /// Validates `bytes` and loads them into the default (tract) engine.
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, PolicyError> {
+        Self::from_bytes_with(bytes, EngineKind::Tract)
+    }
+
+    /// Validates `bytes` and loads them into the engine `kind`.
+    pub fn from_bytes_with(bytes: &[u8], kind: EngineKind) -> Result<Self, PolicyError> {
         let file = ModelFile::parse(bytes, contract::DEFAULT_MAX_BYTES)?;
         let (w, b) = file.head_params()?;
         let head = Head::from_rows(file.actions, file.features, &w, &b);
-        let engine = Arc::new(TractEngine::new(&file)?);
+        let engine = engine(kind, &file, bytes)?;
         Ok(Self { file, engine, head })
     }
 
-    pub fn load(path: &Path) -> Result<Self, PolicyError> {
+    pub fn load(path: &Path, kind: EngineKind) -> Result<Self, PolicyError> {
         let bytes = std::fs::read(path).map_err(|source| PolicyError::Io {
             path: path.display().to_string(),
             source,
         })?;
-        Self::from_bytes(&bytes)
+        Self::from_bytes_with(&bytes, kind)
     }
 }

@@ -206,3 +206,24 @@ proptest! {
         let _ = Policy::from_bytes(&bytes);
     }
 }
+
+/// onnxruntime and tract agree on the same model and batch (built with `--features ort`, run
+/// with ORT_DYLIB_PATH pointing at the PyPI wheel's libonnxruntime.so; `.ci/run` does both).
+#[cfg(feature = "ort")]
+#[test]
+fn onnxruntime_and_tract_agree() {
+    use cptrl::policy::EngineKind;
+    let bytes = tiny_model(11, Naming::PyTorch, HeadStyle::MatMulAdd);
+    let tract = Policy::from_bytes_with(&bytes, EngineKind::Tract).unwrap();
+    let ort = Policy::from_bytes_with(&bytes, EngineKind::Ort).unwrap();
+    let obs = random_obs(9, 3);
+    let (a, b) = (
+        tract.engine.run(&obs, 9).unwrap(),
+        ort.engine.run(&obs, 9).unwrap(),
+    );
+    assert!(
+        close(&a.logits, &b.logits, 1e-4)
+            && close(&a.features, &b.features, 1e-4)
+            && close(&a.value, &b.value, 1e-4)
+    );
+}
