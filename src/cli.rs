@@ -12,6 +12,7 @@ use clap::{Parser, Subcommand};
 use serde::{Deserialize, Serialize};
 
 use crate::eval::{self, EvalConfig};
+use crate::experiment::{self, ReproduceConfig};
 use crate::fsio;
 use crate::policy::build::{self, CnnSpec, CnnWeights, HeadStyle, Naming};
 use crate::policy::contract::{DEFAULT_MAX_BYTES, ModelFile, standard_metadata};
@@ -51,6 +52,21 @@ enum Command {
     Policy(PolicyCommand),
     /// Stage 1: trains the CNN policy with PPO and writes it as a conforming ONNX file.
     Train(TrainArgs),
+    /// The paper's experiment end to end: Stage 1, Stage 2 for AVG/CPT/CVaR, evaluation, tables
+    /// and figures. Resumable: run the same command again to continue.
+    Reproduce {
+        /// cpu or paper: the config in `configs/reproduce-PRESET.json`.
+        #[arg(long, default_value = "cpu")]
+        preset: String,
+        /// A config file instead of the preset's.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Start from this Stage 1 model instead of training one.
+        #[arg(long)]
+        stage1: Option<PathBuf>,
+        #[arg(long, default_value = "reproduction")]
+        out: PathBuf,
+    },
     /// Stage 2 of Algorithm 2: re-initialise the policy head and optimise it for a risk measure.
     Stage2(Stage2Args),
     /// Evaluates a policy on seeded episodes and prints the Table 1/2 statistics as JSON.
@@ -273,6 +289,12 @@ fn run(cli: Cli) -> Result<()> {
         Command::Risk { input, measure } => risk(input, measure),
         Command::Stage2(args) => stage2(args),
         Command::Train(args) => train(args),
+        Command::Reproduce {
+            preset,
+            config,
+            stage1,
+            out,
+        } => reproduce(&preset, config, stage1, &out),
         Command::Policy(PolicyCommand::Inspect { file }) => policy_inspect(&file),
         Command::Policy(PolicyCommand::Random { out, size, seed }) => {
             policy_random(&out, size, seed)
@@ -397,6 +419,39 @@ fn train(a: TrainArgs) -> Result<()> {
         "{}",
         serde_json::json!({ "out": a.out, "updates": run.update, "env_steps": run.curve.last().map(|p| p.env_steps), "curve": curve })
     );
+    Ok(())
+}
+
+fn reproduce(
+    preset: &str,
+    config: Option<PathBuf>,
+    stage1: Option<PathBuf>,
+    out: &std::path::Path,
+) -> Result<()> {
+    let text = match &config {
+        Some(p) => {
+            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?
+        }
+        None => match preset {
+            "cpu" => include_str!("../configs/reproduce-cpu.json").to_string(),
+            "paper" => include_str!("../configs/reproduce-paper.json").to_string(),
+            other => bail!("--preset {other:?}: expected cpu or paper (or give --config)"),
+        },
+    };
+    let cfg: ReproduceConfig =
+        serde_json::from_str(&text).context("parsing the reproduction config")?;
+    let started = std::time::Instant::now();
+    let results = experiment::reproduce(
+        &cfg,
+        out,
+        stage1.as_deref(),
+        &AtomicBool::new(false),
+        |stage| {
+            eprintln!("[{:>7.0} s] {stage}", started.elapsed().as_secs_f64());
+        },
+    )?;
+    print!("{}", experiment::tables(&results));
+    eprintln!("results in {}", out.display());
     Ok(())
 }
 

@@ -94,6 +94,24 @@ pub struct Param {
     pub data: Vec<f32>,
 }
 
+impl Param {
+    /// The transpose of a matrix `[rows, cols]`.
+    pub fn transposed(&self) -> Param {
+        let (r, c) = (self.shape[0], self.shape[1]);
+        Param {
+            shape: vec![c, r],
+            data: transpose(&self.data, r, c),
+        }
+    }
+}
+
+/// Transposes a row-major `rows × cols` matrix into a row-major `cols × rows` one.
+pub fn transpose(data: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    (0..rows * cols)
+        .map(|k| data[(k % rows) * cols + k / rows])
+        .collect()
+}
+
 /// All parameters, in PyTorch's layouts: conv `[out, in, k, k]`, linear `[out, in]`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CnnWeights {
@@ -415,13 +433,7 @@ pub fn to_onnx(
             ));
         }
         HeadStyle::MatMulAdd => {
-            let (a, f) = (weights.policy.0.shape[0], weights.policy.0.shape[1]);
-            let d = &weights.policy.0.data;
-            let transposed = Param {
-                shape: vec![f, a],
-                data: (0..f * a).map(|k| d[(k % a) * f + k / a]).collect(),
-            };
-            inits.push(tensor(&pw, &transposed));
+            inits.push(tensor(&pw, &weights.policy.0.transposed()));
             inits.push(tensor(&pb_, &weights.policy.1));
             let mm = if torch {
                 "/policy/MatMul_output_0"

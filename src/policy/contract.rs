@@ -9,6 +9,7 @@ use sha2::{Digest, Sha256};
 use tract_onnx::pb;
 
 use super::PolicyError;
+use super::build::transpose;
 use crate::risk::Objective;
 use crate::sim::{RENDERER_VERSION, ScenarioConfig};
 
@@ -357,7 +358,7 @@ impl ModelFile {
         let w = if self.head.transposed {
             w
         } else {
-            (0..a * f).map(|k| w[(k % f) * a + k / f]).collect()
+            transpose(&w, f, a)
         };
         Ok((w, b))
     }
@@ -378,10 +379,10 @@ impl ModelFile {
                 bias.len()
             )));
         }
-        let stored: Vec<f32> = if self.head.transposed {
+        let stored = if self.head.transposed {
             weight.to_vec()
         } else {
-            (0..a * f).map(|k| weight[(k % a) * f + k / a]).collect()
+            transpose(weight, a, f)
         };
         let mut proto = self.proto.clone();
         let graph = proto.graph.as_mut().expect("validated");

@@ -25,14 +25,6 @@ fn tensor<const D: usize>(p: &Param, device: &Device) -> Tensor<D> {
     Tensor::from_data(TensorData::new(p.data.clone(), p.shape.clone()), device)
 }
 
-fn transposed(p: &Param) -> Param {
-    let (r, c) = (p.shape[0], p.shape[1]);
-    Param {
-        shape: vec![c, r],
-        data: (0..r * c).map(|k| p.data[(k % r) * c + k / r]).collect(),
-    }
-}
-
 fn param_of<const D: usize>(t: Tensor<D>) -> Param {
     let shape = t.dims().to_vec();
     Param {
@@ -62,7 +54,7 @@ impl Net {
             .collect();
         let linear = |(wt, b): &(Param, Param)| {
             let mut l = LinearConfig::new(wt.shape[1], wt.shape[0]).init(device);
-            l.weight = burn::module::Param::from_tensor(tensor(&transposed(wt), device));
+            l.weight = burn::module::Param::from_tensor(tensor(&wt.transposed(), device));
             l.bias = Some(burn::module::Param::from_tensor(tensor(b, device)));
             l
         };
@@ -78,7 +70,7 @@ impl Net {
     pub fn to_weights(&self, spec: &CnnSpec) -> CnnWeights {
         let linear = |l: &Linear| {
             (
-                transposed(&param_of(l.weight.val())),
+                param_of(l.weight.val()).transposed(),
                 param_of(l.bias.as_ref().expect("biased").val()),
             )
         };

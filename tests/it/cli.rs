@@ -7,6 +7,18 @@ fn cptrl() -> Command {
     Command::new(env!("CARGO_BIN_EXE_cptrl"))
 }
 
+/// Runs `cmd`, asserting success (with its stderr on failure), and returns its stdout.
+#[track_caller]
+fn succeed(cmd: &mut Command) -> Vec<u8> {
+    let out = cmd.output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out.stdout
+}
+
 #[test]
 fn sim_run_prints_the_outcome_and_writes_pictures_and_trajectories() {
     let dir = tempdir();
@@ -174,65 +186,37 @@ fn risk_reports_measures_of_piped_samples() {
 fn train_then_stage2_then_evaluate() {
     let dir = tempdir();
     let (stage1, stage2) = (dir.join("s1.onnx"), dir.join("s2.onnx"));
-    let out = cptrl()
-        .args(["train", "--preset", "tiny", "--steps", "512", "--out"])
-        .arg(&stage1)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    succeed(
+        cptrl()
+            .args(["train", "--preset", "tiny", "--steps", "512", "--out"])
+            .arg(&stage1),
     );
     assert!(dir.join("s1.onnx.curve.jsonl").exists());
-    let out = cptrl()
-        .args(["policy", "inspect"])
-        .arg(&stage1)
-        .output()
-        .unwrap();
-    let info: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let info: serde_json::Value =
+        serde_json::from_slice(&succeed(cptrl().args(["policy", "inspect"]).arg(&stage1))).unwrap();
     assert_eq!(info["lineage"]["stage"], "stage1");
-    let out = cptrl()
-        .args([
-            "stage2",
-            "--objective",
-            "cvar:0.25",
-            "--updates",
-            "2",
-            "--perturbations",
-            "2",
-            "--episodes",
-            "3",
-            "--policy",
-        ])
-        .arg(&stage1)
-        .arg("--out")
-        .arg(&stage2)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    let args = [
+        "stage2",
+        "--objective",
+        "cvar:0.25",
+        "--updates",
+        "2",
+        "--perturbations",
+        "2",
+        "--episodes",
+        "3",
+        "--policy",
+    ];
+    succeed(cptrl().args(args).arg(&stage1).arg("--out").arg(&stage2));
+    let out = succeed(
+        cptrl()
+            .args(["evaluate", "--episodes", "6", "--peds", "11-15", "--policy"])
+            .arg(&stage2),
     );
-    let out = cptrl()
-        .args(["evaluate", "--episodes", "6", "--peds", "11-15", "--policy"])
-        .arg(&stage2)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let report: serde_json::Value = serde_json::from_slice(&out).unwrap();
     assert_eq!(report["summary"]["rewards"]["episodes"], 6);
-    let out = cptrl()
-        .args(["policy", "inspect"])
-        .arg(&stage2)
-        .output()
-        .unwrap();
-    let info: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let info: serde_json::Value =
+        serde_json::from_slice(&succeed(cptrl().args(["policy", "inspect"]).arg(&stage2))).unwrap();
     assert_eq!(info["lineage"]["stage"], "stage2");
     assert_eq!(info["lineage"]["objective"]["alpha"], 0.25);
 }

@@ -5,5 +5,6 @@ mod fixtures;
 mod orca_rvo2;
 mod policy;
 mod ppo;
+mod reproduce;
 mod stage2;
 mod world;

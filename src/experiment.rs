@@ -1,0 +1,431 @@
+//! `cptrl reproduce`: the paper's protocol (§5) end to end — Stage 1 (or a given Stage 1 model),
+//! Stage 2 for every objective from the same weights with the same budget and seeds, evaluation
+//! of each model (and Stage 1 itself) on the same test seeds with 10 and with 11–15 pedestrians,
+//! then Tables 1–2, paired CPT − AVG differences with bootstrap intervals, figures and one JSON.
+//!
+//! Every stage writes its artefact into the output folder and is skipped when the artefact is
+//! already there (Stage 1 and 2 resume from their checkpoints), so the same command continues
+//! after a kill.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+
+use serde::{Deserialize, Serialize};
+
+use crate::eval::{EvalConfig, EvalError, evaluate};
+use crate::policy::Policy;
+use crate::risk::stats::{
+    Bins, Bootstrap, Histogram, PairedDifference, Summary, histogram, paired_difference,
+};
+use crate::risk::{Objective, RiskError};
+use crate::sim::{EpisodeOutcome, PedCount};
+use crate::train::TrainError;
+use crate::train::ppo::{self, PpoConfig};
+use crate::train::stage2::{self, Stage2Config};
+use crate::{fsio, plot};
+
+/// The whole experiment's settings (the presets live in `configs/`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ReproduceConfig {
+    pub stage1: PpoConfig,
+    /// Stage 2 settings shared by every objective (its `objective` field is replaced per arm).
+    pub stage2: Stage2Config,
+    pub objectives: Vec<Objective>,
+    /// Test episodes per condition (the paper: 5,000), the same seeds for every model.
+    pub test_episodes: usize,
+    pub test_seed_base: u64,
+    pub conditions: Vec<PedCount>,
+}
+
+impl Default for ReproduceConfig {
+    fn default() -> Self {
+        Self {
+            stage1: PpoConfig::default(),
+            stage2: Stage2Config::default(),
+            objectives: vec![
+                Objective::MEAN,
+                Objective::paper_cpt(),
+                Objective::cvar(0.25).expect("valid"),
+            ],
+            test_episodes: 5000,
+            test_seed_base: 1_000_000,
+            conditions: vec![PedCount::Fixed(10), PedCount::Range { min: 11, max: 15 }],
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ExperimentError {
+    #[error(transparent)]
+    Train(#[from] TrainError),
+    #[error(transparent)]
+    Eval(#[from] EvalError),
+    #[error(transparent)]
+    Risk(#[from] RiskError),
+    #[error(transparent)]
+    Policy(#[from] crate::policy::PolicyError),
+    #[error("{0}: {1}")]
+    Io(PathBuf, std::io::Error),
+}
+
+/// One evaluated model under one condition.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Row {
+    pub model: String,
+    pub condition: String,
+    pub summary: Summary,
+}
+
+/// One histogram figure: condition, metric, and each model's counts on common bins.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Figure {
+    pub condition: String,
+    pub metric: String,
+    pub models: Vec<(String, Histogram)>,
+}
+
+/// Everything the experiment produced, as written to `results.json`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Results {
+    pub config: ReproduceConfig,
+    pub rows: Vec<Row>,
+    /// CPT − AVG, episode by episode on the same seeds, per condition.
+    pub cpt_minus_avg: Vec<(String, PairedDifference)>,
+    /// Reward and velocity histograms per condition, on bins shared by all models.
+    pub histograms: Vec<Figure>,
+    pub wall_s: Vec<(String, f64)>,
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> ExperimentError + '_ {
+    move |e| ExperimentError::Io(path.to_path_buf(), e)
+}
+
+fn write(path: &Path, bytes: &[u8]) -> Result<(), ExperimentError> {
+    fsio::write_atomic(path, bytes).map_err(io(path))
+}
+
+/// Reads `path`'s episode outcomes (JSON lines), or runs the evaluation and writes them.
+fn evaluated(
+    policy: &Policy,
+    cfg: &EvalConfig,
+    path: &Path,
+    cancel: &AtomicBool,
+    log: &mut dyn FnMut(&str),
+) -> Result<Vec<EpisodeOutcome>, ExperimentError> {
+    if let Ok(text) = std::fs::read_to_string(path) {
+        let rows: Result<Vec<EpisodeOutcome>, _> = text.lines().map(serde_json::from_str).collect();
+        if let Ok(rows) = rows
+            && rows.len() == cfg.episodes
+        {
+            return Ok(rows);
+        }
+    }
+    log(&format!("evaluate into {}", path.display()));
+    let mut rows = Vec::with_capacity(cfg.episodes);
+    evaluate(policy, cfg, cancel, |chunk| rows.extend_from_slice(chunk))?;
+    let lines: String = rows
+        .iter()
+        .map(|o| serde_json::to_string(o).expect("serialises") + "\n")
+        .collect();
+    write(path, lines.as_bytes())?;
+    Ok(rows)
+}
+
+/// Runs (or continues) the experiment into `out`; `stage1` skips training. `log` hears each stage.
+pub fn reproduce(
+    cfg: &ReproduceConfig,
+    out: &Path,
+    stage1: Option<&Path>,
+    cancel: &AtomicBool,
+    mut log: impl FnMut(&str),
+) -> Result<Results, ExperimentError> {
+    std::fs::create_dir_all(out).map_err(io(out))?;
+    let mut wall = vec![];
+    let stage1_path = out.join("stage1.onnx");
+    let t = std::time::Instant::now();
+    if let Some(given) = stage1 {
+        if !stage1_path.exists() {
+            std::fs::copy(given, &stage1_path).map_err(io(given))?;
+        }
+    } else if !stage1_path.exists() {
+        log("stage 1: PPO");
+        let run = ppo::train(
+            &cfg.stage1,
+            Some(&out.join("stage1.checkpoint.json")),
+            5,
+            cancel,
+            |_| {},
+        )?;
+        let curve: String = run
+            .curve
+            .iter()
+            .map(|p| serde_json::to_string(p).expect("serialises") + "\n")
+            .collect();
+        write(&out.join("stage1.curve.jsonl"), curve.as_bytes())?;
+        write(&stage1_path, &ppo::export_run(&run)?)?;
+    }
+    wall.push(("stage1".to_string(), t.elapsed().as_secs_f64()));
+    let parent = Policy::load(&stage1_path, Default::default())?;
+
+    let mut models = vec![("Stage1".to_string(), stage1_path.clone())];
+    let mut curves = vec![];
+    for objective in &cfg.objectives {
+        let label = objective.label();
+        let path = out.join(format!("stage2-{label}.onnx"));
+        let t = std::time::Instant::now();
+        let s2 = Stage2Config {
+            objective: *objective,
+            ..cfg.stage2.clone()
+        };
+        let ckpt = out.join(format!("stage2-{label}.checkpoint.json"));
+        if !path.exists() {
+            log(&format!("stage 2: {label}"));
+            let run = stage2::run(&parent, &s2, Some(&ckpt), cancel, |_| {})?;
+            write(&path, &stage2::export(&parent, &run)?)?;
+        }
+        let run: stage2::Checkpoint =
+            serde_json::from_slice(&std::fs::read(&ckpt).map_err(io(&ckpt))?)
+                .map_err(|e| ExperimentError::Io(ckpt.clone(), std::io::Error::other(e)))?;
+        curves.push((
+            label.clone(),
+            run.curve
+                .iter()
+                .map(|p| (p.update.iteration as f64, p.objective))
+                .collect::<Vec<_>>(),
+        ));
+        wall.push((format!("stage2 {label}"), t.elapsed().as_secs_f64()));
+        models.push((label, path));
+    }
+
+    let mut rows = vec![];
+    let mut outcomes: Vec<(String, String, Vec<EpisodeOutcome>)> = vec![];
+    for condition in &cfg.conditions {
+        let cond = condition.to_string();
+        let t = std::time::Instant::now();
+        for (name, path) in &models {
+            let policy = Policy::load(path, Default::default())?;
+            let ecfg = EvalConfig {
+                episodes: cfg.test_episodes,
+                peds: *condition,
+                seed_base: cfg.test_seed_base,
+                ..EvalConfig::default()
+            };
+            let eps = evaluated(
+                &policy,
+                &ecfg,
+                &out.join(format!("eval-{name}-{cond}.jsonl")),
+                cancel,
+                &mut log,
+            )?;
+            let stats: Vec<_> = eps.iter().map(crate::eval::stats_row).collect();
+            let summary = crate::risk::stats::summarize(
+                &stats,
+                2.0 * policy.file.scenario.start_goal_radius_m,
+                &Bootstrap::default(),
+            )?;
+            rows.push(Row {
+                model: name.clone(),
+                condition: cond.clone(),
+                summary,
+            });
+            outcomes.push((name.clone(), cond.clone(), eps));
+        }
+        wall.push((format!("evaluation {cond}"), t.elapsed().as_secs_f64()));
+    }
+
+    let find = |model: &str, cond: &str| {
+        outcomes
+            .iter()
+            .find(|(m, c, _)| m == model && c == cond)
+            .map(|(_, _, e)| e)
+    };
+    let mut cpt_minus_avg = vec![];
+    let mut histograms = vec![];
+    for condition in &cfg.conditions {
+        let cond = condition.to_string();
+        if let (Some(cpt), Some(avg)) = (find("CPT", &cond), find("AVG", &cond)) {
+            let r = |e: &Vec<EpisodeOutcome>| e.iter().map(|o| o.reward).collect::<Vec<f64>>();
+            cpt_minus_avg.push((
+                cond.clone(),
+                paired_difference(&r(cpt), &r(avg), &Bootstrap::default())?,
+            ));
+        }
+        for (metric, get) in [
+            (
+                "reward",
+                (|o: &EpisodeOutcome| o.reward) as fn(&EpisodeOutcome) -> f64,
+            ),
+            ("velocity", |o| o.velocity_mps),
+        ] {
+            let all: Vec<f64> = outcomes
+                .iter()
+                .filter(|(_, c, _)| *c == cond)
+                .flat_map(|(_, _, e)| e.iter().map(get))
+                .collect();
+            let edges = histogram(&all, &Bins::Count(40))?.edges;
+            let per_model = outcomes
+                .iter()
+                .filter(|(_, c, _)| *c == cond)
+                .map(|(m, _, e)| {
+                    Ok((
+                        m.clone(),
+                        histogram(
+                            &e.iter().map(get).collect::<Vec<_>>(),
+                            &Bins::Edges(edges.clone()),
+                        )?,
+                    ))
+                })
+                .collect::<Result<Vec<_>, RiskError>>()?;
+            histograms.push(Figure {
+                condition: cond.clone(),
+                metric: metric.to_string(),
+                models: per_model,
+            });
+        }
+    }
+    let results = Results {
+        config: cfg.clone(),
+        rows,
+        cpt_minus_avg,
+        histograms,
+        wall_s: wall,
+    };
+    write(
+        &out.join("results.json"),
+        &serde_json::to_vec_pretty(&results).expect("serialises"),
+    )?;
+    write(&out.join("tables.md"), tables(&results).as_bytes())?;
+    figures(&results, out, &curves)?;
+    Ok(results)
+}
+
+/// Tables 1 and 2 in the paper's layout, one pair per condition.
+pub fn tables(r: &Results) -> String {
+    let mut s = String::new();
+    for cond in r.config.conditions.iter().map(|c| c.to_string()) {
+        let _ = writeln!(
+            s,
+            "### Rewards, {cond} pedestrians (Table 1)\n\n| Method | Mean | Median | 0.01-quantile | CVaR_0.25 | CPT |\n| --- | --- | --- | --- | --- | --- |"
+        );
+        for row in r.rows.iter().filter(|x| x.condition == cond) {
+            let (t, sc) = (&row.summary.rewards, &row.summary.scores);
+            let _ = writeln!(
+                s,
+                "| {} | {:.3} ± {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |",
+                row.model, t.mean.mean, t.mean.se, t.median, t.q01, sc.cvar_25, sc.cpt
+            );
+        }
+        let _ = writeln!(
+            s,
+            "\n### Behaviour, {cond} pedestrians (Table 2)\n\n| Method | Progress (m) | Time (s) | Velocity (m/s) | Success |\n| --- | --- | --- | --- | --- |"
+        );
+        for row in r.rows.iter().filter(|x| x.condition == cond) {
+            let b = &row.summary.behaviour;
+            let _ = writeln!(
+                s,
+                "| {} | {:.2} ± {:.2} | {:.2} ± {:.2} | {:.3} ± {:.3} | {:.3} |",
+                row.model,
+                b.progress_m.mean,
+                b.progress_m.se,
+                b.time_s.mean,
+                b.time_s.se,
+                b.velocity_mps.mean,
+                b.velocity_mps.se,
+                b.success
+            );
+        }
+        if let Some((_, d)) = r.cpt_minus_avg.iter().find(|(c, _)| *c == cond) {
+            let _ = writeln!(
+                s,
+                "\nCPT − AVG on the same seeds: mean {:+.4} (95 % CI {:+.4} … {:+.4}), median {:+.4} ({:+.4} … {:+.4}), 0.01-quantile {:+.4} ({:+.4} … {:+.4})\n",
+                d.mean.mean,
+                d.mean_ci.lo,
+                d.mean_ci.hi,
+                d.median,
+                d.median_ci.lo,
+                d.median_ci.hi,
+                d.q01,
+                d.q01_ci.lo,
+                d.q01_ci.hi
+            );
+        }
+        s.push('\n');
+    }
+    s
+}
+
+fn figures(
+    r: &Results,
+    out: &Path,
+    stage2_curves: &[(String, Vec<(f64, f64)>)],
+) -> Result<(), ExperimentError> {
+    if let Ok(text) = std::fs::read_to_string(out.join("stage1.curve.jsonl")) {
+        let points: Vec<(f64, f64)> = text
+            .lines()
+            .filter_map(|l| serde_json::from_str::<ppo::CurvePoint>(l).ok())
+            .filter_map(|p| p.mean_reward.map(|m| (p.env_steps as f64, m)))
+            .collect();
+        let svg = plot::lines(
+            "Stage 1 (PPO)",
+            "environment steps",
+            "mean episode reward",
+            &[plot::Series {
+                name: "PPO",
+                points,
+            }],
+        );
+        write(&out.join("fig2-stage1.svg"), svg.as_bytes())?;
+    }
+    let series: Vec<plot::Series<'_>> = stage2_curves
+        .iter()
+        .map(|(n, p)| plot::Series {
+            name: n,
+            points: p.clone(),
+        })
+        .collect();
+    write(
+        &out.join("fig3-stage2.svg"),
+        plot::lines(
+            "Stage 2 (SPSA + Adam)",
+            "update",
+            "objective estimate",
+            &series,
+        )
+        .as_bytes(),
+    )?;
+    for Figure {
+        condition: cond,
+        metric,
+        models,
+    } in &r.histograms
+    {
+        let series: Vec<plot::Series<'_>> = models
+            .iter()
+            .map(|(m, h)| {
+                let total = h.counts.iter().sum::<u64>().max(1) as f64;
+                let mut points: Vec<(f64, f64)> = h
+                    .edges
+                    .iter()
+                    .zip(&h.counts)
+                    .map(|(e, c)| (*e, *c as f64 / total))
+                    .collect();
+                points.push((*h.edges.last().expect("edges"), 0.0));
+                plot::Series { name: m, points }
+            })
+            .collect();
+        let fig = if metric == "reward" { 4 } else { 5 };
+        let svg = plot::steps(
+            &format!("{metric}, {cond} pedestrians"),
+            metric,
+            "fraction of episodes",
+            &series,
+        );
+        write(
+            &out.join(format!("fig{fig}-{metric}-{cond}.svg")),
+            svg.as_bytes(),
+        )?;
+    }
+    Ok(())
+}
