@@ -6,12 +6,16 @@ WORKDIR /src
 COPY Cargo.toml Cargo.lock ./
 COPY src ./src
 COPY benches ./benches
+COPY configs ./configs
 RUN cargo build --release --locked --bin cptrl
 
 FROM debian:bookworm-slim
 RUN useradd --system --uid 10001 --home /var/lib/cptrl --create-home cptrl
 COPY --from=build /src/target/release/cptrl /usr/local/bin/cptrl
+COPY models /usr/share/cptrl/models
 USER cptrl
 WORKDIR /var/lib/cptrl
+ENV CPTRL_ADDR=0.0.0.0:8080 CPTRL_MODELS=/usr/share/cptrl/models
+EXPOSE 8080
 ENTRYPOINT ["cptrl"]
-CMD ["sim", "run", "--seed", "1", "--peds", "10"]
+CMD ["serve"]

@@ -41,6 +41,17 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Serves the policies in the models folder over HTTP (see docs/API.md).
+    Serve {
+        #[arg(long, env = "CPTRL_ADDR", default_value = "127.0.0.1:8080")]
+        addr: std::net::SocketAddr,
+        /// Folder of shipped `*.onnx` policies to load at start.
+        #[arg(long, env = "CPTRL_MODELS", default_value = "models")]
+        models: PathBuf,
+        /// Seeds sampled actions of requests that give no seed.
+        #[arg(long, env = "CPTRL_SEED", default_value_t = 0)]
+        seed: u64,
+    },
     /// CrowdSim episodes.
     #[command(subcommand)]
     Sim(SimCommand),
@@ -289,6 +300,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Risk { input, measure } => risk(input, measure),
         Command::Stage2(args) => stage2(args),
         Command::Train(args) => train(args),
+        Command::Serve { addr, models, seed } => serve(addr, &models, seed),
         Command::Reproduce {
             preset,
             config,
@@ -453,6 +465,28 @@ fn reproduce(
     print!("{}", experiment::tables(&results));
     eprintln!("results in {}", out.display());
     Ok(())
+}
+
+fn serve(addr: std::net::SocketAddr, models: &std::path::Path, seed: u64) -> Result<()> {
+    let state = std::sync::Arc::new(crate::api::AppState::from_models_dir(models, seed)?);
+    let loaded = state.policies.len();
+    let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+    runtime.block_on(async move {
+        let server = crate::api::Server::bind(addr, state)
+            .await
+            .with_context(|| format!("binding {addr}"))?;
+        eprintln!(
+            "cptrl serving {loaded} policies from {} on http://{}",
+            models.display(),
+            server.local_addr
+        );
+        server
+            .run_until_stopped(async {
+                let _ = tokio::signal::ctrl_c().await;
+            })
+            .await
+            .context("serving")
+    })
 }
 
 fn stage2(a: Stage2Args) -> Result<()> {

@@ -6,6 +6,7 @@
 //! [`experiment`] (the paper's protocol end to end), [`plot`] and [`fsio`] (figures and atomic
 //! files), and [`cli`], the command line at the binary's edge.
 
+pub mod api;
 pub mod cli;
 pub mod eval;
 pub mod experiment;

@@ -95,6 +95,34 @@ impl Default for ActionSet {
     }
 }
 
+impl ActionSet {
+    /// Number of actions: 1 (stand still) + headings × speeds.
+    pub fn len(&self) -> usize {
+        1 + self.headings * self.speeds_mps.len()
+    }
+
+    /// Never true: "stand still" is always an action.
+    pub fn is_empty(&self) -> bool {
+        false
+    }
+
+    /// The velocity (m/s) of `action` in the observation frame, or `None` when out of range.
+    pub fn velocity_mps(&self, action: usize) -> Option<super::Vec2> {
+        if action >= self.len() {
+            return None;
+        }
+        if action == 0 {
+            return Some(super::Vec2::zeros());
+        }
+        let (heading, speed) = (
+            (action - 1) / self.speeds_mps.len(),
+            (action - 1) % self.speeds_mps.len(),
+        );
+        let theta = std::f64::consts::TAU * heading as f64 / self.headings as f64;
+        Some(self.speeds_mps[speed] * super::Vec2::new(theta.cos(), theta.sin()))
+    }
+}
+
 /// Where the observation window sits and how it turns.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -340,7 +368,7 @@ impl ScenarioConfig {
 
     /// Number of discrete actions: 1 (stand still) + headings × speeds. Paper: 33.
     pub fn num_actions(&self) -> usize {
-        1 + self.actions.headings * self.actions.speeds_mps.len()
+        self.actions.len()
     }
 
     /// The steps of a full-length episode: `ceil(time_limit / dt)`.

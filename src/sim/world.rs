@@ -198,22 +198,13 @@ impl World {
 
     /// The robot's velocity (m/s) for `action`, in the observation frame.
     pub fn action_velocity(&self, action: usize) -> Result<Vec2, SimError> {
-        let a = &self.cfg.actions;
-        if action >= self.cfg.num_actions() {
-            return Err(SimError::Action {
+        self.cfg
+            .actions
+            .velocity_mps(action)
+            .ok_or(SimError::Action {
                 action,
                 actions: self.cfg.num_actions(),
-            });
-        }
-        if action == 0 {
-            return Ok(Vec2::zeros());
-        }
-        let (heading, speed) = (
-            (action - 1) / a.speeds_mps.len(),
-            (action - 1) % a.speeds_mps.len(),
-        );
-        let theta = std::f64::consts::TAU * heading as f64 / a.headings as f64;
-        Ok(a.speeds_mps[speed] * Vec2::new(theta.cos(), theta.sin()))
+            })
     }
 
     /// Advances one step with the robot taking `action`.

@@ -1,5 +1,6 @@
 //! Integration tests: one binary, one module per area.
 
+mod api;
 mod cli;
 mod fixtures;
 mod orca_rvo2;
