@@ -1,0 +1,386 @@
+//! The learning commands: inspect and make policies, Stage 1 training, Stage 2, evaluation and
+//! the whole reproduction.
+
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+
+use anyhow::{Context, Result, bail};
+use clap::Subcommand;
+
+use crate::eval::{self, EvalConfig};
+use crate::experiment::{self, ReproduceConfig};
+use crate::fsio;
+use crate::policy::build::{self, CnnSpec, CnnWeights, HeadStyle, Naming};
+use crate::policy::contract::{DEFAULT_MAX_BYTES, ModelFile, standard_metadata};
+use crate::policy::{ActionMode, EngineKind, Lineage, Policy};
+use crate::risk::Objective;
+use crate::sim::{PedCount, ScenarioConfig};
+use crate::train::ppo::{self, PpoConfig, Preset};
+use crate::train::spsa::{AdamConfig, SpsaConfig};
+use crate::train::stage2::{self, Stage2Config};
+
+#[derive(Debug, Subcommand)]
+pub(super) enum PolicyCommand {
+    /// Validates a file against the model contract and prints what it declares.
+    Inspect { file: PathBuf },
+    /// Writes a randomly initialised network of the paper's architecture (or a smaller input).
+    Random {
+        #[arg(long)]
+        out: PathBuf,
+        /// Observation side in pixels (paper: 126; the paper's kernels need at least 36).
+        #[arg(long, default_value_t = 126)]
+        size: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+#[derive(Debug, clap::Args)]
+pub(super) struct TrainArgs {
+    /// Network and observation size: cpu (64×64, sized for 2 cores), paper (126×126), tiny.
+    #[arg(long, default_value = "cpu")]
+    preset: Preset,
+    /// Environment steps to train for.
+    #[arg(long, default_value_t = 2_000_000)]
+    steps: u64,
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// PPO settings (JSON, see `train::ppo::PpoConfig`); --preset/--steps/--seed override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Resumable state; an existing file for the same settings is resumed.
+    /// Default: OUT with `.checkpoint.json` appended.
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    #[arg(long, default_value_t = 5)]
+    checkpoint_every: u64,
+    /// Learning curve, one JSON object per update. Default: OUT with `.curve.jsonl` appended.
+    #[arg(long)]
+    curve: Option<PathBuf>,
+}
+
+#[derive(Debug, clap::Args)]
+pub(super) struct Stage2Args {
+    /// The Stage 1 policy (ONNX).
+    #[arg(long)]
+    policy: PathBuf,
+    /// mean, cvar:ALPHA, cpt (the paper's) or exp:BETA.
+    #[arg(long, default_value = "cpt")]
+    objective: Objective,
+    /// Where to write the retrained policy (ONNX).
+    #[arg(long)]
+    out: PathBuf,
+    /// Updates N.
+    #[arg(long, default_value_t = 1500)]
+    updates: u64,
+    /// Perturbations M averaged per update.
+    #[arg(long, default_value_t = 4)]
+    perturbations: usize,
+    /// Episodes m per objective estimate.
+    #[arg(long, default_value_t = 32)]
+    episodes: usize,
+    /// Initial perturbation size δ₀.
+    #[arg(long, default_value_t = 0.02)]
+    delta0: f64,
+    /// Adam step size.
+    #[arg(long, default_value_t = 0.01)]
+    lr: f64,
+    /// Pedestrians per training episode: N or A-B.
+    #[arg(long, default_value = "10")]
+    peds: PedCount,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// sample (the stochastic policy, as optimised) or greedy.
+    #[arg(long, default_value = "sample")]
+    mode: ActionMode,
+    /// Resumable state; an existing file for the same policy and settings is resumed.
+    /// Default: OUT with `.checkpoint.json` appended.
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    #[arg(long, default_value_t = 10)]
+    checkpoint_every: u64,
+    /// Inference engine: tract, or ort (needs the `ort` feature and ORT_DYLIB_PATH).
+    #[arg(long, env = "CPTRL_ENGINE", default_value = "tract")]
+    engine: EngineKind,
+    /// Writes the learning curve (one JSON object per update) here.
+    #[arg(long)]
+    curve: Option<PathBuf>,
+}
+
+#[derive(Debug, clap::Args)]
+pub(super) struct EvaluateArgs {
+    #[arg(long)]
+    policy: PathBuf,
+    #[arg(long, default_value_t = 5000)]
+    episodes: usize,
+    /// N, or A-B drawn uniformly by each seed.
+    #[arg(long, default_value = "10")]
+    peds: PedCount,
+    /// Episode i uses seed SEED_BASE + i: the same seeds for every model and condition.
+    #[arg(long, default_value_t = 1_000_000)]
+    seed_base: u64,
+    #[arg(long, default_value = "sample")]
+    mode: ActionMode,
+    /// Writes every episode outcome as a JSON line.
+    #[arg(long)]
+    episodes_out: Option<PathBuf>,
+    /// Inference engine: tract, or ort (needs the `ort` feature and ORT_DYLIB_PATH).
+    #[arg(long, env = "CPTRL_ENGINE", default_value = "tract")]
+    engine: EngineKind,
+}
+
+fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(len);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(&format!("{{elapsed_precise}} [{{bar:30}}] {{pos}}/{{len}} {what} ({{per_sec}}, ETA {{eta}}) {{msg}}"))
+            .expect("valid template"),
+    );
+    bar
+}
+
+pub(super) fn policy_inspect(path: &std::path::Path) -> Result<()> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let f = ModelFile::parse(&bytes, DEFAULT_MAX_BYTES)?;
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&serde_json::json!({
+            "sha256": f.sha256,
+            "bytes": bytes.len(),
+            "observation": [f.frames, f.height_px, f.width_px],
+            "actions": f.actions,
+            "features": f.features,
+            "head": f.head,
+            "scenario_from_metadata": f.scenario_from_metadata,
+            "scenario": f.scenario,
+            "lineage": f.lineage,
+        }))?
+    );
+    Ok(())
+}
+
+pub(super) fn policy_random(out: &std::path::Path, size: usize, seed: u64) -> Result<()> {
+    if !(36..=512).contains(&size) {
+        bail!("--size must be in 36..=512 (the paper's kernels need 36 pixels), got {size}");
+    }
+    let spec = CnnSpec {
+        height_px: size,
+        width_px: size,
+        ..CnnSpec::paper()
+    };
+    let mut scenario = ScenarioConfig::default();
+    scenario.observation.height_px = size;
+    scenario.observation.width_px = size;
+    let lineage = Lineage {
+        stage: "untrained".into(),
+        ..Lineage::default()
+    };
+    let proto = build::to_onnx(
+        &CnnWeights::random(&spec, seed),
+        Naming::Cptrl,
+        HeadStyle::Gemm,
+        &standard_metadata(&scenario, &lineage),
+    );
+    fsio::write_atomic(out, &prost::Message::encode_to_vec(&proto))
+        .with_context(|| format!("writing {}", out.display()))?;
+    Ok(())
+}
+
+/// `path` with `suffix` appended to its file name.
+fn sibling(path: &std::path::Path, suffix: &str) -> PathBuf {
+    let mut p = path.to_path_buf().into_os_string();
+    p.push(suffix);
+    p.into()
+}
+
+pub(super) fn train(a: TrainArgs) -> Result<()> {
+    let mut cfg: PpoConfig = match &a.config {
+        Some(p) => serde_json::from_str(
+            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        )
+        .with_context(|| format!("parsing {}", p.display()))?,
+        None => PpoConfig::default(),
+    };
+    cfg.preset = a.preset;
+    cfg.total_steps = a.steps;
+    cfg.seed = a.seed;
+    let checkpoint = a
+        .checkpoint
+        .clone()
+        .unwrap_or_else(|| sibling(&a.out, ".checkpoint.json"));
+    let curve = a
+        .curve
+        .clone()
+        .unwrap_or_else(|| sibling(&a.out, ".curve.jsonl"));
+    let bar = progress_bar(cfg.updates() * (cfg.envs * cfg.window) as u64, "steps");
+    let run = ppo::train(
+        &cfg,
+        Some(&checkpoint),
+        a.checkpoint_every,
+        &AtomicBool::new(false),
+        |p| {
+            bar.set_position(p.point.env_steps);
+            let fmt = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.3}"));
+            bar.set_message(format!(
+                "reward {} success {} entropy {:.2}{}",
+                fmt(p.point.mean_reward),
+                fmt(p.point.success_rate),
+                p.point.entropy,
+                p.point
+                    .eval_mean_reward
+                    .map_or(String::new(), |r| format!(" | held-out reward {r:.3}"))
+            ));
+        },
+    )?;
+    bar.finish();
+    let lines: String = run
+        .curve
+        .iter()
+        .map(|p| serde_json::to_string(p).expect("serialises") + "\n")
+        .collect();
+    fsio::write_atomic(&curve, lines.as_bytes())
+        .with_context(|| format!("writing {}", curve.display()))?;
+    fsio::write_atomic(&a.out, &ppo::export_run(&run)?)
+        .with_context(|| format!("writing {}", a.out.display()))?;
+    println!(
+        "{}",
+        serde_json::json!({ "out": a.out, "updates": run.update, "env_steps": run.curve.last().map(|p| p.env_steps), "curve": curve })
+    );
+    Ok(())
+}
+
+pub(super) fn reproduce(
+    preset: &str,
+    config: Option<PathBuf>,
+    stage1: Option<PathBuf>,
+    out: &std::path::Path,
+) -> Result<()> {
+    let text = match &config {
+        Some(p) => {
+            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?
+        }
+        None => match preset {
+            "cpu" => include_str!("../../configs/reproduce-cpu.json").to_string(),
+            "paper" => include_str!("../../configs/reproduce-paper.json").to_string(),
+            other => bail!("--preset {other:?}: expected cpu or paper (or give --config)"),
+        },
+    };
+    let cfg: ReproduceConfig =
+        serde_json::from_str(&text).context("parsing the reproduction config")?;
+    let started = std::time::Instant::now();
+    let results = experiment::reproduce(
+        &cfg,
+        out,
+        stage1.as_deref(),
+        &AtomicBool::new(false),
+        |stage| {
+            eprintln!("[{:>7.0} s] {stage}", started.elapsed().as_secs_f64());
+        },
+    )?;
+    print!("{}", experiment::tables(&results));
+    eprintln!("results in {}", out.display());
+    Ok(())
+}
+
+pub(super) fn stage2(a: Stage2Args) -> Result<()> {
+    let policy = Policy::load(&a.policy, a.engine)?;
+    let cfg = Stage2Config {
+        objective: a.objective,
+        updates: a.updates,
+        spsa: SpsaConfig {
+            delta0: a.delta0,
+            perturbations: a.perturbations,
+            episodes: a.episodes,
+            adam: AdamConfig {
+                lr: a.lr,
+                ..AdamConfig::default()
+            },
+            ..Stage2Config::default().spsa
+        },
+        peds: a.peds,
+        seed: a.seed,
+        mode: a.mode,
+        checkpoint_every: a.checkpoint_every,
+        ..Stage2Config::default()
+    };
+    let checkpoint = a
+        .checkpoint
+        .clone()
+        .unwrap_or_else(|| sibling(&a.out, ".checkpoint.json"));
+    let bar = progress_bar(cfg.updates, "updates");
+    let cancel = AtomicBool::new(false);
+    let run = stage2::run(&policy, &cfg, Some(&checkpoint), &cancel, |p| {
+        if p.update == p.resumed_from + 1 && p.resumed_from > 0 {
+            bar.println(format!("resumed from update {}", p.resumed_from));
+        }
+        bar.set_position(p.update);
+        bar.set_message(format!("{} {:.4}", cfg.objective, p.point.objective));
+    })?;
+    bar.finish();
+    fsio::write_atomic(&a.out, &stage2::export(&policy, &run)?)
+        .with_context(|| format!("writing {}", a.out.display()))?;
+    if let Some(path) = &a.curve {
+        let lines: String = run
+            .curve
+            .iter()
+            .map(|p| serde_json::to_string(p).expect("serialises") + "\n")
+            .collect();
+        fsio::write_atomic(path, lines.as_bytes())
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    let last = run.curve.last().map(|p| p.objective);
+    println!(
+        "{}",
+        serde_json::json!({ "out": a.out, "updates": run.state.iteration, "objective": cfg.objective.label(), "final_estimate": last })
+    );
+    Ok(())
+}
+
+pub(super) fn evaluate(a: EvaluateArgs) -> Result<()> {
+    let policy = Policy::load(&a.policy, a.engine)?;
+    let cfg = EvalConfig {
+        episodes: a.episodes,
+        peds: a.peds,
+        seed_base: a.seed_base,
+        mode: a.mode,
+        ..EvalConfig::default()
+    };
+    let mut sink = match &a.episodes_out {
+        Some(p) => Some(BufWriter::new(
+            File::create(p).with_context(|| format!("creating {}", p.display()))?,
+        )),
+        None => None,
+    };
+    let bar = progress_bar(cfg.episodes as u64, "episodes");
+    let mut write_error = None;
+    let summary = eval::evaluate(&policy, &cfg, &AtomicBool::new(false), |chunk| {
+        bar.inc(chunk.len() as u64);
+        if let Some(w) = sink.as_mut() {
+            for o in chunk {
+                if let Err(e) = serde_json::to_writer(&mut *w, o)
+                    .map_err(std::io::Error::from)
+                    .and_then(|_| writeln!(w))
+                {
+                    write_error.get_or_insert(e);
+                }
+            }
+        }
+    })?;
+    bar.finish_and_clear();
+    if let Some(e) = write_error {
+        bail!("writing episodes: {e}");
+    }
+    if let Some(mut w) = sink {
+        w.flush()?;
+    }
+    println!(
+        "{}",
+        serde_json::to_string_pretty(
+            &serde_json::json!({ "policy": policy.file.sha256, "config": cfg, "summary": summary })
+        )?
+    );
+    Ok(())
+}
