@@ -266,6 +266,9 @@ impl World {
         let (elapsed, termination) = match event {
             Some((t, kind)) => {
                 self.robot += robot_vel * t;
+                // The straight path may have crossed the wall before the contact instant.
+                cfg.arena
+                    .reflect(&mut self.robot, &mut robot_vel.clone(), cfg.robot_radius_m);
                 (t, Some(kind))
             }
             None => {

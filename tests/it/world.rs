@@ -319,3 +319,25 @@ fn the_greedy_baseline_beats_standing_still_and_random() {
         "greedy {greedy}, stop {stop}, random {random}"
     );
 }
+
+/// Regression (found by `episodes_keep_their_invariants`, seed 1297118504219347170): a collision
+/// during a step whose straight path had already crossed the wall left the robot outside it.
+#[test]
+fn a_collision_near_the_wall_leaves_the_robot_inside() {
+    let cfg = scenario(10);
+    let mut world = World::new(Arc::new(cfg.clone())).unwrap();
+    for seed in [1297118504219347170u64, 1, 2, 3] {
+        world.reset(seed).unwrap();
+        for k in 0..100 {
+            // Alternate hard pushes toward different walls.
+            let r = world.step([8, 3, 20, 28][k % 4]).unwrap();
+            assert!(
+                cfg.arena.clearance_m(world.robot()) >= 0.3 - 1e-9,
+                "seed {seed} step {k}"
+            );
+            if r.termination.is_some() {
+                break;
+            }
+        }
+    }
+}
