@@ -312,6 +312,9 @@ pub fn to_onnx(
 ) -> pb::ModelProto {
     let s = &weights.spec;
     let torch = naming == Naming::PyTorch;
+    // The PyTorch spelling of a node or value name, or cptrl's.
+    let name =
+        |pytorch: &str, cptrl: &str| -> String { if torch { pytorch } else { cptrl }.to_string() };
     let (mut nodes, mut inits) = (vec![], vec![]);
     let mut counter = 10;
     let mut init_name = |cptrl: &str, op: &str| {
@@ -376,11 +379,7 @@ pub fn to_onnx(
         "flat".to_string()
     };
     nodes.push(node(
-        if torch {
-            "/Flatten".into()
-        } else {
-            "flatten".into()
-        },
+        name("/Flatten", "flatten"),
         "Flatten",
         &[&x],
         &[&flat],
@@ -391,22 +390,14 @@ pub fn to_onnx(
     inits.push(tensor(&fb, &weights.fc.1));
     let fc_out = if torch { "/fc/Gemm_output_0" } else { "fc" };
     nodes.push(node(
-        if torch {
-            "/fc/Gemm".into()
-        } else {
-            "fc".into()
-        },
+        name("/fc/Gemm", "fc"),
         "Gemm",
         &[&flat, &fw, &fb],
         &[fc_out],
         vec![int("transB", 1)],
     ));
     nodes.push(node(
-        if torch {
-            "/Relu".into()
-        } else {
-            "fc_relu".into()
-        },
+        name("/Relu", "fc_relu"),
         "Relu",
         &[fc_out],
         &[OUT_FEATURES],
@@ -421,11 +412,7 @@ pub fn to_onnx(
             inits.push(tensor(&pw, &weights.policy.0));
             inits.push(tensor(&pb_, &weights.policy.1));
             nodes.push(node(
-                if torch {
-                    "/policy/Gemm".into()
-                } else {
-                    "head".into()
-                },
+                name("/policy/Gemm", "head"),
                 "Gemm",
                 &[OUT_FEATURES, &pw, &pb_],
                 &[OUT_LOGITS],
@@ -441,22 +428,14 @@ pub fn to_onnx(
                 "head_mm"
             };
             nodes.push(node(
-                if torch {
-                    "/policy/MatMul".into()
-                } else {
-                    "head_mm".into()
-                },
+                name("/policy/MatMul", "head_mm"),
                 "MatMul",
                 &[OUT_FEATURES, &pw],
                 &[mm],
                 vec![],
             ));
             nodes.push(node(
-                if torch {
-                    "/policy/Add".into()
-                } else {
-                    "head_add".into()
-                },
+                name("/policy/Add", "head_add"),
                 "Add",
                 &[mm, &pb_],
                 &[OUT_LOGITS],
@@ -471,11 +450,7 @@ pub fn to_onnx(
     inits.push(tensor(&vw, &weights.value.0));
     inits.push(tensor(&vb, &weights.value.1));
     nodes.push(node(
-        if torch {
-            "/value/Gemm".into()
-        } else {
-            "value".into()
-        },
+        name("/value/Gemm", "value"),
         "Gemm",
         &[OUT_FEATURES, &vw, &vb],
         &[OUT_VALUE],
@@ -483,11 +458,7 @@ pub fn to_onnx(
     ));
     pb::ModelProto {
         ir_version: 8,
-        producer_name: if torch {
-            "pytorch".into()
-        } else {
-            "cptrl".into()
-        },
+        producer_name: name("pytorch", "cptrl"),
         producer_version: env!("CARGO_PKG_VERSION").into(),
         opset_import: vec![pb::OperatorSetIdProto {
             domain: String::new(),
