@@ -222,7 +222,7 @@ pub fn reproduce(
             let stats: Vec<_> = eps.iter().map(crate::eval::stats_row).collect();
             let summary = crate::risk::stats::summarize(
                 &stats,
-                2.0 * policy.file.scenario.start_goal_radius_m,
+                policy.file.scenario.full_progress_m(),
                 &Bootstrap::default(),
             )?;
             rows.push(Row {

@@ -13,6 +13,16 @@ pub enum ApiError {
     Invalid { field: String, detail: String },
     #[error("{0}")]
     NotFound(String),
+    /// The change conflicts with the current state (a policy still in use).
+    #[error("{0}")]
+    Conflict(String),
+    #[error("this endpoint changes state: send `Authorization: Bearer <CPTRL_TOKEN>`")]
+    Unauthorized,
+    /// The body is over the route's limit; `field` is `body`.
+    #[error("the request body is over this route's limit of {limit_bytes} bytes")]
+    TooLarge { limit_bytes: usize },
+    #[error("the service is not ready yet")]
+    Unavailable,
     #[error("the request body is not valid JSON for this endpoint: {0}")]
     Body(String),
     /// A failure on our side: logged, never sent in detail.
@@ -48,6 +58,14 @@ impl IntoResponse for ApiError {
                 Some(field.as_str()),
             ),
             ApiError::NotFound(_) => (StatusCode::NOT_FOUND, "Not found", None),
+            ApiError::Conflict(_) => (StatusCode::CONFLICT, "Conflict", None),
+            ApiError::Unauthorized => (StatusCode::UNAUTHORIZED, "Unauthorized", None),
+            ApiError::TooLarge { .. } => (
+                StatusCode::PAYLOAD_TOO_LARGE,
+                "Request body too large",
+                Some("body"),
+            ),
+            ApiError::Unavailable => (StatusCode::SERVICE_UNAVAILABLE, "Not ready", None),
             ApiError::Body(_) => (StatusCode::BAD_REQUEST, "Malformed request body", None),
             ApiError::Internal(cause) => {
                 eprintln!("internal error: {cause}");
@@ -72,6 +90,46 @@ impl IntoResponse for ApiError {
 
 impl From<JsonRejection> for ApiError {
     fn from(r: JsonRejection) -> Self {
+        if r.status() == StatusCode::PAYLOAD_TOO_LARGE {
+            return ApiError::TooLarge {
+                limit_bytes: super::MAX_BODY_BYTES,
+            };
+        }
         ApiError::Body(r.body_text())
+    }
+}
+
+impl From<crate::store::StoreError> for ApiError {
+    fn from(e: crate::store::StoreError) -> Self {
+        use crate::store::StoreError;
+        match e {
+            StoreError::NotFound(m) => ApiError::NotFound(m),
+            StoreError::Conflict(m) => ApiError::Conflict(m),
+            other => ApiError::Internal(other.to_string()),
+        }
+    }
+}
+
+impl From<crate::jobs::LibraryError> for ApiError {
+    fn from(e: crate::jobs::LibraryError) -> Self {
+        use crate::jobs::LibraryError;
+        match e {
+            LibraryError::Store(s) => s.into(),
+            LibraryError::NotFound(m) => ApiError::NotFound(m),
+            LibraryError::Policy(p) => ApiError::invalid("onnx", p.to_string()),
+            other => ApiError::Internal(other.to_string()),
+        }
+    }
+}
+
+impl From<crate::jobs::JobError> for ApiError {
+    fn from(e: crate::jobs::JobError) -> Self {
+        use crate::jobs::JobError;
+        match e {
+            JobError::Invalid { field, detail } => ApiError::Invalid { field, detail },
+            JobError::Library(l) => l.into(),
+            JobError::Store(s) => s.into(),
+            other => ApiError::Internal(other.to_string()),
+        }
     }
 }

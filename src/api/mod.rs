@@ -1,187 +1,175 @@
-//! The HTTP API (`/v1`, JSON, problem+json errors): the only module that knows HTTP and JSON
-//! shapes. This first slice serves the policies found in the models folder: list and inspect
-//! them, act on posted observations, score posted samples with the risk library, and the
-//! operational probes. Storage, jobs and the UI build on it.
+//! The HTTP API (`/v1`, JSON, RFC 9457 problem+json errors) and the browser UI's files: the only
+//! module that knows HTTP and JSON shapes. Handlers are thin: they validate, call the library,
+//! the queue or the risk maths, and shape the answer. See `docs/API.md`.
 
 mod error;
+mod evaluations;
+mod jobs;
+mod metrics;
 mod observations;
+mod policies;
+mod ui;
 
-use std::collections::BTreeMap;
 use std::net::SocketAddr;
-use std::path::Path;
+use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
-use axum::extract::{DefaultBodyLimit, FromRequest, Path as UrlPath, State};
-use axum::routing::{get, post};
+use axum::extract::{DefaultBodyLimit, FromRequest, FromRequestParts, State};
+use axum::http::request::Parts;
+use axum::http::{StatusCode, header};
+use axum::response::IntoResponse;
+use axum::routing::{get, post, put};
 use axum::{Json, Router};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
 
 pub use error::ApiError;
-use observations::ObservationsInput;
 
-use crate::policy::head::{select, softmax};
-use crate::policy::{ActionMode, Policy};
+use crate::jobs::{Library, Queue, QueueConfig};
+use crate::policy::EngineKind;
 use crate::risk::report::{RiskReport, RiskRequest, report};
+use crate::store::Store;
 
 /// JSON bodies whose rejections are [`ApiError`]s, so every error has the same shape.
 #[derive(FromRequest)]
 #[from_request(via(axum::Json), rejection(ApiError))]
 pub struct ApiJson<T>(pub T);
 
-/// Largest accepted request body (64 observations of 4×126×126 as JSON numbers fit).
+/// Largest body of the routes that carry models or observations (uploads, act).
 pub const MAX_BODY_BYTES: usize = 64 << 20;
+/// Largest body of every other route.
+pub const SMALL_BODY_BYTES: usize = 1 << 20;
+
+/// How the service runs.
+#[derive(Clone, Debug)]
+pub struct ServiceConfig {
+    pub db: PathBuf,
+    /// Shipped models imported at start-up (top-level `*.onnx`).
+    pub models_dir: PathBuf,
+    pub workers: usize,
+    /// Bearer token for state-changing endpoints; `None` leaves them open (loopback only).
+    pub token: Option<String>,
+    pub engine: EngineKind,
+    /// Seeds sampled actions of requests that bring no seed.
+    pub seed: u64,
+}
 
 /// What the handlers share.
 pub struct AppState {
-    /// Loaded policies by SHA-256.
-    pub policies: BTreeMap<String, Arc<Policy>>,
-    /// Seeds sampled actions when a request gives no seed: every draw flows from a seed.
+    pub library: Arc<Library>,
+    pub queue: Arc<Queue>,
+    token: Option<String>,
+    ready: AtomicBool,
     next_seed: AtomicU64,
+    metrics: metrics::Metrics,
 }
 
-impl AppState {
-    /// Loads every `*.onnx` directly in `models_dir` (sub-folders are not shipped models).
-    pub fn from_models_dir(
-        models_dir: &Path,
-        seed: u64,
-    ) -> Result<Self, crate::policy::PolicyError> {
-        let mut policies = BTreeMap::new();
-        if let Ok(entries) = std::fs::read_dir(models_dir) {
-            let mut paths: Vec<_> = entries
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|p| p.extension().is_some_and(|x| x == "onnx"))
-                .collect();
-            paths.sort();
-            for p in paths {
-                let policy = Policy::load(&p, Default::default())?;
-                policies.insert(policy.file.sha256.clone(), Arc::new(policy));
+/// The running service: state, job workers, and the start-up import.
+pub struct Service {
+    pub state: Arc<AppState>,
+    workers: Vec<tokio::task::JoinHandle<()>>,
+    startup: tokio::task::JoinHandle<()>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    #[error(transparent)]
+    Store(#[from] crate::store::StoreError),
+    #[error(transparent)]
+    Jobs(#[from] crate::jobs::JobError),
+}
+
+impl Service {
+    /// Opens the database (applying migrations), starts the job workers (resuming orphaned
+    /// jobs), and in the background imports the shipped models and warms each up with one
+    /// inference — `/readyz` says when that is done.
+    pub async fn start(cfg: ServiceConfig) -> Result<Self, ServiceError> {
+        let store = Store::open(&cfg.db).await?;
+        let library = Arc::new(Library::new(store, cfg.engine));
+        let mut work_dir = cfg.db.clone().into_os_string();
+        work_dir.push(".work");
+        let queue = Queue::new(
+            Arc::clone(&library),
+            QueueConfig {
+                workers: cfg.workers,
+                work_dir: work_dir.into(),
+                chunk_episodes: 256,
+            },
+        );
+        let workers = queue.start().await?;
+        let state = Arc::new(AppState {
+            library,
+            queue,
+            token: cfg.token.clone(),
+            ready: AtomicBool::new(false),
+            next_seed: AtomicU64::new(cfg.seed),
+            metrics: metrics::Metrics::default(),
+        });
+        let s = Arc::clone(&state);
+        let startup = tokio::spawn(async move {
+            match warm_up(&s, &cfg.models_dir).await {
+                Ok(()) => s.ready.store(true, Ordering::SeqCst),
+                Err(e) => eprintln!("start-up import of {}: {e}", cfg.models_dir.display()),
             }
-        }
+        });
         Ok(Self {
-            policies,
-            next_seed: AtomicU64::new(seed),
+            state,
+            workers,
+            startup,
         })
     }
 
-    fn policy(&self, id: &str) -> Result<&Arc<Policy>, ApiError> {
-        self.policies
-            .get(id)
-            .ok_or_else(|| ApiError::NotFound(format!("no policy {id:?}")))
+    /// Waits for the start-up import (tests use it to start from a known state).
+    pub async fn ready(&mut self) {
+        let _ = (&mut self.startup).await;
+    }
+
+    /// Stops the workers (running jobs checkpoint and go back to the queue) and closes the pool.
+    pub async fn shutdown(self) {
+        self.startup.abort();
+        self.state.queue.shutdown(self.workers).await;
+        self.state.library.store().close().await;
     }
 }
 
-#[derive(Serialize)]
-struct PolicyInfo {
-    id: String,
-    observation: [usize; 3],
-    actions: usize,
-    features: usize,
-    lineage: crate::policy::Lineage,
-    scenario: crate::sim::ScenarioConfig,
-}
-
-fn info(p: &Policy) -> PolicyInfo {
-    let f = &p.file;
-    PolicyInfo {
-        id: f.sha256.clone(),
-        observation: [f.frames, f.height_px, f.width_px],
-        actions: f.actions,
-        features: f.features,
-        lineage: f.lineage.clone(),
-        scenario: f.scenario.clone(),
-    }
-}
-
-async fn list_policies(State(s): State<Arc<AppState>>) -> Json<Vec<PolicyInfo>> {
-    Json(s.policies.values().map(|p| info(p)).collect())
-}
-
-async fn get_policy(
-    State(s): State<Arc<AppState>>,
-    UrlPath(id): UrlPath<String>,
-) -> Result<Json<PolicyInfo>, ApiError> {
-    Ok(Json(info(s.policy(&id)?)))
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct ActRequest {
-    observations: ObservationsInput,
-    #[serde(default)]
-    mode: ActionMode,
-    seed: Option<u64>,
-}
-
-#[derive(Serialize)]
-struct ActOutput {
-    action: usize,
-    /// The action's velocity (m/s) in the robot's observation frame (goal up).
-    velocity_mps: [f64; 2],
-    probabilities: Vec<f32>,
-    value: f32,
-}
-
-#[derive(Serialize)]
-struct ActResponse {
-    policy: String,
-    mode: ActionMode,
-    seed: u64,
-    actions: Vec<ActOutput>,
-}
-
-async fn act(
-    State(s): State<Arc<AppState>>,
-    UrlPath(id): UrlPath<String>,
-    ApiJson(req): ApiJson<ActRequest>,
-) -> Result<Json<ActResponse>, ApiError> {
-    let policy = Arc::clone(s.policy(&id)?);
-    let f = &policy.file;
-    let (obs, n) = req
-        .observations
-        .decode([f.frames, f.height_px, f.width_px])?;
-    let seed = req
-        .seed
-        .unwrap_or_else(|| s.next_seed.fetch_add(1, Ordering::Relaxed));
-    let mode = req.mode;
-    // Inference is CPU work: off the async runtime.
-    let out = tokio::task::spawn_blocking(move || -> Result<ActResponse, ApiError> {
-        let out = policy
-            .engine
-            .run(&obs, n)
-            .map_err(|e| ApiError::Internal(e.to_string()))?;
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let a = policy.file.actions;
-        let actions = (0..n)
-            .map(|k| {
-                let logits = &out.logits[k * a..(k + 1) * a];
-                let action = select(logits, mode, &mut rng);
-                let v = policy
-                    .file
-                    .scenario
-                    .actions
-                    .velocity_mps(action)
-                    .unwrap_or_default();
-                ActOutput {
-                    action,
-                    velocity_mps: [v.x, v.y],
-                    probabilities: softmax(logits),
-                    value: out.value[k],
-                }
-            })
-            .collect();
-        Ok(ActResponse {
-            policy: policy.file.sha256.clone(),
-            mode,
-            seed,
-            actions,
+async fn warm_up(s: &AppState, models_dir: &std::path::Path) -> Result<(), ApiError> {
+    for row in s.library.import_dir(models_dir).await? {
+        let policy = s.library.get(&row.id).await?;
+        tokio::task::spawn_blocking(move || {
+            let obs = vec![0.0f32; policy.file.frames * policy.file.height_px * policy.file.width_px];
+            policy.engine.run(&obs, 1).map(|_| ())
         })
-    })
-    .await
-    .map_err(|e| ApiError::Internal(e.to_string()))??;
-    Ok(Json(out))
+        .await
+        .map_err(|e| ApiError::Internal(e.to_string()))?
+        .map_err(|e| ApiError::Internal(e.to_string()))?;
+    }
+    Ok(())
+}
+
+/// Proof that a request carries the service's bearer token (or that none is configured).
+pub struct Authorized;
+
+impl FromRequestParts<Arc<AppState>> for Authorized {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, s: &Arc<AppState>) -> Result<Self, ApiError> {
+        let Some(token) = &s.token else {
+            return Ok(Authorized);
+        };
+        let given = parts
+            .headers
+            .get(header::AUTHORIZATION)
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.strip_prefix("Bearer "));
+        match given {
+            Some(g) if constant_time_eq(g.as_bytes(), token.as_bytes()) => Ok(Authorized),
+            _ => Err(ApiError::Unauthorized),
+        }
+    }
+}
+
+/// Compares without an early exit, so response timing does not leak the token's prefix.
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
 async fn risk(ApiJson(req): ApiJson<RiskRequest>) -> Result<Json<RiskReport>, ApiError> {
@@ -194,17 +182,74 @@ async fn livez() -> &'static str {
     "ok"
 }
 
-/// The API's routes, for a server or for `tower::ServiceExt::oneshot` in tests.
+async fn readyz(State(s): State<Arc<AppState>>) -> Result<&'static str, ApiError> {
+    if s.ready.load(Ordering::SeqCst) {
+        Ok("ready")
+    } else {
+        Err(ApiError::Unavailable)
+    }
+}
+
+async fn openapi() -> impl IntoResponse {
+    (
+        StatusCode::OK,
+        [(header::CONTENT_TYPE, "application/json")],
+        include_str!("openapi.json"),
+    )
+}
+
+/// The API's routes and the UI.
 pub fn router(state: Arc<AppState>) -> Router {
+    let big = DefaultBodyLimit::max(MAX_BODY_BYTES);
     Router::new()
         .route("/livez", get(livez))
-        .route("/readyz", get(livez))
-        .route("/v1/policies", get(list_policies))
-        .route("/v1/policies/{id}", get(get_policy))
-        .route("/v1/policies/{id}/act", post(act))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics::render))
+        .route("/openapi.json", get(openapi))
+        .route(
+            "/v1/policies",
+            get(policies::list).post(policies::upload).layer(big),
+        )
+        .route(
+            "/v1/policies/{id}",
+            get(policies::get_one).delete(policies::delete),
+        )
+        .route("/v1/policies/{id}/onnx", get(policies::download))
+        .route("/v1/policies/{id}/act", post(policies::act).layer(big))
+        .route(
+            "/v1/policies/{id}/act-scene",
+            post(policies::act_scene).layer(big),
+        )
+        .route("/v1/aliases", get(policies::list_aliases))
+        .route(
+            "/v1/aliases/{name}",
+            put(policies::put_alias).delete(policies::delete_alias),
+        )
+        .route("/v1/jobs", get(jobs::list).post(jobs::submit))
+        .route("/v1/jobs/{id}", get(jobs::get_one))
+        .route("/v1/jobs/{id}/cancel", post(jobs::cancel))
+        .route("/v1/jobs/{id}/events", get(jobs::events))
+        .route("/v1/events", get(jobs::all_events))
+        .route("/v1/evaluations", get(evaluations::list))
+        .route("/v1/evaluations/{id}", get(evaluations::get_one))
+        .route(
+            "/v1/evaluations/{id}/histogram",
+            get(evaluations::histogram),
+        )
+        .route("/v1/evaluations/{id}/episodes", get(evaluations::episodes))
+        .route(
+            "/v1/evaluations/{id}/episodes/{idx}/trajectory",
+            get(evaluations::trajectory),
+        )
+        .route("/v1/compare", get(evaluations::compare))
         .route("/v1/risk", post(risk))
+        .merge(ui::routes())
         .fallback(|| async { ApiError::NotFound("no such route".into()) })
-        .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
+        .layer(DefaultBodyLimit::max(SMALL_BODY_BYTES))
+        .layer(axum::middleware::from_fn_with_state(
+            Arc::clone(&state),
+            metrics::track,
+        ))
         .with_state(state)
 }
 

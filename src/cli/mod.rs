@@ -18,6 +18,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use serde::{Deserialize, Serialize};
 
+use crate::policy::EngineKind;
 use crate::risk::Objective;
 use crate::risk::report::{RiskRequest, SampleInput, report};
 use crate::sim::orca::CircleExample;
@@ -39,17 +40,9 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Serves the policies in the models folder over HTTP (see docs/API.md).
-    Serve {
-        #[arg(long, env = "CPTRL_ADDR", default_value = "127.0.0.1:8080")]
-        addr: std::net::SocketAddr,
-        /// Folder of shipped `*.onnx` policies to load at start.
-        #[arg(long, env = "CPTRL_MODELS", default_value = "models")]
-        models: PathBuf,
-        /// Seeds sampled actions of requests that give no seed.
-        #[arg(long, env = "CPTRL_SEED", default_value_t = 0)]
-        seed: u64,
-    },
+    /// Runs the service: policies in SQLite, actions over HTTP, the job queue and the browser UI
+    /// (see docs/API.md). Every flag is also an environment variable.
+    Serve(ServeArgs),
     /// CrowdSim episodes.
     #[command(subcommand)]
     Sim(SimCommand),
@@ -186,7 +179,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Risk { input, measure } => risk(input, measure),
         Command::Stage2(args) => stage2(args),
         Command::Train(args) => train(args),
-        Command::Serve { addr, models, seed } => serve(addr, &models, seed),
+        Command::Serve(args) => serve(args),
         Command::Reproduce {
             preset,
             config,
@@ -201,26 +194,88 @@ fn run(cli: Cli) -> Result<()> {
     }
 }
 
-fn serve(addr: std::net::SocketAddr, models: &std::path::Path, seed: u64) -> Result<()> {
-    let state = std::sync::Arc::new(crate::api::AppState::from_models_dir(models, seed)?);
-    let loaded = state.policies.len();
+#[derive(clap::Args, Debug)]
+pub struct ServeArgs {
+    #[arg(long, env = "CPTRL_ADDR", default_value = "127.0.0.1:8080")]
+    addr: std::net::SocketAddr,
+    /// The SQLite database (created, and migrated, when missing).
+    #[arg(long, env = "CPTRL_DB", default_value = "cptrl.db")]
+    db: PathBuf,
+    /// Folder of shipped `*.onnx` policies, imported at start (the same bytes only once).
+    #[arg(long, env = "CPTRL_MODELS", default_value = "models")]
+    models: PathBuf,
+    /// Job workers (default: the number of cores).
+    #[arg(long, env = "CPTRL_WORKERS")]
+    workers: Option<usize>,
+    /// Bearer token required by endpoints that change state. Required on a non-loopback address.
+    #[arg(long, env = "CPTRL_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    #[arg(long, env = "CPTRL_ENGINE", default_value = "tract")]
+    engine: EngineKind,
+    /// Seeds sampled actions of requests that give no seed.
+    #[arg(long, env = "CPTRL_SEED", default_value_t = 0)]
+    seed: u64,
+}
+
+fn serve(a: ServeArgs) -> Result<()> {
+    if a.token.is_none() && !a.addr.ip().is_loopback() {
+        bail!(
+            "refusing to serve on {} without a token: set CPTRL_TOKEN (or --token), or bind a loopback address",
+            a.addr
+        );
+    }
+    let workers = a.workers.unwrap_or_else(|| {
+        std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
+    });
+    let cfg = crate::api::ServiceConfig {
+        db: a.db.clone(),
+        models_dir: a.models.clone(),
+        workers,
+        token: a.token,
+        engine: a.engine,
+        seed: a.seed,
+    };
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async move {
-        let server = crate::api::Server::bind(addr, state)
+        let service = crate::api::Service::start(cfg)
             .await
-            .with_context(|| format!("binding {addr}"))?;
+            .with_context(|| format!("opening {}", a.db.display()))?;
+        let server = crate::api::Server::bind(a.addr, std::sync::Arc::clone(&service.state))
+            .await
+            .with_context(|| format!("binding {}", a.addr))?;
         eprintln!(
-            "cptrl serving {loaded} policies from {} on http://{}",
-            models.display(),
-            server.local_addr
+            "cptrl serving on http://{} (database {}, models from {}, {workers} job workers)",
+            server.local_addr,
+            a.db.display(),
+            a.models.display()
         );
-        server
-            .run_until_stopped(async {
-                let _ = tokio::signal::ctrl_c().await;
-            })
-            .await
-            .context("serving")
+        server.run_until_stopped(shutdown_signal()).await.context("serving")?;
+        eprintln!("stopping: running jobs checkpoint and return to the queue");
+        service.shutdown().await;
+        Ok(())
     })
+}
+
+/// Resolves on ctrl-c or SIGTERM.
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {}
+        _ = term => {}
+    }
 }
 
 fn risk(input: Option<PathBuf>, measure: Option<Objective>) -> Result<()> {

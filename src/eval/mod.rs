@@ -215,27 +215,60 @@ pub fn evaluate(
     mut on_chunk: impl FnMut(&[EpisodeOutcome]),
 ) -> Result<Summary, EvalError> {
     cfg.validate()?;
-    let mut scenario = policy.file.scenario.clone();
-    scenario.peds = cfg.peds;
-    let scenario = Arc::new(scenario);
+    let roll = rollout(policy, cfg);
     let jobs: Vec<EpisodeJob> = cfg
         .seeds()
         .map(|seed| EpisodeJob { head: 0, seed })
         .collect();
     let mut rows = Vec::with_capacity(jobs.len());
-    let roll = Rollout {
-        engine: policy.engine.as_ref(),
-        scenario: Arc::clone(&scenario),
-        mode: cfg.mode,
-        max_envs: cfg.max_envs,
-    };
     roll.run(std::slice::from_ref(&policy.head), &jobs, cancel, |done| {
         rows.extend(done.iter().map(stats_row));
         on_chunk(done);
     })?;
     Ok(summarize(
         &rows,
-        2.0 * scenario.start_goal_radius_m,
+        roll.scenario.full_progress_m(),
         &Bootstrap::default(),
     )?)
+}
+
+/// How `cfg` rolls `policy` out: its own scenario with `cfg`'s pedestrians and action mode.
+pub fn rollout<'a>(policy: &'a Policy, cfg: &EvalConfig) -> Rollout<'a> {
+    let mut scenario = policy.file.scenario.clone();
+    scenario.peds = cfg.peds;
+    Rollout {
+        engine: policy.engine.as_ref(),
+        scenario: Arc::new(scenario),
+        mode: cfg.mode,
+        max_envs: cfg.max_envs,
+    }
+}
+
+/// Re-simulates episode `seed` of an evaluation under `cfg`, recording every agent's position:
+/// the same seed gives the same episode, bit for bit, as in the evaluation itself.
+pub fn replay(
+    policy: &Policy,
+    cfg: &EvalConfig,
+    seed: u64,
+) -> Result<(EpisodeOutcome, crate::sim::Trajectory), EvalError> {
+    let roll = rollout(policy, cfg);
+    let mut env = Env::new(Arc::clone(&roll.scenario))?;
+    env.world_mut().set_recording(true);
+    env.reset(seed)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(ACTION_STREAM);
+    let mut obs = vec![0.0f32; roll.scenario.observation.len()];
+    loop {
+        env.write_observation(&mut obs);
+        let out = policy.engine.run(&obs, 1)?;
+        let action = select(&policy.head.logits(&out.features), cfg.mode, &mut rng);
+        if env.step(action)?.termination.is_some() {
+            break;
+        }
+    }
+    let world = env.world();
+    Ok((
+        world.outcome().expect("the episode ended"),
+        world.trajectory().clone(),
+    ))
 }

@@ -106,6 +106,29 @@ pub struct ModelFile {
     pub lineage: Lineage,
 }
 
+/// What a caller of a policy needs to know, without the model itself.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Description {
+    /// Observation shape `[frames, height_px, width_px]`, grey levels in [0, 1].
+    pub observation: [usize; 3],
+    pub actions: usize,
+    pub features: usize,
+    pub lineage: Lineage,
+    pub scenario: ScenarioConfig,
+}
+
+impl ModelFile {
+    pub fn describe(&self) -> Description {
+        Description {
+            observation: [self.frames, self.height_px, self.width_px],
+            actions: self.actions,
+            features: self.features,
+            lineage: self.lineage.clone(),
+            scenario: self.scenario.clone(),
+        }
+    }
+}
+
 fn bad(msg: impl Into<String>) -> PolicyError {
     PolicyError::Contract(msg.into())
 }

@@ -12,7 +12,7 @@ pub mod ort_engine;
 use std::path::Path;
 use std::sync::Arc;
 
-pub use contract::{Lineage, ModelFile};
+pub use contract::{Description, Lineage, ModelFile};
 pub use engine::{InferenceEngine, Outputs, TractEngine};
 pub use head::{ActionMode, Head};
 

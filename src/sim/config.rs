@@ -267,6 +267,11 @@ const MAX_FRAMES: usize = 16;
 const MAX_STEPS: f64 = 100_000.0;
 
 impl ScenarioConfig {
+    /// The start–goal distance (m): the progress of a finished run.
+    pub fn full_progress_m(&self) -> f64 {
+        2.0 * self.start_goal_radius_m
+    }
+
     /// Checks every field and the relations between them; the error names the field.
     pub fn validate(&self) -> Result<(), SimError> {
         fn positive(name: &str, v: f64) -> Result<(), SimError> {

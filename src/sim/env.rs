@@ -3,8 +3,9 @@
 use std::sync::Arc;
 
 use super::SimError;
-use super::config::ScenarioConfig;
-use super::render::{Disc, FrameStack, Renderer};
+use super::config::{FrameMode, ScenarioConfig};
+use super::geom::Vec2;
+use super::render::{Disc, Frame, FrameStack, Renderer, Scene};
 use super::world::{StepResult, World};
 
 /// CrowdSim with pixel observations (grayscale, `frames` stacked, oldest first).
@@ -85,4 +86,66 @@ impl Env {
     pub fn config(&self) -> &Arc<ScenarioConfig> {
         self.world.config()
     }
+}
+
+/// One instant as a robot sees it, in world coordinates (m): for rendering observations outside
+/// a simulated episode.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SceneState {
+    pub robot: Vec2,
+    pub goal: Vec2,
+    pub peds: Vec<Disc>,
+}
+
+/// Renders into `out` the observation a policy trained in `cfg` sees after `states` (oldest
+/// first; with fewer than `frames` the oldest fills the earlier slots, as after a reset) and
+/// returns the newest state's frame, in which the policy's actions are expressed. Arena-centred
+/// frames are fixed by the start–goal direction, so they need the episode's `start`.
+pub fn observe_scenes(
+    cfg: &ScenarioConfig,
+    start: Option<Vec2>,
+    states: &[SceneState],
+    out: &mut [f32],
+) -> Result<Frame, SimError> {
+    let frames = cfg.observation.frames;
+    if states.is_empty() || states.len() > frames {
+        return Err(SimError::Config(format!(
+            "give 1 to {frames} scene states, got {}",
+            states.len()
+        )));
+    }
+    let frame_of = |s: &SceneState| match cfg.observation.frame {
+        FrameMode::RobotCentred => Ok(Frame::looking_along(s.robot, s.goal - s.robot)),
+        FrameMode::ArenaCentred => start
+            .map(|st| Frame::looking_along(Vec2::zeros(), s.goal - st))
+            .ok_or_else(|| {
+                SimError::Config("an arena-centred model needs the episode's `start`".into())
+            }),
+    };
+    let mut renderer = Renderer::new(cfg.observation, cfg.arena);
+    let mut stack = FrameStack::new(frames, renderer.frame_len());
+    let mut newest = Frame::identity();
+    for (k, s) in states.iter().enumerate() {
+        newest = frame_of(s)?;
+        let scene = Scene {
+            frame: newest,
+            robot: Disc {
+                centre: s.robot,
+                radius_m: cfg.robot_radius_m,
+            },
+            goal: Disc {
+                centre: s.goal,
+                radius_m: cfg.goal_tolerance_m,
+            },
+            peds: &s.peds,
+        };
+        let draw = |f: &mut [f32]| renderer.render(&scene, f);
+        if k == 0 {
+            stack.reset(draw);
+        } else {
+            stack.push(draw);
+        }
+    }
+    stack.write_observation(out);
+    Ok(newest)
 }

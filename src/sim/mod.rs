@@ -16,7 +16,7 @@ pub mod render;
 pub mod world;
 
 pub use config::{ActionSet, FrameMode, Intensities, ObservationConfig, PedCount, ScenarioConfig};
-pub use env::Env;
+pub use env::{Env, SceneState, observe_scenes};
 pub use episode::{Baseline, BaselineController, Controller, run_episode};
 pub use geom::{Arena, Vec2};
 pub use orca::{Orca, OrcaAgent, OrcaParams};

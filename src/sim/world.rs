@@ -386,7 +386,7 @@ impl World {
     /// The episode's record, once it has ended.
     pub fn outcome(&self) -> Option<EpisodeOutcome> {
         let outcome = self.done?;
-        let progress_m = 2.0 * self.cfg.start_goal_radius_m - self.dist_m;
+        let progress_m = self.cfg.full_progress_m() - self.dist_m;
         Some(EpisodeOutcome {
             seed: self.seed,
             peds: self.peds.len() as u32,

@@ -233,7 +233,7 @@ pub fn run(
         objective: cfg.objective,
         actions: a,
         features: f,
-        full_progress_m: 2.0 * scenario.start_goal_radius_m,
+        full_progress_m: scenario.full_progress_m(),
         cancel,
     };
     while run.state.iteration < cfg.updates {

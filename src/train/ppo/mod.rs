@@ -35,7 +35,7 @@ use crate::eval::{EvalConfig, evaluate};
 use crate::policy::build::{CnnSpec, CnnWeights, ConvSpec, HeadStyle, Naming, to_onnx};
 use crate::policy::contract::standard_metadata;
 use crate::policy::{ActionMode, Lineage, Policy};
-use crate::sim::{Env, PedCount, ScenarioConfig};
+use crate::sim::{Env, FrameMode, PedCount, ScenarioConfig};
 
 /// Network and observation size.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -121,6 +121,11 @@ pub struct PpoConfig {
     pub max_grad_norm: f64,
     /// Pedestrians in training episodes.
     pub peds: PedCount,
+    /// How the observation is framed. Robot-centred by default: with the robot always at the
+    /// image centre, "a pedestrian just ahead" is a fixed pixel region the fully-connected layer
+    /// can read directly; arena-centred frames make it a relation between two moving blobs, and
+    /// PPO on the `cpu` net settled for walking straight at the goal (see models/training).
+    pub frame: FrameMode,
     pub seed: u64,
     /// Evaluate on held-out seeds every this many updates (0: never).
     pub eval_every: u64,
@@ -145,6 +150,7 @@ impl Default for PpoConfig {
             ent_coef: 0.01,
             max_grad_norm: 0.5,
             peds: PedCount::Fixed(10),
+            frame: FrameMode::RobotCentred,
             seed: 0,
             eval_every: 25,
             eval_episodes: 200,
@@ -192,6 +198,7 @@ impl PpoConfig {
         s.observation.height_px = spec.height_px;
         s.observation.width_px = spec.width_px;
         s.observation.frames = spec.frames;
+        s.observation.frame = self.frame;
         s
     }
 }
@@ -523,9 +530,12 @@ pub fn train(
         {
             run.weights = net.to_weights(&spec);
         }
+        // A cancelled run skips the evaluation (it would stop at once) and goes straight to its
+        // checkpoint.
         if cfg.eval_every > 0
             && (run.update % cfg.eval_every == 0 || last_update)
             && cfg.eval_episodes > 0
+            && !cancel.load(Ordering::Relaxed)
         {
             let bytes = export(&net, &run.weights, &scenario, &Lineage::default(), &device)?;
             let policy = Policy::from_bytes(&bytes)?;

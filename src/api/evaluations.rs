@@ -1,0 +1,382 @@
+//! Evaluations: Table 1/2 statistics, histograms, every episode (JSON or CSV), one episode's
+//! replay, and the comparison of several evaluations side by side.
+
+use std::sync::Arc;
+
+use axum::Json;
+use axum::extract::{Path, Query, State};
+use axum::http::header;
+use axum::response::{IntoResponse, Response};
+use serde::{Deserialize, Serialize};
+
+use super::{ApiError, AppState};
+use crate::eval::{EvalConfig, replay, stats_row};
+use crate::policy::Description;
+use crate::risk::stats::{
+    Bins, Bootstrap, Histogram, PairedDifference, Summary, histogram as bin, paired_difference,
+    summarize,
+};
+use crate::sim::{EpisodeOutcome, Trajectory};
+use crate::store::EvaluationRow;
+
+#[derive(Serialize)]
+pub struct EvaluationView {
+    #[serde(flatten)]
+    row: EvaluationRow,
+    config: serde_json::Value,
+    policy_name: Option<String>,
+    objective: Option<String>,
+}
+
+async fn row(s: &AppState, id: i64) -> Result<EvaluationRow, ApiError> {
+    s.library
+        .store()
+        .evaluation(id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound(format!("no evaluation {id}")))
+}
+
+async fn view(s: &AppState, row: EvaluationRow) -> Result<EvaluationView, ApiError> {
+    let policy = s.library.store().policy(&row.policy_id).await?;
+    Ok(EvaluationView {
+        config: serde_json::from_str(&row.config).unwrap_or_default(),
+        policy_name: policy.as_ref().map(|p| p.name.clone()),
+        objective: policy.and_then(|p| p.objective),
+        row,
+    })
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ListQuery {
+    policy: Option<String>,
+}
+
+pub async fn list(
+    State(s): State<Arc<AppState>>,
+    Query(q): Query<ListQuery>,
+) -> Result<Json<Vec<EvaluationView>>, ApiError> {
+    let policy = match q.policy {
+        Some(p) => Some(s.library.resolve(&p).await?),
+        None => None,
+    };
+    let rows = s.library.store().list_evaluations(policy.as_deref()).await?;
+    let mut out = Vec::with_capacity(rows.len());
+    for r in rows {
+        out.push(view(&s, r).await?);
+    }
+    Ok(Json(out))
+}
+
+/// The start–goal distance the evaluated policy was trained for (m).
+async fn full_progress_m(s: &AppState, row: &EvaluationRow) -> Result<f64, ApiError> {
+    let p = s
+        .library
+        .store()
+        .policy(&row.policy_id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound(format!("policy {} is gone", row.policy_id)))?;
+    let d: Description =
+        serde_json::from_str(&p.info).map_err(|e| ApiError::Internal(e.to_string()))?;
+    Ok(d.scenario.full_progress_m())
+}
+
+/// Table 1/2 statistics of stored episodes (bootstrap on a blocking thread: ~0.1 s per 5,000).
+async fn summary_of(episodes: Vec<EpisodeOutcome>, full_m: f64) -> Result<Summary, ApiError> {
+    tokio::task::spawn_blocking(move || {
+        let rows: Vec<_> = episodes.iter().map(stats_row).collect();
+        summarize(&rows, full_m, &Bootstrap::default())
+    })
+    .await
+    .map_err(|e| ApiError::Internal(e.to_string()))?
+    .map_err(|e| ApiError::invalid("evaluation", e.to_string()))
+}
+
+#[derive(Serialize)]
+pub struct EvaluationDetail {
+    #[serde(flatten)]
+    view: EvaluationView,
+    /// Over the episodes stored so far (all of them once `complete`); absent before the first.
+    summary: Option<Summary>,
+}
+
+pub async fn get_one(
+    State(s): State<Arc<AppState>>,
+    Path(id): Path<i64>,
+) -> Result<Json<EvaluationDetail>, ApiError> {
+    let r = row(&s, id).await?;
+    let episodes = s.library.store().episodes(id).await?;
+    let summary = if episodes.is_empty() {
+        None
+    } else {
+        Some(summary_of(episodes, full_progress_m(&s, &r).await?).await?)
+    };
+    Ok(Json(EvaluationDetail {
+        view: view(&s, r).await?,
+        summary,
+    }))
+}
+
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(rename_all = "snake_case")]
+pub enum Metric {
+    Reward,
+    Velocity,
+    Progress,
+    Time,
+}
+
+fn metric_of(m: Metric, e: &EpisodeOutcome) -> f64 {
+    match m {
+        Metric::Reward => e.reward,
+        Metric::Velocity => e.velocity_mps,
+        Metric::Progress => e.progress_m,
+        Metric::Time => e.time_s,
+    }
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HistogramQuery {
+    metric: Option<Metric>,
+    /// `auto` (Freedman–Diaconis) or a bin count.
+    bins: Option<String>,
+    /// With a count: the range's ends (default the data's).
+    lo: Option<f64>,
+    hi: Option<f64>,
+}
+
+const MAX_BINS: usize = 1000;
+
+fn parse_bins(q: &HistogramQuery) -> Result<Bins, ApiError> {
+    let count = match q.bins.as_deref() {
+        None | Some("auto") if q.lo.is_none() && q.hi.is_none() => return Ok(Bins::Auto),
+        None | Some("auto") => 30,
+        Some(b) => b
+            .parse::<usize>()
+            .ok()
+            .filter(|n| (1..=MAX_BINS).contains(n))
+            .ok_or_else(|| {
+                ApiError::invalid("bins", format!("bins is `auto` or a count in 1..={MAX_BINS}"))
+            })?,
+    };
+    match (q.lo, q.hi) {
+        (None, None) => Ok(Bins::Count(count)),
+        (Some(lo), Some(hi)) if lo.is_finite() && hi.is_finite() && lo < hi => {
+            Ok(Bins::Edges(linspace(lo, hi, count)))
+        }
+        _ => Err(ApiError::invalid(
+            "lo",
+            "give both lo and hi, finite, with lo < hi",
+        )),
+    }
+}
+
+fn linspace(lo: f64, hi: f64, bins: usize) -> Vec<f64> {
+    (0..=bins)
+        .map(|i| lo + (hi - lo) * i as f64 / bins as f64)
+        .collect()
+}
+
+#[derive(Serialize)]
+pub struct HistogramView {
+    metric: Metric,
+    #[serde(flatten)]
+    histogram: Histogram,
+}
+
+pub async fn histogram(
+    State(s): State<Arc<AppState>>,
+    Path(id): Path<i64>,
+    Query(q): Query<HistogramQuery>,
+) -> Result<Json<HistogramView>, ApiError> {
+    row(&s, id).await?;
+    let metric = q.metric.unwrap_or(Metric::Reward);
+    let bins = parse_bins(&q)?;
+    let values: Vec<f64> = s
+        .library
+        .store()
+        .episodes(id)
+        .await?
+        .iter()
+        .map(|e| metric_of(metric, e))
+        .collect();
+    let histogram = bin(&values, &bins).map_err(|e| ApiError::invalid("evaluation", e.to_string()))?;
+    Ok(Json(HistogramView { metric, histogram }))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EpisodesQuery {
+    /// `json` (default) or `csv`.
+    format: Option<String>,
+}
+
+pub async fn episodes(
+    State(s): State<Arc<AppState>>,
+    Path(id): Path<i64>,
+    Query(q): Query<EpisodesQuery>,
+) -> Result<Response, ApiError> {
+    row(&s, id).await?;
+    let episodes = s.library.store().episodes(id).await?;
+    match q.format.as_deref() {
+        None | Some("json") => Ok(Json(episodes).into_response()),
+        Some("csv") => {
+            let mut csv =
+                String::from("seed,peds,steps,reward,progress_m,time_s,velocity_mps,outcome,success\n");
+            for e in &episodes {
+                let outcome = serde_json::to_value(e.outcome).expect("serialises");
+                csv.push_str(&format!(
+                    "{},{},{},{},{},{},{},{},{}\n",
+                    e.seed,
+                    e.peds,
+                    e.steps,
+                    e.reward,
+                    e.progress_m,
+                    e.time_s,
+                    e.velocity_mps,
+                    outcome.as_str().unwrap_or_default(),
+                    e.success
+                ));
+            }
+            Ok((
+                [(header::CONTENT_TYPE, "text/csv; charset=utf-8")],
+                csv,
+            )
+                .into_response())
+        }
+        Some(other) => Err(ApiError::invalid(
+            "format",
+            format!("format is json or csv, got {other:?}"),
+        )),
+    }
+}
+
+#[derive(Serialize)]
+pub struct Replay {
+    outcome: EpisodeOutcome,
+    /// Whether the re-simulated outcome equals the stored one (it must, bit for bit).
+    matches_stored: bool,
+    trajectory: Trajectory,
+}
+
+/// Re-simulates episode `idx` from its seed with the evaluated policy.
+pub async fn trajectory(
+    State(s): State<Arc<AppState>>,
+    Path((id, idx)): Path<(i64, usize)>,
+) -> Result<Json<Replay>, ApiError> {
+    let r = row(&s, id).await?;
+    let episodes = s.library.store().episodes(id).await?;
+    let stored = *episodes.get(idx).ok_or_else(|| {
+        ApiError::invalid(
+            "idx",
+            format!("episode {idx} is not stored ({} are)", episodes.len()),
+        )
+    })?;
+    let cfg: EvalConfig =
+        serde_json::from_str(&r.config).map_err(|e| ApiError::Internal(e.to_string()))?;
+    let policy = s.library.get(&r.policy_id).await?;
+    let (outcome, trajectory) =
+        tokio::task::spawn_blocking(move || replay(&policy, &cfg, stored.seed))
+            .await
+            .map_err(|e| ApiError::Internal(e.to_string()))?
+            .map_err(|e| ApiError::Internal(e.to_string()))?;
+    Ok(Json(Replay {
+        matches_stored: outcome == stored,
+        outcome,
+        trajectory,
+    }))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CompareQuery {
+    /// Comma-separated evaluation ids; the first is the baseline of the paired differences.
+    evaluations: String,
+    bins: Option<usize>,
+}
+
+const MAX_COMPARED: usize = 8;
+
+#[derive(Serialize)]
+pub struct Compared {
+    evaluation: EvaluationView,
+    summary: Summary,
+    /// Reward minus the baseline's, episode by episode, when both ran the same seeds.
+    paired_vs_first: Option<PairedDifference>,
+    reward_histogram: Histogram,
+    velocity_histogram: Histogram,
+}
+
+#[derive(Serialize)]
+pub struct Comparison {
+    same_seeds: bool,
+    items: Vec<Compared>,
+}
+
+pub async fn compare(
+    State(s): State<Arc<AppState>>,
+    Query(q): Query<CompareQuery>,
+) -> Result<Json<Comparison>, ApiError> {
+    let ids: Vec<i64> = q
+        .evaluations
+        .split(',')
+        .map(|t| t.trim().parse::<i64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| ApiError::invalid("evaluations", "a comma-separated list of evaluation ids"))?;
+    if ids.is_empty() || ids.len() > MAX_COMPARED {
+        return Err(ApiError::invalid(
+            "evaluations",
+            format!("compare 1 to {MAX_COMPARED} evaluations, got {}", ids.len()),
+        ));
+    }
+    let bins = q.bins.unwrap_or(30);
+    if !(1..=MAX_BINS).contains(&bins) {
+        return Err(ApiError::invalid("bins", format!("bins must be in 1..={MAX_BINS}")));
+    }
+    let mut loaded = Vec::with_capacity(ids.len());
+    for &id in &ids {
+        let r = row(&s, id).await?;
+        let episodes = s.library.store().episodes(id).await?;
+        if episodes.is_empty() {
+            return Err(ApiError::invalid(
+                "evaluations",
+                format!("evaluation {id} has no episodes yet"),
+            ));
+        }
+        let full = full_progress_m(&s, &r).await?;
+        loaded.push((r, episodes, full));
+    }
+    let seeds = |e: &[EpisodeOutcome]| e.iter().map(|x| x.seed).collect::<Vec<_>>();
+    let base_seeds = seeds(&loaded[0].1);
+    let same_seeds = loaded.iter().all(|(_, e, _)| seeds(e) == base_seeds);
+    let edges = |m: Metric| {
+        let all = loaded.iter().flat_map(|(_, e, _)| e.iter().map(move |x| metric_of(m, x)));
+        let (lo, hi) = all.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
+        let hi = if hi > lo { hi } else { lo + 1.0 };
+        Bins::Edges(linspace(lo, hi, bins))
+    };
+    let (reward_bins, velocity_bins) = (edges(Metric::Reward), edges(Metric::Velocity));
+    let base_rewards: Vec<f64> = loaded[0].1.iter().map(|e| e.reward).collect();
+    let mut items = Vec::with_capacity(loaded.len());
+    for (k, (r, episodes, full)) in loaded.into_iter().enumerate() {
+        let values = |m: Metric| episodes.iter().map(|e| metric_of(m, e)).collect::<Vec<_>>();
+        let invalid = |e: crate::risk::RiskError| ApiError::invalid("evaluations", e.to_string());
+        let rewards = values(Metric::Reward);
+        let paired_vs_first = if same_seeds && k > 0 {
+            Some(paired_difference(&rewards, &base_rewards, &Bootstrap::default()).map_err(invalid)?)
+        } else {
+            None
+        };
+        let reward_histogram = bin(&rewards, &reward_bins).map_err(invalid)?;
+        let velocity_histogram = bin(&values(Metric::Velocity), &velocity_bins).map_err(invalid)?;
+        items.push(Compared {
+            summary: summary_of(episodes, full).await?,
+            evaluation: view(&s, r).await?,
+            paired_vs_first,
+            reward_histogram,
+            velocity_histogram,
+        });
+    }
+    Ok(Json(Comparison { same_seeds, items }))
+}
