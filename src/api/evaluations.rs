@@ -60,7 +60,11 @@ pub async fn list(
         Some(p) => Some(s.library.resolve(&p).await?),
         None => None,
     };
-    let rows = s.library.store().list_evaluations(policy.as_deref()).await?;
+    let rows = s
+        .library
+        .store()
+        .list_evaluations(policy.as_deref())
+        .await?;
     let mut out = Vec::with_capacity(rows.len());
     for r in rows {
         out.push(view(&s, r).await?);
@@ -157,7 +161,10 @@ fn parse_bins(q: &HistogramQuery) -> Result<Bins, ApiError> {
             .ok()
             .filter(|n| (1..=MAX_BINS).contains(n))
             .ok_or_else(|| {
-                ApiError::invalid("bins", format!("bins is `auto` or a count in 1..={MAX_BINS}"))
+                ApiError::invalid(
+                    "bins",
+                    format!("bins is `auto` or a count in 1..={MAX_BINS}"),
+                )
             })?,
     };
     match (q.lo, q.hi) {
@@ -201,7 +208,8 @@ pub async fn histogram(
         .iter()
         .map(|e| metric_of(metric, e))
         .collect();
-    let histogram = bin(&values, &bins).map_err(|e| ApiError::invalid("evaluation", e.to_string()))?;
+    let histogram =
+        bin(&values, &bins).map_err(|e| ApiError::invalid("evaluation", e.to_string()))?;
     Ok(Json(HistogramView { metric, histogram }))
 }
 
@@ -222,8 +230,9 @@ pub async fn episodes(
     match q.format.as_deref() {
         None | Some("json") => Ok(Json(episodes).into_response()),
         Some("csv") => {
-            let mut csv =
-                String::from("seed,peds,steps,reward,progress_m,time_s,velocity_mps,outcome,success\n");
+            let mut csv = String::from(
+                "seed,peds,steps,reward,progress_m,time_s,velocity_mps,outcome,success\n",
+            );
             for e in &episodes {
                 let outcome = serde_json::to_value(e.outcome).expect("serialises");
                 csv.push_str(&format!(
@@ -239,11 +248,7 @@ pub async fn episodes(
                     e.success
                 ));
             }
-            Ok((
-                [(header::CONTENT_TYPE, "text/csv; charset=utf-8")],
-                csv,
-            )
-                .into_response())
+            Ok(([(header::CONTENT_TYPE, "text/csv; charset=utf-8")], csv).into_response())
         }
         Some(other) => Err(ApiError::invalid(
             "format",
@@ -323,7 +328,9 @@ pub async fn compare(
         .split(',')
         .map(|t| t.trim().parse::<i64>())
         .collect::<Result<_, _>>()
-        .map_err(|_| ApiError::invalid("evaluations", "a comma-separated list of evaluation ids"))?;
+        .map_err(|_| {
+            ApiError::invalid("evaluations", "a comma-separated list of evaluation ids")
+        })?;
     if ids.is_empty() || ids.len() > MAX_COMPARED {
         return Err(ApiError::invalid(
             "evaluations",
@@ -332,7 +339,10 @@ pub async fn compare(
     }
     let bins = q.bins.unwrap_or(30);
     if !(1..=MAX_BINS).contains(&bins) {
-        return Err(ApiError::invalid("bins", format!("bins must be in 1..={MAX_BINS}")));
+        return Err(ApiError::invalid(
+            "bins",
+            format!("bins must be in 1..={MAX_BINS}"),
+        ));
     }
     let mut loaded = Vec::with_capacity(ids.len());
     for &id in &ids {
@@ -351,8 +361,12 @@ pub async fn compare(
     let base_seeds = seeds(&loaded[0].1);
     let same_seeds = loaded.iter().all(|(_, e, _)| seeds(e) == base_seeds);
     let edges = |m: Metric| {
-        let all = loaded.iter().flat_map(|(_, e, _)| e.iter().map(move |x| metric_of(m, x)));
-        let (lo, hi) = all.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
+        let all = loaded
+            .iter()
+            .flat_map(|(_, e, _)| e.iter().map(move |x| metric_of(m, x)));
+        let (lo, hi) = all.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+            (a.min(v), b.max(v))
+        });
         let hi = if hi > lo { hi } else { lo + 1.0 };
         Bins::Edges(linspace(lo, hi, bins))
     };
@@ -364,7 +378,10 @@ pub async fn compare(
         let invalid = |e: crate::risk::RiskError| ApiError::invalid("evaluations", e.to_string());
         let rewards = values(Metric::Reward);
         let paired_vs_first = if same_seeds && k > 0 {
-            Some(paired_difference(&rewards, &base_rewards, &Bootstrap::default()).map_err(invalid)?)
+            Some(
+                paired_difference(&rewards, &base_rewards, &Bootstrap::default())
+                    .map_err(invalid)?,
+            )
         } else {
             None
         };

@@ -43,7 +43,10 @@ fn view(j: JobRow) -> JobView {
             .as_deref()
             .and_then(|t| serde_json::from_str(t).ok()),
         params: serde_json::from_str(&j.params).unwrap_or_default(),
-        result: j.result.as_deref().and_then(|t| serde_json::from_str(t).ok()),
+        result: j
+            .result
+            .as_deref()
+            .and_then(|t| serde_json::from_str(t).ok()),
         id: j.id,
         kind: j.kind,
         status: j.status,
@@ -173,14 +176,18 @@ pub async fn events(
     let s2 = Arc::clone(&s);
     let tail = tokio_stream::once(()).then(move |_| {
         let s2 = Arc::clone(&s2);
-        async move { s2.library.store().job(id).await.ok().flatten().map(|j| event(&j)) }
+        async move {
+            s2.library
+                .store()
+                .job(id)
+                .await
+                .ok()
+                .flatten()
+                .map(|j| event(&j))
+        }
     });
     let all = tokio_stream::once(Some(first))
-        .chain(
-            live.map(Some)
-                .chain(tail)
-                .take_while(move |_| !done),
-        )
+        .chain(live.map(Some).chain(tail).take_while(move |_| !done))
         .filter_map(|e| e)
         .map(|e| sse_event(&e));
     Ok(Sse::new(all).keep_alive(KeepAlive::default()))

@@ -61,7 +61,9 @@ impl Histogram {
     }
 }
 
-const LATENCY_S: &[f64] = &[0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 10.0];
+const LATENCY_S: &[f64] = &[
+    0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 10.0,
+];
 const BATCH: &[f64] = &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0];
 
 pub struct Metrics {
@@ -135,7 +137,9 @@ pub async fn render(State(s): State<Arc<AppState>>) -> Response {
         );
     }
     out.push_str("# TYPE cptrl_act_batch_size histogram\n");
-    s.metrics.act_batch.write(&mut out, "cptrl_act_batch_size", "");
+    s.metrics
+        .act_batch
+        .write(&mut out, "cptrl_act_batch_size", "");
     let store = s.library.store();
     out.push_str("# TYPE cptrl_jobs gauge\n");
     for st in [JobStatus::Queued, JobStatus::Running] {
@@ -158,9 +162,5 @@ pub async fn render(State(s): State<Arc<AppState>>) -> Response {
         "# TYPE cptrl_episodes_simulated_total counter\ncptrl_episodes_simulated_total {}",
         m.episodes_simulated.load(Ordering::Relaxed)
     );
-    (
-        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
-        out,
-    )
-        .into_response()
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response()
 }

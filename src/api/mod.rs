@@ -51,6 +51,8 @@ pub struct ServiceConfig {
     pub engine: EngineKind,
     /// Seeds sampled actions of requests that bring no seed.
     pub seed: u64,
+    /// Episodes an evaluation job commits at a time (what a crash can lose at most).
+    pub chunk_episodes: usize,
 }
 
 /// What the handlers share.
@@ -92,7 +94,7 @@ impl Service {
             QueueConfig {
                 workers: cfg.workers,
                 work_dir: work_dir.into(),
-                chunk_episodes: 256,
+                chunk_episodes: cfg.chunk_episodes,
             },
         );
         let workers = queue.start().await?;
@@ -135,7 +137,8 @@ async fn warm_up(s: &AppState, models_dir: &std::path::Path) -> Result<(), ApiEr
     for row in s.library.import_dir(models_dir).await? {
         let policy = s.library.get(&row.id).await?;
         tokio::task::spawn_blocking(move || {
-            let obs = vec![0.0f32; policy.file.frames * policy.file.height_px * policy.file.width_px];
+            let obs =
+                vec![0.0f32; policy.file.frames * policy.file.height_px * policy.file.width_px];
             policy.engine.run(&obs, 1).map(|_| ())
         })
         .await

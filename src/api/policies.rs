@@ -4,11 +4,11 @@
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
 
+use axum::Json;
 use axum::body::Bytes;
 use axum::extract::{Path, Query, State};
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
-use axum::Json;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -399,7 +399,10 @@ pub async fn act_scene(
         if !(sc.radii_m.is_empty() || sc.radii_m.len() == 1 || sc.radii_m.len() == n) {
             return Err(ApiError::invalid(
                 field("radii_m"),
-                format!("give no radius, one, or one per pedestrian ({n}), got {}", sc.radii_m.len()),
+                format!(
+                    "give no radius, one, or one per pedestrian ({n}), got {}",
+                    sc.radii_m.len()
+                ),
             ));
         }
         let finite = |p: &[f64]| p.iter().all(|x| x.is_finite() && x.abs() <= 1e6);
@@ -409,8 +412,15 @@ pub async fn act_scene(
                 "positions must be finite metres within ±1e6",
             ));
         }
-        if !sc.radii_m.iter().all(|r| r.is_finite() && *r > 0.0 && *r <= 100.0) {
-            return Err(ApiError::invalid(field("radii_m"), "radii must be in (0, 100] m"));
+        if !sc
+            .radii_m
+            .iter()
+            .all(|r| r.is_finite() && *r > 0.0 && *r <= 100.0)
+        {
+            return Err(ApiError::invalid(
+                field("radii_m"),
+                "radii must be in (0, 100] m",
+            ));
         }
         let radius = |i: usize| match sc.radii_m.len() {
             0 => scenario.ped_radius_m,

@@ -14,9 +14,18 @@ fn file(content_type: &'static str, body: &'static str) -> impl IntoResponse + C
 }
 
 pub fn routes() -> Router<Arc<AppState>> {
-    let index = file("text/html; charset=utf-8", include_str!("../../static/index.html"));
-    let app = file("text/javascript; charset=utf-8", include_str!("../../static/app.js"));
-    let css = file("text/css; charset=utf-8", include_str!("../../static/style.css"));
+    let index = file(
+        "text/html; charset=utf-8",
+        include_str!("../../static/index.html"),
+    );
+    let app = file(
+        "text/javascript; charset=utf-8",
+        include_str!("../../static/app.js"),
+    );
+    let css = file(
+        "text/css; charset=utf-8",
+        include_str!("../../static/style.css"),
+    );
     Router::new()
         .route("/", get(move || async move { index }))
         .route("/static/app.js", get(move || async move { app }))

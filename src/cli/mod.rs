@@ -234,6 +234,7 @@ fn serve(a: ServeArgs) -> Result<()> {
         token: a.token,
         engine: a.engine,
         seed: a.seed,
+        chunk_episodes: 256,
     };
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async move {
@@ -249,7 +250,10 @@ fn serve(a: ServeArgs) -> Result<()> {
             a.db.display(),
             a.models.display()
         );
-        server.run_until_stopped(shutdown_signal()).await.context("serving")?;
+        server
+            .run_until_stopped(shutdown_signal())
+            .await
+            .context("serving")?;
         eprintln!("stopping: running jobs checkpoint and return to the queue");
         service.shutdown().await;
         Ok(())

@@ -112,7 +112,9 @@ impl Library {
         let mut rows = Vec::with_capacity(paths.len());
         for p in paths {
             let bytes = std::fs::read(&p).map_err(io)?;
-            let name = p.file_stem().map_or_else(String::new, |s| s.to_string_lossy().into_owned());
+            let name = p
+                .file_stem()
+                .map_or_else(String::new, |s| s.to_string_lossy().into_owned());
             rows.push(self.import(bytes, &name, None).await?.0);
         }
         Ok(rows)

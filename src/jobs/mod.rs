@@ -338,10 +338,7 @@ impl Queue {
             }
             Err(_) if control.shutting_down.load(Ordering::SeqCst) => {
                 let _ = store.requeue(job.id).await;
-                store
-                    .job(job.id)
-                    .await
-                    .map(|j| j.expect("the job exists"))
+                store.job(job.id).await.map(|j| j.expect("the job exists"))
             }
             Err(_) if control.stop.load(Ordering::SeqCst) => {
                 store

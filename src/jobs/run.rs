@@ -10,7 +10,9 @@ use std::time::{Duration, Instant};
 use serde_json::{Value, json};
 use tokio::runtime::Handle;
 
-use super::{Control, EvaluateSpec, JobError, JobSpec, ProgressDetail, Queue, Stage2Spec, TrainSpec};
+use super::{
+    Control, EvaluateSpec, JobError, JobSpec, ProgressDetail, Queue, Stage2Spec, TrainSpec,
+};
 use crate::eval::{EpisodeJob, EvalConfig, rollout};
 use crate::policy::Policy;
 use crate::store::JobRow;

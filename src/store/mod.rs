@@ -153,7 +153,9 @@ impl<'r> FromRow<'r, sqlx::sqlite::SqliteRow> for JobRow {
             kind: r.try_get("kind")?,
             params: r.try_get("params")?,
             policy_id: r.try_get("policy_id")?,
-            status: status.parse().map_err(|e: String| sqlx::Error::Decode(e.into()))?,
+            status: status
+                .parse()
+                .map_err(|e: String| sqlx::Error::Decode(e.into()))?,
             progress: r.try_get("progress")?,
             progress_detail: r.try_get("progress_detail")?,
             cancel_requested: r.try_get("cancel_requested")?,
@@ -271,12 +273,12 @@ impl Store {
     }
 
     pub async fn policy(&self, id: &str) -> Result<Option<PolicyRow>> {
-        Ok(
-            sqlx::query_as(&format!("SELECT {POLICY_COLUMNS} FROM policies WHERE id = ?"))
-                .bind(id)
-                .fetch_optional(&self.pool)
-                .await?,
-        )
+        Ok(sqlx::query_as(&format!(
+            "SELECT {POLICY_COLUMNS} FROM policies WHERE id = ?"
+        ))
+        .bind(id)
+        .fetch_optional(&self.pool)
+        .await?)
     }
 
     pub async fn policy_onnx(&self, id: &str) -> Result<Option<Vec<u8>>> {
@@ -527,10 +529,12 @@ impl Store {
     }
 
     pub async fn count_jobs(&self, status: JobStatus) -> Result<i64> {
-        Ok(sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE status = ?")
-            .bind(status.as_str())
-            .fetch_one(&self.pool)
-            .await?)
+        Ok(
+            sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE status = ?")
+                .bind(status.as_str())
+                .fetch_one(&self.pool)
+                .await?,
+        )
     }
 
     /// The newest jobs first, before the cursor `before` (0: from the newest).

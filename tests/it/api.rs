@@ -1,64 +1,25 @@
-//! The HTTP API through a real server on a loopback port, with a real ONNX model on disk.
+//! The HTTP API through a real server on a loopback port, a real SQLite file and real ONNX
+//! models; the expected values come from the reference forward pass, in-process evaluation, the
+//! simulator's own renderer and hand-checked risk values.
 
-use std::io::{Read, Write};
-use std::net::{SocketAddr, TcpStream};
-use std::sync::Arc;
+use std::net::SocketAddr;
 
 use base64::Engine;
-use cptrl::api::{AppState, Server};
-use cptrl::policy::build::{HeadStyle, Naming};
 
-use crate::fixtures::{tiny_model, tiny_weights};
+use crate::fixtures::tiny_weights;
+use crate::service::{App, request, scratch};
 
-/// Starts the server on port 0 over a fresh models folder holding one tiny policy.
-fn spawn_app() -> SocketAddr {
-    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!(
-        "api-{}-{:?}",
-        std::process::id(),
-        std::thread::current().id()
-    ));
-    std::fs::create_dir_all(&dir).unwrap();
-    std::fs::write(
-        dir.join("tiny.onnx"),
-        tiny_model(21, Naming::Cptrl, HeadStyle::Gemm),
-    )
-    .unwrap();
-    let state = Arc::new(AppState::from_models_dir(&dir, 0).unwrap());
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        let rt = tokio::runtime::Runtime::new().unwrap();
-        rt.block_on(async move {
-            let server = Server::bind("127.0.0.1:0".parse().unwrap(), state)
-                .await
-                .unwrap();
-            tx.send(server.local_addr).unwrap();
-            server
-                .run_until_stopped(std::future::pending())
-                .await
-                .unwrap();
-        });
-    });
-    rx.recv().unwrap()
-}
-
-/// One HTTP/1.1 request; returns status, content type and body.
+/// The old tests' client: status, content type, body.
 fn http(addr: SocketAddr, method: &str, path: &str, body: Option<&str>) -> (u16, String, String) {
-    let mut s = TcpStream::connect(addr).unwrap();
-    let body = body.unwrap_or("");
-    write!(s, "{method} {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}", body.len()).unwrap();
-    let mut raw = String::new();
-    s.read_to_string(&mut raw).unwrap();
-    let (head, rest) = raw.split_once("\r\n\r\n").unwrap();
-    let status = head.split(' ').nth(1).unwrap().parse().unwrap();
-    let ctype = head
-        .lines()
-        .find_map(|l| {
-            l.to_ascii_lowercase()
-                .strip_prefix("content-type: ")
-                .map(str::to_owned)
-        })
-        .unwrap_or_default();
-    (status, ctype, rest.to_owned())
+    let r = request(
+        addr,
+        method,
+        path,
+        &[("Content-Type", "application/json")],
+        body.unwrap_or("").as_bytes(),
+    );
+    let ctype = r.header("content-type").unwrap_or_default().to_owned();
+    (r.status, ctype, r.text())
 }
 
 fn json(body: &str) -> serde_json::Value {
@@ -67,13 +28,16 @@ fn json(body: &str) -> serde_json::Value {
 
 #[test]
 fn policies_are_listed_and_act_answers_in_every_encoding() {
-    let addr = spawn_app();
+    let app = App::start(&scratch("api-act"));
+    let addr = app.addr;
     assert_eq!(http(addr, "GET", "/livez", None).0, 200);
+    assert_eq!(http(addr, "GET", "/readyz", None).0, 200);
     let (status, _, body) = http(addr, "GET", "/v1/policies", None);
     assert_eq!(status, 200);
-    let list = json(&body);
+    let list = json(&body)["items"].clone();
     let id = list[0]["id"].as_str().unwrap().to_owned();
     assert_eq!(list[0]["observation"], serde_json::json!([4, 32, 32]));
+    assert_eq!(list[0]["name"], "tiny");
 
     // One observation as nested arrays; greedy must pick the reference forward pass's argmax.
     let obs: Vec<f32> = (0..4 * 32 * 32)
@@ -137,8 +101,9 @@ fn policies_are_listed_and_act_answers_in_every_encoding() {
 
 #[test]
 fn bad_requests_get_problem_json_naming_the_field() {
-    let addr = spawn_app();
-    let id = json(&http(addr, "GET", "/v1/policies", None).2)[0]["id"]
+    let app = App::start(&scratch("api-bad"));
+    let addr = app.addr;
+    let id = json(&http(addr, "GET", "/v1/policies", None).2)["items"][0]["id"]
         .as_str()
         .unwrap()
         .to_owned();
@@ -159,7 +124,8 @@ fn bad_requests_get_problem_json_naming_the_field() {
 
 #[test]
 fn risk_scores_posted_samples() {
-    let addr = spawn_app();
+    let app = App::start(&scratch("api-risk"));
+    let addr = app.addr;
     let (status, _, body) = http(
         addr,
         "POST",

@@ -7,5 +7,7 @@ mod orca_rvo2;
 mod policy;
 mod ppo;
 mod reproduce;
+mod service;
+mod service_api;
 mod stage2;
 mod world;

@@ -1,0 +1,419 @@
+//! The service end to end: uploads and aliases, the job queue (evaluate, Stage 2, cancel, resume
+//! after a stop), evaluations and comparisons, live events, metrics, and acting on scenes. The
+//! truths are an in-process evaluation of the same model and seeds, the simulator's own
+//! renderer, and the bytes that were uploaded.
+
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
+
+use cptrl::eval::{EvalConfig, evaluate};
+use cptrl::policy::build::{HeadStyle, Naming};
+use cptrl::policy::{ActionMode, Policy};
+use cptrl::sim::{Env, EpisodeOutcome, PedCount};
+use serde_json::{Value, json};
+use sha2::Digest;
+
+use crate::fixtures::{tiny_model, tiny_scenario};
+use crate::service::{App, TOKEN, request, scratch};
+
+fn tiny_id() -> String {
+    hex(&sha2::Sha256::digest(tiny_model(
+        21,
+        Naming::Cptrl,
+        HeadStyle::Gemm,
+    )))
+}
+
+fn hex(b: &[u8]) -> String {
+    b.iter().map(|x| format!("{x:02x}")).collect()
+}
+
+fn eval_cfg(episodes: usize) -> EvalConfig {
+    EvalConfig {
+        episodes,
+        peds: PedCount::Fixed(10),
+        seed_base: 500,
+        mode: ActionMode::Sample,
+        max_envs: 8,
+    }
+}
+
+/// The outcomes an in-process evaluation of the tiny model gives.
+fn reference_outcomes(cfg: &EvalConfig) -> Vec<EpisodeOutcome> {
+    let policy = Policy::from_bytes(&tiny_model(21, Naming::Cptrl, HeadStyle::Gemm)).unwrap();
+    let mut out = vec![];
+    evaluate(&policy, cfg, &AtomicBool::new(false), |c| {
+        out.extend_from_slice(c)
+    })
+    .unwrap();
+    out
+}
+
+fn stored_outcomes(app: &App, evaluation: i64) -> Vec<EpisodeOutcome> {
+    serde_json::from_value(
+        app.get(&format!("/v1/evaluations/{evaluation}/episodes"))
+            .json(),
+    )
+    .unwrap()
+}
+
+fn submit(app: &App, spec: Value) -> i64 {
+    let r = app.send("POST", "/v1/jobs", &spec);
+    assert_eq!(r.status, 202, "{}", r.text());
+    r.json()["id"].as_i64().unwrap()
+}
+
+#[test]
+fn uploads_are_validated_deduplicated_downloadable_and_deletable() {
+    let app = App::start(&scratch("svc-upload"));
+    let other = tiny_model(99, Naming::PyTorch, HeadStyle::MatMulAdd);
+    let auth = format!("Bearer {TOKEN}");
+    let up = |body: &[u8], auth: &str| {
+        request(
+            app.addr,
+            "POST",
+            "/v1/policies?name=other",
+            &[
+                ("Authorization", auth),
+                ("Content-Type", "application/octet-stream"),
+            ],
+            body,
+        )
+    };
+    assert_eq!(up(&other, "Bearer wrong").status, 401);
+    let first = up(&other, &auth);
+    assert_eq!(first.status, 201, "{}", first.text());
+    let id = first.json()["id"].as_str().unwrap().to_owned();
+    assert_eq!(id, hex(&sha2::Sha256::digest(&other)));
+    assert_eq!(
+        first.header("location"),
+        Some(format!("/v1/policies/{id}").as_str())
+    );
+    assert_eq!(
+        up(&other, &auth).status,
+        200,
+        "the same bytes are one policy"
+    );
+    let bad = up(b"not an onnx file", &auth);
+    assert_eq!(bad.status, 422);
+    assert_eq!(bad.json()["field"], "onnx");
+    let page = app.get("/v1/policies?limit=1").json();
+    assert_eq!(page["items"].as_array().unwrap().len(), 1);
+    let rest = app
+        .get(&format!("/v1/policies?after={}", page["next"]))
+        .json();
+    assert_eq!(rest["items"][0]["id"], id.as_str());
+    assert!(rest["next"].is_null());
+    assert_eq!(app.get("/v1/policies?limit=0").json()["field"], "limit");
+
+    let down = app.get(&format!("/v1/policies/{id}/onnx"));
+    assert_eq!(down.body, other, "the download is the uploaded file");
+
+    // Aliases: act through one; moving it is a rollback; a policy with an alias is kept.
+    let r = app.send("PUT", "/v1/aliases/production", &json!({ "policy": id }));
+    assert_eq!(r.status, 200, "{}", r.text());
+    assert_eq!(app.get("/v1/policies/production").json()["id"], id.as_str());
+    assert_eq!(
+        app.send("DELETE", &format!("/v1/policies/{id}"), &json!({}))
+            .status,
+        409
+    );
+    let r = app.send(
+        "PUT",
+        "/v1/aliases/production",
+        &json!({ "policy": tiny_id() }),
+    );
+    assert_eq!(r.json()["policy_id"], tiny_id().as_str());
+    assert_eq!(
+        app.send("PUT", "/v1/aliases/Bad%20Name", &json!({ "policy": id }))
+            .json()["field"],
+        "name"
+    );
+    assert_eq!(
+        app.send("DELETE", &format!("/v1/policies/{id}"), &json!({}))
+            .status,
+        204
+    );
+    assert_eq!(app.get(&format!("/v1/policies/{id}")).status, 404);
+}
+
+#[test]
+fn an_evaluation_job_stores_exactly_the_in_process_episodes() {
+    let app = App::start(&scratch("svc-eval"));
+    let cfg = eval_cfg(40);
+    let spec = json!({ "kind": "evaluate", "policy": tiny_id(), "evaluation": cfg });
+    let key = [
+        ("Idempotency-Key", "eval-1"),
+        ("Authorization", &format!("Bearer {TOKEN}")),
+    ];
+    let post = |spec: &Value| {
+        let mut h = key.to_vec();
+        h.push(("Content-Type", "application/json"));
+        request(
+            app.addr,
+            "POST",
+            "/v1/jobs",
+            &h,
+            spec.to_string().as_bytes(),
+        )
+    };
+    let r = post(&spec);
+    assert_eq!(r.status, 202, "{}", r.text());
+    let id = r.json()["id"].as_i64().unwrap();
+    let again = post(&spec);
+    assert_eq!((again.status, again.json()["id"].as_i64()), (200, Some(id)));
+
+    // Live events end with the finished job.
+    let events = app.get(&format!("/v1/jobs/{id}/events")).text();
+    assert!(events.contains("\"status\":\"succeeded\""), "{events}");
+    let job = app.wait_job(id, Duration::from_secs(120));
+    assert_eq!(job["status"], "succeeded", "{job}");
+    assert_eq!(job["progress"], 1.0);
+    let evaluation = job["result"]["evaluation"].as_i64().unwrap();
+
+    let stored = stored_outcomes(&app, evaluation);
+    assert_eq!(
+        stored,
+        reference_outcomes(&cfg),
+        "bit for bit, in seed order"
+    );
+    let detail = app.get(&format!("/v1/evaluations/{evaluation}")).json();
+    assert_eq!(detail["complete"], true);
+    let mean = stored.iter().map(|e| e.reward).sum::<f64>() / 40.0;
+    let served = detail["summary"]["rewards"]["mean"]["mean"]
+        .as_f64()
+        .unwrap();
+    assert!((served - mean).abs() < 1e-12, "{served} vs {mean}");
+
+    let h = app
+        .get(&format!(
+            "/v1/evaluations/{evaluation}/histogram?metric=velocity&bins=7"
+        ))
+        .json();
+    let counted: u64 = h["counts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c.as_u64().unwrap())
+        .sum();
+    assert_eq!((h["counts"].as_array().unwrap().len(), counted), (7, 40));
+    assert_eq!(
+        app.get(&format!("/v1/evaluations/{evaluation}/histogram?bins=0"))
+            .json()["field"],
+        "bins"
+    );
+    let csv = app
+        .get(&format!("/v1/evaluations/{evaluation}/episodes?format=csv"))
+        .text();
+    assert_eq!(csv.lines().count(), 41);
+    assert!(
+        csv.lines()
+            .nth(1)
+            .unwrap()
+            .starts_with(&format!("{},10,", stored[0].seed))
+    );
+
+    let replay = app
+        .get(&format!(
+            "/v1/evaluations/{evaluation}/episodes/3/trajectory"
+        ))
+        .json();
+    assert_eq!(replay["matches_stored"], true);
+    assert_eq!(
+        replay["trajectory"]["steps"].as_array().unwrap().len() as u32,
+        stored[3].steps + 1
+    );
+
+    // A second evaluation on the same seeds pairs with the first: identical policy, zero
+    // difference.
+    let second = submit(
+        &app,
+        json!({ "kind": "evaluate", "policy": tiny_id(), "evaluation": cfg }),
+    );
+    let e2 = app.wait_job(second, Duration::from_secs(120))["result"]["evaluation"]
+        .as_i64()
+        .unwrap();
+    let cmp = app
+        .get(&format!("/v1/compare?evaluations={evaluation},{e2}"))
+        .json();
+    assert_eq!(cmp["same_seeds"], true);
+    assert_eq!(cmp["items"][1]["paired_vs_first"]["mean"]["mean"], 0.0);
+    assert_eq!(
+        cmp["items"][0]["reward_histogram"]["edges"],
+        cmp["items"][1]["reward_histogram"]["edges"]
+    );
+
+    let metrics = app.get("/metrics").text();
+    assert!(
+        metrics.contains("cptrl_episodes_simulated_total 80"),
+        "{metrics}"
+    );
+    assert!(metrics.contains("route=\"/v1/jobs/{id}\""), "{metrics}");
+}
+
+#[test]
+fn a_stage2_job_stores_a_child_policy_and_evaluates_it() {
+    let app = App::start(&scratch("svc-stage2"));
+    let spec = json!({
+        "kind": "stage2",
+        "policy": tiny_id(),
+        "stage2": {
+            "objective": { "measure": "cvar", "alpha": 0.25 },
+            "updates": 2,
+            "spsa": { "perturbations": 1, "episodes": 4 },
+            "max_envs": 8
+        },
+        "evaluation": eval_cfg(8)
+    });
+    let id = submit(&app, spec);
+    let job = app.wait_job(id, Duration::from_secs(300));
+    assert_eq!(job["status"], "succeeded", "{job}");
+    assert_eq!(job["result"]["curve"].as_array().unwrap().len(), 2);
+    let child = job["result"]["policy"].as_str().unwrap();
+    let p = app.get(&format!("/v1/policies/{child}")).json();
+    assert_eq!(p["parent_id"], tiny_id().as_str());
+    assert_eq!(p["objective"], "CVaR_0.25");
+    assert_eq!(p["job_id"], id);
+    let children = app
+        .get(&format!("/v1/policies?parent={}", tiny_id()))
+        .json();
+    assert_eq!(children["items"][0]["id"], child);
+    let evaluation = job["result"]["evaluation"].as_i64().unwrap();
+    assert_eq!(stored_outcomes(&app, evaluation).len(), 8);
+}
+
+#[test]
+fn bad_jobs_are_refused_naming_the_field() {
+    let app = App::start(&scratch("svc-badjob"));
+    let r = app.send(
+        "POST",
+        "/v1/jobs",
+        &json!({ "kind": "evaluate", "policy": tiny_id(), "evaluation": { "episodes": 0 } }),
+    );
+    assert_eq!(
+        (r.status, r.json()["field"].as_str()),
+        (422, Some("evaluation"))
+    );
+    let r = app.send(
+        "POST",
+        "/v1/jobs",
+        &json!({ "kind": "evaluate", "policy": "nope" }),
+    );
+    assert_eq!(
+        (r.status, r.json()["field"].as_str()),
+        (422, Some("policy"))
+    );
+    let r = request(
+        app.addr,
+        "POST",
+        "/v1/jobs",
+        &[("Content-Type", "application/json")],
+        b"{}",
+    );
+    assert_eq!(r.status, 401);
+    assert_eq!(
+        app.get("/v1/jobs?status=sleeping").json()["field"],
+        "status"
+    );
+}
+
+#[test]
+fn a_cancelled_job_stops_and_a_stopped_server_resumes_where_it_was() {
+    let dir = scratch("svc-resume");
+    let cfg = eval_cfg(400);
+    let app = App::start(&dir);
+    let cancelled = submit(
+        &app,
+        json!({ "kind": "evaluate", "policy": tiny_id(), "evaluation": cfg }),
+    );
+    let resumed = submit(
+        &app,
+        json!({ "kind": "evaluate", "policy": tiny_id(), "evaluation": cfg }),
+    );
+    let r = app.send("POST", &format!("/v1/jobs/{cancelled}/cancel"), &json!({}));
+    assert_eq!(r.status, 200);
+    assert_eq!(
+        app.wait_job(cancelled, Duration::from_secs(30))["status"],
+        "cancelled"
+    );
+    // Stop while the second job runs, with some chunks committed.
+    loop {
+        let j = app.get(&format!("/v1/jobs/{resumed}")).json();
+        if j["progress"].as_f64().unwrap() > 0.1 {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    app.stop();
+    let app = App::start(&dir);
+    let job = app.wait_job(resumed, Duration::from_secs(300));
+    assert_eq!(job["status"], "succeeded", "{job}");
+    assert_eq!(job["attempts"], 2, "{job}");
+    let evaluation = job["result"]["evaluation"].as_i64().unwrap();
+    assert_eq!(stored_outcomes(&app, evaluation), reference_outcomes(&cfg));
+}
+
+#[test]
+fn act_scene_renders_what_the_simulator_rendered() {
+    let app = App::start(&scratch("svc-scene"));
+    // Walk an episode a few steps, keeping each world state, then ask the server to act on them.
+    let scenario = std::sync::Arc::new(tiny_scenario());
+    let mut env = Env::new(std::sync::Arc::clone(&scenario)).unwrap();
+    env.reset(77).unwrap();
+    let start = env.world().robot();
+    let mut scenes = vec![];
+    let snapshot = |env: &Env| {
+        let w = env.world();
+        json!({
+            "robot": [w.robot().x, w.robot().y],
+            "goal": [w.goal().x, w.goal().y],
+            "pedestrians": w.pedestrians().iter().map(|p| [p.position.x, p.position.y]).collect::<Vec<_>>(),
+        })
+    };
+    scenes.push(snapshot(&env));
+    for a in [4, 12, 20] {
+        env.step(a).unwrap();
+        scenes.push(snapshot(&env));
+    }
+    let mut obs = vec![0.0f32; scenario.observation.len()];
+    env.write_observation(&mut obs);
+    let policy = Policy::from_bytes(&tiny_model(21, Naming::Cptrl, HeadStyle::Gemm)).unwrap();
+    let out = policy.engine.run(&obs, 1).unwrap();
+    let logits = policy.head.logits(&out.features);
+    let best = (0..logits.len())
+        .max_by(|&a, &b| logits[a].total_cmp(&logits[b]))
+        .unwrap();
+
+    let body = json!({ "scenes": scenes, "start": [start.x, start.y], "mode": "greedy" });
+    let r = app.send(
+        "POST",
+        &format!("/v1/policies/{}/act-scene", tiny_id()),
+        &body,
+    );
+    assert_eq!(r.status, 200, "{}", r.text());
+    let a = &r.json()["actions"][0];
+    assert_eq!(a["action"], best);
+    // The velocity comes back in the world frame: the simulator's own mapping of the action.
+    let w = env.world();
+    let v = w.frame().dir_to_world(w.action_velocity(best).unwrap());
+    assert!((a["velocity_mps"][0].as_f64().unwrap() - v.x).abs() < 1e-12);
+    assert!((a["velocity_mps"][1].as_f64().unwrap() - v.y).abs() < 1e-12);
+
+    let no_start = json!({ "scenes": scenes });
+    let r = app.send(
+        "POST",
+        &format!("/v1/policies/{}/act-scene", tiny_id()),
+        &no_start,
+    );
+    assert_eq!((r.status, r.json()["field"].as_str()), (422, Some("start")));
+    let too_many = json!({ "scenes": [scenes[0], scenes[0], scenes[0], scenes[0], scenes[0]], "start": [0, 0] });
+    let r = app.send(
+        "POST",
+        &format!("/v1/policies/{}/act-scene", tiny_id()),
+        &too_many,
+    );
+    assert_eq!(
+        (r.status, r.json()["field"].as_str()),
+        (422, Some("scenes"))
+    );
+}
