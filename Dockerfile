@@ -7,6 +7,8 @@ COPY Cargo.toml Cargo.lock ./
 COPY src ./src
 COPY benches ./benches
 COPY configs ./configs
+COPY migrations ./migrations
+COPY static ./static
 RUN cargo build --release --locked --bin cptrl
 
 FROM debian:bookworm-slim
@@ -15,7 +17,10 @@ COPY --from=build /src/target/release/cptrl /usr/local/bin/cptrl
 COPY models /usr/share/cptrl/models
 USER cptrl
 WORKDIR /var/lib/cptrl
-ENV CPTRL_ADDR=0.0.0.0:8080 CPTRL_MODELS=/usr/share/cptrl/models
+# A public address needs a token: run with `-e CPTRL_TOKEN=…` (the service refuses to start
+# without one) and keep the database on a volume: `-v cptrl:/var/lib/cptrl`.
+ENV CPTRL_ADDR=0.0.0.0:8080 CPTRL_MODELS=/usr/share/cptrl/models CPTRL_DB=/var/lib/cptrl/cptrl.db
+VOLUME /var/lib/cptrl
 EXPOSE 8080
 ENTRYPOINT ["cptrl"]
 CMD ["serve"]

@@ -46,12 +46,22 @@ async function api(path, opts = {}) {
 }
 
 // ---- tabs ----
-function showTab(name) {
-  document.querySelectorAll(".tab").forEach((t) => (t.hidden = t.id !== name));
-  document.querySelectorAll("nav a").forEach((a) => a.classList.toggle("active", a.dataset.tab === name));
-  ({ policies: loadPolicies, jobs: loadJobs, evaluations: loadEvaluations, compare: loadCompare })[name]();
+// Routes: #policies, #jobs, #evaluations, #evaluations/ID (opens one), #compare, #compare/ID,ID,…
+async function showTab(route) {
+  const [name, arg] = route.split("/");
+  const tab = ["policies", "jobs", "evaluations", "compare"].includes(name) ? name : "policies";
+  document.querySelectorAll(".tab").forEach((t) => (t.hidden = t.id !== tab));
+  document.querySelectorAll("nav a").forEach((a) => a.classList.toggle("active", a.dataset.tab === tab));
+  await ({ policies: loadPolicies, jobs: loadJobs, evaluations: loadEvaluations, compare: loadCompare })[tab]();
+  if (arg && tab === "evaluations") await openEvaluation(Number(arg));
+  if (arg && tab === "compare") {
+    const ids = arg.split(",");
+    document.querySelectorAll("#compare-picks input").forEach((c) => (c.checked = ids.includes(c.value)));
+    await runCompare();
+  }
+  document.body.dataset.ready = route;
 }
-window.addEventListener("hashchange", () => showTab(location.hash.slice(1) || "policies"));
+window.addEventListener("hashchange", () => showTab(location.hash.slice(1)));
 
 // ---- policies ----
 let policies = [];
@@ -120,7 +130,8 @@ async function loadJobs() {
   jobRows.clear();
   jobs.forEach((j) => jobRows.set(j.id, j));
   renderJobs();
-  if (!policies.length) loadPolicies();
+  subscribeJobs();
+  if (!policies.length) await loadPolicies();
 }
 
 function renderJobs() {
@@ -128,9 +139,15 @@ function renderJobs() {
   $("#job-table tbody").replaceChildren(...jobs.map(jobRow));
 }
 
-// Live progress: every job's changes as Server-Sent Events.
-const events = new EventSource("/v1/events");
-events.addEventListener("job", async (ev) => {
+// Live progress: every job's changes as Server-Sent Events, subscribed once the Jobs tab opens.
+let events = null;
+function subscribeJobs() {
+  if (events) return;
+  events = new EventSource("/v1/events");
+  events.addEventListener("job", onJobEvent);
+}
+
+async function onJobEvent(ev) {
   const e = JSON.parse(ev.data);
   const known = jobRows.get(e.id);
   if (!known || ["succeeded", "failed", "cancelled"].includes(e.status)) {
@@ -139,7 +156,7 @@ events.addEventListener("job", async (ev) => {
     Object.assign(known, { status: e.status, progress: e.progress, detail: e.detail });
   }
   renderJobs();
-});
+}
 
 function pedCount(text) {
   const m = text.trim().match(/^(\d+)(?:-(\d+))?$/);
@@ -307,7 +324,9 @@ async function loadCompare() {
       ` ${e.id}: ${e.policy_name || short(e.policy_id)} ${e.objective ? `(${e.objective})` : ""} · peds ${JSON.stringify(e.config.peds)} · ${e.episodes_done} episodes`)));
 }
 
-$("#compare-go").addEventListener("click", async () => {
+$("#compare-go").addEventListener("click", runCompare);
+
+async function runCompare() {
   const ids = [...document.querySelectorAll("#compare-picks input:checked")].map((c) => c.value);
   if (!ids.length) return showError("pick at least one evaluation");
   const c = await api(`/v1/compare?evaluations=${ids.join(",")}&bins=30`);
@@ -331,6 +350,6 @@ $("#compare-go").addEventListener("click", async () => {
     histogramChart("Full-episode reward (Figure 4)", c.items.map((it) => ({ label: label(it), histogram: it.reward_histogram }))),
     histogramChart("Average velocity, m/s (Figure 5)", c.items.map((it) => ({ label: label(it), histogram: it.velocity_histogram })))));
   $("#compare-result").replaceChildren(...parts);
-});
+}
 
-showTab(location.hash.slice(1) || "policies");
+showTab(location.hash.slice(1));

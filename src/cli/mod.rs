@@ -215,6 +215,9 @@ pub struct ServeArgs {
     /// Seeds sampled actions of requests that give no seed.
     #[arg(long, env = "CPTRL_SEED", default_value_t = 0)]
     seed: u64,
+    /// Episodes an evaluation job commits at a time: at most this much work is lost to a crash.
+    #[arg(long, env = "CPTRL_CHUNK_EPISODES", default_value_t = 256, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+    chunk_episodes: u64,
 }
 
 fn serve(a: ServeArgs) -> Result<()> {
@@ -234,7 +237,7 @@ fn serve(a: ServeArgs) -> Result<()> {
         token: a.token,
         engine: a.engine,
         seed: a.seed,
-        chunk_episodes: 256,
+        chunk_episodes: a.chunk_episodes as usize,
     };
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async move {

@@ -139,3 +139,38 @@ fn risk_scores_posted_samples() {
     assert_eq!((status, ctype.as_str()), (422, "application/problem+json"));
     assert_eq!(json(&body)["field"], "samples");
 }
+
+/// `/openapi.json` documents every route the router has, and every documented route exists.
+#[test]
+fn the_openapi_document_matches_the_router() {
+    let app = App::start(&scratch("api-openapi"));
+    let (status, _, body) = http(app.addr, "GET", "/openapi.json", None);
+    assert_eq!(status, 200);
+    let doc = json(&body);
+    assert_eq!(doc["openapi"], "3.1.0");
+    let documented: std::collections::BTreeSet<String> =
+        doc["paths"].as_object().unwrap().keys().cloned().collect();
+    // The router's own list: every `.route("…"` in the source that builds it.
+    let source = include_str!("../../src/api/mod.rs");
+    let routed: std::collections::BTreeSet<String> = source
+        .split(".route(")
+        .skip(1)
+        .filter_map(|s| s.trim_start().strip_prefix('"'))
+        .map(|s| s.split('"').next().unwrap().to_owned())
+        .collect();
+    assert_eq!(documented, routed);
+    // And each documented operation is served (not the fallback's "no such route").
+    for (path, ops) in doc["paths"].as_object().unwrap() {
+        let concrete = path
+            .replace("{id}", "1")
+            .replace("{idx}", "0")
+            .replace("{name}", "x");
+        for method in ops.as_object().unwrap().keys() {
+            if path.ends_with("events") {
+                continue; // streams stay open
+            }
+            let (_, _, body) = http(app.addr, &method.to_uppercase(), &concrete, Some("{}"));
+            assert!(!body.contains("no such route"), "{method} {path}");
+        }
+    }
+}

@@ -7,6 +7,7 @@ mod orca_rvo2;
 mod policy;
 mod ppo;
 mod reproduce;
+mod serve;
 mod service;
 mod service_api;
 mod stage2;

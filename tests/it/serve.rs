@@ -1,0 +1,221 @@
+//! `cptrl serve` as a process: it refuses to run open on a public address, survives SIGKILL
+//! without losing committed work, and its browser UI renders in a real headless Chromium.
+
+use std::io::{BufRead, BufReader};
+use std::net::SocketAddr;
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::json;
+
+use crate::service::{TOKEN, request, scratch};
+
+/// Starts `cptrl serve` on a free loopback port over `dir`; returns the child and its address.
+fn serve(dir: &Path) -> (Child, SocketAddr) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_cptrl"))
+        .args([
+            "serve",
+            "--addr",
+            "127.0.0.1:0",
+            "--workers",
+            "1",
+            "--chunk-episodes",
+            "16",
+        ])
+        .arg("--db")
+        .arg(dir.join("cptrl.db"))
+        .arg("--models")
+        .arg(dir.join("models"))
+        .env("CPTRL_TOKEN", TOKEN)
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+    let addr = loop {
+        let line = lines
+            .next()
+            .expect("the server printed its address")
+            .unwrap();
+        if let Some(rest) = line.split("http://").nth(1) {
+            break rest.split_whitespace().next().unwrap().parse().unwrap();
+        }
+    };
+    // Keep draining stderr so the server never blocks on a full pipe.
+    std::thread::spawn(move || lines.for_each(drop));
+    let t = Instant::now();
+    while request(addr, "GET", "/readyz", &[], b"").status != 200 {
+        assert!(t.elapsed() < Duration::from_secs(60), "not ready");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    (child, addr)
+}
+
+fn post_json(addr: SocketAddr, path: &str, body: &serde_json::Value) -> serde_json::Value {
+    let auth = format!("Bearer {TOKEN}");
+    request(
+        addr,
+        "POST",
+        path,
+        &[
+            ("Authorization", &auth),
+            ("Content-Type", "application/json"),
+        ],
+        body.to_string().as_bytes(),
+    )
+    .json()
+}
+
+fn job(addr: SocketAddr, id: i64) -> serde_json::Value {
+    request(addr, "GET", &format!("/v1/jobs/{id}"), &[], b"").json()
+}
+
+#[test]
+fn serve_refuses_a_public_address_without_a_token() {
+    let out = Command::new(env!("CARGO_BIN_EXE_cptrl"))
+        .args(["serve", "--addr", "0.0.0.0:0"])
+        .env_remove("CPTRL_TOKEN")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("CPTRL_TOKEN"));
+}
+
+#[test]
+fn a_sigkilled_server_loses_no_committed_episodes() {
+    let dir = scratch("serve-kill");
+    let (mut child, addr) = serve(&dir);
+    let policy = request(addr, "GET", "/v1/policies", &[], b"").json()["items"][0]["id"].clone();
+    let spec = json!({ "kind": "evaluate", "policy": policy,
+        "evaluation": { "episodes": 300, "seed_base": 9000, "max_envs": 8 } });
+    let id = post_json(addr, "/v1/jobs", &spec)["id"].as_i64().unwrap();
+    let t = Instant::now();
+    while job(addr, id)["progress"].as_f64().unwrap() < 0.2 {
+        assert!(t.elapsed() < Duration::from_secs(120), "no progress");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    child.kill().unwrap(); // SIGKILL: no shutdown, no checkpoint on the way out
+    child.wait().unwrap();
+
+    let (mut child, addr) = serve(&dir);
+    let t = Instant::now();
+    let done = loop {
+        let j = job(addr, id);
+        if j["status"] == "succeeded" {
+            break j;
+        }
+        assert!(t.elapsed() < Duration::from_secs(300), "{j}");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert_eq!(done["attempts"], 2);
+    // The same evaluation again, uninterrupted, is the truth the resumed one must equal.
+    let again = post_json(addr, "/v1/jobs", &spec)["id"].as_i64().unwrap();
+    let t = Instant::now();
+    while job(addr, again)["status"] != "succeeded" {
+        assert!(t.elapsed() < Duration::from_secs(300));
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let episodes = |job_id: i64| {
+        let e = job(addr, job_id)["result"]["evaluation"].as_i64().unwrap();
+        request(
+            addr,
+            "GET",
+            &format!("/v1/evaluations/{e}/episodes"),
+            &[],
+            b"",
+        )
+        .json()
+    };
+    let (resumed, fresh) = (episodes(id), episodes(again));
+    assert_eq!(resumed.as_array().unwrap().len(), 300);
+    assert_eq!(resumed, fresh);
+    child.kill().unwrap();
+    child.wait().unwrap();
+}
+
+/// Debian's Chromium, or `CHROMIUM`; CI installs it (`.ci/run`), where its absence fails.
+fn chromium() -> Option<String> {
+    let path = std::env::var("CHROMIUM").unwrap_or_else(|_| "/usr/bin/chromium".into());
+    if Path::new(&path).exists() {
+        return Some(path);
+    }
+    assert!(
+        std::env::var_os("CI").is_none(),
+        "CI needs Chromium at {path}"
+    );
+    eprintln!("skipping the browser test: no Chromium at {path} (set CHROMIUM)");
+    None
+}
+
+/// The page's DOM after its scripts ran, from headless Chromium.
+fn rendered(browser: &str, url: &str) -> String {
+    let profile = scratch("chromium-profile");
+    let out = Command::new(browser)
+        .args([
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--no-first-run",
+        ])
+        .arg(format!("--user-data-dir={}", profile.display()))
+        .args(["--virtual-time-budget=15000", "--dump-dom", url])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+#[test]
+fn the_ui_shows_policies_evaluations_and_comparisons_in_a_real_browser() {
+    let Some(browser) = chromium() else { return };
+    let app = crate::service::App::start(&scratch("ui"));
+    let policy = app.get("/v1/policies").json()["items"][0]["id"].clone();
+    let spec = json!({ "kind": "evaluate", "policy": policy,
+        "evaluation": { "episodes": 24, "seed_base": 77, "max_envs": 8 } });
+    let ids: Vec<i64> = (0..2)
+        .map(|_| {
+            let id = app.send("POST", "/v1/jobs", &spec).json()["id"]
+                .as_i64()
+                .unwrap();
+            app.wait_job(id, Duration::from_secs(120))["result"]["evaluation"]
+                .as_i64()
+                .unwrap()
+        })
+        .collect();
+    let base = format!("http://{}", app.addr);
+
+    let dom = rendered(&browser, &format!("{base}/#policies"));
+    assert!(dom.contains("data-ready=\"policies\""), "{dom}");
+    assert!(dom.contains(&format!("data-policy=\"{}\"", policy.as_str().unwrap())));
+
+    let dom = rendered(&browser, &format!("{base}/#evaluations/{}", ids[0]));
+    assert!(dom.contains(&format!("Evaluation {}", ids[0])), "{dom}");
+    let mean = app.get(&format!("/v1/evaluations/{}", ids[0])).json()["summary"]["rewards"]["mean"]
+        .clone();
+    let shown = format!(
+        "{:.3} ± {:.3}",
+        mean["mean"].as_f64().unwrap(),
+        mean["se"].as_f64().unwrap()
+    );
+    assert!(dom.contains(&shown), "Table 1 shows {shown}: {dom}");
+    assert!(dom.contains("Figure 4") && dom.contains("Figure 5") && dom.contains("<canvas"));
+
+    let dom = rendered(&browser, &format!("{base}/#compare/{},{}", ids[0], ids[1]));
+    assert!(
+        dom.contains(&format!("data-ready=\"compare/{},{}\"", ids[0], ids[1])),
+        "{dom}"
+    );
+    assert_eq!(
+        dom.matches("data-series=").count(),
+        4,
+        "two series in each of two histograms"
+    );
+    assert!(
+        dom.contains("Paired reward differences"),
+        "same seeds pair up: {dom}"
+    );
+}
