@@ -10,10 +10,11 @@ mod observations;
 mod policies;
 mod ui;
 
+use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 
 use axum::extract::{DefaultBodyLimit, FromRequest, FromRequestParts, State};
 use axum::http::request::Parts;
@@ -25,7 +26,8 @@ use axum::{Json, Router};
 pub use error::ApiError;
 
 use crate::jobs::{Library, Queue, QueueConfig};
-use crate::policy::EngineKind;
+use crate::policy::batch::{BatchConfig, Batcher};
+use crate::policy::{EngineKind, Policy};
 use crate::risk::report::{RiskReport, RiskRequest, report};
 use crate::store::Store;
 
@@ -53,6 +55,8 @@ pub struct ServiceConfig {
     pub seed: u64,
     /// Episodes an evaluation job commits at a time (what a crash can lose at most).
     pub chunk_episodes: usize,
+    /// How concurrent act requests for one policy are batched.
+    pub batch: BatchConfig,
 }
 
 /// What the handlers share.
@@ -62,7 +66,27 @@ pub struct AppState {
     token: Option<String>,
     ready: AtomicBool,
     next_seed: AtomicU64,
-    metrics: metrics::Metrics,
+    metrics: Arc<metrics::Metrics>,
+    batch: BatchConfig,
+    batchers: Mutex<HashMap<String, Arc<Batcher>>>,
+}
+
+impl AppState {
+    /// The batcher of a loaded policy's engine, made on first use.
+    fn batcher(&self, policy: &Policy) -> Arc<Batcher> {
+        let mut all = self.batchers.lock().expect("batchers lock");
+        if let Some(b) = all.get(&policy.file.sha256) {
+            return Arc::clone(b);
+        }
+        let metrics = Arc::clone(&self.metrics);
+        let b = Arc::new(Batcher::new(
+            Arc::clone(&policy.engine),
+            self.batch,
+            move |n| metrics.act_batch.observe(n as f64),
+        ));
+        all.insert(policy.file.sha256.clone(), Arc::clone(&b));
+        b
+    }
 }
 
 /// The running service: state, job workers, and the start-up import.
@@ -104,7 +128,9 @@ impl Service {
             token: cfg.token.clone(),
             ready: AtomicBool::new(false),
             next_seed: AtomicU64::new(cfg.seed),
-            metrics: metrics::Metrics::default(),
+            metrics: Arc::default(),
+            batch: cfg.batch,
+            batchers: Mutex::default(),
         });
         let s = Arc::clone(&state);
         let startup = tokio::spawn(async move {

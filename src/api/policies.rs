@@ -278,48 +278,42 @@ async fn decide(
     n: usize,
     mode: ActionMode,
     seed: Option<u64>,
-    to_world: impl Fn(Vec2) -> Vec2 + Send + 'static,
+    to_world: impl Fn(Vec2) -> Vec2,
 ) -> Result<ActResponse, ApiError> {
     let seed = seed.unwrap_or_else(|| s.next_seed.fetch_add(1, Ordering::Relaxed));
-    s.metrics.act_batch.observe(n as f64);
-    // Inference is CPU work: off the async runtime.
-    tokio::task::spawn_blocking(move || -> Result<ActResponse, ApiError> {
-        let out = policy
-            .engine
-            .run(&obs, n)
-            .map_err(|e| ApiError::Internal(e.to_string()))?;
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let (a, f) = (policy.file.actions, policy.file.features);
-        let actions = (0..n)
-            .map(|k| {
-                // The head runs in nalgebra, like Stage 2's rollouts, so served actions equal them.
-                let logits = policy.head.logits(&out.features[k * f..(k + 1) * f]);
-                debug_assert_eq!(logits.len(), a);
-                let action = select(&logits, mode, &mut rng);
-                let v = policy
-                    .file
-                    .scenario
-                    .actions
-                    .velocity_mps(action)
-                    .unwrap_or_default();
-                let w = to_world(v);
-                ActOutput {
-                    action,
-                    velocity_mps: [w.x, w.y],
-                    probabilities: softmax(&logits),
-                    value: out.value[k],
-                }
-            })
-            .collect();
-        Ok(ActResponse {
-            policy: policy.file.sha256.clone(),
-            mode,
-            seed,
-            actions,
+    let out = s
+        .batcher(&policy)
+        .run(obs, n)
+        .await
+        .map_err(|e| ApiError::Internal(e.to_string()))?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let f = policy.file.features;
+    let actions = (0..n)
+        .map(|k| {
+            // The head runs in nalgebra, like Stage 2's rollouts, so served actions equal them.
+            let logits = policy.head.logits(&out.features[k * f..(k + 1) * f]);
+            let action = select(&logits, mode, &mut rng);
+            let v = policy
+                .file
+                .scenario
+                .actions
+                .velocity_mps(action)
+                .unwrap_or_default();
+            let w = to_world(v);
+            ActOutput {
+                action,
+                velocity_mps: [w.x, w.y],
+                probabilities: softmax(&logits),
+                value: out.value[k],
+            }
         })
+        .collect();
+    Ok(ActResponse {
+        policy: policy.file.sha256.clone(),
+        mode,
+        seed,
+        actions,
     })
-    .await
-    .map_err(|e| ApiError::Internal(e.to_string()))?
 }
 
 pub async fn act(

@@ -218,6 +218,12 @@ pub struct ServeArgs {
     /// Episodes an evaluation job commits at a time: at most this much work is lost to a crash.
     #[arg(long, env = "CPTRL_CHUNK_EPISODES", default_value_t = 256, value_parser = clap::value_parser!(u64).range(1..=100_000))]
     chunk_episodes: u64,
+    /// Act requests for one policy are batched up to this many observations...
+    #[arg(long, env = "CPTRL_MAX_BATCH", default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..=4096))]
+    max_batch: u64,
+    /// ...or until the first has waited this long (ms).
+    #[arg(long, env = "CPTRL_MAX_DELAY_MS", default_value_t = 2.0)]
+    max_delay_ms: f64,
 }
 
 fn serve(a: ServeArgs) -> Result<()> {
@@ -238,6 +244,13 @@ fn serve(a: ServeArgs) -> Result<()> {
         engine: a.engine,
         seed: a.seed,
         chunk_episodes: a.chunk_episodes as usize,
+        batch: crate::policy::batch::BatchConfig {
+            max_batch: a.max_batch as usize,
+            max_delay: std::time::Duration::try_from_secs_f64(a.max_delay_ms / 1e3)
+                .ok()
+                .filter(|d| *d <= std::time::Duration::from_secs(1))
+                .context("--max-delay-ms must be in 0..=1000")?,
+        },
     };
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async move {

@@ -2,6 +2,7 @@
 //! running them ([`engine`]) and the policy head with action selection ([`head`]). The only
 //! module that knows tract.
 
+pub mod batch;
 pub mod build;
 pub mod contract;
 pub mod engine;

@@ -174,3 +174,53 @@ fn the_openapi_document_matches_the_router() {
         }
     }
 }
+
+/// Concurrent act requests are gathered into fewer engine calls, and each answer is what the
+/// request alone would get.
+#[test]
+fn concurrent_act_requests_are_batched_without_changing_answers() {
+    let app = App::start_with(&scratch("api-batch"), |c| {
+        c.batch.max_batch = 64;
+        c.batch.max_delay = std::time::Duration::from_millis(300);
+    });
+    let id = json(&http(app.addr, "GET", "/v1/policies", None).2)["items"][0]["id"]
+        .as_str()
+        .unwrap()
+        .to_owned();
+    let path = format!("/v1/policies/{id}/act");
+    let body = |k: usize| {
+        let obs: Vec<f32> = (0..4 * 32 * 32)
+            .map(|i| ((i * (k + 3)) % 17) as f32 / 17.0)
+            .collect();
+        let b64 = base64::engine::general_purpose::STANDARD.encode(
+            obs.iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect::<Vec<u8>>(),
+        );
+        serde_json::json!({ "observations": { "encoding": "f32_base64", "shape": [4, 32, 32], "data": b64 },
+            "mode": "greedy", "seed": k })
+        .to_string()
+    };
+    let addr = app.addr;
+    let together: Vec<serde_json::Value> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..8)
+            .map(|k| {
+                let (path, body) = (path.clone(), body(k));
+                s.spawn(move || json(&http(addr, "POST", &path, Some(&body)).2))
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    let metrics = http(app.addr, "GET", "/metrics", None).2;
+    let calls: u64 = metrics
+        .lines()
+        .find_map(|l| l.strip_prefix("cptrl_act_batch_size_count "))
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!(calls < 8, "8 concurrent requests took {calls} engine calls");
+    for (k, r) in together.iter().enumerate() {
+        let alone = json(&http(addr, "POST", &path, Some(&body(k))).2);
+        assert_eq!(r["actions"], alone["actions"], "request {k}");
+    }
+}

@@ -40,7 +40,12 @@ pub struct App {
 impl App {
     /// Serves `dir/cptrl.db` and `dir/models` with the test token, once the models are imported.
     pub fn start(dir: &Path) -> App {
-        let cfg = ServiceConfig {
+        Self::start_with(dir, |_| {})
+    }
+
+    /// As [`App::start`], with the config adjusted first.
+    pub fn start_with(dir: &Path, adjust: impl FnOnce(&mut ServiceConfig)) -> App {
+        let mut cfg = ServiceConfig {
             db: dir.join("cptrl.db"),
             models_dir: dir.join("models"),
             workers: 1,
@@ -48,7 +53,9 @@ impl App {
             engine: Default::default(),
             seed: 0,
             chunk_episodes: 16,
+            batch: Default::default(),
         };
+        adjust(&mut cfg);
         let (addr_tx, addr_rx) = std::sync::mpsc::channel();
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
         let thread = std::thread::spawn(move || {

@@ -1,0 +1,132 @@
+//! Dynamic batching, as in Triton: concurrent inference requests for one policy are gathered —
+//! up to `max_batch` observations, or until the first has waited `max_delay` — and run as one
+//! engine call, so throughput grows with load while a lone request waits at most `max_delay`.
+//! Results are those of separate calls: engines compute each observation independently of its
+//! batch (tested in `tests/it/policy.rs`).
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::sync::{mpsc, oneshot};
+
+use super::{InferenceEngine, Outputs, PolicyError};
+
+/// How requests are gathered.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BatchConfig {
+    /// Observations per engine call at most (a larger single request runs alone).
+    pub max_batch: usize,
+    /// How long the first request of a batch waits for company.
+    pub max_delay: Duration,
+}
+
+impl Default for BatchConfig {
+    /// 64 observations or 2 ms: a 126×126 batch of 64 fills the engine, and 2 ms is small
+    /// against one inference (~0.7 ms for the paper net at batch 1).
+    fn default() -> Self {
+        Self {
+            max_batch: 64,
+            max_delay: Duration::from_millis(2),
+        }
+    }
+}
+
+struct Request {
+    obs: Vec<f32>,
+    n: usize,
+    reply: oneshot::Sender<Result<Outputs, PolicyError>>,
+}
+
+/// The gatherer of one engine; cheap to share. Dropping every handle stops its task.
+pub struct Batcher {
+    tx: mpsc::Sender<Request>,
+}
+
+impl Batcher {
+    /// Spawns the gathering task on the current tokio runtime; `on_batch` hears each engine
+    /// call's observation count (for metrics).
+    pub fn new(
+        engine: Arc<dyn InferenceEngine>,
+        cfg: BatchConfig,
+        on_batch: impl Fn(usize) + Send + Sync + 'static,
+    ) -> Self {
+        let (tx, rx) = mpsc::channel(1024);
+        tokio::spawn(gather(engine, cfg, rx, on_batch));
+        Self { tx }
+    }
+
+    /// Runs `n` observations, batched with whatever else is waiting.
+    pub async fn run(&self, obs: Vec<f32>, n: usize) -> Result<Outputs, PolicyError> {
+        let (reply, answer) = oneshot::channel();
+        self.tx
+            .send(Request { obs, n, reply })
+            .await
+            .map_err(|_| PolicyError::Engine("the batcher stopped".into()))?;
+        answer
+            .await
+            .map_err(|_| PolicyError::Engine("the batcher dropped the request".into()))?
+    }
+}
+
+async fn gather(
+    engine: Arc<dyn InferenceEngine>,
+    cfg: BatchConfig,
+    mut rx: mpsc::Receiver<Request>,
+    on_batch: impl Fn(usize) + Send + Sync + 'static,
+) {
+    let mut pending: Option<Request> = None;
+    loop {
+        let first = match pending.take() {
+            Some(r) => r,
+            None => match rx.recv().await {
+                Some(r) => r,
+                None => return,
+            },
+        };
+        let deadline = tokio::time::Instant::now() + cfg.max_delay;
+        let mut total = first.n;
+        let mut batch = vec![first];
+        while total < cfg.max_batch {
+            match tokio::time::timeout_at(deadline, rx.recv()).await {
+                Ok(Some(r)) if total + r.n <= cfg.max_batch => {
+                    total += r.n;
+                    batch.push(r);
+                }
+                // Too big to join: it opens the next batch.
+                Ok(Some(r)) => {
+                    pending = Some(r);
+                    break;
+                }
+                Ok(None) | Err(_) => break,
+            }
+        }
+        on_batch(total);
+        let engine = Arc::clone(&engine);
+        let obs: Vec<f32> = batch.iter().flat_map(|r| r.obs.iter().copied()).collect();
+        let result = tokio::task::spawn_blocking(move || engine.run(&obs, total))
+            .await
+            .unwrap_or_else(|e| Err(PolicyError::Engine(e.to_string())));
+        match result {
+            Ok(out) => {
+                let (a, f) = (out.logits.len() / total, out.features.len() / total);
+                let mut at = 0;
+                for r in batch {
+                    let part = Outputs {
+                        n: r.n,
+                        logits: out.logits[at * a..(at + r.n) * a].to_vec(),
+                        value: out.value[at..at + r.n].to_vec(),
+                        features: out.features[at * f..(at + r.n) * f].to_vec(),
+                    };
+                    at += r.n;
+                    let _ = r.reply.send(Ok(part));
+                }
+            }
+            Err(e) => {
+                let msg = e.to_string();
+                for r in batch {
+                    let _ = r.reply.send(Err(PolicyError::Engine(msg.clone())));
+                }
+            }
+        }
+    }
+}
