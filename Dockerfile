@@ -22,5 +22,6 @@ WORKDIR /var/lib/cptrl
 ENV CPTRL_ADDR=0.0.0.0:8080 CPTRL_MODELS=/usr/share/cptrl/models CPTRL_DB=/var/lib/cptrl/cptrl.db
 VOLUME /var/lib/cptrl
 EXPOSE 8080
+HEALTHCHECK --interval=30s --timeout=5s --start-period=30s CMD ["cptrl", "healthcheck"]
 ENTRYPOINT ["cptrl"]
 CMD ["serve"]

@@ -2,6 +2,7 @@
 //! The learning commands (policy, train, stage2, evaluate, reproduce) live in [`learn`].
 
 mod learn;
+mod ops;
 
 use learn::{
     EvaluateArgs, PolicyCommand, Stage2Args, TrainArgs, evaluate, policy_inspect, policy_random,
@@ -18,7 +19,6 @@ use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use serde::{Deserialize, Serialize};
 
-use crate::policy::EngineKind;
 use crate::risk::Objective;
 use crate::risk::report::{RiskRequest, SampleInput, report};
 use crate::sim::orca::CircleExample;
@@ -42,7 +42,15 @@ pub struct Cli {
 enum Command {
     /// Runs the service: policies in SQLite, actions over HTTP, the job queue and the browser UI
     /// (see docs/API.md). Every flag is also an environment variable.
-    Serve(ServeArgs),
+    Serve(ops::ServeArgs),
+    /// Exits 0 when the service at ADDR answers `/livez` (for container health checks).
+    Healthcheck {
+        #[arg(long, env = "CPTRL_ADDR", default_value = "127.0.0.1:8080")]
+        addr: std::net::SocketAddr,
+    },
+    /// Benchmarks against a running service.
+    #[command(subcommand)]
+    Bench(ops::BenchCommand),
     /// CrowdSim episodes.
     #[command(subcommand)]
     Sim(SimCommand),
@@ -179,7 +187,9 @@ fn run(cli: Cli) -> Result<()> {
         Command::Risk { input, measure } => risk(input, measure),
         Command::Stage2(args) => stage2(args),
         Command::Train(args) => train(args),
-        Command::Serve(args) => serve(args),
+        Command::Serve(args) => ops::serve(args),
+        Command::Healthcheck { addr } => ops::healthcheck(addr),
+        Command::Bench(cmd) => ops::bench(cmd),
         Command::Reproduce {
             preset,
             config,
@@ -191,110 +201,6 @@ fn run(cli: Cli) -> Result<()> {
             policy_random(&out, size, seed)
         }
         Command::Evaluate(args) => evaluate(args),
-    }
-}
-
-#[derive(clap::Args, Debug)]
-pub struct ServeArgs {
-    #[arg(long, env = "CPTRL_ADDR", default_value = "127.0.0.1:8080")]
-    addr: std::net::SocketAddr,
-    /// The SQLite database (created, and migrated, when missing).
-    #[arg(long, env = "CPTRL_DB", default_value = "cptrl.db")]
-    db: PathBuf,
-    /// Folder of shipped `*.onnx` policies, imported at start (the same bytes only once).
-    #[arg(long, env = "CPTRL_MODELS", default_value = "models")]
-    models: PathBuf,
-    /// Job workers (default: the number of cores).
-    #[arg(long, env = "CPTRL_WORKERS")]
-    workers: Option<usize>,
-    /// Bearer token required by endpoints that change state. Required on a non-loopback address.
-    #[arg(long, env = "CPTRL_TOKEN", hide_env_values = true)]
-    token: Option<String>,
-    #[arg(long, env = "CPTRL_ENGINE", default_value = "tract")]
-    engine: EngineKind,
-    /// Seeds sampled actions of requests that give no seed.
-    #[arg(long, env = "CPTRL_SEED", default_value_t = 0)]
-    seed: u64,
-    /// Episodes an evaluation job commits at a time: at most this much work is lost to a crash.
-    #[arg(long, env = "CPTRL_CHUNK_EPISODES", default_value_t = 256, value_parser = clap::value_parser!(u64).range(1..=100_000))]
-    chunk_episodes: u64,
-    /// Act requests for one policy are batched up to this many observations...
-    #[arg(long, env = "CPTRL_MAX_BATCH", default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..=4096))]
-    max_batch: u64,
-    /// ...or until the first has waited this long (ms).
-    #[arg(long, env = "CPTRL_MAX_DELAY_MS", default_value_t = 2.0)]
-    max_delay_ms: f64,
-}
-
-fn serve(a: ServeArgs) -> Result<()> {
-    if a.token.is_none() && !a.addr.ip().is_loopback() {
-        bail!(
-            "refusing to serve on {} without a token: set CPTRL_TOKEN (or --token), or bind a loopback address",
-            a.addr
-        );
-    }
-    let workers = a.workers.unwrap_or_else(|| {
-        std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
-    });
-    let cfg = crate::api::ServiceConfig {
-        db: a.db.clone(),
-        models_dir: a.models.clone(),
-        workers,
-        token: a.token,
-        engine: a.engine,
-        seed: a.seed,
-        chunk_episodes: a.chunk_episodes as usize,
-        batch: crate::policy::batch::BatchConfig {
-            max_batch: a.max_batch as usize,
-            max_delay: std::time::Duration::try_from_secs_f64(a.max_delay_ms / 1e3)
-                .ok()
-                .filter(|d| *d <= std::time::Duration::from_secs(1))
-                .context("--max-delay-ms must be in 0..=1000")?,
-        },
-    };
-    let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
-    runtime.block_on(async move {
-        let service = crate::api::Service::start(cfg)
-            .await
-            .with_context(|| format!("opening {}", a.db.display()))?;
-        let server = crate::api::Server::bind(a.addr, std::sync::Arc::clone(&service.state))
-            .await
-            .with_context(|| format!("binding {}", a.addr))?;
-        eprintln!(
-            "cptrl serving on http://{} (database {}, models from {}, {workers} job workers)",
-            server.local_addr,
-            a.db.display(),
-            a.models.display()
-        );
-        server
-            .run_until_stopped(shutdown_signal())
-            .await
-            .context("serving")?;
-        eprintln!("stopping: running jobs checkpoint and return to the queue");
-        service.shutdown().await;
-        Ok(())
-    })
-}
-
-/// Resolves on ctrl-c or SIGTERM.
-async fn shutdown_signal() {
-    let ctrl_c = async {
-        let _ = tokio::signal::ctrl_c().await;
-    };
-    #[cfg(unix)]
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(_) => std::future::pending::<()>().await,
-        }
-    };
-    #[cfg(not(unix))]
-    let term = std::future::pending::<()>();
-    tokio::select! {
-        _ = ctrl_c => {}
-        _ = term => {}
     }
 }
 

@@ -108,6 +108,17 @@ fn a_sigkilled_server_loses_no_committed_episodes() {
         std::thread::sleep(Duration::from_millis(50));
     };
     assert_eq!(done["attempts"], 2);
+    let health = |a: SocketAddr| {
+        Command::new(env!("CARGO_BIN_EXE_cptrl"))
+            .args(["healthcheck", "--addr", &a.to_string()])
+            .status()
+            .unwrap()
+            .success()
+    };
+    assert!(
+        health(addr),
+        "the Docker HEALTHCHECK command passes on a live server"
+    );
     // The same evaluation again, uninterrupted, is the truth the resumed one must equal.
     let again = post_json(addr, "/v1/jobs", &spec)["id"].as_i64().unwrap();
     let t = Instant::now();
@@ -131,6 +142,7 @@ fn a_sigkilled_server_loses_no_committed_episodes() {
     assert_eq!(resumed, fresh);
     child.kill().unwrap();
     child.wait().unwrap();
+    assert!(!health(addr), "and fails once it is gone");
 }
 
 /// Debian's Chromium, or `CHROMIUM`; CI installs it (`.ci/run`), where its absence fails.

@@ -1,0 +1,295 @@
+//! The service's commands: `serve`, the container `healthcheck`, and `bench act`, a load
+//! generator that drives a running service from a second process.
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::{SocketAddr, TcpStream};
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use base64::Engine;
+
+use crate::policy::{EngineKind, Policy};
+
+#[derive(clap::Args, Debug)]
+pub struct ServeArgs {
+    #[arg(long, env = "CPTRL_ADDR", default_value = "127.0.0.1:8080")]
+    addr: std::net::SocketAddr,
+    /// The SQLite database (created, and migrated, when missing).
+    #[arg(long, env = "CPTRL_DB", default_value = "cptrl.db")]
+    db: PathBuf,
+    /// Folder of shipped `*.onnx` policies, imported at start (the same bytes only once).
+    #[arg(long, env = "CPTRL_MODELS", default_value = "models")]
+    models: PathBuf,
+    /// Job workers (default: the number of cores).
+    #[arg(long, env = "CPTRL_WORKERS")]
+    workers: Option<usize>,
+    /// Bearer token required by endpoints that change state. Required on a non-loopback address.
+    #[arg(long, env = "CPTRL_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    #[arg(long, env = "CPTRL_ENGINE", default_value = "tract")]
+    engine: EngineKind,
+    /// Seeds sampled actions of requests that give no seed.
+    #[arg(long, env = "CPTRL_SEED", default_value_t = 0)]
+    seed: u64,
+    /// Episodes an evaluation job commits at a time: at most this much work is lost to a crash.
+    #[arg(long, env = "CPTRL_CHUNK_EPISODES", default_value_t = 256, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+    chunk_episodes: u64,
+    /// Act requests for one policy are batched up to this many observations...
+    #[arg(long, env = "CPTRL_MAX_BATCH", default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..=4096))]
+    max_batch: u64,
+    /// ...or until the first has waited this long (ms).
+    #[arg(long, env = "CPTRL_MAX_DELAY_MS", default_value_t = 2.0)]
+    max_delay_ms: f64,
+}
+
+pub(super) fn serve(a: ServeArgs) -> Result<()> {
+    if a.token.is_none() && !a.addr.ip().is_loopback() {
+        bail!(
+            "refusing to serve on {} without a token: set CPTRL_TOKEN (or --token), or bind a loopback address",
+            a.addr
+        );
+    }
+    let workers = a.workers.unwrap_or_else(|| {
+        std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
+    });
+    let cfg = crate::api::ServiceConfig {
+        db: a.db.clone(),
+        models_dir: a.models.clone(),
+        workers,
+        token: a.token,
+        engine: a.engine,
+        seed: a.seed,
+        chunk_episodes: a.chunk_episodes as usize,
+        batch: crate::policy::batch::BatchConfig {
+            max_batch: a.max_batch as usize,
+            max_delay: std::time::Duration::try_from_secs_f64(a.max_delay_ms / 1e3)
+                .ok()
+                .filter(|d| *d <= std::time::Duration::from_secs(1))
+                .context("--max-delay-ms must be in 0..=1000")?,
+        },
+    };
+    let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+    runtime.block_on(async move {
+        let service = crate::api::Service::start(cfg)
+            .await
+            .with_context(|| format!("opening {}", a.db.display()))?;
+        let server = crate::api::Server::bind(a.addr, std::sync::Arc::clone(&service.state))
+            .await
+            .with_context(|| format!("binding {}", a.addr))?;
+        eprintln!(
+            "cptrl serving on http://{} (database {}, models from {}, {workers} job workers)",
+            server.local_addr,
+            a.db.display(),
+            a.models.display()
+        );
+        server
+            .run_until_stopped(shutdown_signal())
+            .await
+            .context("serving")?;
+        eprintln!("stopping: running jobs checkpoint and return to the queue");
+        service.shutdown().await;
+        Ok(())
+    })
+}
+
+/// Resolves on ctrl-c or SIGTERM.
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {}
+        _ = term => {}
+    }
+}
+
+pub(super) fn healthcheck(addr: SocketAddr) -> Result<()> {
+    let mut s = TcpStream::connect_timeout(&addr, Duration::from_secs(2))
+        .with_context(|| format!("connecting to {addr}"))?;
+    s.set_read_timeout(Some(Duration::from_secs(2)))?;
+    write!(
+        s,
+        "GET /livez HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
+    )?;
+    let mut line = String::new();
+    BufReader::new(s).read_line(&mut line)?;
+    if line.split(' ').nth(1) != Some("200") {
+        bail!("{addr}/livez answered {line:?}");
+    }
+    Ok(())
+}
+
+#[derive(clap::Subcommand, Debug)]
+pub enum BenchCommand {
+    /// Loads `POST /v1/policies/{id}/act` with batch-1 base64 observations from CONCURRENCY
+    /// keep-alive connections, and times the bare engine on the same model for reference.
+    Act {
+        #[arg(long, default_value = "127.0.0.1:8080")]
+        addr: SocketAddr,
+        /// The served policy's ONNX file (its id is its SHA-256; the bare engine runs it too).
+        #[arg(long)]
+        policy: PathBuf,
+        /// Comma-separated client counts.
+        #[arg(long, default_value = "1,16,256")]
+        concurrency: String,
+        /// Seconds per client count.
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+    },
+}
+
+pub(super) fn bench(cmd: BenchCommand) -> Result<()> {
+    let BenchCommand::Act {
+        addr,
+        policy,
+        concurrency,
+        seconds,
+    } = cmd;
+    let p = Policy::load(&policy, EngineKind::Tract)?;
+    let f = &p.file;
+    let obs: Vec<f32> = (0..f.frames * f.height_px * f.width_px)
+        .map(|i| ((i * 7) % 13) as f32 / 13.0)
+        .collect();
+    let b64 = base64::engine::general_purpose::STANDARD.encode(
+        obs.iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect::<Vec<u8>>(),
+    );
+    let body = serde_json::json!({
+        "observations": {"encoding": "f32_base64", "shape": [f.frames, f.height_px, f.width_px], "data": b64},
+        "mode": "greedy"
+    })
+    .to_string();
+    let path = format!("/v1/policies/{}/act", f.sha256);
+    let window = Duration::from_secs_f64(seconds);
+    let mut rows = vec![];
+    for c in concurrency.split(',') {
+        let clients: usize = c.trim().parse().context("--concurrency: numbers")?;
+        rows.push(load(addr, &path, &body, clients, window)?);
+    }
+    // The bare engine on this machine, batch 1 and batch 64, for the ratio.
+    let engine_rate = |batch: usize| -> Result<f64> {
+        let input: Vec<f32> = obs
+            .iter()
+            .copied()
+            .cycle()
+            .take(obs.len() * batch)
+            .collect();
+        let t = Instant::now();
+        let mut n = 0usize;
+        while t.elapsed() < window / 2 {
+            p.engine.run(&input, batch)?;
+            n += batch;
+        }
+        Ok(n as f64 / t.elapsed().as_secs_f64())
+    };
+    let report = serde_json::json!({
+        "policy": f.sha256,
+        "observation": [f.frames, f.height_px, f.width_px],
+        "server": rows,
+        "bare_engine_obs_per_s": {"batch_1": engine_rate(1)?, "batch_64": engine_rate(64)?},
+    });
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}
+
+/// One keep-alive request; returns the status.
+fn post(conn: &mut BufReader<TcpStream>, path: &str, body: &str) -> Result<u16> {
+    write!(
+        conn.get_mut(),
+        "POST {path} HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
+        body.len()
+    )?;
+    let mut status = 0;
+    let mut length = 0usize;
+    let mut line = String::new();
+    loop {
+        line.clear();
+        if conn.read_line(&mut line)? == 0 {
+            bail!("the server closed the connection");
+        }
+        let l = line.trim_end();
+        if l.is_empty() {
+            break;
+        }
+        if status == 0 {
+            status = l
+                .split(' ')
+                .nth(1)
+                .and_then(|s| s.parse().ok())
+                .unwrap_or(0);
+        } else if let Some(v) = l.to_ascii_lowercase().strip_prefix("content-length: ") {
+            length = v.parse()?;
+        }
+    }
+    let mut sink = vec![0u8; length];
+    conn.read_exact(&mut sink)?;
+    Ok(status)
+}
+
+fn load(
+    addr: SocketAddr,
+    path: &str,
+    body: &str,
+    clients: usize,
+    window: Duration,
+) -> Result<serde_json::Value> {
+    let start = Instant::now();
+    let results: Vec<Result<(Vec<f64>, usize)>> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..clients)
+            .map(|_| {
+                s.spawn(move || -> Result<(Vec<f64>, usize)> {
+                    let mut conn = BufReader::new(TcpStream::connect(addr)?);
+                    conn.get_ref().set_nodelay(true)?;
+                    let (mut lat, mut errors) = (vec![], 0);
+                    while start.elapsed() < window {
+                        let t = Instant::now();
+                        if post(&mut conn, path, body)? == 200 {
+                            lat.push(t.elapsed().as_secs_f64() * 1e3);
+                        } else {
+                            errors += 1;
+                        }
+                    }
+                    Ok((lat, errors))
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("client thread"))
+            .collect()
+    });
+    let wall = start.elapsed().as_secs_f64();
+    let mut lat = vec![];
+    let mut errors = 0;
+    for r in results {
+        let (l, e) = r?;
+        lat.extend(l);
+        errors += e;
+    }
+    lat.sort_by(f64::total_cmp);
+    let q = |p: f64| {
+        lat.get(((lat.len() as f64 - 1.0) * p).round() as usize)
+            .copied()
+    };
+    Ok(serde_json::json!({
+        "clients": clients,
+        "requests": lat.len(),
+        "errors": errors,
+        "requests_per_s": lat.len() as f64 / wall,
+        "p50_ms": q(0.5),
+        "p99_ms": q(0.99),
+    }))
+}
