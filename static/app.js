@@ -57,7 +57,7 @@ async function showTab(route) {
   if (arg && tab === "compare") {
     const ids = arg.split(",");
     document.querySelectorAll("#compare-picks input").forEach((c) => (c.checked = ids.includes(c.value)));
-    await runCompare();
+    await runCompare(ids);
   }
   document.body.dataset.ready = route;
 }
@@ -141,8 +141,10 @@ function renderJobs() {
 
 // Live progress: every job's changes as Server-Sent Events, subscribed once the Jobs tab opens.
 let events = null;
+// `?live=0` turns live updates off (pages that must finish loading: headless snapshots).
+const live = new URLSearchParams(location.search).get("live") !== "0";
 function subscribeJobs() {
-  if (events) return;
+  if (events || !live) return;
   events = new EventSource("/v1/events");
   events.addEventListener("job", onJobEvent);
 }
@@ -237,6 +239,20 @@ function lineChart(title, xs, ys, w = 420, h = 220) {
   return root;
 }
 
+// Marks the best cell of each numeric column (lowest time, highest everything else).
+function markBest(table) {
+  const rows = [...table.querySelectorAll("tbody tr")];
+  if (rows.length < 2) return table;
+  const heads = [...table.querySelectorAll("thead th")].map((h) => h.textContent);
+  heads.forEach((h, c) => {
+    if (c === 0) return;
+    const vals = rows.map((r) => parseFloat(r.children[c].textContent));
+    const best = h.startsWith("Time") ? Math.min(...vals) : Math.max(...vals);
+    rows.forEach((r, i) => { if (vals[i] === best) r.children[c].classList.add("best"); });
+  });
+  return table;
+}
+
 function tables(rows) {
   const t1 = el("table", { class: "table1" },
     el("thead", {}, el("tr", {}, ...["Model", "Mean", "Median", "0.01-quantile", "CPT", "CVaR 0.25"].map((h) => el("th", {}, h)))),
@@ -248,7 +264,7 @@ function tables(rows) {
     el("tbody", {}, ...rows.map(([label, s]) => el("tr", {},
       el("td", {}, label), el("td", { class: "num" }, pm(s.behaviour.progress_m, 2)), el("td", { class: "num" }, pm(s.behaviour.time_s, 2)),
       el("td", { class: "num" }, pm(s.behaviour.velocity_mps)), el("td", { class: "num" }, fmt(s.behaviour.success))))));
-  return [el("h3", {}, "Rewards (Table 1)"), t1, el("h3", {}, "Behaviour (Table 2)"), t2];
+  return [el("h3", {}, "Rewards (Table 1)"), markBest(t1), el("h3", {}, "Behaviour (Table 2)"), markBest(t2)];
 }
 
 // ---- evaluations ----
@@ -283,12 +299,29 @@ async function openEvaluation(id) {
   parts.push(charts);
   const idx = el("input", { type: "number", min: 0, value: 0, id: "replay-idx" });
   const canvas = el("canvas", { width: 360, height: 360, id: "replay" });
-  parts.push(el("h3", {}, "Episode replay"), el("div", {}, "Episode ", idx, " ", el("button", { onclick: () => replay(id, Number(idx.value), canvas) }, "play")), canvas);
+  const view = el("canvas", { width: 256, height: 256, id: "replay-observation", title: "the robot's newest observation frame" });
+  parts.push(el("h3", {}, "Episode replay"), el("div", {}, "Episode ", idx, " ", el("button", { onclick: () => replay(id, Number(idx.value), canvas, view) }, "play")),
+    el("div", { class: "charts" }, canvas, view));
   out.replaceChildren(...parts);
 }
 
-async function replay(id, idx, canvas) {
-  const r = await api(`/v1/evaluations/${id}/episodes/${idx}/trajectory`);
+// The robot's observation frame (grey bytes) scaled onto a canvas.
+function drawFrame(canvas, shape, b64) {
+  const [h, w] = shape;
+  const bytes = Uint8Array.from(atob(b64), (c) => c.charCodeAt(0));
+  const img = new ImageData(w, h);
+  bytes.forEach((v, i) => img.data.set([v, v, v, 255], 4 * i));
+  const off = document.createElement("canvas");
+  off.width = w;
+  off.height = h;
+  off.getContext("2d").putImageData(img, 0, 0);
+  const ctx = canvas.getContext("2d");
+  ctx.imageSmoothingEnabled = false;
+  ctx.drawImage(off, 0, 0, canvas.width, canvas.height);
+}
+
+async function replay(id, idx, canvas, view) {
+  const r = await api(`/v1/evaluations/${id}/episodes/${idx}/trajectory?frames=true`);
   const t = r.trajectory;
   const ctx = canvas.getContext("2d");
   const all = t.steps.flatMap((s) => [s.robot, ...s.peds]).concat([t.start, t.goal]);
@@ -311,6 +344,7 @@ async function replay(id, idx, canvas) {
     disc(s.robot, t.robot_radius_m, "#3b82f6");
     ctx.fillStyle = "#000";
     ctx.fillText(`t = ${fmt(s.time_s, 2)} s · ${r.outcome.outcome}`, 8, 14);
+    if (r.frames_u8_base64) drawFrame(view, r.frame_shape, r.frames_u8_base64[k]);
     if (++k < t.steps.length) setTimeout(frame, 80);
   };
   frame();
@@ -324,10 +358,11 @@ async function loadCompare() {
       ` ${e.id}: ${e.policy_name || short(e.policy_id)} ${e.objective ? `(${e.objective})` : ""} · peds ${JSON.stringify(e.config.peds)} · ${e.episodes_done} episodes`)));
 }
 
-$("#compare-go").addEventListener("click", runCompare);
+$("#compare-go").addEventListener("click", () => runCompare());
 
-async function runCompare() {
-  const ids = [...document.querySelectorAll("#compare-picks input:checked")].map((c) => c.value);
+// Compares `order` (the route's order) or the checked evaluations in list order.
+async function runCompare(order) {
+  const ids = order || [...document.querySelectorAll("#compare-picks input:checked")].map((c) => c.value);
   if (!ids.length) return showError("pick at least one evaluation");
   const c = await api(`/v1/compare?evaluations=${ids.join(",")}&bins=30`);
   const label = (it) => `${it.evaluation.objective || it.evaluation.policy_name || short(it.evaluation.policy_id)} #${it.evaluation.id}`;

@@ -7,6 +7,7 @@ use axum::Json;
 use axum::extract::{Path, Query, State};
 use axum::http::header;
 use axum::response::{IntoResponse, Response};
+use base64::Engine;
 use serde::{Deserialize, Serialize};
 
 use super::{ApiError, AppState};
@@ -258,18 +259,32 @@ pub async fn episodes(
 }
 
 #[derive(Serialize)]
-pub struct Replay {
+pub struct ReplayView {
     outcome: EpisodeOutcome,
     /// Whether the re-simulated outcome equals the stored one (it must, bit for bit).
     matches_stored: bool,
     trajectory: Trajectory,
+    /// With `frames=true`: `[height, width]` and each step's newest observation frame as
+    /// base64 bytes (grey level × 255), reset frame first.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    frame_shape: Option<[usize; 2]>,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    frames_u8_base64: Vec<String>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReplayQuery {
+    #[serde(default)]
+    frames: bool,
 }
 
 /// Re-simulates episode `idx` from its seed with the evaluated policy.
 pub async fn trajectory(
     State(s): State<Arc<AppState>>,
     Path((id, idx)): Path<(i64, usize)>,
-) -> Result<Json<Replay>, ApiError> {
+    Query(q): Query<ReplayQuery>,
+) -> Result<Json<ReplayView>, ApiError> {
     let r = row(&s, id).await?;
     let episodes = s.library.store().episodes(id).await?;
     let stored = *episodes.get(idx).ok_or_else(|| {
@@ -281,15 +296,29 @@ pub async fn trajectory(
     let cfg: EvalConfig =
         serde_json::from_str(&r.config).map_err(|e| ApiError::Internal(e.to_string()))?;
     let policy = s.library.get(&r.policy_id).await?;
-    let (outcome, trajectory) =
-        tokio::task::spawn_blocking(move || replay(&policy, &cfg, stored.seed))
+    let shape = [policy.file.height_px, policy.file.width_px];
+    let replayed =
+        tokio::task::spawn_blocking(move || replay(&policy, &cfg, stored.seed, q.frames))
             .await
             .map_err(|e| ApiError::Internal(e.to_string()))?
             .map_err(|e| ApiError::Internal(e.to_string()))?;
-    Ok(Json(Replay {
-        matches_stored: outcome == stored,
-        outcome,
-        trajectory,
+    let b64 = base64::engine::general_purpose::STANDARD;
+    Ok(Json(ReplayView {
+        matches_stored: replayed.outcome == stored,
+        outcome: replayed.outcome,
+        trajectory: replayed.trajectory,
+        frame_shape: q.frames.then_some(shape),
+        frames_u8_base64: replayed
+            .frames
+            .iter()
+            .map(|f| {
+                let bytes: Vec<u8> = f
+                    .iter()
+                    .map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
+                    .collect();
+                b64.encode(bytes)
+            })
+            .collect(),
     }))
 }
 

@@ -244,13 +244,23 @@ pub fn rollout<'a>(policy: &'a Policy, cfg: &EvalConfig) -> Rollout<'a> {
     }
 }
 
+/// A re-simulated episode: its outcome, every agent's position per step, and (when asked) the
+/// newest observation frame at each step, as the policy saw it.
+pub struct Replay {
+    pub outcome: EpisodeOutcome,
+    pub trajectory: crate::sim::Trajectory,
+    /// `height · width` grey levels per step, reset frame first; empty unless asked for.
+    pub frames: Vec<Vec<f32>>,
+}
+
 /// Re-simulates episode `seed` of an evaluation under `cfg`, recording every agent's position:
 /// the same seed gives the same episode, bit for bit, as in the evaluation itself.
 pub fn replay(
     policy: &Policy,
     cfg: &EvalConfig,
     seed: u64,
-) -> Result<(EpisodeOutcome, crate::sim::Trajectory), EvalError> {
+    with_frames: bool,
+) -> Result<Replay, EvalError> {
     let roll = rollout(policy, cfg);
     let mut env = Env::new(Arc::clone(&roll.scenario))?;
     env.world_mut().set_recording(true);
@@ -258,7 +268,11 @@ pub fn replay(
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     rng.set_stream(ACTION_STREAM);
     let mut obs = vec![0.0f32; roll.scenario.observation.len()];
+    let mut frames = vec![];
     loop {
+        if with_frames {
+            frames.push(env.newest_frame().to_vec());
+        }
         env.write_observation(&mut obs);
         let out = policy.engine.run(&obs, 1)?;
         let action = select(&policy.head.logits(&out.features), cfg.mode, &mut rng);
@@ -266,9 +280,13 @@ pub fn replay(
             break;
         }
     }
+    if with_frames {
+        frames.push(env.newest_frame().to_vec());
+    }
     let world = env.world();
-    Ok((
-        world.outcome().expect("the episode ended"),
-        world.trajectory().clone(),
-    ))
+    Ok(Replay {
+        outcome: world.outcome().expect("the episode ended"),
+        trajectory: world.trajectory().clone(),
+        frames,
+    })
 }

@@ -159,8 +159,8 @@ fn chromium() -> Option<String> {
     None
 }
 
-/// The page's DOM after its scripts ran, from headless Chromium.
-fn rendered(browser: &str, url: &str) -> String {
+/// Headless Chromium on `url` once its scripts ran: `--dump-dom` or `--screenshot=…`.
+fn chromium_run(browser: &str, url: &str, what: &str) -> Vec<u8> {
     let profile = scratch("chromium-profile");
     let out = Command::new(browser)
         .args([
@@ -170,7 +170,12 @@ fn rendered(browser: &str, url: &str) -> String {
             "--no-first-run",
         ])
         .arg(format!("--user-data-dir={}", profile.display()))
-        .args(["--virtual-time-budget=15000", "--dump-dom", url])
+        .args([
+            "--window-size=1280,1800",
+            "--virtual-time-budget=15000",
+            what,
+            url,
+        ])
         .output()
         .unwrap();
     assert!(
@@ -178,7 +183,21 @@ fn rendered(browser: &str, url: &str) -> String {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    String::from_utf8(out.stdout).unwrap()
+    out.stdout
+}
+
+/// The page's DOM after its scripts ran; a screenshot of it is kept under
+/// `target/tmp/ui-screenshots/` as a test artifact.
+fn rendered(browser: &str, url: &str, shot: &str) -> String {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("ui-screenshots");
+    std::fs::create_dir_all(&dir).unwrap();
+    let png = dir.join(format!("{shot}.png"));
+    chromium_run(browser, url, &format!("--screenshot={}", png.display()));
+    assert!(
+        std::fs::metadata(&png).unwrap().len() > 1000,
+        "a screenshot of {url}"
+    );
+    String::from_utf8(chromium_run(browser, url, "--dump-dom")).unwrap()
 }
 
 #[test]
@@ -200,11 +219,15 @@ fn the_ui_shows_policies_evaluations_and_comparisons_in_a_real_browser() {
         .collect();
     let base = format!("http://{}", app.addr);
 
-    let dom = rendered(&browser, &format!("{base}/#policies"));
+    let dom = rendered(&browser, &format!("{base}/#policies"), "policies");
     assert!(dom.contains("data-ready=\"policies\""), "{dom}");
     assert!(dom.contains(&format!("data-policy=\"{}\"", policy.as_str().unwrap())));
 
-    let dom = rendered(&browser, &format!("{base}/#evaluations/{}", ids[0]));
+    let dom = rendered(
+        &browser,
+        &format!("{base}/#evaluations/{}", ids[0]),
+        "evaluation",
+    );
     assert!(dom.contains(&format!("Evaluation {}", ids[0])), "{dom}");
     let mean = app.get(&format!("/v1/evaluations/{}", ids[0])).json()["summary"]["rewards"]["mean"]
         .clone();
@@ -216,7 +239,11 @@ fn the_ui_shows_policies_evaluations_and_comparisons_in_a_real_browser() {
     assert!(dom.contains(&shown), "Table 1 shows {shown}: {dom}");
     assert!(dom.contains("Figure 4") && dom.contains("Figure 5") && dom.contains("<canvas"));
 
-    let dom = rendered(&browser, &format!("{base}/#compare/{},{}", ids[0], ids[1]));
+    let dom = rendered(
+        &browser,
+        &format!("{base}/#compare/{},{}", ids[0], ids[1]),
+        "compare",
+    );
     assert!(
         dom.contains(&format!("data-ready=\"compare/{},{}\"", ids[0], ids[1])),
         "{dom}"
@@ -230,4 +257,12 @@ fn the_ui_shows_policies_evaluations_and_comparisons_in_a_real_browser() {
         dom.contains("Paired reward differences"),
         "same seeds pair up: {dom}"
     );
+    assert!(
+        dom.contains("class=\"num best\""),
+        "the best value per column is marked"
+    );
+
+    // The live SSE connection would keep the page loading forever: snapshot it without.
+    let dom = rendered(&browser, &format!("{base}/?live=0#jobs"), "jobs");
+    assert!(dom.contains("data-status=\"succeeded\""), "{dom}");
 }

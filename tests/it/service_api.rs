@@ -6,6 +6,7 @@
 use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
+use base64::Engine;
 use cptrl::eval::{EvalConfig, evaluate};
 use cptrl::policy::build::{HeadStyle, Naming};
 use cptrl::policy::{ActionMode, Policy};
@@ -215,10 +216,24 @@ fn an_evaluation_job_stores_exactly_the_in_process_episodes() {
 
     let replay = app
         .get(&format!(
-            "/v1/evaluations/{evaluation}/episodes/3/trajectory"
+            "/v1/evaluations/{evaluation}/episodes/3/trajectory?frames=true"
         ))
         .json();
     assert_eq!(replay["matches_stored"], true);
+    // The replay's first frame is the one the simulator renders at that seed's reset.
+    let mut env = Env::new(std::sync::Arc::new(tiny_scenario())).unwrap();
+    env.reset(stored[3].seed).unwrap();
+    let expected: Vec<u8> = env
+        .newest_frame()
+        .iter()
+        .map(|v| (v * 255.0).round() as u8)
+        .collect();
+    let frames = replay["frames_u8_base64"].as_array().unwrap();
+    assert_eq!(frames.len() as u32, stored[3].steps + 1);
+    let first = base64::engine::general_purpose::STANDARD
+        .decode(frames[0].as_str().unwrap())
+        .unwrap();
+    assert_eq!(first, expected);
     assert_eq!(
         replay["trajectory"]["steps"].as_array().unwrap().len() as u32,
         stored[3].steps + 1
