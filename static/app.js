@@ -303,6 +303,7 @@ async function openEvaluation(id) {
   parts.push(el("h3", {}, "Episode replay"), el("div", {}, "Episode ", idx, " ", el("button", { onclick: () => replay(id, Number(idx.value), canvas, view) }, "play")),
     el("div", { class: "charts" }, canvas, view));
   out.replaceChildren(...parts);
+  if (d.episodes_done > 0) await replay(id, 0, canvas, view);
 }
 
 // The robot's observation frame (grey bytes) scaled onto a canvas.
