@@ -38,8 +38,9 @@ pub struct ServeArgs {
     /// Act requests for one policy are batched up to this many observations...
     #[arg(long, env = "CPTRL_MAX_BATCH", default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..=4096))]
     max_batch: u64,
-    /// ...or until the first has waited this long (ms).
-    #[arg(long, env = "CPTRL_MAX_DELAY_MS", default_value_t = 2.0)]
+    /// ...or until the first has waited this long (ms); 0 batches what queued while the engine
+    /// was busy, adding no latency.
+    #[arg(long, env = "CPTRL_MAX_DELAY_MS", default_value_t = 0.0)]
     max_delay_ms: f64,
 }
 

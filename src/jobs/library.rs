@@ -137,8 +137,17 @@ impl Library {
         Ok(self.remember(Arc::new(policy)))
     }
 
-    /// Resolves an id or alias to a policy id.
+    /// Resolves an id or alias to a policy id. A loaded policy's id answers without the
+    /// database (aliases can never look like ids, so none can shadow it).
     pub async fn resolve(&self, id_or_alias: &str) -> Result<String, LibraryError> {
+        if self
+            .cache
+            .lock()
+            .expect("cache lock")
+            .contains_key(id_or_alias)
+        {
+            return Ok(id_or_alias.to_owned());
+        }
         self.store
             .resolve(id_or_alias)
             .await?

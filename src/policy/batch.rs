@@ -1,6 +1,7 @@
 //! Dynamic batching, as in Triton: concurrent inference requests for one policy are gathered —
-//! up to `max_batch` observations, or until the first has waited `max_delay` — and run as one
-//! engine call, so throughput grows with load while a lone request waits at most `max_delay`.
+//! up to `max_batch` observations, or until the first has waited `max_delay` (by default none:
+//! what queued while the engine was busy) — and run as one engine call, so throughput grows
+//! with load while a lone request waits at most `max_delay`.
 //! Results are those of separate calls: engines compute each observation independently of its
 //! batch (tested in `tests/it/policy.rs`).
 
@@ -21,12 +22,12 @@ pub struct BatchConfig {
 }
 
 impl Default for BatchConfig {
-    /// 64 observations or 2 ms: a 126×126 batch of 64 fills the engine, and 2 ms is small
-    /// against one inference (~0.7 ms for the paper net at batch 1).
+    /// 64 observations, no added delay: requests that arrive while the engine is busy with a
+    /// batch form the next one, so a lone request pays nothing and a loaded server still batches.
     fn default() -> Self {
         Self {
             max_batch: 64,
-            max_delay: Duration::from_millis(2),
+            max_delay: Duration::ZERO,
         }
     }
 }
@@ -87,7 +88,16 @@ async fn gather(
         let mut total = first.n;
         let mut batch = vec![first];
         while total < cfg.max_batch {
-            match tokio::time::timeout_at(deadline, rx.recv()).await {
+            let next = if cfg.max_delay.is_zero() {
+                // Only what is already waiting.
+                match rx.try_recv() {
+                    Ok(r) => Ok(Some(r)),
+                    Err(_) => break,
+                }
+            } else {
+                tokio::time::timeout_at(deadline, rx.recv()).await
+            };
+            match next {
                 Ok(Some(r)) if total + r.n <= cfg.max_batch => {
                     total += r.n;
                     batch.push(r);
