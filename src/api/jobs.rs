@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 use tokio_stream::wrappers::BroadcastStream;
 use tokio_stream::{Stream, StreamExt};
 
-use super::policies::{MAX_PAGE, Page};
+use super::policies::{Page, page_limit};
 use super::{ApiError, ApiJson, AppState, Authorized};
 use crate::jobs::{JobEvent, JobSpec, ProgressDetail, event};
 use crate::store::{JobRow, JobStatus};
@@ -104,13 +104,7 @@ pub async fn list(
     State(s): State<Arc<AppState>>,
     Query(q): Query<ListQuery>,
 ) -> Result<Json<Page<JobView>>, ApiError> {
-    let limit = q.limit.unwrap_or(50);
-    if !(1..=MAX_PAGE).contains(&limit) {
-        return Err(ApiError::invalid(
-            "limit",
-            format!("limit must be in 1..={MAX_PAGE}, got {limit}"),
-        ));
-    }
+    let limit = page_limit(q.limit)?;
     let status = q
         .status
         .map(|st| st.parse::<JobStatus>())

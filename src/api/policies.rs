@@ -72,6 +72,18 @@ pub struct ListQuery {
 
 pub const MAX_PAGE: i64 = 200;
 
+/// A page size: 50 unless asked, at most [`MAX_PAGE`].
+pub fn page_limit(limit: Option<i64>) -> Result<i64, ApiError> {
+    let limit = limit.unwrap_or(50);
+    if !(1..=MAX_PAGE).contains(&limit) {
+        return Err(ApiError::invalid(
+            "limit",
+            format!("limit must be in 1..={MAX_PAGE}, got {limit}"),
+        ));
+    }
+    Ok(limit)
+}
+
 #[derive(Serialize)]
 pub struct Page<T> {
     pub items: Vec<T>,
@@ -83,13 +95,7 @@ pub async fn list(
     State(s): State<Arc<AppState>>,
     Query(q): Query<ListQuery>,
 ) -> Result<Json<Page<PolicyView>>, ApiError> {
-    let limit = q.limit.unwrap_or(50);
-    if !(1..=MAX_PAGE).contains(&limit) {
-        return Err(ApiError::invalid(
-            "limit",
-            format!("limit must be in 1..={MAX_PAGE}, got {limit}"),
-        ));
-    }
+    let limit = page_limit(q.limit)?;
     let rows = s
         .library
         .store()
