@@ -1,0 +1,58 @@
+//! Stage 1's training step (issue 6): forward + PPO loss + backward + Adam on a minibatch of 256,
+//! for the `cpu` and `paper` presets — the figure to set beside PyTorch's on the same network and
+//! batch (`benches/pytorch_reference.py`, run in the same session for a ratio).
+
+use burn::grad_clipping::GradientClippingConfig;
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::prelude::*;
+use burn::tensor::TensorData;
+use cptrl::policy::build::CnnWeights;
+use cptrl::train::net::Net;
+use cptrl::train::ppo::{Preset, ppo_loss};
+use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+
+const BATCH: usize = 256;
+
+fn train_step(c: &mut Criterion) {
+    let mut g = c.benchmark_group("ppo_train_step");
+    g.sample_size(10);
+    g.throughput(Throughput::Elements(BATCH as u64));
+    for preset in [Preset::Cpu, Preset::Paper] {
+        let spec = preset.spec();
+        let device = Device::flex().autodiff();
+        let mut net = Net::from_weights(&CnnWeights::random(&spec, 0), &device);
+        let mut optim = AdamConfig::new()
+            .with_epsilon(1e-5)
+            .with_grad_clipping(Some(GradientClippingConfig::Norm(0.5)))
+            .init();
+        let len = spec.frames * spec.height_px * spec.width_px;
+        let obs: Vec<f32> = (0..BATCH * len)
+            .map(|i| ((i * 7) % 13) as f32 / 13.0)
+            .collect();
+        let actions: Vec<i64> = (0..BATCH).map(|i| (i % spec.actions) as i64).collect();
+        let old = vec![-3.5f32; BATCH];
+        let adv: Vec<f32> = (0..BATCH)
+            .map(|i| (i as f32 / BATCH as f32) - 0.5)
+            .collect();
+        let ret = vec![0.3f32; BATCH];
+        g.bench_function(format!("{preset:?}").to_lowercase(), |b| {
+            b.iter(|| {
+                let x = Tensor::from_data(
+                    TensorData::new(
+                        obs.clone(),
+                        [BATCH, spec.frames, spec.height_px, spec.width_px],
+                    ),
+                    &device,
+                );
+                let (logits, value, _) = net.forward(x);
+                let loss = ppo_loss(logits, value, &actions, &old, &adv, &ret, 0.1, 1.0, 0.01);
+                let grads = GradientsParams::from_grads(loss.total.backward(), &net);
+                net = optim.step(2.5e-4, net.clone(), grads);
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, train_step);
+criterion_main!(benches);
