@@ -19,8 +19,12 @@ pub enum ApiError {
     #[error("this endpoint changes state: send `Authorization: Bearer <CPTRL_TOKEN>`")]
     Unauthorized,
     /// The body is over the route's limit; `field` is `body`.
-    #[error("the request body is over this route's limit of {limit_bytes} bytes")]
-    TooLarge { limit_bytes: usize },
+    #[error(
+        "the request body is over this route's limit: {} bytes for uploads and act, {} elsewhere",
+        super::MAX_BODY_BYTES,
+        super::SMALL_BODY_BYTES
+    )]
+    TooLarge,
     #[error("the service is not ready yet")]
     Unavailable,
     #[error("the request body is not valid JSON for this endpoint: {0}")]
@@ -60,7 +64,7 @@ impl IntoResponse for ApiError {
             ApiError::NotFound(_) => (StatusCode::NOT_FOUND, "Not found", None),
             ApiError::Conflict(_) => (StatusCode::CONFLICT, "Conflict", None),
             ApiError::Unauthorized => (StatusCode::UNAUTHORIZED, "Unauthorized", None),
-            ApiError::TooLarge { .. } => (
+            ApiError::TooLarge => (
                 StatusCode::PAYLOAD_TOO_LARGE,
                 "Request body too large",
                 Some("body"),
@@ -91,9 +95,7 @@ impl IntoResponse for ApiError {
 impl From<JsonRejection> for ApiError {
     fn from(r: JsonRejection) -> Self {
         if r.status() == StatusCode::PAYLOAD_TOO_LARGE {
-            return ApiError::TooLarge {
-                limit_bytes: super::MAX_BODY_BYTES,
-            };
+            return ApiError::TooLarge;
         }
         ApiError::Body(r.body_text())
     }

@@ -139,9 +139,7 @@ pub async fn upload(
 ) -> Result<Response, ApiError> {
     let body = body.map_err(|e| {
         if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
-            ApiError::TooLarge {
-                limit_bytes: super::MAX_BODY_BYTES,
-            }
+            ApiError::TooLarge
         } else {
             ApiError::Body(e.body_text())
         }

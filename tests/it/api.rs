@@ -224,3 +224,20 @@ fn concurrent_act_requests_are_batched_without_changing_answers() {
         assert_eq!(r["actions"], alone["actions"], "request {k}");
     }
 }
+
+/// Bodies over a route's limit are refused with 413 problem+json naming the body.
+#[test]
+fn bodies_over_the_limit_are_refused() {
+    let app = App::start(&scratch("api-limit"));
+    let big = format!(
+        "{{\"samples\": [{}0]}}",
+        "0,".repeat(cptrl::api::SMALL_BODY_BYTES / 2)
+    );
+    let (status, ctype, body) = http(app.addr, "POST", "/v1/risk", Some(&big));
+    assert_eq!(
+        (status, ctype.as_str()),
+        (413, "application/problem+json"),
+        "{body}"
+    );
+    assert_eq!(json(&body)["field"], "body");
+}
