@@ -148,6 +148,9 @@ pub enum BenchCommand {
         /// Seconds per client count.
         #[arg(long, default_value_t = 10.0)]
         seconds: f64,
+        /// The engine of the bare-engine reference: the one the server runs.
+        #[arg(long, env = "CPTRL_ENGINE", default_value = "tract")]
+        engine: EngineKind,
     },
 }
 
@@ -157,8 +160,9 @@ pub(super) fn bench(cmd: BenchCommand) -> Result<()> {
         policy,
         concurrency,
         seconds,
+        engine,
     } = cmd;
-    let p = Policy::load(&policy, EngineKind::Tract)?;
+    let p = Policy::load(&policy, engine)?;
     let f = &p.file;
     let obs: Vec<f32> = (0..f.frames * f.height_px * f.width_px)
         .map(|i| ((i * 7) % 13) as f32 / 13.0)
@@ -198,6 +202,7 @@ pub(super) fn bench(cmd: BenchCommand) -> Result<()> {
     };
     let report = serde_json::json!({
         "policy": f.sha256,
+        "engine": p.engine.name(),
         "observation": [f.frames, f.height_px, f.width_px],
         "server": rows,
         "bare_engine_obs_per_s": {"batch_1": engine_rate(1)?, "batch_64": engine_rate(64)?},
