@@ -22,6 +22,7 @@ use axum::http::{StatusCode, header};
 use axum::response::IntoResponse;
 use axum::routing::{get, post, put};
 use axum::{Json, Router};
+use sha2::Digest;
 
 pub use error::ApiError;
 
@@ -159,8 +160,46 @@ impl Service {
     }
 }
 
+/// The evaluations every shipped model gets (`models/evaluations.json`), so a fresh service can
+/// compare them without anyone submitting a job.
+#[derive(serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ShippedEvaluations {
+    evaluations: Vec<crate::eval::EvalConfig>,
+}
+
 async fn warm_up(s: &AppState, models_dir: &std::path::Path) -> Result<(), ApiError> {
-    for row in s.library.import_dir(models_dir).await? {
+    let rows = s.library.import_dir(models_dir).await?;
+    let manifest = models_dir.join("evaluations.json");
+    let shipped: Vec<crate::eval::EvalConfig> = match std::fs::read(&manifest) {
+        Ok(bytes) => {
+            serde_json::from_slice::<ShippedEvaluations>(&bytes)
+                .map_err(|e| ApiError::invalid("evaluations.json", e.to_string()))?
+                .evaluations
+        }
+        Err(_) => vec![],
+    };
+    for row in &rows {
+        for cfg in &shipped {
+            // Idempotent per (model, settings): a restart queues nothing twice.
+            let settings = serde_json::to_vec(cfg).expect("configs serialise");
+            let digest = sha2::Sha256::digest(&settings);
+            let key = format!(
+                "shipped:{}:{}",
+                row.id,
+                digest[..8]
+                    .iter()
+                    .map(|b| format!("{b:02x}"))
+                    .collect::<String>()
+            );
+            let spec = crate::jobs::JobSpec::Evaluate(crate::jobs::EvaluateSpec {
+                policy: row.id.clone(),
+                evaluation: cfg.clone(),
+            });
+            s.queue.submit(spec, Some(&key)).await?;
+        }
+    }
+    for row in rows {
         let policy = s.library.get(&row.id).await?;
         tokio::task::spawn_blocking(move || {
             let obs =

@@ -432,3 +432,31 @@ fn act_scene_renders_what_the_simulator_rendered() {
         (422, Some("scenes"))
     );
 }
+
+#[test]
+fn shipped_models_are_evaluated_once_as_the_manifest_says() {
+    let dir = scratch("svc-shipped");
+    let cfg = eval_cfg(8);
+    std::fs::write(
+        dir.join("models").join("evaluations.json"),
+        json!({ "evaluations": [cfg] }).to_string(),
+    )
+    .unwrap();
+    let app = App::start(&dir);
+    let jobs = app.get("/v1/jobs").json()["items"].clone();
+    assert_eq!(jobs.as_array().unwrap().len(), 1, "{jobs}");
+    let id = jobs[0]["id"].as_i64().unwrap();
+    let job = app.wait_job(id, Duration::from_secs(120));
+    let evaluation = job["result"]["evaluation"].as_i64().unwrap();
+    assert_eq!(stored_outcomes(&app, evaluation), reference_outcomes(&cfg));
+    app.stop();
+    let app = App::start(&dir);
+    assert_eq!(
+        app.get("/v1/jobs").json()["items"]
+            .as_array()
+            .unwrap()
+            .len(),
+        1,
+        "not again"
+    );
+}
