@@ -227,3 +227,26 @@ fn onnxruntime_and_tract_agree() {
             && close(&a.value, &b.value, 1e-4)
     );
 }
+
+/// The models shipped in `models/` load under the contract, and each Stage 2 model names the
+/// shipped Stage 1 file (by its SHA-256) as its parent.
+#[test]
+fn the_shipped_models_meet_the_contract_and_their_lineage_holds() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+    let load = |name: &str| {
+        cptrl::policy::Policy::load(&dir.join(name), Default::default())
+            .unwrap_or_else(|e| panic!("{name}: {e}"))
+    };
+    let stage1 = load("stage1-cpu.onnx");
+    assert_eq!(stage1.file.lineage.stage, "stage1");
+    for label in ["AVG", "CPT", "CVaR_0.25"] {
+        let child = load(&format!("stage2-cpu-{label}.onnx"));
+        assert_eq!(child.file.lineage.stage, "stage2");
+        assert_eq!(
+            child.file.lineage.parent_sha256.as_deref(),
+            Some(stage1.file.sha256.as_str())
+        );
+        assert_eq!(child.file.lineage.objective.unwrap().label(), label);
+        assert_eq!(child.file.scenario, stage1.file.scenario);
+    }
+}
