@@ -239,15 +239,16 @@ function lineChart(title, xs, ys, w = 420, h = 220) {
   return root;
 }
 
-// Marks the best cell of each numeric column (lowest time, highest everything else).
+// Marks the best (highest) cell of each numeric column; time is not marked — a short episode is
+// as often a collision as a quick arrival.
 function markBest(table) {
   const rows = [...table.querySelectorAll("tbody tr")];
   if (rows.length < 2) return table;
   const heads = [...table.querySelectorAll("thead th")].map((h) => h.textContent);
   heads.forEach((h, c) => {
-    if (c === 0) return;
+    if (c === 0 || h.startsWith("Time")) return;
     const vals = rows.map((r) => parseFloat(r.children[c].textContent));
-    const best = h.startsWith("Time") ? Math.min(...vals) : Math.max(...vals);
+    const best = Math.max(...vals);
     rows.forEach((r, i) => { if (vals[i] === best) r.children[c].classList.add("best"); });
   });
   return table;
