@@ -56,6 +56,49 @@ impl Default for ReproduceConfig {
     }
 }
 
+impl ReproduceConfig {
+    /// The test evaluation under `condition`: the same seeds for every model.
+    pub fn test(&self, condition: PedCount) -> EvalConfig {
+        EvalConfig {
+            episodes: self.test_episodes,
+            peds: condition,
+            seed_base: self.test_seed_base,
+            ..EvalConfig::default()
+        }
+    }
+
+    /// The models the experiment writes into `out`, by table label: Stage 1, then one per
+    /// objective.
+    pub fn models(&self, out: &Path) -> Vec<(String, PathBuf)> {
+        std::iter::once(("Stage1".to_string(), out.join("stage1.onnx")))
+            .chain(self.objectives.iter().map(|o| {
+                let label = o.label();
+                let path = out.join(format!("stage2-{label}.onnx"));
+                (label, path)
+            }))
+            .collect()
+    }
+
+    /// Checks what the parts check, and that there is something to run.
+    pub fn validate(&self) -> Result<(), TrainError> {
+        self.stage1.validate()?;
+        self.stage2.validate()?;
+        if self.objectives.is_empty() || self.conditions.is_empty() {
+            return Err(TrainError::Config(
+                "objectives and conditions must not be empty".into(),
+            ));
+        }
+        self.test(self.conditions[0])
+            .validate()
+            .map_err(|e| TrainError::Config(e.to_string()))
+    }
+}
+
+/// Where the test episodes of `model` under `condition` are written (JSON lines).
+pub fn eval_path(out: &Path, model: &str, condition: PedCount) -> PathBuf {
+    out.join(format!("eval-{model}-{condition}.jsonl"))
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum ExperimentError {
     #[error(transparent)]
@@ -169,11 +212,9 @@ pub fn reproduce(
     wall.push(("stage1".to_string(), t.elapsed().as_secs_f64()));
     let parent = Policy::load(&stage1_path, Default::default())?;
 
-    let mut models = vec![("Stage1".to_string(), stage1_path.clone())];
+    let models = cfg.models(out);
     let mut curves = vec![];
-    for objective in &cfg.objectives {
-        let label = objective.label();
-        let path = out.join(format!("stage2-{label}.onnx"));
+    for (objective, (label, path)) in cfg.objectives.iter().zip(&models[1..]) {
         let t = std::time::Instant::now();
         let s2 = Stage2Config {
             objective: *objective,
@@ -183,7 +224,7 @@ pub fn reproduce(
         if !path.exists() {
             log(&format!("stage 2: {label}"));
             let run = stage2::run(&parent, &s2, Some(&ckpt), cancel, |_| {})?;
-            write(&path, &stage2::export(&parent, &run)?)?;
+            write(path, &stage2::export(&parent, &run)?)?;
         }
         let run: stage2::Checkpoint =
             serde_json::from_slice(&std::fs::read(&ckpt).map_err(io(&ckpt))?)
@@ -196,7 +237,6 @@ pub fn reproduce(
                 .collect::<Vec<_>>(),
         ));
         wall.push((format!("stage2 {label}"), t.elapsed().as_secs_f64()));
-        models.push((label, path));
     }
 
     let mut rows = vec![];
@@ -206,16 +246,10 @@ pub fn reproduce(
         let t = std::time::Instant::now();
         for (name, path) in &models {
             let policy = Policy::load(path, Default::default())?;
-            let ecfg = EvalConfig {
-                episodes: cfg.test_episodes,
-                peds: *condition,
-                seed_base: cfg.test_seed_base,
-                ..EvalConfig::default()
-            };
             let eps = evaluated(
                 &policy,
-                &ecfg,
-                &out.join(format!("eval-{name}-{cond}.jsonl")),
+                &cfg.test(*condition),
+                &eval_path(out, name, *condition),
                 cancel,
                 &mut log,
             )?;

@@ -23,6 +23,7 @@ use tokio::task::JoinHandle;
 pub use library::{Library, LibraryError};
 
 use crate::eval::EvalConfig;
+use crate::experiment::ReproduceConfig;
 use crate::store::{JobRow, JobStatus, NewJob, StoreError};
 use crate::train::ppo::PpoConfig;
 use crate::train::stage2::Stage2Config;
@@ -37,6 +38,8 @@ pub enum JobSpec {
     Stage2(Stage2Spec),
     /// Train a Stage 1 policy with PPO and store it.
     Train(TrainSpec),
+    /// The paper's experiment end to end; its models and evaluations are stored.
+    Reproduce(ReproduceSpec),
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -66,12 +69,23 @@ pub struct TrainSpec {
     pub ppo: PpoConfig,
 }
 
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReproduceSpec {
+    #[serde(default)]
+    pub config: ReproduceConfig,
+    /// A stored Stage 1 policy to start from (id or alias); without it Stage 1 is trained.
+    #[serde(default)]
+    pub stage1: Option<String>,
+}
+
 impl JobSpec {
     pub fn kind(&self) -> &'static str {
         match self {
             JobSpec::Evaluate(_) => "evaluate",
             JobSpec::Stage2(_) => "stage2",
             JobSpec::Train(_) => "train",
+            JobSpec::Reproduce(_) => "reproduce",
         }
     }
 
@@ -81,6 +95,7 @@ impl JobSpec {
             JobSpec::Evaluate(e) => Some(&e.policy),
             JobSpec::Stage2(s) => Some(&s.policy),
             JobSpec::Train(_) => None,
+            JobSpec::Reproduce(r) => r.stage1.as_deref(),
         }
     }
 
@@ -89,6 +104,7 @@ impl JobSpec {
             JobSpec::Evaluate(e) => Some(&mut e.policy),
             JobSpec::Stage2(s) => Some(&mut s.policy),
             JobSpec::Train(_) => None,
+            JobSpec::Reproduce(r) => r.stage1.as_mut(),
         }
     }
 
@@ -110,6 +126,7 @@ impl JobSpec {
                     .map_err(|x| invalid("evaluation", &x))
             }
             JobSpec::Train(t) => t.ppo.validate().map_err(|x| invalid("ppo", &x)),
+            JobSpec::Reproduce(r) => r.config.validate().map_err(|x| invalid("config", &x)),
         }
     }
 }
@@ -126,6 +143,8 @@ pub enum JobError {
     Eval(#[from] crate::eval::EvalError),
     #[error(transparent)]
     Train(#[from] crate::train::TrainError),
+    #[error(transparent)]
+    Experiment(#[from] crate::experiment::ExperimentError),
     #[error("the job's stored parameters do not parse: {0}")]
     Params(String),
     #[error("stopped")]

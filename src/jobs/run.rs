@@ -11,10 +11,13 @@ use serde_json::{Value, json};
 use tokio::runtime::Handle;
 
 use super::{
-    Control, EvaluateSpec, JobError, JobSpec, ProgressDetail, Queue, Stage2Spec, TrainSpec,
+    Control, EvaluateSpec, JobError, JobSpec, LibraryError, ProgressDetail, Queue, ReproduceSpec,
+    Stage2Spec, TrainSpec,
 };
 use crate::eval::{EpisodeJob, EvalConfig, rollout};
+use crate::experiment::{self, eval_path};
 use crate::policy::Policy;
+use crate::sim::EpisodeOutcome;
 use crate::store::JobRow;
 use crate::train::{ppo, stage2};
 
@@ -94,6 +97,7 @@ pub(super) fn execute(mut ctx: Ctx) -> Result<Value, JobError> {
         JobSpec::Evaluate(s) => evaluate(&mut ctx, &s),
         JobSpec::Stage2(s) => retrain(&mut ctx, &s),
         JobSpec::Train(s) => train(&mut ctx, &s),
+        JobSpec::Reproduce(s) => reproduce(&mut ctx, &s),
     }
 }
 
@@ -214,4 +218,81 @@ fn train(ctx: &mut Ctx, s: &TrainSpec) -> Result<Value, JobError> {
     let name = format!("stage1-{:?}-job{}", s.ppo.preset, ctx.job.id).to_lowercase();
     let (row, _) = ctx.block(ctx.queue.library.import(bytes, &name, Some(ctx.job.id)))?;
     Ok(json!({ "policy": row.id, "curve": run.curve }))
+}
+
+/// The experiment in the job's folder (resumable per artefact), then its models and test
+/// evaluations into the store, so the compare page shows it.
+fn reproduce(ctx: &mut Ctx, s: &ReproduceSpec) -> Result<Value, JobError> {
+    let out = ctx
+        .queue
+        .cfg
+        .work_dir
+        .join(format!("job-{}-reproduce", ctx.job.id));
+    let io = |path: &std::path::Path| {
+        let path = path.display().to_string();
+        move |cause: std::io::Error| JobError::Library(LibraryError::Io { path, cause })
+    };
+    std::fs::create_dir_all(&out).map_err(io(&out))?;
+    let store = ctx.queue.library.store().clone();
+    let given = match &s.stage1 {
+        Some(id) => {
+            let bytes = ctx
+                .block(store.policy_onnx(id))?
+                .ok_or_else(|| LibraryError::NotFound(format!("no policy {id:?}")))?;
+            let path = out.join("given-stage1.onnx");
+            crate::fsio::write_atomic(&path, &bytes).map_err(io(&path))?;
+            Some(path)
+        }
+        None => None,
+    };
+    let cfg = &s.config;
+    let stages = 1 + cfg.objectives.len() + cfg.conditions.len() * (1 + cfg.objectives.len());
+    let mut seen = 0u64;
+    let control = Arc::clone(&ctx.control);
+    let results = experiment::reproduce(cfg, &out, given.as_deref(), &control.stop, |msg| {
+        seen += 1;
+        let detail = ProgressDetail {
+            phase: msg.to_string(),
+            done: seen,
+            total: stages as u64,
+            eta_s: None,
+            metric: None,
+        };
+        ctx.progress(0.95 * seen as f64 / stages as f64, detail, true);
+    })?;
+    let mut policies = vec![];
+    for (model, path) in cfg.models(&out) {
+        let bytes = std::fs::read(&path).map_err(io(&path))?;
+        let name = format!("reproduce-job{} · {model}", ctx.job.id);
+        let (row, _) = ctx.block(ctx.queue.library.import(bytes, &name, Some(ctx.job.id)))?;
+        policies.push((model, row.id));
+    }
+    let mut loaded: Vec<(String, String, String, Vec<EpisodeOutcome>)> = vec![];
+    for &condition in &cfg.conditions {
+        let config = serde_json::to_string(&cfg.test(condition)).expect("configs serialise");
+        for (model, id) in &policies {
+            let path = eval_path(&out, model, condition);
+            let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+            let episodes = text
+                .lines()
+                .map(serde_json::from_str)
+                .collect::<Result<Vec<EpisodeOutcome>, _>>()
+                .map_err(|e| JobError::Params(format!("{}: {e}", path.display())))?;
+            loaded.push((condition.to_string(), id.clone(), config.clone(), episodes));
+        }
+    }
+    let rows: Vec<(&str, &str, &[EpisodeOutcome])> = loaded
+        .iter()
+        .map(|(_, id, config, e)| (id.as_str(), config.as_str(), e.as_slice()))
+        .collect();
+    let ids = ctx.block(store.insert_evaluations(&rows))?;
+    let evaluations: Vec<Value> = loaded
+        .iter()
+        .zip(&ids)
+        .zip(policies.iter().cycle())
+        .map(|(((condition, policy, _, _), id), (model, _))| {
+            json!({ "model": model, "condition": condition, "policy": policy, "evaluation": id })
+        })
+        .collect();
+    Ok(json!({ "results": results, "evaluations": evaluations }))
 }

@@ -217,6 +217,35 @@ fn termination_from(s: &str) -> sqlx::Result<Termination> {
     })
 }
 
+async fn insert_episodes(
+    tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
+    evaluation_id: i64,
+    first_idx: i64,
+    episodes: &[EpisodeOutcome],
+) -> Result<()> {
+    for (k, e) in episodes.iter().enumerate() {
+        sqlx::query(
+            "INSERT INTO episodes (evaluation_id, idx, seed, peds, steps, reward, progress_m, time_s,
+                 velocity_mps, outcome, success) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        )
+        .bind(evaluation_id)
+        .bind(first_idx + k as i64)
+        // Seeds are u64; SQLite integers are i64: the cast keeps every bit both ways.
+        .bind(e.seed as i64)
+        .bind(e.peds as i64)
+        .bind(e.steps as i64)
+        .bind(e.reward)
+        .bind(e.progress_m)
+        .bind(e.time_s)
+        .bind(e.velocity_mps)
+        .bind(termination_str(e.outcome))
+        .bind(e.success)
+        .execute(&mut **tx)
+        .await?;
+    }
+    Ok(())
+}
+
 #[derive(Clone, Debug)]
 pub struct Store {
     pool: SqlitePool,
@@ -594,28 +623,35 @@ impl Store {
         episodes: &[EpisodeOutcome],
     ) -> Result<()> {
         let mut tx = self.pool.begin().await?;
-        for (k, e) in episodes.iter().enumerate() {
-            sqlx::query(
-                "INSERT INTO episodes (evaluation_id, idx, seed, peds, steps, reward, progress_m, time_s,
-                     velocity_mps, outcome, success) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-            )
-            .bind(evaluation_id)
-            .bind(first_idx + k as i64)
-            // Seeds are u64; SQLite integers are i64: the cast keeps every bit both ways.
-            .bind(e.seed as i64)
-            .bind(e.peds as i64)
-            .bind(e.steps as i64)
-            .bind(e.reward)
-            .bind(e.progress_m)
-            .bind(e.time_s)
-            .bind(e.velocity_mps)
-            .bind(termination_str(e.outcome))
-            .bind(e.success)
-            .execute(&mut *tx)
-            .await?;
-        }
+        insert_episodes(&mut tx, evaluation_id, first_idx, episodes).await?;
         tx.commit().await?;
         Ok(())
+    }
+
+    /// Stores finished evaluations — `(policy id, JSON config, episodes)` — all in one
+    /// transaction (all of them or none), complete; returns their ids in order.
+    pub async fn insert_evaluations(
+        &self,
+        evaluations: &[(&str, &str, &[EpisodeOutcome])],
+    ) -> Result<Vec<i64>> {
+        let mut tx = self.pool.begin().await?;
+        let mut ids = Vec::with_capacity(evaluations.len());
+        for (policy_id, config, episodes) in evaluations {
+            let id: i64 = sqlx::query_scalar(
+                "INSERT INTO evaluations (policy_id, config, episodes_total, complete, created_ms)
+                 VALUES (?, ?, ?, 1, ?) RETURNING id",
+            )
+            .bind(policy_id)
+            .bind(config)
+            .bind(episodes.len() as i64)
+            .bind(now_ms())
+            .fetch_one(&mut *tx)
+            .await?;
+            insert_episodes(&mut tx, id, 0, episodes).await?;
+            ids.push(id);
+        }
+        tx.commit().await?;
+        Ok(ids)
     }
 
     pub async fn complete_evaluation(&self, id: i64) -> Result<()> {

@@ -460,3 +460,51 @@ fn shipped_models_are_evaluated_once_as_the_manifest_says() {
         "not again"
     );
 }
+
+#[test]
+fn a_reproduce_job_stores_its_models_and_evaluations_for_comparison() {
+    let app = App::start(&scratch("svc-reproduce"));
+    let spec = json!({
+        "kind": "reproduce",
+        "stage1": tiny_id(),
+        "config": {
+            "stage2": { "updates": 1, "spsa": { "perturbations": 1, "episodes": 2 }, "max_envs": 8 },
+            "test_episodes": 6,
+            "conditions": [10]
+        }
+    });
+    let id = submit(&app, spec);
+    let job = app.wait_job(id, Duration::from_secs(300));
+    assert_eq!(job["status"], "succeeded", "{job}");
+    let evaluations = job["result"]["evaluations"].as_array().unwrap().clone();
+    assert_eq!(
+        evaluations.len(),
+        4,
+        "Stage 1 and three Stage 2 heads, one condition"
+    );
+    let rows = job["result"]["results"]["rows"].as_array().unwrap();
+    for (e, row) in evaluations.iter().zip(rows) {
+        assert_eq!(e["model"], row["model"]);
+        let served = app
+            .get(&format!("/v1/evaluations/{}", e["evaluation"]))
+            .json();
+        // The stored episodes give the experiment's own table.
+        assert_eq!(
+            served["summary"]["rewards"]["mean"],
+            row["summary"]["rewards"]["mean"]
+        );
+    }
+    // The Stage 2 children name the given Stage 1 as parent.
+    let children = app
+        .get(&format!("/v1/policies?parent={}", tiny_id()))
+        .json();
+    assert_eq!(children["items"].as_array().unwrap().len(), 3);
+    let ids: Vec<String> = evaluations
+        .iter()
+        .map(|e| e["evaluation"].to_string())
+        .collect();
+    let cmp = app
+        .get(&format!("/v1/compare?evaluations={}", ids.join(",")))
+        .json();
+    assert_eq!(cmp["same_seeds"], true);
+}
