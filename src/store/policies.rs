@@ -1,0 +1,207 @@
+//! Policies (with their ONNX bytes) and the aliases that name them.
+
+use serde::Serialize;
+use sqlx::FromRow;
+
+use super::{Result, Store, StoreError, now_ms};
+
+#[derive(Clone, Debug, PartialEq, FromRow, Serialize)]
+pub struct PolicyRow {
+    #[serde(skip)]
+    pub seq: i64,
+    pub id: String,
+    pub name: String,
+    pub size_bytes: i64,
+    pub stage: String,
+    pub objective: Option<String>,
+    pub parent_id: Option<String>,
+    pub job_id: Option<i64>,
+    /// JSON describing the model (observation spec, lineage, scenario).
+    #[serde(skip)]
+    pub info: String,
+    pub created_ms: i64,
+}
+
+/// A policy to insert; `id` must be the SHA-256 of `onnx`, checked by the caller's contract.
+pub struct NewPolicy<'a> {
+    pub id: &'a str,
+    pub name: &'a str,
+    pub onnx: &'a [u8],
+    pub stage: &'a str,
+    pub objective: Option<&'a str>,
+    pub parent_id: Option<&'a str>,
+    pub job_id: Option<i64>,
+    pub info: &'a str,
+}
+
+/// Which policies to list: after a cursor (the last `seq` seen), at most `limit`.
+#[derive(Clone, Debug, Default)]
+pub struct PolicyQuery {
+    pub after: i64,
+    pub limit: i64,
+    pub objective: Option<String>,
+    pub parent_id: Option<String>,
+}
+
+#[derive(Clone, Debug, PartialEq, FromRow, Serialize)]
+pub struct AliasRow {
+    pub name: String,
+    pub policy_id: String,
+    pub updated_ms: i64,
+}
+
+const POLICY_COLUMNS: &str =
+    "seq, id, name, size_bytes, stage, objective, parent_id, job_id, info, created_ms";
+
+impl Store {
+    /// Inserts a policy unless one with the same id exists; returns the stored row and whether
+    /// it is new.
+    pub async fn insert_policy(&self, p: &NewPolicy<'_>) -> Result<(PolicyRow, bool)> {
+        let done = sqlx::query(
+            "INSERT INTO policies (id, name, onnx, size_bytes, stage, objective, parent_id, job_id, info, created_ms)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT (id) DO NOTHING",
+        )
+        .bind(p.id)
+        .bind(p.name)
+        .bind(p.onnx)
+        .bind(p.onnx.len() as i64)
+        .bind(p.stage)
+        .bind(p.objective)
+        .bind(p.parent_id)
+        .bind(p.job_id)
+        .bind(p.info)
+        .bind(now_ms())
+        .execute(&self.pool)
+        .await?;
+        let row = self
+            .policy(p.id)
+            .await?
+            .ok_or_else(|| StoreError::NotFound(format!("policy {} vanished", p.id)))?;
+        Ok((row, done.rows_affected() == 1))
+    }
+
+    pub async fn policy(&self, id: &str) -> Result<Option<PolicyRow>> {
+        Ok(sqlx::query_as(&format!(
+            "SELECT {POLICY_COLUMNS} FROM policies WHERE id = ?"
+        ))
+        .bind(id)
+        .fetch_optional(&self.pool)
+        .await?)
+    }
+
+    pub async fn policy_onnx(&self, id: &str) -> Result<Option<Vec<u8>>> {
+        Ok(sqlx::query_scalar("SELECT onnx FROM policies WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?)
+    }
+
+    pub async fn list_policies(&self, q: &PolicyQuery) -> Result<Vec<PolicyRow>> {
+        Ok(sqlx::query_as(&format!(
+            "SELECT {POLICY_COLUMNS} FROM policies WHERE seq > ?
+               AND (? IS NULL OR objective = ?) AND (? IS NULL OR parent_id = ?)
+             ORDER BY seq LIMIT ?"
+        ))
+        .bind(q.after)
+        .bind(&q.objective)
+        .bind(&q.objective)
+        .bind(&q.parent_id)
+        .bind(&q.parent_id)
+        .bind(q.limit)
+        .fetch_all(&self.pool)
+        .await?)
+    }
+
+    /// Deletes a policy, refusing while an unfinished job reads it or an alias names it.
+    pub async fn delete_policy(&self, id: &str) -> Result<()> {
+        let mut tx = self.pool.begin().await?;
+        let jobs: i64 = sqlx::query_scalar(
+            "SELECT COUNT(*) FROM jobs WHERE policy_id = ? AND status IN ('queued', 'running')",
+        )
+        .bind(id)
+        .fetch_one(&mut *tx)
+        .await?;
+        if jobs > 0 {
+            return Err(StoreError::Conflict(format!(
+                "policy {id} is used by {jobs} unfinished job(s); cancel them first"
+            )));
+        }
+        let aliases: Vec<String> =
+            sqlx::query_scalar("SELECT name FROM aliases WHERE policy_id = ? ORDER BY name")
+                .bind(id)
+                .fetch_all(&mut *tx)
+                .await?;
+        if !aliases.is_empty() {
+            return Err(StoreError::Conflict(format!(
+                "policy {id} is the target of alias(es) {}; move them first",
+                aliases.join(", ")
+            )));
+        }
+        // Evaluations and jobs keep their history; their policy id then names a deleted policy.
+        sqlx::query("DELETE FROM episodes WHERE evaluation_id IN (SELECT id FROM evaluations WHERE policy_id = ?)")
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query("DELETE FROM evaluations WHERE policy_id = ?")
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query("UPDATE jobs SET policy_id = NULL WHERE policy_id = ?")
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        let gone = sqlx::query("DELETE FROM policies WHERE id = ?")
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        if gone.rows_affected() == 0 {
+            return Err(StoreError::NotFound(format!("no policy {id:?}")));
+        }
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// The policy id an id or an alias names.
+    pub async fn resolve(&self, id_or_alias: &str) -> Result<Option<String>> {
+        Ok(sqlx::query_scalar(
+            "SELECT id FROM policies WHERE id = ?
+             UNION ALL SELECT policy_id FROM aliases WHERE name = ? LIMIT 1",
+        )
+        .bind(id_or_alias)
+        .bind(id_or_alias)
+        .fetch_optional(&self.pool)
+        .await?)
+    }
+
+    pub async fn set_alias(&self, name: &str, policy_id: &str) -> Result<AliasRow> {
+        if self.policy(policy_id).await?.is_none() {
+            return Err(StoreError::NotFound(format!("no policy {policy_id:?}")));
+        }
+        Ok(sqlx::query_as(
+            "INSERT INTO aliases (name, policy_id, updated_ms) VALUES (?, ?, ?)
+             ON CONFLICT (name) DO UPDATE SET policy_id = excluded.policy_id, updated_ms = excluded.updated_ms
+             RETURNING name, policy_id, updated_ms",
+        )
+        .bind(name)
+        .bind(policy_id)
+        .bind(now_ms())
+        .fetch_one(&self.pool)
+        .await?)
+    }
+
+    pub async fn aliases(&self) -> Result<Vec<AliasRow>> {
+        Ok(
+            sqlx::query_as("SELECT name, policy_id, updated_ms FROM aliases ORDER BY name")
+                .fetch_all(&self.pool)
+                .await?,
+        )
+    }
+
+    pub async fn delete_alias(&self, name: &str) -> Result<bool> {
+        let r = sqlx::query("DELETE FROM aliases WHERE name = ?")
+            .bind(name)
+            .execute(&self.pool)
+            .await?;
+        Ok(r.rows_affected() == 1)
+    }
+}
