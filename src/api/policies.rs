@@ -31,14 +31,16 @@ pub struct PolicyView {
 }
 
 async fn view(s: &AppState, row: PolicyRow) -> Result<PolicyView, ApiError> {
-    let aliases = s
-        .library
-        .store()
-        .aliases()
-        .await?
-        .into_iter()
+    let aliases = s.library.store().aliases().await?;
+    view_with(row, &aliases)
+}
+
+/// The view of `row` given every alias (read once per request, however many policies it shows).
+fn view_with(row: PolicyRow, all_aliases: &[AliasRow]) -> Result<PolicyView, ApiError> {
+    let aliases = all_aliases
+        .iter()
         .filter(|a| a.policy_id == row.id)
-        .map(|a| a.name)
+        .map(|a| a.name.clone())
         .collect();
     let description =
         serde_json::from_str(&row.info).map_err(|e| ApiError::Internal(e.to_string()))?;
@@ -107,10 +109,12 @@ pub async fn list(
         })
         .await?;
     let more = rows.len() as i64 > limit;
-    let mut items = Vec::with_capacity(rows.len());
-    for r in rows.into_iter().take(limit as usize) {
-        items.push(view(&s, r).await?);
-    }
+    let aliases = s.library.store().aliases().await?;
+    let items = rows
+        .into_iter()
+        .take(limit as usize)
+        .map(|r| view_with(r, &aliases))
+        .collect::<Result<Vec<_>, _>>()?;
     let next = more.then(|| items.last().map(|v| v.row.seq)).flatten();
     Ok(Json(Page { items, next }))
 }
