@@ -42,9 +42,12 @@ pub(super) struct TrainArgs {
     /// Network and observation size: cpu (64×64, sized for 2 cores), paper (126×126), tiny.
     #[arg(long, default_value = "cpu")]
     preset: Preset,
-    /// Environment steps to train for.
+    /// Environment steps of the schedule (learning rate and clip range anneal to 0 over them).
     #[arg(long, default_value_t = 2_000_000)]
     steps: u64,
+    /// Stop after this many environment steps, before the schedule's end.
+    #[arg(long)]
+    stop_at_steps: Option<u64>,
     #[arg(long)]
     out: PathBuf,
     #[arg(long, default_value_t = 0)]
@@ -206,6 +209,7 @@ pub(super) fn train(a: TrainArgs) -> Result<()> {
     };
     cfg.preset = a.preset;
     cfg.total_steps = a.steps;
+    cfg.stop_at_steps = a.stop_at_steps.or(cfg.stop_at_steps);
     cfg.seed = a.seed;
     let checkpoint = a
         .checkpoint
@@ -215,7 +219,7 @@ pub(super) fn train(a: TrainArgs) -> Result<()> {
         .curve
         .clone()
         .unwrap_or_else(|| sibling(&a.out, ".curve.jsonl"));
-    let bar = progress_bar(cfg.updates() * (cfg.envs * cfg.window) as u64, "steps");
+    let bar = progress_bar(cfg.run_updates() * (cfg.envs * cfg.window) as u64, "steps");
     let run = ppo::train(
         &cfg,
         Some(&checkpoint),

@@ -46,3 +46,45 @@ fn ppo_improves_on_an_empty_arena_and_exports_a_conforming_policy() {
     assert_eq!(policy.file.lineage.stage, "stage1");
     assert_eq!((policy.file.height_px, policy.file.features), (32, 32));
 }
+
+/// `stop_at_steps` ends the run early without changing its schedule: the stopped run is the
+/// first part of the full one, update for update, and its learning rate follows the full
+/// horizon's linear decay.
+#[test]
+fn a_stopped_run_is_the_prefix_of_the_full_schedule() {
+    let full = PpoConfig {
+        preset: Preset::Tiny,
+        total_steps: 8 * 8 * 6,
+        envs: 8,
+        window: 8,
+        minibatch: 32,
+        epochs: 2,
+        peds: PedCount::Fixed(2),
+        eval_every: 0,
+        ..PpoConfig::default()
+    };
+    let stopped = PpoConfig {
+        // Not a multiple of the 64-step batch: the run finishes the update it is in.
+        stop_at_steps: Some(8 * 8 * 2 + 1),
+        ..full.clone()
+    };
+    assert_eq!((full.run_updates(), stopped.run_updates()), (6, 3));
+    let never = AtomicBool::new(false);
+    let a = ppo::train(&full, None, 100, &never, |_| {}).unwrap();
+    let b = ppo::train(&stopped, None, 100, &never, |_| {}).unwrap();
+    assert_eq!((a.curve.len(), b.curve.len()), (6, 3));
+    let untimed = |p: &ppo::CurvePoint| ppo::CurvePoint {
+        steps_per_s: 0.0,
+        network_share: 0.0,
+        ..p.clone()
+    };
+    for (k, (x, y)) in a.curve.iter().zip(&b.curve).enumerate() {
+        assert_eq!(untimed(x), untimed(y), "update {}", k + 1);
+        let want = full.lr * (1.0 - k as f64 / 6.0);
+        assert!((y.lr - want).abs() < 1e-15, "lr {} vs {want}", y.lr);
+    }
+    assert_eq!(
+        b.next_seed,
+        a.curve[..3].iter().map(|p| p.episodes as u64).sum::<u64>() + 8
+    );
+}

@@ -96,8 +96,12 @@ impl Preset {
 #[serde(default, deny_unknown_fields)]
 pub struct PpoConfig {
     pub preset: Preset,
-    /// Environment steps to train for.
+    /// Environment steps of the schedule: the learning rate and clip range anneal to 0 over them.
     pub total_steps: u64,
+    /// End the run after this many environment steps, before the schedule's end (`None`: at
+    /// `total_steps`). The schedule is unchanged, so a stopped run is exactly the first part of the
+    /// full one and can be extended later by raising or removing the stop.
+    pub stop_at_steps: Option<u64>,
     /// Parallel environments ("windows per batch", paper: 64).
     pub envs: usize,
     /// Steps per window (paper: 16).
@@ -137,6 +141,7 @@ impl Default for PpoConfig {
         Self {
             preset: Preset::Cpu,
             total_steps: 2_000_000,
+            stop_at_steps: None,
             envs: 64,
             window: 16,
             epochs: 4,
@@ -184,8 +189,21 @@ impl PpoConfig {
         Ok(())
     }
 
+    /// Updates in the schedule (the annealing horizon).
     pub fn updates(&self) -> u64 {
-        self.total_steps.div_ceil((self.envs * self.window) as u64)
+        self.total_steps.div_ceil(self.batch())
+    }
+
+    /// Updates this run performs: the schedule's, or fewer when `stop_at_steps` ends it early.
+    pub fn run_updates(&self) -> u64 {
+        self.stop_at_steps.map_or(self.updates(), |s| {
+            s.div_ceil(self.batch()).min(self.updates())
+        })
+    }
+
+    /// Environment steps per update.
+    fn batch(&self) -> u64 {
+        (self.envs * self.window) as u64
     }
 
     /// The scenario trained on: the paper's, with the preset's observation size.
@@ -310,6 +328,7 @@ pub fn train(
                 .map_err(|e| TrainError::Checkpoint(format!("{}: {e}", p.display())))?;
             let norm = |c: &PpoConfig| PpoConfig {
                 total_steps: 0,
+                stop_at_steps: None,
                 eval_every: 0,
                 eval_episodes: 0,
                 ..c.clone()
@@ -350,11 +369,11 @@ pub fn train(
             .map_err(crate::eval::EvalError::from)?;
         run.next_seed += 1;
     }
-    let updates = cfg.updates();
+    let (updates, run_updates) = (cfg.updates(), cfg.run_updates());
     let batch_n = e * t_len;
     let mut obs_buf = vec![0.0f32; batch_n * obs_len];
     let mut step_obs = vec![0.0f32; e * obs_len];
-    while run.update < updates {
+    while run.update < run_updates {
         if cancel.load(Ordering::Relaxed) {
             break;
         }
@@ -523,7 +542,7 @@ pub fn train(
             eval_mean_reward: None,
             eval_success_rate: None,
         };
-        let last_update = run.update == updates || cancel.load(Ordering::Relaxed);
+        let last_update = run.update == run_updates || cancel.load(Ordering::Relaxed);
         if (cfg.eval_every > 0 && run.update % cfg.eval_every == 0)
             || last_update
             || run.update % checkpoint_every.max(1) == 0
@@ -560,7 +579,7 @@ pub fn train(
         }
         on_update(&Progress {
             update: run.update,
-            updates,
+            updates: run_updates,
             point: run.curve.last().expect("pushed"),
         });
     }
