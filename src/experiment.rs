@@ -138,6 +138,10 @@ pub struct Results {
     pub cpt_minus_avg: Vec<(String, PairedDifference)>,
     /// Reward and velocity histograms per condition, on bins shared by all models.
     pub histograms: Vec<Figure>,
+    /// Time per stage. Training stages report the sum of their updates' times as recorded in
+    /// their curves, so a run resumed across several processes still reports its whole cost
+    /// (Stage 1 without its held-out evaluations; no entry when Stage 1 was given). Evaluations
+    /// report this process's elapsed time.
     pub wall_s: Vec<(String, f64)>,
 }
 
@@ -187,7 +191,6 @@ pub fn reproduce(
     std::fs::create_dir_all(out).map_err(io(out))?;
     let mut wall = vec![];
     let stage1_path = out.join("stage1.onnx");
-    let t = std::time::Instant::now();
     if let Some(given) = stage1 {
         if !stage1_path.exists() {
             std::fs::copy(given, &stage1_path).map_err(io(given))?;
@@ -209,13 +212,22 @@ pub fn reproduce(
         write(&out.join("stage1.curve.jsonl"), curve.as_bytes())?;
         write(&stage1_path, &ppo::export_run(&run)?)?;
     }
-    wall.push(("stage1".to_string(), t.elapsed().as_secs_f64()));
+    if stage1.is_none()
+        && let Ok(text) = std::fs::read_to_string(out.join("stage1.curve.jsonl"))
+    {
+        let batch = (cfg.stage1.envs * cfg.stage1.window) as f64;
+        let s: f64 = text
+            .lines()
+            .filter_map(|l| serde_json::from_str::<ppo::CurvePoint>(l).ok())
+            .map(|p| batch / p.steps_per_s)
+            .sum();
+        wall.push(("stage1".to_string(), s));
+    }
     let parent = Policy::load(&stage1_path, Default::default())?;
 
     let models = cfg.models(out);
     let mut curves = vec![];
     for (objective, (label, path)) in cfg.objectives.iter().zip(&models[1..]) {
-        let t = std::time::Instant::now();
         let s2 = Stage2Config {
             objective: *objective,
             ..cfg.stage2.clone()
@@ -236,7 +248,8 @@ pub fn reproduce(
                 .map(|p| (p.update.iteration as f64, p.objective))
                 .collect::<Vec<_>>(),
         ));
-        wall.push((format!("stage2 {label}"), t.elapsed().as_secs_f64()));
+        let spent: f64 = run.curve.iter().map(|p| p.update.wall_s).sum();
+        wall.push((format!("stage2 {label}"), spent));
     }
 
     let mut rows = vec![];

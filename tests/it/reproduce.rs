@@ -98,4 +98,15 @@ fn a_tiny_reproduction_produces_consistent_tables_figures_and_json() {
         serde_json::to_string(&again.rows).unwrap(),
         serde_json::to_string(&r.rows).unwrap()
     );
+    // The training times come from the stages' curves, so the no-op second run still reports
+    // what the first one spent training.
+    let training = |w: &[(String, f64)]| -> Vec<(String, f64)> {
+        w.iter()
+            .filter(|(s, _)| s.starts_with("stage"))
+            .cloned()
+            .collect()
+    };
+    assert_eq!(training(&r.wall_s).len(), 4, "{:?}", r.wall_s);
+    assert!(training(&r.wall_s).iter().all(|(_, s)| *s > 0.0));
+    assert_eq!(training(&again.wall_s), training(&r.wall_s));
 }
