@@ -57,6 +57,30 @@ impl Default for ReproduceConfig {
 }
 
 impl ReproduceConfig {
+    /// Relative costs of the stages in the order they run (Stage 1, each objective's Stage 2,
+    /// then each condition × model evaluation), in inference-step equivalents, so progress moves
+    /// at a steady pace. Measured on 2 cores: PPO trains about 130 env-steps/s against
+    /// 11,000–16,000 for batched inference, so a training step counts 100; episodes average
+    /// about 50 steps.
+    fn stage_costs(&self, stage1_given: bool) -> Vec<f64> {
+        const EPISODE_STEPS: f64 = 50.0;
+        let s1 = &self.stage1;
+        let stage1 = if stage1_given {
+            0.0
+        } else {
+            100.0 * (s1.run_updates() * (s1.envs * s1.window) as u64) as f64
+        };
+        let sp = &self.stage2.spsa;
+        let stage2 = (self.stage2.updates * 2 * sp.perturbations as u64 * sp.episodes as u64)
+            as f64
+            * EPISODE_STEPS;
+        let evaluation = self.test_episodes as f64 * EPISODE_STEPS;
+        std::iter::once(stage1)
+            .chain(self.objectives.iter().map(|_| stage2))
+            .chain((0..self.conditions.len() * (1 + self.objectives.len())).map(|_| evaluation))
+            .collect()
+    }
+
     /// The test evaluation under `condition`: the same seeds for every model.
     pub fn test(&self, condition: PedCount) -> EvalConfig {
         EvalConfig {
@@ -153,13 +177,53 @@ fn write(path: &Path, bytes: &[u8]) -> Result<(), ExperimentError> {
     fsio::write_atomic(path, bytes).map_err(io(path))
 }
 
+/// Where the experiment is, after each update or chunk of episodes of a stage that runs (stages
+/// found done are skipped silently).
+#[derive(Clone, Debug)]
+pub struct StageProgress<'a> {
+    /// "stage 1: PPO", "stage 2: CPT", "evaluate CPT, 11-15 pedestrians".
+    pub stage: &'a str,
+    /// Updates or episodes of this stage done, of `total`.
+    pub done: u64,
+    pub total: u64,
+    /// The whole experiment's share done, stages weighted by their estimated cost.
+    pub fraction: f64,
+}
+
+/// Turns per-stage counts into [`StageProgress`] over the whole experiment.
+struct Tracker<F> {
+    /// Estimated cost of every stage, in order.
+    costs: Vec<f64>,
+    stage: usize,
+    on: F,
+}
+
+impl<F: FnMut(&StageProgress<'_>)> Tracker<F> {
+    fn report(&mut self, stage: &str, done: u64, total: u64) {
+        let all: f64 = self.costs.iter().sum();
+        let before: f64 = self.costs[..self.stage].iter().sum();
+        let share = done as f64 / total.max(1) as f64;
+        (self.on)(&StageProgress {
+            stage,
+            done,
+            total,
+            fraction: ((before + self.costs[self.stage] * share) / all).min(1.0),
+        });
+    }
+
+    fn next_stage(&mut self) {
+        self.stage = (self.stage + 1).min(self.costs.len() - 1);
+    }
+}
+
 /// Reads `path`'s episode outcomes (JSON lines), or runs the evaluation and writes them.
-fn evaluated(
+fn evaluated<F: FnMut(&StageProgress<'_>)>(
     policy: &Policy,
     cfg: &EvalConfig,
     path: &Path,
+    label: &str,
     cancel: &AtomicBool,
-    log: &mut dyn FnMut(&str),
+    tracker: &mut Tracker<F>,
 ) -> Result<Vec<EpisodeOutcome>, ExperimentError> {
     if let Ok(text) = std::fs::read_to_string(path) {
         let rows: Result<Vec<EpisodeOutcome>, _> = text.lines().map(serde_json::from_str).collect();
@@ -169,9 +233,13 @@ fn evaluated(
             return Ok(rows);
         }
     }
-    log(&format!("evaluate into {}", path.display()));
+    let total = cfg.episodes as u64;
+    tracker.report(label, 0, total);
     let mut rows = Vec::with_capacity(cfg.episodes);
-    evaluate(policy, cfg, cancel, |chunk| rows.extend_from_slice(chunk))?;
+    evaluate(policy, cfg, cancel, |chunk| {
+        rows.extend_from_slice(chunk);
+        tracker.report(label, rows.len() as u64, total);
+    })?;
     let lines: String = rows
         .iter()
         .map(|o| serde_json::to_string(o).expect("serialises") + "\n")
@@ -180,15 +248,21 @@ fn evaluated(
     Ok(rows)
 }
 
-/// Runs (or continues) the experiment into `out`; `stage1` skips training. `log` hears each stage.
+/// Runs (or continues) the experiment into `out`; `stage1` skips training. `progress` hears every
+/// update and chunk of episodes.
 pub fn reproduce(
     cfg: &ReproduceConfig,
     out: &Path,
     stage1: Option<&Path>,
     cancel: &AtomicBool,
-    mut log: impl FnMut(&str),
+    progress: impl FnMut(&StageProgress<'_>),
 ) -> Result<Results, ExperimentError> {
     std::fs::create_dir_all(out).map_err(io(out))?;
+    let mut tracker = Tracker {
+        costs: cfg.stage_costs(stage1.is_some()),
+        stage: 0,
+        on: progress,
+    };
     let mut wall = vec![];
     let stage1_path = out.join("stage1.onnx");
     if let Some(given) = stage1 {
@@ -196,13 +270,12 @@ pub fn reproduce(
             std::fs::copy(given, &stage1_path).map_err(io(given))?;
         }
     } else if !stage1_path.exists() {
-        log("stage 1: PPO");
         let run = ppo::train(
             &cfg.stage1,
             Some(&out.join("stage1.checkpoint.json")),
             5,
             cancel,
-            |_| {},
+            |p| tracker.report("stage 1: PPO", p.update, p.updates),
         )?;
         let curve: String = run
             .curve
@@ -223,6 +296,7 @@ pub fn reproduce(
             .sum();
         wall.push(("stage1".to_string(), s));
     }
+    tracker.next_stage();
     let parent = Policy::load(&stage1_path, Default::default())?;
 
     let models = cfg.models(out);
@@ -234,10 +308,13 @@ pub fn reproduce(
         };
         let ckpt = out.join(format!("stage2-{label}.checkpoint.json"));
         if !path.exists() {
-            log(&format!("stage 2: {label}"));
-            let run = stage2::run(&parent, &s2, Some(&ckpt), cancel, |_| {})?;
+            let stage = format!("stage 2: {label}");
+            let run = stage2::run(&parent, &s2, Some(&ckpt), cancel, |p| {
+                tracker.report(&stage, p.update, p.updates)
+            })?;
             write(path, &stage2::export(&parent, &run)?)?;
         }
+        tracker.next_stage();
         let run: stage2::Checkpoint =
             serde_json::from_slice(&std::fs::read(&ckpt).map_err(io(&ckpt))?)
                 .map_err(|e| ExperimentError::Io(ckpt.clone(), std::io::Error::other(e)))?;
@@ -263,9 +340,11 @@ pub fn reproduce(
                 &policy,
                 &cfg.test(*condition),
                 &eval_path(out, name, *condition),
+                &format!("evaluate {name}, {cond} pedestrians"),
                 cancel,
-                &mut log,
+                &mut tracker,
             )?;
+            tracker.next_stage();
             let stats: Vec<_> = eps.iter().map(crate::eval::stats_row).collect();
             let summary = crate::risk::stats::summarize(
                 &stats,

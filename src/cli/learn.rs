@@ -139,7 +139,7 @@ pub(super) struct EvaluateArgs {
 fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
     let bar = indicatif::ProgressBar::new(len);
     bar.set_style(
-        indicatif::ProgressStyle::with_template(&format!("{{elapsed_precise}} [{{bar:30}}] {{pos}}/{{len}} {what} ({{per_sec}}, ETA {{eta}}) {{msg}}"))
+        indicatif::ProgressStyle::with_template(&format!("{{prefix}}{{elapsed_precise}} [{{bar:30}}] {{pos}}/{{len}} {what} ({{per_sec}}, ETA {{eta}}) {{msg}}"))
             .expect("valid template"),
     );
     bar
@@ -274,16 +274,30 @@ pub(super) fn reproduce(
     };
     let cfg: ReproduceConfig =
         serde_json::from_str(&text).context("parsing the reproduction config")?;
-    let started = std::time::Instant::now();
-    let results = experiment::reproduce(
-        &cfg,
-        out,
-        stage1.as_deref(),
-        &AtomicBool::new(false),
-        |stage| {
-            eprintln!("[{:>7.0} s] {stage}", started.elapsed().as_secs_f64());
-        },
-    )?;
+    // One bar per stage that runs; stages found done are skipped without a word.
+    let mut bar: Option<(String, indicatif::ProgressBar)> = None;
+    let results =
+        experiment::reproduce(&cfg, out, stage1.as_deref(), &AtomicBool::new(false), |p| {
+            if bar.as_ref().is_none_or(|(stage, _)| stage != p.stage) {
+                if let Some((_, b)) = bar.take() {
+                    b.finish();
+                }
+                let unit = if p.stage.starts_with("evaluate") {
+                    "episodes"
+                } else {
+                    "updates"
+                };
+                let b = progress_bar(p.total, unit);
+                b.set_prefix(format!("{} ", p.stage));
+                bar = Some((p.stage.to_string(), b));
+            }
+            let (_, b) = bar.as_ref().expect("set above");
+            b.set_position(p.done);
+            b.set_message(format!("| experiment {:.1} %", 100.0 * p.fraction));
+        })?;
+    if let Some((_, b)) = bar {
+        b.finish();
+    }
     print!("{}", experiment::tables(&results));
     eprintln!("results in {}", out.display());
     Ok(())

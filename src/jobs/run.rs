@@ -246,19 +246,17 @@ fn reproduce(ctx: &mut Ctx, s: &ReproduceSpec) -> Result<Value, JobError> {
         None => None,
     };
     let cfg = &s.config;
-    let stages = 1 + cfg.objectives.len() + cfg.conditions.len() * (1 + cfg.objectives.len());
-    let mut seen = 0u64;
     let control = Arc::clone(&ctx.control);
-    let results = experiment::reproduce(cfg, &out, given.as_deref(), &control.stop, |msg| {
-        seen += 1;
+    let results = experiment::reproduce(cfg, &out, given.as_deref(), &control.stop, |p| {
         let detail = ProgressDetail {
-            phase: msg.to_string(),
-            done: seen,
-            total: stages as u64,
+            phase: p.stage.to_string(),
+            done: p.done,
+            total: p.total,
             eta_s: None,
             metric: None,
         };
-        ctx.progress(0.95 * seen as f64 / stages as f64, detail, true);
+        // The last 5 % is importing the models and storing their evaluations.
+        ctx.progress(0.95 * p.fraction, detail, p.done == 0);
     })?;
     let mut policies = vec![];
     for (model, path) in cfg.models(&out) {

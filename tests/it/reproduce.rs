@@ -38,7 +38,36 @@ fn a_tiny_reproduction_produces_consistent_tables_figures_and_json() {
         conditions: vec![PedCount::Fixed(10), PedCount::Range { min: 11, max: 15 }],
         ..ReproduceConfig::default()
     };
-    let r = reproduce(&cfg, &out, None, &AtomicBool::new(false), |_| {}).unwrap();
+    let mut heard: Vec<(String, u64, u64, f64)> = vec![];
+    let r = reproduce(&cfg, &out, None, &AtomicBool::new(false), |p| {
+        heard.push((p.stage.to_string(), p.done, p.total, p.fraction))
+    })
+    .unwrap();
+    // Progress: every stage is heard in order and reaches its total; the experiment's share
+    // never goes back and ends at 1.
+    let mut stages: Vec<&str> = heard.iter().map(|h| h.0.as_str()).collect();
+    stages.dedup();
+    assert_eq!(stages.len(), 1 + 3 + 2 * 4, "{stages:?}");
+    assert_eq!(
+        stages[..4],
+        [
+            "stage 1: PPO",
+            "stage 2: AVG",
+            "stage 2: CPT",
+            "stage 2: CVaR_0.25"
+        ]
+    );
+    assert_eq!(stages[11], "evaluate CVaR_0.25, 11-15 pedestrians");
+    for stage in &stages {
+        let last = heard.iter().rev().find(|h| h.0 == *stage).unwrap();
+        assert_eq!(last.1, last.2, "{stage} ends at its total");
+    }
+    assert!(
+        heard
+            .windows(2)
+            .all(|w| w[0].3 <= w[1].3 && (0.0..=1.0).contains(&w[1].3))
+    );
+    assert!((heard.last().unwrap().3 - 1.0).abs() < 1e-12);
     // Four models (Stage 1, AVG, CPT, CVaR) × two conditions.
     assert_eq!(r.rows.len(), 8);
     assert!(r.rows.iter().all(|row| row.summary.rewards.episodes == 12));
@@ -90,8 +119,8 @@ fn a_tiny_reproduction_produces_consistent_tables_figures_and_json() {
         "one CVaR row per table and condition"
     );
     // Run again: every stage is found done, nothing is recomputed, the numbers are the same.
-    let again = reproduce(&cfg, &out, None, &AtomicBool::new(false), |stage| {
-        panic!("{stage} re-ran")
+    let again = reproduce(&cfg, &out, None, &AtomicBool::new(false), |p| {
+        panic!("{} re-ran", p.stage)
     })
     .unwrap();
     assert_eq!(
