@@ -282,6 +282,8 @@ pub(super) fn reproduce(
                 if let Some((_, b)) = bar.take() {
                     b.finish();
                 }
+                // Also a plain line, for logs: the bars draw only on a terminal.
+                eprintln!("{}", p.stage);
                 let unit = if p.stage.starts_with("evaluate") {
                     "episodes"
                 } else {

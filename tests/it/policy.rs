@@ -228,10 +228,13 @@ fn onnxruntime_and_tract_agree() {
     );
 }
 
-/// The models shipped in `models/` load under the contract, and each Stage 2 model names the
-/// shipped Stage 1 file (by its SHA-256) as its parent.
+/// The models shipped in `models/` load under the contract, each Stage 2 model names the
+/// shipped Stage 1 file (by its SHA-256) as its parent, and all four were made with the `cpu`
+/// preset's settings (`configs/reproduce-cpu.json`, as docs/RESULTS.md says).
 #[test]
 fn the_shipped_models_meet_the_contract_and_their_lineage_holds() {
+    let preset: cptrl::experiment::ReproduceConfig =
+        serde_json::from_str(include_str!("../../configs/reproduce-cpu.json")).unwrap();
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
     let load = |name: &str| {
         cptrl::policy::Policy::load(&dir.join(name), Default::default())
@@ -239,7 +242,14 @@ fn the_shipped_models_meet_the_contract_and_their_lineage_holds() {
     };
     let stage1 = load("stage1-cpu.onnx");
     assert_eq!(stage1.file.lineage.stage, "stage1");
-    for label in ["AVG", "CPT", "CVaR_0.25"] {
+    assert_eq!(
+        stage1.file.lineage.settings,
+        Some(serde_json::to_value(&preset.stage1).unwrap())
+    );
+    for (label, objective) in ["AVG", "CPT", "CVaR_0.25"]
+        .into_iter()
+        .zip(&preset.objectives)
+    {
         let child = load(&format!("stage2-cpu-{label}.onnx"));
         assert_eq!(child.file.lineage.stage, "stage2");
         assert_eq!(
@@ -248,5 +258,14 @@ fn the_shipped_models_meet_the_contract_and_their_lineage_holds() {
         );
         assert_eq!(child.file.lineage.objective.unwrap().label(), label);
         assert_eq!(child.file.scenario, stage1.file.scenario);
+        let settings = cptrl::train::stage2::Stage2Config {
+            objective: *objective,
+            ..preset.stage2.clone()
+        };
+        assert_eq!(
+            child.file.lineage.settings,
+            Some(serde_json::to_value(&settings).unwrap()),
+            "{label}"
+        );
     }
 }
