@@ -487,6 +487,9 @@ fn figures(
     out: &Path,
     stage2_curves: &[(String, Vec<(f64, f64)>)],
 ) -> Result<(), ExperimentError> {
+    // Each model keeps one colour across the figures: its place in the tables.
+    let labels: Vec<String> = r.config.models(out).into_iter().map(|(l, _)| l).collect();
+    let colour = |name: &str| labels.iter().position(|l| l == name).unwrap_or(0);
     if let Ok(text) = std::fs::read_to_string(out.join("stage1.curve.jsonl")) {
         let points: Vec<(f64, f64)> = text
             .lines()
@@ -500,6 +503,7 @@ fn figures(
             &[plot::Series {
                 name: "PPO",
                 points,
+                colour: colour("Stage1"),
             }],
         );
         write(&out.join("fig2-stage1.svg"), svg.as_bytes())?;
@@ -509,6 +513,7 @@ fn figures(
         .map(|(n, p)| plot::Series {
             name: n,
             points: p.clone(),
+            colour: colour(n),
         })
         .collect();
     write(
@@ -538,7 +543,11 @@ fn figures(
                     .map(|(e, c)| (*e, *c as f64 / total))
                     .collect();
                 points.push((*h.edges.last().expect("edges"), 0.0));
-                plot::Series { name: m, points }
+                plot::Series {
+                    name: m,
+                    points,
+                    colour: colour(m),
+                }
             })
             .collect();
         let fig = if metric == "reward" { 4 } else { 5 };

@@ -7,6 +7,8 @@ use std::fmt::Write;
 pub struct Series<'a> {
     pub name: &'a str,
     pub points: Vec<(f64, f64)>,
+    /// Palette slot: give a model the same slot in every figure and it keeps its colour.
+    pub colour: usize,
 }
 
 const W: f64 = 640.0;
@@ -114,7 +116,7 @@ fn chart(title: &str, x_label: &str, y_label: &str, series: &[Series<'_>], step:
         escape(y_label)
     );
     for (i, ser) in series.iter().enumerate() {
-        let colour = COLOURS[i % COLOURS.len()];
+        let colour = COLOURS[ser.colour % COLOURS.len()];
         let mut d = String::new();
         let mut last_y = None;
         for (k, &(x, y)) in ser
@@ -179,15 +181,19 @@ mod tests {
                 Series {
                     name: "a",
                     points: vec![(0.0, 1.0), (1.0, 2.0)],
+                    colour: 0,
                 },
                 Series {
                     name: "b&c",
                     points: vec![(0.0, 0.0)],
+                    colour: 7,
                 },
             ],
         );
         assert!(s.starts_with("<svg") && s.trim_end().ends_with("</svg>"));
         assert_eq!(s.matches("<path").count(), 2);
+        // Slots past the palette wrap around.
+        assert!(s.contains(COLOURS[0]) && s.contains(COLOURS[7 % COLOURS.len()]));
         assert!(s.contains("t &lt;1&gt;") && s.contains("b&amp;c"));
         // The first point maps to the left axis, the last to the right end.
         assert!(s.contains(&format!("M{PAD:.1},")));

@@ -109,6 +109,26 @@ fn a_tiny_reproduction_produces_consistent_tables_figures_and_json() {
     ] {
         assert!(out.join(f).exists(), "{f} missing");
     }
+    // A model keeps its colour from figure to figure (the legend swatch before its name).
+    let swatch = |fig: &str, model: &str| {
+        let svg = std::fs::read_to_string(out.join(fig)).unwrap();
+        let at = svg
+            .find(&format!(">{model}</text>"))
+            .expect("in the legend");
+        let fill = svg[..at].rfind("fill=\"").expect("a swatch") + 6;
+        svg[fill..fill + 7].to_string()
+    };
+    for model in ["AVG", "CPT", "CVaR_0.25"] {
+        assert_eq!(
+            swatch("fig3-stage2.svg", model),
+            swatch("fig4-reward-10.svg", model),
+            "{model}"
+        );
+    }
+    assert_ne!(
+        swatch("fig4-reward-10.svg", "CPT"),
+        swatch("fig4-reward-10.svg", "AVG")
+    );
     let tables = std::fs::read_to_string(out.join("tables.md")).unwrap();
     assert_eq!(
         tables
