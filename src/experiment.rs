@@ -68,7 +68,7 @@ impl ReproduceConfig {
         let stage1 = if stage1_given {
             0.0
         } else {
-            100.0 * (s1.run_updates() * (s1.envs * s1.window) as u64) as f64
+            100.0 * (s1.run_updates() * s1.steps_per_update()) as f64
         };
         let sp = &self.stage2.spsa;
         let stage2 = (self.stage2.updates * 2 * sp.perturbations as u64 * sp.episodes as u64)
@@ -183,9 +183,11 @@ fn write(path: &Path, bytes: &[u8]) -> Result<(), ExperimentError> {
 pub struct StageProgress<'a> {
     /// "stage 1: PPO", "stage 2: CPT", "evaluate CPT, 11-15 pedestrians".
     pub stage: &'a str,
-    /// Updates or episodes of this stage done, of `total`.
+    /// Units of this stage done, of `total`.
     pub done: u64,
     pub total: u64,
+    /// What `done` counts: "updates" (training) or "episodes" (evaluation).
+    pub unit: &'static str,
     /// The whole experiment's share done, stages weighted by their estimated cost.
     pub fraction: f64,
 }
@@ -199,7 +201,7 @@ struct Tracker<F> {
 }
 
 impl<F: FnMut(&StageProgress<'_>)> Tracker<F> {
-    fn report(&mut self, stage: &str, done: u64, total: u64) {
+    fn report(&mut self, stage: &str, done: u64, total: u64, unit: &'static str) {
         let all: f64 = self.costs.iter().sum();
         let before: f64 = self.costs[..self.stage].iter().sum();
         let share = done as f64 / total.max(1) as f64;
@@ -207,6 +209,7 @@ impl<F: FnMut(&StageProgress<'_>)> Tracker<F> {
             stage,
             done,
             total,
+            unit,
             fraction: ((before + self.costs[self.stage] * share) / all).min(1.0),
         });
     }
@@ -234,11 +237,11 @@ fn evaluated<F: FnMut(&StageProgress<'_>)>(
         }
     }
     let total = cfg.episodes as u64;
-    tracker.report(label, 0, total);
+    tracker.report(label, 0, total, "episodes");
     let mut rows = Vec::with_capacity(cfg.episodes);
     evaluate(policy, cfg, cancel, |chunk| {
         rows.extend_from_slice(chunk);
-        tracker.report(label, rows.len() as u64, total);
+        tracker.report(label, rows.len() as u64, total, "episodes");
     })?;
     let lines: String = rows
         .iter()
@@ -275,7 +278,7 @@ pub fn reproduce(
             Some(&out.join("stage1.checkpoint.json")),
             5,
             cancel,
-            |p| tracker.report("stage 1: PPO", p.update, p.updates),
+            |p| tracker.report("stage 1: PPO", p.update, p.updates, "updates"),
         )?;
         let curve: String = run
             .curve
@@ -285,16 +288,20 @@ pub fn reproduce(
         write(&out.join("stage1.curve.jsonl"), curve.as_bytes())?;
         write(&stage1_path, &ppo::export_run(&run)?)?;
     }
-    if stage1.is_none()
-        && let Ok(text) = std::fs::read_to_string(out.join("stage1.curve.jsonl"))
-    {
-        let batch = (cfg.stage1.envs * cfg.stage1.window) as f64;
-        let s: f64 = text
-            .lines()
-            .filter_map(|l| serde_json::from_str::<ppo::CurvePoint>(l).ok())
-            .map(|p| batch / p.steps_per_s)
-            .sum();
-        wall.push(("stage1".to_string(), s));
+    // The Stage 1 curve (absent when a Stage 1 model was given without one) feeds Figure 2 and,
+    // when Stage 1 was trained here, its time.
+    let stage1_curve: Vec<ppo::CurvePoint> =
+        std::fs::read_to_string(out.join("stage1.curve.jsonl"))
+            .map(|text| {
+                text.lines()
+                    .filter_map(|l| serde_json::from_str(l).ok())
+                    .collect()
+            })
+            .unwrap_or_default();
+    if stage1.is_none() {
+        let batch = cfg.stage1.steps_per_update() as f64;
+        let spent: f64 = stage1_curve.iter().map(|p| batch / p.steps_per_s).sum();
+        wall.push(("stage1".to_string(), spent));
     }
     tracker.next_stage();
     let parent = Policy::load(&stage1_path, Default::default())?;
@@ -310,7 +317,7 @@ pub fn reproduce(
         if !path.exists() {
             let stage = format!("stage 2: {label}");
             let run = stage2::run(&parent, &s2, Some(&ckpt), cancel, |p| {
-                tracker.report(&stage, p.update, p.updates)
+                tracker.report(&stage, p.update, p.updates, "updates")
             })?;
             write(path, &stage2::export(&parent, &run)?)?;
         }
@@ -423,7 +430,7 @@ pub fn reproduce(
         &serde_json::to_vec_pretty(&results).expect("serialises"),
     )?;
     write(&out.join("tables.md"), tables(&results).as_bytes())?;
-    figures(&results, out, &curves)?;
+    figures(&results, out, &stage1_curve, &curves)?;
     Ok(results)
 }
 
@@ -485,15 +492,15 @@ pub fn tables(r: &Results) -> String {
 fn figures(
     r: &Results,
     out: &Path,
+    stage1_curve: &[ppo::CurvePoint],
     stage2_curves: &[(String, Vec<(f64, f64)>)],
 ) -> Result<(), ExperimentError> {
     // Each model keeps one colour across the figures: its place in the tables.
     let labels: Vec<String> = r.config.models(out).into_iter().map(|(l, _)| l).collect();
     let colour = |name: &str| labels.iter().position(|l| l == name).unwrap_or(0);
-    if let Ok(text) = std::fs::read_to_string(out.join("stage1.curve.jsonl")) {
-        let points: Vec<(f64, f64)> = text
-            .lines()
-            .filter_map(|l| serde_json::from_str::<ppo::CurvePoint>(l).ok())
+    if !stage1_curve.is_empty() {
+        let points: Vec<(f64, f64)> = stage1_curve
+            .iter()
             .filter_map(|p| p.mean_reward.map(|m| (p.env_steps as f64, m)))
             .collect();
         let svg = plot::lines(

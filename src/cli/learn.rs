@@ -219,7 +219,7 @@ pub(super) fn train(a: TrainArgs) -> Result<()> {
         .curve
         .clone()
         .unwrap_or_else(|| sibling(&a.out, ".curve.jsonl"));
-    let bar = progress_bar(cfg.run_updates() * (cfg.envs * cfg.window) as u64, "steps");
+    let bar = progress_bar(cfg.run_updates() * cfg.steps_per_update(), "steps");
     let run = ppo::train(
         &cfg,
         Some(&checkpoint),
@@ -284,12 +284,7 @@ pub(super) fn reproduce(
                 }
                 // Also a plain line, for logs: the bars draw only on a terminal.
                 eprintln!("{}", p.stage);
-                let unit = if p.stage.starts_with("evaluate") {
-                    "episodes"
-                } else {
-                    "updates"
-                };
-                let b = progress_bar(p.total, unit);
+                let b = progress_bar(p.total, p.unit);
                 b.set_prefix(format!("{} ", p.stage));
                 bar = Some((p.stage.to_string(), b));
             }

@@ -191,18 +191,18 @@ impl PpoConfig {
 
     /// Updates in the schedule (the annealing horizon).
     pub fn updates(&self) -> u64 {
-        self.total_steps.div_ceil(self.batch())
+        self.total_steps.div_ceil(self.steps_per_update())
     }
 
     /// Updates this run performs: the schedule's, or fewer when `stop_at_steps` ends it early.
     pub fn run_updates(&self) -> u64 {
         self.stop_at_steps.map_or(self.updates(), |s| {
-            s.div_ceil(self.batch()).min(self.updates())
+            s.div_ceil(self.steps_per_update()).min(self.updates())
         })
     }
 
     /// Environment steps per update.
-    fn batch(&self) -> u64 {
+    pub fn steps_per_update(&self) -> u64 {
         (self.envs * self.window) as u64
     }
 
