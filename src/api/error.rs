@@ -1,8 +1,7 @@
 //! The one error type of the HTTP API, rendered as RFC 9457 `application/problem+json`.
 
 use axum::Json;
-use axum::extract::rejection::JsonRejection;
-use axum::http::{StatusCode, header};
+use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 
@@ -27,6 +26,16 @@ pub enum ApiError {
     TooLarge,
     #[error("the service is not ready yet")]
     Unavailable,
+    /// Too much CPU work is already waiting; try again shortly.
+    #[error("the service is busy: try again in a second")]
+    Busy,
+    /// A cross-site request, or a `Host` this service does not answer to.
+    #[error("{0}")]
+    Forbidden(String),
+    #[error("the body's Content-Type must be {expected}")]
+    UnsupportedMediaType { expected: String },
+    #[error("this route does not take that method (see /openapi.json)")]
+    MethodNotAllowed,
     #[error("the request body is not valid JSON for this endpoint: {0}")]
     Body(String),
     /// A failure on our side: logged, never sent in detail.
@@ -70,9 +79,19 @@ impl IntoResponse for ApiError {
                 Some("body"),
             ),
             ApiError::Unavailable => (StatusCode::SERVICE_UNAVAILABLE, "Not ready", None),
+            ApiError::Busy => (StatusCode::SERVICE_UNAVAILABLE, "Busy", None),
+            ApiError::Forbidden(_) => (StatusCode::FORBIDDEN, "Forbidden", None),
+            ApiError::UnsupportedMediaType { .. } => (
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "Unsupported media type",
+                Some("Content-Type"),
+            ),
+            ApiError::MethodNotAllowed => {
+                (StatusCode::METHOD_NOT_ALLOWED, "Method not allowed", None)
+            }
             ApiError::Body(_) => (StatusCode::BAD_REQUEST, "Malformed request body", None),
             ApiError::Internal(cause) => {
-                eprintln!("internal error: {cause}");
+                tracing::error!(%cause, "internal error");
                 (StatusCode::INTERNAL_SERVER_ERROR, "Internal error", None)
             }
         };
@@ -83,21 +102,23 @@ impl IntoResponse for ApiError {
             detail: self.to_string(),
             field,
         };
-        (
+        let mut response = (
             status,
             [(header::CONTENT_TYPE, "application/problem+json")],
             Json(body),
         )
-            .into_response()
-    }
-}
-
-impl From<JsonRejection> for ApiError {
-    fn from(r: JsonRejection) -> Self {
-        if r.status() == StatusCode::PAYLOAD_TOO_LARGE {
-            return ApiError::TooLarge;
+            .into_response();
+        let headers = response.headers_mut();
+        match self {
+            ApiError::Unauthorized => {
+                headers.insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+            }
+            ApiError::Busy => {
+                headers.insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
+            }
+            _ => {}
         }
-        ApiError::Body(r.body_text())
+        response
     }
 }
 
@@ -107,6 +128,21 @@ impl From<crate::store::StoreError> for ApiError {
         match e {
             StoreError::NotFound(m) => ApiError::NotFound(m),
             StoreError::Conflict(m) => ApiError::Conflict(m),
+            StoreError::Db(sqlx::Error::Database(db))
+                if db.is_unique_violation()
+                    || db.is_foreign_key_violation()
+                    || db.is_check_violation() =>
+            {
+                // The driver's text names tables and columns: log it, answer in our words.
+                tracing::warn!(cause = %db, "constraint violation");
+                ApiError::Conflict("the change conflicts with what is stored".into())
+            }
+            StoreError::KeyReused { key } => ApiError::invalid(
+                "Idempotency-Key",
+                format!(
+                    "the key {key:?} was used for a different request: send a new key for new work"
+                ),
+            ),
             other => ApiError::Internal(other.to_string()),
         }
     }

@@ -3,14 +3,18 @@
 
 use std::sync::Arc;
 
+use std::collections::HashMap;
+
 use axum::Json;
-use axum::extract::{Path, Query, State};
+use axum::extract::State;
 use axum::http::header;
 use axum::response::{IntoResponse, Response};
 use base64::Engine;
 use serde::{Deserialize, Serialize};
 
-use super::{ApiError, AppState};
+use parking_lot::Mutex;
+
+use super::{ApiError, ApiPath as Path, ApiQuery as Query, AppState};
 use crate::eval::{EvalConfig, replay, stats_row};
 use crate::policy::Description;
 use crate::risk::stats::{
@@ -86,15 +90,50 @@ async fn full_progress_m(s: &AppState, row: &EvaluationRow) -> Result<f64, ApiEr
     Ok(d.scenario.full_progress_m())
 }
 
-/// Table 1/2 statistics of stored episodes (bootstrap on a blocking thread: ~0.1 s per 5,000).
-async fn summary_of(episodes: Vec<EpisodeOutcome>, full_m: f64) -> Result<Summary, ApiError> {
-    tokio::task::spawn_blocking(move || {
-        let rows: Vec<_> = episodes.iter().map(stats_row).collect();
-        summarize(&rows, full_m, &Bootstrap::default())
-    })
-    .await
-    .map_err(|e| ApiError::Internal(e.to_string()))?
-    .map_err(|e| ApiError::invalid("evaluation", e.to_string()))
+/// Entries kept at most per map; beyond it a map is cleared (entries are a few hundred bytes and
+/// recomputed in well under a second, so a simple bound beats an LRU's bookkeeping).
+const CACHE_CAP: usize = 1024;
+
+/// Table 1/2 summaries and paired differences of complete evaluations: their episodes never
+/// change, so neither do these, and the bootstraps behind them are the costly part of a
+/// comparison.
+#[derive(Default)]
+pub struct SummaryCache {
+    summaries: Mutex<HashMap<i64, Summary>>,
+    paired: Mutex<HashMap<(i64, i64), PairedDifference>>,
+}
+
+fn remember<K: std::hash::Hash + Eq, V>(map: &Mutex<HashMap<K, V>>, k: K, v: V) {
+    let mut m = map.lock();
+    if m.len() >= CACHE_CAP {
+        m.clear();
+    }
+    m.insert(k, v);
+}
+
+/// Table 1/2 statistics of stored episodes, on the compute pool (the bootstrap takes ~0.1 s per
+/// 5,000 episodes); cached once the evaluation is complete.
+async fn summary_of(
+    s: &AppState,
+    row: &EvaluationRow,
+    episodes: Arc<Vec<EpisodeOutcome>>,
+) -> Result<Summary, ApiError> {
+    if let Some(hit) = s.summaries.summaries.lock().get(&row.id) {
+        return Ok(*hit);
+    }
+    let full_m = full_progress_m(s, row).await?;
+    let summary = s
+        .compute
+        .run(move || {
+            let rows: Vec<_> = episodes.iter().map(stats_row).collect();
+            summarize(&rows, full_m, &Bootstrap::default())
+        })
+        .await?
+        .map_err(|e| ApiError::invalid("evaluation", e.to_string()))?;
+    if row.complete {
+        remember(&s.summaries.summaries, row.id, summary);
+    }
+    Ok(summary)
 }
 
 #[derive(Serialize)]
@@ -110,11 +149,17 @@ pub async fn get_one(
     Path(id): Path<i64>,
 ) -> Result<Json<EvaluationDetail>, ApiError> {
     let r = row(&s, id).await?;
-    let episodes = s.library.store().episodes(id).await?;
-    let summary = if episodes.is_empty() {
-        None
-    } else {
-        Some(summary_of(episodes, full_progress_m(&s, &r).await?).await?)
+    let cached = s.summaries.summaries.lock().get(&id).copied();
+    let summary = match cached {
+        Some(hit) => Some(hit),
+        None => {
+            let episodes = s.library.store().episodes(id).await?;
+            if episodes.is_empty() {
+                None
+            } else {
+                Some(summary_of(&s, &r, Arc::new(episodes)).await?)
+            }
+        }
     };
     Ok(Json(EvaluationDetail {
         view: view(&s, r).await?,
@@ -209,8 +254,11 @@ pub async fn histogram(
         .iter()
         .map(|e| metric_of(metric, e))
         .collect();
-    let histogram =
-        bin(&values, &bins).map_err(|e| ApiError::invalid("evaluation", e.to_string()))?;
+    let histogram = s
+        .compute
+        .run(move || bin(&values, &bins))
+        .await?
+        .map_err(|e| ApiError::invalid("evaluation", e.to_string()))?;
     Ok(Json(HistogramView { metric, histogram }))
 }
 
@@ -231,24 +279,7 @@ pub async fn episodes(
     match q.format.as_deref() {
         None | Some("json") => Ok(Json(episodes).into_response()),
         Some("csv") => {
-            let mut csv = String::from(
-                "seed,peds,steps,reward,progress_m,time_s,velocity_mps,outcome,success\n",
-            );
-            for e in &episodes {
-                let outcome = serde_json::to_value(e.outcome).expect("serialises");
-                csv.push_str(&format!(
-                    "{},{},{},{},{},{},{},{},{}\n",
-                    e.seed,
-                    e.peds,
-                    e.steps,
-                    e.reward,
-                    e.progress_m,
-                    e.time_s,
-                    e.velocity_mps,
-                    outcome.as_str().unwrap_or_default(),
-                    e.success
-                ));
-            }
+            let csv = s.compute.run(move || csv_of(&episodes)).await?;
             Ok(([(header::CONTENT_TYPE, "text/csv; charset=utf-8")], csv).into_response())
         }
         Some(other) => Err(ApiError::invalid(
@@ -256,6 +287,33 @@ pub async fn episodes(
             format!("format is json or csv, got {other:?}"),
         )),
     }
+}
+
+fn csv_of(episodes: &[EpisodeOutcome]) -> String {
+    use std::fmt::Write;
+    let mut csv =
+        String::from("seed,peds,steps,reward,progress_m,time_s,velocity_mps,outcome,success\n");
+    for e in episodes {
+        let outcome = match e.outcome {
+            crate::sim::Termination::Goal => "goal",
+            crate::sim::Termination::Collision => "collision",
+            crate::sim::Termination::Timeout => "timeout",
+        };
+        let _ = writeln!(
+            csv,
+            "{},{},{},{},{},{},{},{},{}",
+            e.seed,
+            e.peds,
+            e.steps,
+            e.reward,
+            e.progress_m,
+            e.time_s,
+            e.velocity_mps,
+            outcome,
+            e.success
+        );
+    }
+    csv
 }
 
 #[derive(Serialize)]
@@ -279,10 +337,16 @@ pub struct ReplayQuery {
     frames: bool,
 }
 
+#[derive(Deserialize)]
+pub struct EpisodePath {
+    id: i64,
+    idx: usize,
+}
+
 /// Re-simulates episode `idx` from its seed with the evaluated policy.
 pub async fn trajectory(
     State(s): State<Arc<AppState>>,
-    Path((id, idx)): Path<(i64, usize)>,
+    Path(EpisodePath { id, idx }): Path<EpisodePath>,
     Query(q): Query<ReplayQuery>,
 ) -> Result<Json<ReplayView>, ApiError> {
     let r = row(&s, id).await?;
@@ -297,11 +361,11 @@ pub async fn trajectory(
         serde_json::from_str(&r.config).map_err(|e| ApiError::Internal(e.to_string()))?;
     let policy = s.library.get(&r.policy_id).await?;
     let shape = [policy.file.height_px, policy.file.width_px];
-    let replayed =
-        tokio::task::spawn_blocking(move || replay(&policy, &cfg, stored.seed, q.frames))
-            .await
-            .map_err(|e| ApiError::Internal(e.to_string()))?
-            .map_err(|e| ApiError::Internal(e.to_string()))?;
+    let replayed = s
+        .compute
+        .run(move || replay(&policy, &cfg, stored.seed, q.frames))
+        .await?
+        .map_err(|e| ApiError::Internal(e.to_string()))?;
     let b64 = base64::engine::general_purpose::STANDARD;
     Ok(Json(ReplayView {
         matches_stored: replayed.outcome == stored,
@@ -348,6 +412,78 @@ pub struct Comparison {
     items: Vec<Compared>,
 }
 
+/// What the compute pool works out for one compared evaluation.
+struct ComparedStats {
+    summary: Summary,
+    paired_vs_first: Option<PairedDifference>,
+    reward_histogram: Histogram,
+    velocity_histogram: Histogram,
+}
+
+/// One compared evaluation's data, with what the cache already knew.
+struct Loaded {
+    row: EvaluationRow,
+    episodes: Vec<EpisodeOutcome>,
+    full_m: f64,
+    summary: Option<Summary>,
+    paired: Option<PairedDifference>,
+}
+
+/// The comparison's statistics (CPU work: bootstraps and histograms over every episode).
+fn compare_stats(
+    loaded: &[Loaded],
+    bins: usize,
+) -> Result<(bool, Vec<ComparedStats>), crate::risk::RiskError> {
+    let seeds = |e: &[EpisodeOutcome]| e.iter().map(|x| x.seed).collect::<Vec<_>>();
+    let base_seeds = seeds(&loaded[0].episodes);
+    let same_seeds = loaded.iter().all(|l| seeds(&l.episodes) == base_seeds);
+    let edges = |m: Metric| {
+        let all = loaded
+            .iter()
+            .flat_map(|l| l.episodes.iter().map(move |x| metric_of(m, x)));
+        let (lo, hi) = all.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+            (a.min(v), b.max(v))
+        });
+        let hi = if hi > lo { hi } else { lo + 1.0 };
+        Bins::Edges(linspace(lo, hi, bins))
+    };
+    let (reward_bins, velocity_bins) = (edges(Metric::Reward), edges(Metric::Velocity));
+    let base_rewards: Vec<f64> = loaded[0].episodes.iter().map(|e| e.reward).collect();
+    let mut out = Vec::with_capacity(loaded.len());
+    for (k, l) in loaded.iter().enumerate() {
+        let values = |m: Metric| {
+            l.episodes
+                .iter()
+                .map(|e| metric_of(m, e))
+                .collect::<Vec<_>>()
+        };
+        let rewards = values(Metric::Reward);
+        let paired_vs_first = match l.paired {
+            Some(p) => Some(p),
+            None if same_seeds && k > 0 => Some(paired_difference(
+                &rewards,
+                &base_rewards,
+                &Bootstrap::default(),
+            )?),
+            None => None,
+        };
+        let summary = match l.summary {
+            Some(s) => s,
+            None => {
+                let rows: Vec<_> = l.episodes.iter().map(stats_row).collect();
+                summarize(&rows, l.full_m, &Bootstrap::default())?
+            }
+        };
+        out.push(ComparedStats {
+            summary,
+            paired_vs_first,
+            reward_histogram: bin(&rewards, &reward_bins)?,
+            velocity_histogram: bin(&values(Metric::Velocity), &velocity_bins)?,
+        });
+    }
+    Ok((same_seeds, out))
+}
+
 pub async fn compare(
     State(s): State<Arc<AppState>>,
     Query(q): Query<CompareQuery>,
@@ -375,7 +511,7 @@ pub async fn compare(
     }
     let mut loaded = Vec::with_capacity(ids.len());
     for &id in &ids {
-        let r = row(&s, id).await?;
+        let row = row(&s, id).await?;
         let episodes = s.library.store().episodes(id).await?;
         if episodes.is_empty() {
             return Err(ApiError::invalid(
@@ -383,45 +519,37 @@ pub async fn compare(
                 format!("evaluation {id} has no episodes yet"),
             ));
         }
-        let full = full_progress_m(&s, &r).await?;
-        loaded.push((r, episodes, full));
-    }
-    let seeds = |e: &[EpisodeOutcome]| e.iter().map(|x| x.seed).collect::<Vec<_>>();
-    let base_seeds = seeds(&loaded[0].1);
-    let same_seeds = loaded.iter().all(|(_, e, _)| seeds(e) == base_seeds);
-    let edges = |m: Metric| {
-        let all = loaded
-            .iter()
-            .flat_map(|(_, e, _)| e.iter().map(move |x| metric_of(m, x)));
-        let (lo, hi) = all.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
-            (a.min(v), b.max(v))
+        let full_m = full_progress_m(&s, &row).await?;
+        let summary = s.summaries.summaries.lock().get(&id).copied();
+        let paired = s.summaries.paired.lock().get(&(ids[0], id)).copied();
+        loaded.push(Loaded {
+            row,
+            episodes,
+            full_m,
+            summary,
+            paired,
         });
-        let hi = if hi > lo { hi } else { lo + 1.0 };
-        Bins::Edges(linspace(lo, hi, bins))
-    };
-    let (reward_bins, velocity_bins) = (edges(Metric::Reward), edges(Metric::Velocity));
-    let base_rewards: Vec<f64> = loaded[0].1.iter().map(|e| e.reward).collect();
+    }
+    let (same_seeds, stats, loaded) = s
+        .compute
+        .run(move || compare_stats(&loaded, bins).map(|(same, st)| (same, st, loaded)))
+        .await?
+        .map_err(|e| ApiError::invalid("evaluations", e.to_string()))?;
+    let base_complete = loaded[0].row.complete;
     let mut items = Vec::with_capacity(loaded.len());
-    for (k, (r, episodes, full)) in loaded.into_iter().enumerate() {
-        let values = |m: Metric| episodes.iter().map(|e| metric_of(m, e)).collect::<Vec<_>>();
-        let invalid = |e: crate::risk::RiskError| ApiError::invalid("evaluations", e.to_string());
-        let rewards = values(Metric::Reward);
-        let paired_vs_first = if same_seeds && k > 0 {
-            Some(
-                paired_difference(&rewards, &base_rewards, &Bootstrap::default())
-                    .map_err(invalid)?,
-            )
-        } else {
-            None
-        };
-        let reward_histogram = bin(&rewards, &reward_bins).map_err(invalid)?;
-        let velocity_histogram = bin(&values(Metric::Velocity), &velocity_bins).map_err(invalid)?;
+    for (l, st) in loaded.into_iter().zip(stats) {
+        if l.row.complete {
+            remember(&s.summaries.summaries, l.row.id, st.summary);
+            if let (Some(p), true) = (st.paired_vs_first, base_complete) {
+                remember(&s.summaries.paired, (ids[0], l.row.id), p);
+            }
+        }
         items.push(Compared {
-            summary: summary_of(episodes, full).await?,
-            evaluation: view(&s, r).await?,
-            paired_vs_first,
-            reward_histogram,
-            velocity_histogram,
+            summary: st.summary,
+            evaluation: view(&s, l.row).await?,
+            paired_vs_first: st.paired_vs_first,
+            reward_histogram: st.reward_histogram,
+            velocity_histogram: st.velocity_histogram,
         });
     }
     Ok(Json(Comparison { same_seeds, items }))

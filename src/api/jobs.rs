@@ -4,7 +4,7 @@ use std::convert::Infallible;
 use std::sync::Arc;
 
 use axum::Json;
-use axum::extract::{Path, Query, State};
+use axum::extract::State;
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
@@ -13,7 +13,7 @@ use tokio_stream::wrappers::BroadcastStream;
 use tokio_stream::{Stream, StreamExt};
 
 use super::policies::{Page, page_limit};
-use super::{ApiError, ApiJson, AppState, Authorized};
+use super::{ApiError, ApiJson, ApiPath as Path, ApiQuery as Query, AppState, Authorized};
 use crate::jobs::{JobEvent, JobSpec, ProgressDetail, event};
 use crate::store::{JobRow, JobStatus};
 
@@ -68,8 +68,9 @@ pub async fn submit(
     _: Authorized,
     State(s): State<Arc<AppState>>,
     headers: HeaderMap,
-    ApiJson(spec): ApiJson<JobSpec>,
+    ApiJson(body): ApiJson<serde_json::Value>,
 ) -> Result<Response, ApiError> {
+    let spec = parse_spec(body)?;
     let key = match headers.get("idempotency-key") {
         None => None,
         Some(v) => match v.to_str() {
@@ -90,6 +91,31 @@ pub async fn submit(
     };
     let location = format!("/v1/jobs/{}", row.id);
     Ok((status, [(header::LOCATION, location)], Json(view(row))).into_response())
+}
+
+/// A job spec, read variant by variant so an error names its field's whole path (serde loses
+/// the path inside an internally tagged enum).
+fn parse_spec(mut body: serde_json::Value) -> Result<JobSpec, ApiError> {
+    let kinds = "kind is one of evaluate, stage2, train, reproduce";
+    let kind = match body.as_object_mut().map(|o| o.remove("kind")) {
+        Some(Some(serde_json::Value::String(k))) => k,
+        Some(_) => return Err(ApiError::invalid("kind", kinds)),
+        None => return Err(ApiError::invalid("body", "a job is a JSON object")),
+    };
+    fn variant<T: serde::de::DeserializeOwned>(body: serde_json::Value) -> Result<T, ApiError> {
+        serde_path_to_error::deserialize(body).map_err(|e| {
+            let path = e.path().to_string();
+            let msg = e.into_inner().to_string();
+            ApiError::invalid(super::extract::field_of(&path, &msg, "body"), msg)
+        })
+    }
+    Ok(match kind.as_str() {
+        "evaluate" => JobSpec::Evaluate(variant(body)?),
+        "stage2" => JobSpec::Stage2(variant(body)?),
+        "train" => JobSpec::Train(variant(body)?),
+        "reproduce" => JobSpec::Reproduce(variant(body)?),
+        _ => return Err(ApiError::invalid("kind", kinds)),
+    })
 }
 
 #[derive(Deserialize)]
@@ -145,18 +171,28 @@ pub async fn cancel(
 }
 
 fn sse_event(e: &JobEvent) -> Result<Event, Infallible> {
+    // A job event is plain data; should it ever fail to serialise, say so in the stream.
     Ok(Event::default()
         .event("job")
         .json_data(e)
-        .expect("events serialise"))
+        .unwrap_or_else(|_| Event::default().comment("unserialisable event")))
 }
 
-/// Live events of every job; a subscriber that falls behind skips what it missed.
+/// Live events of every job until the service stops; a subscriber that falls behind skips
+/// what it missed.
 fn stream(s: &AppState) -> impl Stream<Item = JobEvent> + use<> {
-    BroadcastStream::new(s.queue.subscribe()).filter_map(|r| r.ok())
+    let live = BroadcastStream::new(s.queue.subscribe()).filter_map(|r| r.ok());
+    futures_util::StreamExt::take_until(live, s.shutdown.clone().cancelled_owned())
 }
 
-/// `GET /v1/jobs/{id}/events`: the job's current state, then every change until it finishes.
+/// Sent first on every stream, so the response's headers and a first byte reach the client at
+/// once rather than with the first event or keep-alive.
+fn opening() -> Result<Event, Infallible> {
+    Ok(Event::default().comment("connected"))
+}
+
+/// `GET /v1/jobs/{id}/events`: the job's current state, then every change until it finishes
+/// (the finishing event included); a finished job's stream sends its state and closes.
 pub async fn events(
     State(s): State<Arc<AppState>>,
     Path(id): Path<i64>,
@@ -164,32 +200,28 @@ pub async fn events(
     // Subscribe before reading the row, so no change falls between the two.
     let live = stream(&s).filter(move |e| e.id == id);
     let first = event(&job(&s, id).await?);
-    let done = first.status.is_finished();
-    let live = live.take_while(|e| !e.status.is_finished());
-    // The finishing event itself is sent too: take_while drops it, so it is re-read below.
-    let s2 = Arc::clone(&s);
-    let tail = tokio_stream::once(()).then(move |_| {
-        let s2 = Arc::clone(&s2);
-        async move {
-            s2.library
-                .store()
-                .job(id)
-                .await
-                .ok()
-                .flatten()
-                .map(|j| event(&j))
-        }
-    });
-    let all = tokio_stream::once(Some(first))
-        .chain(live.map(Some).chain(tail).take_while(move |_| !done))
-        .filter_map(|e| e)
-        .map(|e| sse_event(&e));
-    Ok(Sse::new(all).keep_alive(KeepAlive::default()))
+    // Up to and including the first finishing event, ending as soon as it is sent (and at once
+    // when the job had already finished).
+    let live = Box::pin(live);
+    let rest = futures_util::stream::unfold(
+        (live, first.status.is_finished()),
+        |(mut live, finished)| async move {
+            if finished {
+                return None;
+            }
+            let e = live.next().await?;
+            let done = e.status.is_finished();
+            Some((e, (live, done)))
+        },
+    );
+    let all = tokio_stream::once(first).chain(rest).map(|e| sse_event(&e));
+    Ok(Sse::new(tokio_stream::once(opening()).chain(all)).keep_alive(KeepAlive::default()))
 }
 
 /// `GET /v1/events`: every job's changes, for dashboards.
 pub async fn all_events(
     State(s): State<Arc<AppState>>,
 ) -> Sse<impl Stream<Item = Result<Event, Infallible>>> {
-    Sse::new(stream(&s).map(|e| sse_event(&e))).keep_alive(KeepAlive::default())
+    let all = stream(&s).map(|e| sse_event(&e));
+    Sse::new(tokio_stream::once(opening()).chain(all)).keep_alive(KeepAlive::default())
 }

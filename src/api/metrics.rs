@@ -3,8 +3,10 @@
 
 use std::collections::BTreeMap;
 use std::fmt::Write;
+use std::sync::Arc;
 use std::sync::atomic::Ordering;
-use std::sync::{Arc, Mutex};
+
+use parking_lot::Mutex;
 use std::time::Instant;
 
 use axum::extract::{MatchedPath, Request, State};
@@ -30,7 +32,7 @@ impl Histogram {
     }
 
     pub fn observe(&self, v: f64) {
-        let mut g = self.inner.lock().expect("metrics lock");
+        let mut g = self.inner.lock();
         if g.0.is_empty() {
             g.0 = vec![0; self.bounds.len()];
         }
@@ -44,7 +46,7 @@ impl Histogram {
     }
 
     fn write(&self, out: &mut String, name: &str, labels: &str) {
-        let g = self.inner.lock().expect("metrics lock");
+        let g = self.inner.lock();
         let sep = if labels.is_empty() { "" } else { "," };
         for (i, b) in self.bounds.iter().enumerate() {
             let c = g.0.get(i).copied().unwrap_or(0);
@@ -96,14 +98,12 @@ pub async fn track(State(s): State<Arc<AppState>>, req: Request, next: Next) -> 
     *s.metrics
         .requests
         .lock()
-        .expect("metrics lock")
         .entry((route.clone(), status))
         .or_default() += 1;
     let h = Arc::clone(
         s.metrics
             .latency
             .lock()
-            .expect("metrics lock")
             .entry(route)
             .or_insert_with(|| Arc::new(Histogram::new(LATENCY_S))),
     );
@@ -114,7 +114,7 @@ pub async fn track(State(s): State<Arc<AppState>>, req: Request, next: Next) -> 
 pub async fn render(State(s): State<Arc<AppState>>) -> Response {
     let mut out = String::new();
     out.push_str("# TYPE cptrl_http_requests_total counter\n");
-    for ((route, status), n) in s.metrics.requests.lock().expect("metrics lock").iter() {
+    for ((route, status), n) in s.metrics.requests.lock().iter() {
         let _ = writeln!(
             out,
             "cptrl_http_requests_total{{route=\"{route}\",status=\"{status}\"}} {n}"
@@ -125,7 +125,6 @@ pub async fn render(State(s): State<Arc<AppState>>) -> Response {
         .metrics
         .latency
         .lock()
-        .expect("metrics lock")
         .iter()
         .map(|(r, h)| (r.clone(), Arc::clone(h)))
         .collect();
@@ -155,7 +154,7 @@ pub async fn render(State(s): State<Arc<AppState>>) -> Response {
     let _ = writeln!(
         out,
         "# TYPE cptrl_job_seconds_total counter\ncptrl_job_seconds_total {}",
-        *m.job_seconds_total.lock().expect("metrics lock")
+        *m.job_seconds_total.lock()
     );
     let _ = writeln!(
         out,

@@ -2,8 +2,11 @@
 //! module that knows HTTP and JSON shapes. Handlers are thin: they validate, call the library,
 //! the queue or the risk maths, and shape the answer. See `docs/API.md`.
 
+mod compute;
 mod error;
 mod evaluations;
+mod extract;
+mod guard;
 mod jobs;
 mod metrics;
 mod observations;
@@ -13,18 +16,23 @@ mod ui;
 use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
+use std::time::Duration;
 
-use axum::extract::{DefaultBodyLimit, FromRequest, FromRequestParts, State};
+use axum::extract::{FromRequestParts, State};
 use axum::http::request::Parts;
 use axum::http::{StatusCode, header};
 use axum::response::IntoResponse;
-use axum::routing::{get, post, put};
+use axum::routing::{MethodRouter, get, post, put};
 use axum::{Json, Router};
+use parking_lot::Mutex;
 use sha2::Digest;
+use tokio_util::sync::CancellationToken;
 
 pub use error::ApiError;
+pub use extract::{ApiJson, ApiPath, ApiQuery};
+pub use observations::MAX_BATCH;
 
 use crate::jobs::{Library, Queue, QueueConfig};
 use crate::policy::batch::{BatchConfig, Batcher};
@@ -32,15 +40,18 @@ use crate::policy::{EngineKind, Policy};
 use crate::risk::report::{RiskReport, RiskRequest, report};
 use crate::store::Store;
 
-/// JSON bodies whose rejections are [`ApiError`]s, so every error has the same shape.
-#[derive(FromRequest)]
-#[from_request(via(axum::Json), rejection(ApiError))]
-pub struct ApiJson<T>(pub T);
-
-/// Largest body of the routes that carry models or observations (uploads, act).
+/// Largest body of a policy upload.
 pub const MAX_BODY_BYTES: usize = 64 << 20;
-/// Largest body of every other route.
+/// Largest body of every other route but act, whose limit follows its model's shape.
 pub const SMALL_BODY_BYTES: usize = 1 << 20;
+/// Most bootstrap work one `/v1/risk` request may ask for: samples × resamples (5,000 episodes
+/// at the default 2,000 resamples is 10 M; ~0.5 s of one core at this limit).
+pub const MAX_BOOTSTRAP_DRAWS: usize = 20_000_000;
+/// How long open connections (event streams included, which end at once) get to finish after
+/// a shutdown is asked for.
+pub const DRAIN: Duration = Duration::from_secs(10);
+/// Act bodies decoded at once; more wait (each holds at most one batch of observations).
+const CONCURRENT_ACT_DECODES: usize = 32;
 
 /// How the service runs.
 #[derive(Clone, Debug)]
@@ -58,6 +69,8 @@ pub struct ServiceConfig {
     pub chunk_episodes: usize,
     /// How concurrent act requests for one policy are batched.
     pub batch: BatchConfig,
+    /// `Host` names answered besides the bound address's own (see [`guard::Hosts`]).
+    pub allowed_hosts: Vec<String>,
 }
 
 /// What the handlers share.
@@ -70,12 +83,21 @@ pub struct AppState {
     metrics: Arc<metrics::Metrics>,
     batch: BatchConfig,
     batchers: Mutex<HashMap<String, Arc<Batcher>>>,
+    /// CPU work of requests (statistics, comparisons, rendering, replays).
+    compute: compute::Compute,
+    /// Act bodies being decoded.
+    act_decodes: tokio::sync::Semaphore,
+    /// Summaries of complete evaluations, which never change.
+    summaries: evaluations::SummaryCache,
+    /// Cancelled when the service stops: ends event streams and the server's drain.
+    shutdown: CancellationToken,
+    allowed_hosts: Vec<String>,
 }
 
 impl AppState {
     /// The batcher of a loaded policy's engine, made on first use.
     fn batcher(&self, policy: &Policy) -> Arc<Batcher> {
-        let mut all = self.batchers.lock().expect("batchers lock");
+        let mut all = self.batchers.lock();
         if let Some(b) = all.get(&policy.file.sha256) {
             return Arc::clone(b);
         }
@@ -132,12 +154,21 @@ impl Service {
             metrics: Arc::default(),
             batch: cfg.batch,
             batchers: Mutex::default(),
+            compute: compute::Compute::new(compute::Compute::default_threads()),
+            act_decodes: tokio::sync::Semaphore::new(CONCURRENT_ACT_DECODES),
+            summaries: evaluations::SummaryCache::default(),
+            shutdown: CancellationToken::new(),
+            allowed_hosts: cfg.allowed_hosts.clone(),
         });
         let s = Arc::clone(&state);
         let startup = tokio::spawn(async move {
             match warm_up(&s, &cfg.models_dir).await {
                 Ok(()) => s.ready.store(true, Ordering::SeqCst),
-                Err(e) => eprintln!("start-up import of {}: {e}", cfg.models_dir.display()),
+                Err(e) => tracing::error!(
+                    models = %cfg.models_dir.display(),
+                    error = %e,
+                    "start-up import failed"
+                ),
             }
         });
         Ok(Self {
@@ -154,6 +185,7 @@ impl Service {
 
     /// Stops the workers (running jobs checkpoint and go back to the queue) and closes the pool.
     pub async fn shutdown(self) {
+        self.state.shutdown.cancel();
         self.startup.abort();
         self.state.queue.shutdown(self.workers).await;
         self.state.library.store().close().await;
@@ -182,7 +214,8 @@ async fn warm_up(s: &AppState, models_dir: &std::path::Path) -> Result<(), ApiEr
     for row in &rows {
         for cfg in &shipped {
             // Idempotent per (model, settings): a restart queues nothing twice.
-            let settings = serde_json::to_vec(cfg).expect("configs serialise");
+            let settings =
+                serde_json::to_vec(cfg).map_err(|e| ApiError::Internal(e.to_string()))?;
             let digest = sha2::Sha256::digest(&settings);
             let key = format!(
                 "shipped:{}:{}",
@@ -240,8 +273,24 @@ fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
     a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
-async fn risk(ApiJson(req): ApiJson<RiskRequest>) -> Result<Json<RiskReport>, ApiError> {
-    report(&req)
+async fn risk(
+    State(s): State<Arc<AppState>>,
+    ApiJson(req): ApiJson<RiskRequest>,
+) -> Result<Json<RiskReport>, ApiError> {
+    let draws = req.samples.len().saturating_mul(req.bootstrap.resamples);
+    if draws > MAX_BOOTSTRAP_DRAWS {
+        return Err(ApiError::invalid(
+            "bootstrap.resamples",
+            format!(
+                "samples × bootstrap.resamples must be at most {MAX_BOOTSTRAP_DRAWS}, got {} × {}: lower the resamples",
+                req.samples.len(),
+                req.bootstrap.resamples
+            ),
+        ));
+    }
+    s.compute
+        .run(move || report(&req))
+        .await?
         .map(Json)
         .map_err(|e| ApiError::invalid("samples", e.to_string()))
 }
@@ -266,57 +315,126 @@ async fn openapi() -> impl IntoResponse {
     )
 }
 
+/// A router that records each route it serves: the router is built from this list, so the
+/// test comparing it with the OpenAPI document compares the router itself.
+struct Routes {
+    router: Router<Arc<AppState>>,
+    table: Vec<(&'static str, &'static [&'static str])>,
+}
+
+impl Routes {
+    fn add(
+        mut self,
+        path: &'static str,
+        methods: &'static [&'static str],
+        route: MethodRouter<Arc<AppState>>,
+    ) -> Self {
+        self.router = self.router.route(path, route);
+        self.table.push((path, methods));
+        self
+    }
+}
+
+fn routes() -> Routes {
+    let upload = axum::extract::DefaultBodyLimit::max(MAX_BODY_BYTES);
+    Routes {
+        router: Router::new(),
+        table: vec![],
+    }
+    .add("/livez", &["get"], get(livez))
+    .add("/readyz", &["get"], get(readyz))
+    .add("/metrics", &["get"], get(metrics::render))
+    .add("/openapi.json", &["get"], get(openapi))
+    .add(
+        "/v1/policies",
+        &["get", "post"],
+        get(policies::list).post(policies::upload).layer(upload),
+    )
+    .add(
+        "/v1/policies/{id}",
+        &["get", "delete"],
+        get(policies::get_one).delete(policies::delete),
+    )
+    .add("/v1/policies/{id}/onnx", &["get"], get(policies::download))
+    // The act body's limit follows the model's shape (`observations::body_limit`).
+    .add(
+        "/v1/policies/{id}/act",
+        &["post"],
+        post(policies::act).layer(axum::extract::DefaultBodyLimit::disable()),
+    )
+    .add(
+        "/v1/policies/{id}/act-scene",
+        &["post"],
+        post(policies::act_scene),
+    )
+    .add("/v1/aliases", &["get"], get(policies::list_aliases))
+    .add(
+        "/v1/aliases/{name}",
+        &["put", "delete"],
+        put(policies::put_alias).delete(policies::delete_alias),
+    )
+    .add(
+        "/v1/jobs",
+        &["get", "post"],
+        get(jobs::list).post(jobs::submit),
+    )
+    .add("/v1/jobs/{id}", &["get"], get(jobs::get_one))
+    .add("/v1/jobs/{id}/cancel", &["post"], post(jobs::cancel))
+    .add("/v1/jobs/{id}/events", &["get"], get(jobs::events))
+    .add("/v1/events", &["get"], get(jobs::all_events))
+    .add("/v1/evaluations", &["get"], get(evaluations::list))
+    .add("/v1/evaluations/{id}", &["get"], get(evaluations::get_one))
+    .add(
+        "/v1/evaluations/{id}/histogram",
+        &["get"],
+        get(evaluations::histogram),
+    )
+    .add(
+        "/v1/evaluations/{id}/episodes",
+        &["get"],
+        get(evaluations::episodes),
+    )
+    .add(
+        "/v1/evaluations/{id}/episodes/{idx}/trajectory",
+        &["get"],
+        get(evaluations::trajectory),
+    )
+    .add("/v1/compare", &["get"], get(evaluations::compare))
+    .add("/v1/risk", &["post"], post(risk))
+    .add("/", &["get"], get(ui::index))
+    .add("/static/app.js", &["get"], get(ui::app_js))
+    .add("/static/style.css", &["get"], get(ui::style_css))
+}
+
+/// Every route the router serves and its methods (lower case), for tests and docs.
+pub fn route_table() -> Vec<(&'static str, &'static [&'static str])> {
+    routes().table
+}
+
+/// The answer to a request that panicked: logged, and a plain 500 problem (the last line of
+/// defence: handlers return errors, they do not panic).
+fn panic_response(cause: Box<dyn std::any::Any + Send + 'static>) -> axum::response::Response {
+    let msg = cause
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| cause.downcast_ref::<String>().cloned())
+        .unwrap_or_default();
+    ApiError::Internal(format!("a request handler panicked: {msg}")).into_response()
+}
+
 /// The API's routes and the UI.
 pub fn router(state: Arc<AppState>) -> Router {
-    let big = DefaultBodyLimit::max(MAX_BODY_BYTES);
-    Router::new()
-        .route("/livez", get(livez))
-        .route("/readyz", get(readyz))
-        .route("/metrics", get(metrics::render))
-        .route("/openapi.json", get(openapi))
-        .route(
-            "/v1/policies",
-            get(policies::list).post(policies::upload).layer(big),
-        )
-        .route(
-            "/v1/policies/{id}",
-            get(policies::get_one).delete(policies::delete),
-        )
-        .route("/v1/policies/{id}/onnx", get(policies::download))
-        .route("/v1/policies/{id}/act", post(policies::act).layer(big))
-        .route(
-            "/v1/policies/{id}/act-scene",
-            post(policies::act_scene).layer(big),
-        )
-        .route("/v1/aliases", get(policies::list_aliases))
-        .route(
-            "/v1/aliases/{name}",
-            put(policies::put_alias).delete(policies::delete_alias),
-        )
-        .route("/v1/jobs", get(jobs::list).post(jobs::submit))
-        .route("/v1/jobs/{id}", get(jobs::get_one))
-        .route("/v1/jobs/{id}/cancel", post(jobs::cancel))
-        .route("/v1/jobs/{id}/events", get(jobs::events))
-        .route("/v1/events", get(jobs::all_events))
-        .route("/v1/evaluations", get(evaluations::list))
-        .route("/v1/evaluations/{id}", get(evaluations::get_one))
-        .route(
-            "/v1/evaluations/{id}/histogram",
-            get(evaluations::histogram),
-        )
-        .route("/v1/evaluations/{id}/episodes", get(evaluations::episodes))
-        .route(
-            "/v1/evaluations/{id}/episodes/{idx}/trajectory",
-            get(evaluations::trajectory),
-        )
-        .route("/v1/compare", get(evaluations::compare))
-        .route("/v1/risk", post(risk))
-        .merge(ui::routes())
+    routes()
+        .router
         .fallback(|| async { ApiError::NotFound("no such route".into()) })
-        .layer(DefaultBodyLimit::max(SMALL_BODY_BYTES))
+        .method_not_allowed_fallback(|| async { ApiError::MethodNotAllowed })
+        .layer(axum::extract::DefaultBodyLimit::max(SMALL_BODY_BYTES))
         .layer(axum::middleware::from_fn_with_state(
             Arc::clone(&state),
             metrics::track,
+        ))
+        .layer(tower_http::catch_panic::CatchPanicLayer::custom(
+            panic_response,
         ))
         .with_state(state)
 }
@@ -326,18 +444,31 @@ pub struct Server {
     pub local_addr: SocketAddr,
     listener: tokio::net::TcpListener,
     router: Router,
+    stop: CancellationToken,
 }
 
 impl Server {
+    /// Binds `addr`; the server answers only `Host` names of that address (and the configured
+    /// `allowed_hosts`) and refuses cross-site writes (`guard`).
     pub async fn bind(addr: SocketAddr, state: Arc<AppState>) -> std::io::Result<Self> {
         let listener = tokio::net::TcpListener::bind(addr).await?;
+        let local_addr = listener.local_addr()?;
+        let hosts = Arc::new(guard::Hosts::for_bind(local_addr, &state.allowed_hosts));
+        let stop = state.shutdown.clone();
+        let router = router(state).layer(axum::middleware::from_fn_with_state(
+            hosts,
+            guard::front_door,
+        ));
         Ok(Self {
-            local_addr: listener.local_addr()?,
+            local_addr,
             listener,
-            router: router(state),
+            router,
+            stop,
         })
     }
 
+    /// Serves until `shutdown` resolves or the service stops: then event streams end, requests
+    /// in flight get [`DRAIN`] to finish, and whatever is still open is dropped.
     pub async fn run_until_stopped(
         self,
         shutdown: impl std::future::Future<Output = ()> + Send + 'static,
@@ -347,8 +478,25 @@ impl Server {
         let listener = self.listener.tap_io(|tcp| {
             let _ = tcp.set_nodelay(true);
         });
-        axum::serve(listener, self.router)
-            .with_graceful_shutdown(shutdown)
-            .await
+        let stop = self.stop.clone();
+        let signal = async move {
+            tokio::select! {
+                () = shutdown => {}
+                () = stop.cancelled() => {}
+            }
+            stop.cancel();
+        };
+        let serving = axum::serve(listener, self.router).with_graceful_shutdown(signal);
+        let drained = async {
+            self.stop.cancelled().await;
+            tokio::time::sleep(DRAIN).await;
+        };
+        tokio::select! {
+            r = serving => r,
+            () = drained => {
+                tracing::warn!("connections still open {DRAIN:?} after shutdown: dropping them");
+                Ok(())
+            }
+        }
     }
 }

@@ -5,16 +5,17 @@ use std::sync::Arc;
 use std::sync::atomic::Ordering;
 
 use axum::Json;
-use axum::body::Bytes;
-use axum::extract::{Path, Query, State};
-use axum::http::{StatusCode, header};
+use axum::body::{Body, Bytes};
+use axum::extract::State;
+use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::observations::ObservationsInput;
-use super::{ApiError, ApiJson, AppState, Authorized};
+use super::extract::{body_rejection, require_content_type};
+use super::observations::{body_limit, read_act};
+use super::{ApiError, ApiJson, ApiPath as Path, ApiQuery as Query, AppState, Authorized};
 use crate::policy::head::{select, softmax};
 use crate::policy::{ActionMode, Policy};
 use crate::sim::{Disc, SceneState, Vec2, observe_scenes};
@@ -139,15 +140,11 @@ pub async fn upload(
     _: Authorized,
     State(s): State<Arc<AppState>>,
     Query(q): Query<UploadQuery>,
+    headers: HeaderMap,
     body: Result<Bytes, axum::extract::rejection::BytesRejection>,
 ) -> Result<Response, ApiError> {
-    let body = body.map_err(|e| {
-        if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
-            ApiError::TooLarge
-        } else {
-            ApiError::Body(e.body_text())
-        }
-    })?;
+    require_content_type(&headers, &["application/octet-stream"])?;
+    let body = body.map_err(body_rejection)?;
     if body.is_empty() {
         return Err(ApiError::invalid("body", "the body must be an ONNX file"));
     }
@@ -250,15 +247,6 @@ pub async fn delete_alias(
     }
 }
 
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ActRequest {
-    observations: ObservationsInput,
-    #[serde(default)]
-    mode: ActionMode,
-    seed: Option<u64>,
-}
-
 #[derive(Serialize)]
 pub struct ActOutput {
     action: usize,
@@ -324,19 +312,36 @@ async fn decide(
     })
 }
 
+/// `POST /v1/policies/{id}/act`: the body is decoded as it arrives, against the model's
+/// shape, and refused at the first value past a full batch (`observations`).
 pub async fn act(
     State(s): State<Arc<AppState>>,
     Path(id): Path<String>,
-    ApiJson(req): ApiJson<ActRequest>,
+    headers: HeaderMap,
+    body: Body,
 ) -> Result<Json<ActResponse>, ApiError> {
+    require_content_type(&headers, &["application/json"])?;
     let id = s.library.resolve(&id).await?;
     let policy = s.library.get(&id).await?;
     let f = &policy.file;
-    let (obs, n) = req
-        .observations
-        .decode([f.frames, f.height_px, f.width_px])?;
+    let chw = [f.frames, f.height_px, f.width_px];
+    let limit = body_limit(chw).ok_or(ApiError::TooLarge)?;
+    let declared = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    if declared.is_some_and(|n| n > limit as u64) {
+        return Err(ApiError::TooLarge);
+    }
+    let permit = s
+        .act_decodes
+        .acquire()
+        .await
+        .map_err(|_| ApiError::Unavailable)?;
+    let req = read_act(body, limit, chw).await?;
+    drop(permit);
     Ok(Json(
-        decide(&s, policy, obs, n, req.mode, req.seed, |v| v).await?,
+        decide(&s, policy, req.obs, req.n, req.mode, req.seed, |v| v).await?,
     ))
 }
 
@@ -368,7 +373,9 @@ pub struct ActSceneRequest {
 }
 
 /// Most pedestrians in one posted scene.
-const MAX_SCENE_PEDS: usize = 1000;
+pub const MAX_SCENE_PEDS: usize = 256;
+/// Largest pedestrian radius in a posted scene (m): a person, generously.
+pub const MAX_RADIUS_M: f64 = 2.0;
 
 pub async fn act_scene(
     State(s): State<Arc<AppState>>,
@@ -417,11 +424,11 @@ pub async fn act_scene(
         if !sc
             .radii_m
             .iter()
-            .all(|r| r.is_finite() && *r > 0.0 && *r <= 100.0)
+            .all(|r| r.is_finite() && *r > 0.0 && *r <= MAX_RADIUS_M)
         {
             return Err(ApiError::invalid(
                 field("radii_m"),
-                "radii must be in (0, 100] m",
+                format!("radii must be in (0, {MAX_RADIUS_M}] m"),
             ));
         }
         let radius = |i: usize| match sc.radii_m.len() {
@@ -444,8 +451,21 @@ pub async fn act_scene(
         });
     }
     let start = req.start.map(|p| Vec2::new(p[0], p[1]));
-    let mut obs = vec![0.0f32; scenario.observation.len()];
-    let frame = observe_scenes(scenario, start, &states, &mut obs)
+    if start.is_some_and(|p| !(p.x.is_finite() && p.y.is_finite() && p.norm() <= 1e6)) {
+        return Err(ApiError::invalid(
+            "start",
+            "positions must be finite metres within ±1e6",
+        ));
+    }
+    let rendering = Arc::clone(&policy);
+    let (obs, frame) = s
+        .compute
+        .run(move || {
+            let scenario = &rendering.file.scenario;
+            let mut obs = vec![0.0f32; scenario.observation.len()];
+            observe_scenes(scenario, start, &states, &mut obs).map(|frame| (obs, frame))
+        })
+        .await?
         .map_err(|e| ApiError::invalid("start", e.to_string()))?;
     Ok(Json(
         decide(&s, policy, obs, 1, req.mode, req.seed, move |v| {

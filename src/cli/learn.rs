@@ -13,7 +13,7 @@ use crate::eval::{self, EvalConfig};
 use crate::experiment::{self, ReproduceConfig};
 use crate::fsio;
 use crate::policy::build::{self, CnnSpec, CnnWeights, HeadStyle, Naming};
-use crate::policy::contract::{DEFAULT_MAX_BYTES, ModelFile, standard_metadata};
+use crate::policy::contract::standard_metadata;
 use crate::policy::{ActionMode, EngineKind, Lineage, Policy};
 use crate::risk::Objective;
 use crate::sim::{PedCount, ScenarioConfig};
@@ -146,8 +146,9 @@ fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
 }
 
 pub(super) fn policy_inspect(path: &std::path::Path) -> Result<()> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let f = ModelFile::parse(&bytes, DEFAULT_MAX_BYTES)?;
+    let bytes = crate::policy::read_model_file(path)?;
+    // Loading validates the whole contract, one inference on a zero observation included.
+    let f = Policy::from_bytes(&bytes)?.file;
     println!(
         "{}",
         serde_json::to_string_pretty(&serde_json::json!({

@@ -42,6 +42,10 @@ pub struct ServeArgs {
     /// was busy, adding no latency.
     #[arg(long, env = "CPTRL_MAX_DELAY_MS", default_value_t = 0.0)]
     max_delay_ms: f64,
+    /// Host names answered besides the bound address's own (comma-separated): a reverse
+    /// proxy's or a DNS name. Requests for other `Host`s get 403, which stops DNS rebinding.
+    #[arg(long, env = "CPTRL_ALLOWED_HOSTS", value_delimiter = ',')]
+    allowed_hosts: Vec<String>,
 }
 
 pub(super) fn serve(a: ServeArgs) -> Result<()> {
@@ -69,6 +73,7 @@ pub(super) fn serve(a: ServeArgs) -> Result<()> {
                 .filter(|d| *d <= std::time::Duration::from_secs(1))
                 .context("--max-delay-ms must be in 0..=1000")?,
         },
+        allowed_hosts: a.allowed_hosts.clone(),
     };
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async move {
@@ -78,7 +83,7 @@ pub(super) fn serve(a: ServeArgs) -> Result<()> {
         let server = crate::api::Server::bind(a.addr, std::sync::Arc::clone(&service.state))
             .await
             .with_context(|| format!("binding {}", a.addr))?;
-        eprintln!(
+        tracing::info!(
             "cptrl serving on http://{} (database {}, models from {}, {workers} job workers)",
             server.local_addr,
             a.db.display(),
@@ -88,7 +93,7 @@ pub(super) fn serve(a: ServeArgs) -> Result<()> {
             .run_until_stopped(shutdown_signal())
             .await
             .context("serving")?;
-        eprintln!("stopping: running jobs checkpoint and return to the queue");
+        tracing::info!("stopping: running jobs checkpoint and return to the queue");
         service.shutdown().await;
         Ok(())
     })
@@ -213,9 +218,10 @@ pub(super) fn bench(cmd: BenchCommand) -> Result<()> {
 
 /// One keep-alive request; returns the status.
 fn post(conn: &mut BufReader<TcpStream>, path: &str, body: &str) -> Result<u16> {
+    let host = conn.get_ref().peer_addr()?;
     write!(
         conn.get_mut(),
-        "POST {path} HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
+        "POST {path} HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
         body.len()
     )?;
     let mut status = 0;

@@ -3,7 +3,9 @@
 
 use std::collections::HashMap;
 use std::path::Path;
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
+
+use parking_lot::Mutex;
 
 use crate::policy::{EngineKind, Policy, PolicyError};
 use crate::store::{NewPolicy, PolicyRow, Store, StoreError};
@@ -47,7 +49,7 @@ impl Library {
     }
 
     fn remember(&self, policy: Arc<Policy>) -> Arc<Policy> {
-        let mut cache = self.cache.lock().expect("cache lock");
+        let mut cache = self.cache.lock();
         if cache.len() >= CACHE_CAP {
             cache.clear();
         }
@@ -69,7 +71,8 @@ impl Library {
         .await
         .map_err(|e| LibraryError::Join(e.to_string()))??;
         let f = &policy.file;
-        let info = serde_json::to_string(&f.describe()).expect("descriptions serialise");
+        let info = serde_json::to_string(&f.describe())
+            .map_err(|e| LibraryError::Policy(PolicyError::Contract(e.to_string())))?;
         let objective = f.lineage.objective.map(|o| o.label());
         let stage = if f.lineage.stage.is_empty() {
             "unknown"
@@ -111,7 +114,7 @@ impl Library {
         paths.sort();
         let mut rows = Vec::with_capacity(paths.len());
         for p in paths {
-            let bytes = std::fs::read(&p).map_err(io)?;
+            let bytes = crate::policy::read_model_file(&p)?;
             let name = p
                 .file_stem()
                 .map_or_else(String::new, |s| s.to_string_lossy().into_owned());
@@ -122,7 +125,7 @@ impl Library {
 
     /// The loaded policy `id` (a SHA-256, already resolved from any alias).
     pub async fn get(&self, id: &str) -> Result<Arc<Policy>, LibraryError> {
-        if let Some(p) = self.cache.lock().expect("cache lock").get(id) {
+        if let Some(p) = self.cache.lock().get(id) {
             return Ok(Arc::clone(p));
         }
         let bytes = self
@@ -140,12 +143,7 @@ impl Library {
     /// Resolves an id or alias to a policy id. A loaded policy's id answers without the
     /// database (aliases can never look like ids, so none can shadow it).
     pub async fn resolve(&self, id_or_alias: &str) -> Result<String, LibraryError> {
-        if self
-            .cache
-            .lock()
-            .expect("cache lock")
-            .contains_key(id_or_alias)
-        {
+        if self.cache.lock().contains_key(id_or_alias) {
             return Ok(id_or_alias.to_owned());
         }
         self.store
@@ -155,6 +153,6 @@ impl Library {
     }
 
     pub fn forget(&self, id: &str) {
-        self.cache.lock().expect("cache lock").remove(id);
+        self.cache.lock().remove(id);
     }
 }

@@ -12,11 +12,14 @@ mod run;
 
 use std::collections::HashMap;
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
+
+use parking_lot::Mutex;
 use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
+use sha2::Digest;
 use tokio::sync::{Notify, broadcast};
 use tokio::task::JoinHandle;
 
@@ -24,6 +27,7 @@ pub use library::{Library, LibraryError};
 
 use crate::eval::EvalConfig;
 use crate::experiment::ReproduceConfig;
+use crate::sim::ScenarioConfig;
 use crate::store::{JobRow, JobStatus, NewJob, StoreError};
 use crate::train::ppo::PpoConfig;
 use crate::train::stage2::Stage2Config;
@@ -153,6 +157,26 @@ pub enum JobError {
     Panicked(String),
 }
 
+impl JobError {
+    /// What a job's `error` shows its submitter: the reason for failures of the job's own
+    /// making (settings, training, the model), and no more than "internal error" for ours —
+    /// database and file-system text stays in the log.
+    pub fn public_message(&self) -> String {
+        let internal = match self {
+            JobError::Store(_) | JobError::Panicked(_) | JobError::Params(_) => true,
+            JobError::Library(l) => {
+                !matches!(l, LibraryError::Policy(_) | LibraryError::NotFound(_))
+            }
+            _ => false,
+        };
+        if internal {
+            "internal error (details are in the service log)".into()
+        } else {
+            self.to_string()
+        }
+    }
+}
+
 /// A progress report: the phase, how far it is, and an estimate of what is left.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ProgressDetail {
@@ -248,17 +272,27 @@ impl Queue {
         idempotency_key: Option<&str>,
     ) -> Result<(JobRow, bool), JobError> {
         spec.validate()?;
+        let field = if matches!(spec, JobSpec::Reproduce(_)) {
+            "stage1"
+        } else {
+            "policy"
+        };
         if let Some(p) = spec.policy_mut() {
             *p = self
                 .library
                 .resolve(p)
                 .await
                 .map_err(|e| JobError::Invalid {
-                    field: "policy".into(),
+                    field: field.into(),
                     detail: e.to_string(),
                 })?;
         }
-        let params = serde_json::to_string(&spec).expect("job specs serialise");
+        self.check_pedestrians(&spec).await?;
+        let params = serde_json::to_string(&spec).map_err(|e| JobError::Params(e.to_string()))?;
+        // The request's identity for Idempotency-Key reuse: the normalised spec (aliases
+        // resolved, defaults filled), so the same request spelled differently is the same.
+        let digest = sha2::Sha256::digest(format!("{}\n{params}", spec.kind()).as_bytes());
+        let request_sha256: String = digest.iter().map(|b| format!("{b:02x}")).collect();
         let (row, created) = self
             .library
             .store()
@@ -267,6 +301,7 @@ impl Queue {
                 params: &params,
                 policy_id: spec.policy(),
                 idempotency_key,
+                request_sha256: &request_sha256,
             })
             .await?;
         if created {
@@ -276,10 +311,45 @@ impl Queue {
         Ok((row, created))
     }
 
+    /// Checks each pedestrian count of `spec` against the scenario of the policy it runs, so a
+    /// count the arena cannot seat is refused now rather than failing the job later.
+    async fn check_pedestrians(&self, spec: &JobSpec) -> Result<(), JobError> {
+        let counts = match spec {
+            JobSpec::Evaluate(e) => vec![("evaluation.peds", e.evaluation.peds)],
+            JobSpec::Stage2(s) => vec![
+                ("stage2.peds", s.stage2.peds),
+                ("evaluation.peds", s.evaluation.peds),
+            ],
+            JobSpec::Train(_) | JobSpec::Reproduce(_) => return Ok(()),
+        };
+        let Some(id) = spec.policy() else {
+            return Ok(());
+        };
+        let row = self
+            .library
+            .store()
+            .policy(id)
+            .await?
+            .ok_or_else(|| LibraryError::NotFound(format!("no policy {id:?}")))?;
+        let description: crate::policy::Description = serde_json::from_str(&row.info)
+            .map_err(|e| JobError::Params(format!("policy {id}'s description: {e}")))?;
+        for (field, peds) in counts {
+            let scenario = ScenarioConfig {
+                peds,
+                ..description.scenario.clone()
+            };
+            scenario.validate().map_err(|e| JobError::Invalid {
+                field: field.into(),
+                detail: e.to_string(),
+            })?;
+        }
+        Ok(())
+    }
+
     /// Cancels a queued job at once, or tells a running one to stop (it does within ~1 s).
     pub async fn cancel(&self, id: i64) -> Result<JobRow, JobError> {
         let row = self.library.store().request_cancel(id).await?;
-        if let Some(c) = self.running.lock().expect("running lock").get(&id) {
+        if let Some(c) = self.running.lock().get(&id) {
             c.stop.store(true, Ordering::Relaxed);
         }
         self.emit(&row);
@@ -303,7 +373,7 @@ impl Queue {
     /// Stops the workers: running jobs checkpoint and return to the queue.
     pub async fn shutdown(&self, workers: Vec<JoinHandle<()>>) {
         self.stopping.store(true, Ordering::SeqCst);
-        for c in self.running.lock().expect("running lock").values() {
+        for c in self.running.lock().values() {
             c.shutting_down.store(true, Ordering::SeqCst);
             c.stop.store(true, Ordering::SeqCst);
         }
@@ -324,7 +394,7 @@ impl Queue {
                     }
                 }
                 Err(e) => {
-                    eprintln!("job queue: {e}");
+                    tracing::error!(error = %e, "job queue: claiming a job");
                     tokio::time::sleep(POLL).await;
                 }
             }
@@ -336,28 +406,29 @@ impl Queue {
         if job.cancel_requested || self.stopping.load(Ordering::SeqCst) {
             control.stop.store(true, Ordering::SeqCst);
         }
-        self.running
-            .lock()
-            .expect("running lock")
-            .insert(job.id, Arc::clone(&control));
+        self.running.lock().insert(job.id, Arc::clone(&control));
         self.emit(&job);
         let started = std::time::Instant::now();
         let ctx = run::Ctx::new(Arc::clone(self), job.clone(), Arc::clone(&control));
         let outcome = tokio::task::spawn_blocking(move || run::execute(ctx))
             .await
             .unwrap_or_else(|e| Err(JobError::Panicked(e.to_string())));
-        self.running.lock().expect("running lock").remove(&job.id);
+        self.running.lock().remove(&job.id);
         let store = self.library.store();
         let finished = match outcome {
             Ok(result) => {
-                let result = serde_json::to_string(&result).expect("results serialise");
+                let result = serde_json::to_string(&result).unwrap_or_else(|_| "null".into());
                 store
                     .finish_job(job.id, JobStatus::Succeeded, Some(&result), None)
                     .await
             }
             Err(_) if control.shutting_down.load(Ordering::SeqCst) => {
-                let _ = store.requeue(job.id).await;
-                store.job(job.id).await.map(|j| j.expect("the job exists"))
+                match store.requeue(job.id).await {
+                    Ok(()) => store.job(job.id).await.and_then(|j| {
+                        j.ok_or_else(|| StoreError::NotFound(format!("job {} is gone", job.id)))
+                    }),
+                    Err(e) => Err(e),
+                }
             }
             Err(_) if control.stop.load(Ordering::SeqCst) => {
                 store
@@ -365,8 +436,9 @@ impl Queue {
                     .await
             }
             Err(e) => {
+                tracing::warn!(job = job.id, error = %e, "job failed");
                 store
-                    .finish_job(job.id, JobStatus::Failed, None, Some(&e.to_string()))
+                    .finish_job(job.id, JobStatus::Failed, None, Some(&e.public_message()))
                     .await
             }
         };
@@ -374,12 +446,11 @@ impl Queue {
             Ok(row) => {
                 if row.status.is_finished() {
                     self.metrics.jobs_finished.fetch_add(1, Ordering::Relaxed);
-                    *self.metrics.job_seconds_total.lock().expect("lock") +=
-                        started.elapsed().as_secs_f64();
+                    *self.metrics.job_seconds_total.lock() += started.elapsed().as_secs_f64();
                 }
                 self.emit(&row)
             }
-            Err(e) => eprintln!("job {}: recording its end: {e}", job.id),
+            Err(e) => tracing::error!(job = job.id, error = %e, "recording a job's end"),
         }
     }
 }

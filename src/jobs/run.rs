@@ -78,7 +78,7 @@ impl Ctx {
         ) {
             Ok(true) => self.control.stop.store(true, Ordering::SeqCst),
             Ok(false) => {}
-            Err(e) => eprintln!("job {}: progress: {e}", self.job.id),
+            Err(e) => tracing::warn!(job = self.job.id, error = %e, "recording progress"),
         }
         self.job.progress = fraction;
         self.job.progress_detail = Some(text);
@@ -260,7 +260,7 @@ fn reproduce(ctx: &mut Ctx, s: &ReproduceSpec) -> Result<Value, JobError> {
     })?;
     let mut policies = vec![];
     for (model, path) in cfg.models(&out) {
-        let bytes = std::fs::read(&path).map_err(io(&path))?;
+        let bytes = crate::policy::read_model_file(&path).map_err(LibraryError::Policy)?;
         let name = format!("reproduce-job{} · {model}", ctx.job.id);
         let (row, _) = ctx.block(ctx.queue.library.import(bytes, &name, Some(ctx.job.id)))?;
         policies.push((model, row.id));

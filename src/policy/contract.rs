@@ -198,7 +198,20 @@ pub fn initializer_values(t: &pb::TensorProto) -> Result<Vec<f32>, PolicyError> 
     if t.data_type != pb::tensor_proto::DataType::Float as i32 {
         return Err(bad(format!("initializer {:?} must be float32", t.name)));
     }
-    let n: i64 = t.dims.iter().product();
+    // Declared dimensions are untrusted: negative ones or a product past i64 are refused.
+    let n = t
+        .dims
+        .iter()
+        .try_fold(
+            1i64,
+            |acc, &d| if d < 0 { None } else { acc.checked_mul(d) },
+        )
+        .ok_or_else(|| {
+            bad(format!(
+                "initializer {:?} has an impossible shape {:?}",
+                t.name, t.dims
+            ))
+        })?;
     let values: Vec<f32> = if !t.raw_data.is_empty() {
         if t.raw_data.len() % 4 != 0 {
             return Err(bad(format!(

@@ -40,7 +40,7 @@ pub struct TractEngine {
     plan: Arc<TypedRunnableModel>,
     /// Reusable run states (one per concurrent caller): spawning one per call reallocates every
     /// intermediate buffer.
-    states: std::sync::Mutex<Vec<TypedSimpleState>>,
+    states: parking_lot::Mutex<Vec<TypedSimpleState>>,
     chw: [usize; 3],
     actions: usize,
     features: usize,
@@ -95,13 +95,13 @@ impl TractEngine {
     fn run_one(&self, obs: &[f32]) -> Result<(Vec<f32>, f32, Vec<f32>), PolicyError> {
         let [c, h, w] = self.chw;
         let input = Tensor::from_shape(&[1, c, h, w], obs).map_err(engine_err)?;
-        let pooled = self.states.lock().expect("state pool").pop();
+        let pooled = self.states.lock().pop();
         let mut state = match pooled {
             Some(s) => s,
             None => self.plan.spawn().map_err(engine_err)?,
         };
         let out = state.run(tvec!(input.into_tvalue())).map_err(engine_err)?;
-        self.states.lock().expect("state pool").push(state);
+        self.states.lock().push(state);
         let view = |k: usize, len: usize| -> Result<Vec<f32>, PolicyError> {
             let plain = out[self.order[k]].try_as_plain_ram().map_err(engine_err)?;
             let v = plain.as_slice::<f32>().map_err(engine_err)?;

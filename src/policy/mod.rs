@@ -98,20 +98,67 @@ impl Policy {
         Self::from_bytes_with(bytes, EngineKind::Tract)
     }
 
-    /// Validates `bytes` and loads them into the engine `kind`.
+    /// Validates `bytes` and loads them into the engine `kind`. Validation ends with one
+    /// inference on an all-zero observation: a file whose declared input contradicts its own
+    /// weights (say `[3, 126, 126]` before a 4-channel convolution) passes every static check
+    /// and fails only when run, so it is run here, before anyone relies on it.
     pub fn from_bytes_with(bytes: &[u8], kind: EngineKind) -> Result<Self, PolicyError> {
         let file = ModelFile::parse(bytes, contract::DEFAULT_MAX_BYTES)?;
         let (w, b) = file.head_params()?;
         let head = Head::from_rows(file.actions, file.features, &w, &b);
         let engine = engine(kind, &file, bytes)?;
-        Ok(Self { file, engine, head })
+        let policy = Self { file, engine, head };
+        policy.check_runs()?;
+        Ok(policy)
+    }
+
+    fn check_runs(&self) -> Result<(), PolicyError> {
+        let f = &self.file;
+        let obs = vec![0.0f32; f.frames * f.height_px * f.width_px];
+        let out = self.engine.run(&obs, 1).map_err(|e| {
+            PolicyError::Contract(format!("the model does not run on its declared input: {e}"))
+        })?;
+        let shapes = (out.logits.len(), out.value.len(), out.features.len());
+        if shapes != (f.actions, 1, f.features) {
+            return Err(PolicyError::Contract(format!(
+                "on one observation the model gave {} logits, {} values and {} features; its declaration says {}, 1 and {}",
+                shapes.0, shapes.1, shapes.2, f.actions, f.features
+            )));
+        }
+        Ok(())
     }
 
     pub fn load(path: &Path, kind: EngineKind) -> Result<Self, PolicyError> {
-        let bytes = std::fs::read(path).map_err(|source| PolicyError::Io {
-            path: path.display().to_string(),
-            source,
-        })?;
-        Self::from_bytes_with(&bytes, kind)
+        Self::from_bytes_with(&read_model_file(path)?, kind)
     }
+}
+
+/// Reads a model file, refusing one over the contract's size limit before reading it (its
+/// length from the file system, then a read that stops at the limit in case it grows).
+pub fn read_model_file(path: &Path) -> Result<Vec<u8>, PolicyError> {
+    use std::io::Read;
+    let io = |source| PolicyError::Io {
+        path: path.display().to_string(),
+        source,
+    };
+    let limit = contract::DEFAULT_MAX_BYTES;
+    let file = std::fs::File::open(path).map_err(io)?;
+    let len = file.metadata().map_err(io)?.len();
+    if len > limit as u64 {
+        return Err(PolicyError::TooLarge {
+            bytes: usize::try_from(len).unwrap_or(usize::MAX),
+            limit,
+        });
+    }
+    let mut bytes = Vec::with_capacity(len as usize);
+    file.take(limit as u64 + 1)
+        .read_to_end(&mut bytes)
+        .map_err(io)?;
+    if bytes.len() > limit {
+        return Err(PolicyError::TooLarge {
+            bytes: bytes.len(),
+            limit,
+        });
+    }
+    Ok(bytes)
 }

@@ -3,7 +3,9 @@
 //! `onnxruntime` wheel (1.31 or newer). onnxruntime handles whole batches well, so a batch is
 //! one call, parallelised by onnxruntime's own intra-op threads.
 
-use std::sync::{Mutex, OnceLock};
+use std::sync::OnceLock;
+
+use parking_lot::Mutex;
 
 use ort::environment::Environment;
 use ort::session::Session;
@@ -71,7 +73,7 @@ impl InferenceEngine for OrtEngine {
             )));
         }
         let input = Tensor::from_array(([n, c, h, w], obs.to_vec())).map_err(err)?;
-        let mut session = self.session.lock().expect("session lock");
+        let mut session = self.session.lock();
         let out = session.run(ort::inputs!["obs" => input]).map_err(err)?;
         let take = |name: &str, per: usize| -> Result<Vec<f32>, PolicyError> {
             let (_, data) = out[name].try_extract_tensor::<f32>().map_err(err)?;

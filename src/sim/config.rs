@@ -12,11 +12,66 @@ use super::orca::OrcaParams;
 
 /// How many pedestrians an episode has: fixed, or drawn uniformly (inclusive) from a range by the
 /// episode's seed — the paper trains with 10 and tests out of distribution with 11–15.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 #[serde(untagged)]
 pub enum PedCount {
     Fixed(u32),
     Range { min: u32, max: u32 },
+}
+
+/// Read from `10`, `{"min": 11, "max": 15}` or `"11-15"`; anything else is refused with the
+/// accepted forms named (an untagged enum could only say that no variant matched).
+impl<'de> Deserialize<'de> for PedCount {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        use serde::de::{Error, MapAccess, Visitor};
+        const FORMS: &str =
+            "a pedestrian count such as 10, a range {\"min\": 11, \"max\": 15}, or \"11-15\"";
+        struct V;
+        impl<'de> Visitor<'de> for V {
+            type Value = PedCount;
+            fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+                f.write_str(FORMS)
+            }
+            fn visit_u64<E: Error>(self, v: u64) -> Result<PedCount, E> {
+                u32::try_from(v)
+                    .map(PedCount::Fixed)
+                    .map_err(|_| E::custom(format!("{v} pedestrians: expected {FORMS}")))
+            }
+            fn visit_i64<E: Error>(self, v: i64) -> Result<PedCount, E> {
+                u64::try_from(v)
+                    .map_err(|_| E::custom(format!("{v} pedestrians: expected {FORMS}")))
+                    .and_then(|v| self.visit_u64(v))
+            }
+            fn visit_str<E: Error>(self, v: &str) -> Result<PedCount, E> {
+                v.parse()
+                    .map_err(|_| E::custom(format!("{v:?}: expected {FORMS}")))
+            }
+            fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<PedCount, A::Error> {
+                let (mut min, mut max) = (None, None);
+                while let Some(key) = map.next_key::<String>()? {
+                    match key.as_str() {
+                        "min" if min.is_none() => min = Some(map.next_value::<u32>()?),
+                        "max" if max.is_none() => max = Some(map.next_value::<u32>()?),
+                        other => {
+                            return Err(A::Error::custom(format!(
+                                "{other:?} in a pedestrian range: expected {FORMS}"
+                            )));
+                        }
+                    }
+                }
+                match (min, max) {
+                    (Some(min), Some(max)) if min <= max => Ok(PedCount::Range { min, max }),
+                    (Some(min), Some(max)) => Err(A::Error::custom(format!(
+                        "the range's min ({min}) is above its max ({max})"
+                    ))),
+                    _ => Err(A::Error::custom(format!(
+                        "a range needs both min and max: expected {FORMS}"
+                    ))),
+                }
+            }
+        }
+        d.deserialize_any(V)
+    }
 }
 
 impl Default for PedCount {
@@ -272,6 +327,25 @@ impl ScenarioConfig {
         2.0 * self.start_goal_radius_m
     }
 
+    /// The most pedestrians random placement seats reliably: their exclusion discs (diameter
+    /// `2·ped_radius_m + spawn_gap_ped_m`) may cover at most 30 % of the region their centres
+    /// are drawn from — about half of random sequential adsorption's jamming limit (54.7 %), so
+    /// the spawn's 10,000 attempts per pedestrian practically never run out. More is refused
+    /// when the scenario is validated, not found out mid-run.
+    pub fn max_placeable_peds(&self) -> u32 {
+        let d = 2.0 * self.ped_radius_m + self.spawn_gap_ped_m;
+        let reach = self.arena.inner_radius_m() - self.ped_radius_m + d / 2.0;
+        let region = match self.arena {
+            super::geom::Arena::Circle { .. } => std::f64::consts::PI * reach * reach,
+            super::geom::Arena::Square { .. } => 4.0 * reach * reach,
+        };
+        let per_ped = std::f64::consts::PI * (d / 2.0) * (d / 2.0);
+        if !(region.is_finite() && per_ped > 0.0) {
+            return 0;
+        }
+        (0.3 * region / per_ped).floor().min(f64::from(MAX_PEDS)) as u32
+    }
+
     /// Checks every field and the relations between them; the error names the field.
     pub fn validate(&self) -> Result<(), SimError> {
         fn positive(name: &str, v: f64) -> Result<(), SimError> {
@@ -325,6 +399,13 @@ impl ScenarioConfig {
         if min > max || max > MAX_PEDS {
             return Err(SimError::Config(format!(
                 "peds must be a count or range within 0..={MAX_PEDS}, got {}",
+                self.peds
+            )));
+        }
+        if max > self.max_placeable_peds() {
+            return Err(SimError::Config(format!(
+                "peds: at most {} pedestrians fit this arena (their spawn discs may cover 30 % of it), got {}",
+                self.max_placeable_peds(),
                 self.peds
             )));
         }

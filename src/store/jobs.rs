@@ -100,36 +100,55 @@ pub struct NewJob<'a> {
     pub params: &'a str,
     pub policy_id: Option<&'a str>,
     pub idempotency_key: Option<&'a str>,
+    /// SHA-256 (hex) of the request, compared when the key is seen again.
+    pub request_sha256: &'a str,
 }
 
 /// A job whose heartbeat is older than this is taken to have lost its worker.
 pub const STALE_AFTER: Duration = Duration::from_secs(60);
 
 impl Store {
-    /// Queues a job; with an idempotency key already used, returns that job instead (`false`).
+    /// Queues a job; with an idempotency key already used for the same request (the same
+    /// `request_sha256`), returns that job instead (`false`), and with one used for another
+    /// request refuses with [`StoreError::KeyReused`]. One statement decides, so concurrent
+    /// submissions with one key make exactly one job.
     pub async fn enqueue(&self, j: &NewJob<'_>) -> Result<(JobRow, bool)> {
-        if let Some(key) = j.idempotency_key {
-            let existing: Option<JobRow> =
-                sqlx::query_as("SELECT * FROM jobs WHERE idempotency_key = ?")
-                    .bind(key)
-                    .fetch_optional(&self.pool)
-                    .await?;
-            if let Some(row) = existing {
-                return Ok((row, false));
-            }
-        }
-        let row = sqlx::query_as(
-            "INSERT INTO jobs (kind, params, policy_id, idempotency_key, created_ms)
-             VALUES (?, ?, ?, ?, ?) RETURNING *",
+        let inserted: Option<JobRow> = sqlx::query_as(
+            "INSERT INTO jobs (kind, params, policy_id, idempotency_key, request_sha256, created_ms)
+             VALUES (?, ?, ?, ?, ?, ?)
+             ON CONFLICT (idempotency_key) DO NOTHING RETURNING *",
         )
         .bind(j.kind)
         .bind(j.params)
         .bind(j.policy_id)
         .bind(j.idempotency_key)
+        .bind(j.request_sha256)
         .bind(now_ms())
-        .fetch_one(&self.pool)
+        .fetch_optional(&self.pool)
         .await?;
-        Ok((row, true))
+        if let Some(row) = inserted {
+            return Ok((row, true));
+        }
+        // Only a key can conflict (ids are generated), so the key is there and stays there.
+        let key = j.idempotency_key.unwrap_or_default();
+        let (row, digest): (JobRow, Option<String>) = {
+            let r = sqlx::query("SELECT * FROM jobs WHERE idempotency_key = ?")
+                .bind(key)
+                .fetch_one(&self.pool)
+                .await?;
+            (JobRow::from_row(&r)?, r.try_get("request_sha256")?)
+        };
+        // Jobs queued before digests were stored match on their parameters.
+        let same = match digest {
+            Some(d) => d == j.request_sha256,
+            None => row.params == j.params && row.kind == j.kind,
+        };
+        if !same {
+            return Err(StoreError::KeyReused {
+                key: key.to_owned(),
+            });
+        }
+        Ok((row, false))
     }
 
     /// Atomically takes the oldest queued job — or a running one whose heartbeat went stale —

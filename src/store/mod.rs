@@ -29,6 +29,9 @@ pub enum StoreError {
     /// The change would break something that depends on the row.
     #[error("{0}")]
     Conflict(String),
+    /// An idempotency key already names a job queued for a different request.
+    #[error("idempotency key {key:?} was used for a different request")]
+    KeyReused { key: String },
 }
 
 type Result<T> = std::result::Result<T, StoreError>;

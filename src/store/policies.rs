@@ -137,7 +137,8 @@ impl Store {
                 aliases.join(", ")
             )));
         }
-        // Evaluations and jobs keep their history; their policy id then names a deleted policy.
+        // A policy's evaluations and their episodes go with it (they describe a model that no
+        // longer exists); jobs keep their history, their policy id cleared.
         sqlx::query("DELETE FROM episodes WHERE evaluation_id IN (SELECT id FROM evaluations WHERE policy_id = ?)")
             .bind(id)
             .execute(&mut *tx)

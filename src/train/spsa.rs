@@ -61,11 +61,14 @@ pub struct SpsaConfig {
 }
 
 impl Default for SpsaConfig {
+    /// Stage 2's settings — the one set of defaults, for the CLI, jobs and partial JSON alike:
+    /// M = 4 perturbations of m = 32 episodes and δ₀ = 0.02, sized for a head whose weights
+    /// start at ±1/√F (δ₀ perturbs each logit by ~δ₀·√F·|f|).
     fn default() -> Self {
         Self {
-            delta0: 0.05,
+            delta0: 0.02,
             gamma: 0.101,
-            perturbations: 8,
+            perturbations: 4,
             episodes: 32,
             common_random_numbers: true,
             bounds: (-10.0, 10.0),
@@ -125,11 +128,15 @@ pub struct SpsaState {
 }
 
 impl SpsaState {
-    /// Starts at `theta` (projected onto the box) with the update stream seeded by `seed`.
-    pub fn new(theta: Vec<f64>, seed: u64) -> Self {
+    /// Starts at `theta` projected onto the box `bounds` (Γ of the paper's recursion), with the
+    /// update stream seeded by `seed`.
+    pub fn new(theta: Vec<f64>, bounds: (f64, f64), seed: u64) -> Self {
         let d = theta.len();
         Self {
-            theta,
+            theta: theta
+                .into_iter()
+                .map(|t| t.clamp(bounds.0, bounds.1))
+                .collect(),
             m: vec![0.0; d],
             v: vec![0.0; d],
             iteration: 0,
@@ -338,7 +345,7 @@ mod tests {
             },
             ..SpsaConfig::default()
         };
-        let mut s = SpsaState::new(vec![0.0; 4], 1);
+        let mut s = SpsaState::new(vec![0.0; 4], cfg.bounds, 1);
         run(&cfg, &mut s, noisy_quadratic, 400);
         let err: f64 = s
             .theta
@@ -366,7 +373,7 @@ mod tests {
             },
             ..SpsaConfig::default()
         };
-        let mut s = SpsaState::new(vec![-1.0, 1.0], 3);
+        let mut s = SpsaState::new(vec![-1.0, 1.0], cfg.bounds, 3);
         run(&cfg, &mut s, f, 3000);
         let dist = ((s.theta[0] - 1.0).powi(2) + (s.theta[1] - 1.0).powi(2)).sqrt();
         assert!(dist < 0.1, "theta {:?}", s.theta);
@@ -382,7 +389,7 @@ mod tests {
             },
             ..SpsaConfig::default()
         };
-        let mut s = SpsaState::new(vec![0.0; 4], 2);
+        let mut s = SpsaState::new(vec![0.0; 4], cfg.bounds, 2);
         run(&cfg, &mut s, noisy_quadratic, 100);
         // The optimum (1, −2, 0.5, 3) is outside the box: θ ends on its faces.
         assert_eq!(s.theta[0], 0.5);
@@ -390,12 +397,19 @@ mod tests {
         assert_eq!(s.theta[3], 0.5);
     }
 
+    /// Regression: the state's comment promised a projected start that nothing did.
+    #[test]
+    fn a_start_outside_the_box_is_projected_onto_it() {
+        let s = SpsaState::new(vec![-3.0, 0.25, 7.0], (-1.0, 1.0), 0);
+        assert_eq!(s.theta, vec![-1.0, 0.25, 1.0]);
+    }
+
     #[test]
     fn resuming_from_a_saved_state_continues_bit_identically() {
         let cfg = SpsaConfig::default();
-        let mut straight = SpsaState::new(vec![0.1, -0.2, 0.3, 0.0], 9);
+        let mut straight = SpsaState::new(vec![0.1, -0.2, 0.3, 0.0], cfg.bounds, 9);
         run(&cfg, &mut straight, noisy_quadratic, 20);
-        let mut first = SpsaState::new(vec![0.1, -0.2, 0.3, 0.0], 9);
+        let mut first = SpsaState::new(vec![0.1, -0.2, 0.3, 0.0], cfg.bounds, 9);
         run(&cfg, &mut first, noisy_quadratic, 8);
         let saved = serde_json::to_string(&first).unwrap();
         drop(first);
@@ -413,7 +427,7 @@ mod tests {
                 .build()
                 .unwrap();
             pool.install(|| {
-                let mut s = SpsaState::new(vec![0.0; 4], 4);
+                let mut s = SpsaState::new(vec![0.0; 4], cfg.bounds, 4);
                 run(&cfg, &mut s, noisy_quadratic, 10);
                 s
             })
@@ -451,7 +465,7 @@ mod tests {
                 gamma: 0.0,
                 ..SpsaConfig::default()
             };
-            let mut s = SpsaState::new(c.to_vec(), 11);
+            let mut s = SpsaState::new(c.to_vec(), cfg.bounds, 11);
             let g: Vec<f64> = (0..400)
                 .map(|_| gradient(&cfg, &mut s, &Parallel(episodic)).unwrap().0[0])
                 .collect();

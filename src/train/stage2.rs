@@ -45,18 +45,12 @@ pub struct Stage2Config {
 
 impl Default for Stage2Config {
     /// The paper's set-up where it gives one (CPT with the dynamic reference, 1,500 updates,
-    /// 10 pedestrians); M = 4 perturbations of m = 32 episodes and δ₀ = 0.02, α = 0.01 otherwise,
-    /// sized for a head whose weights start at ±1/√F (δ₀ perturbs each logit by ~δ₀·√F·|f|).
+    /// 10 pedestrians); SPSA's own defaults otherwise ([`SpsaConfig::default`]).
     fn default() -> Self {
         Self {
             objective: Objective::paper_cpt(),
             updates: 1500,
-            spsa: SpsaConfig {
-                delta0: 0.02,
-                perturbations: 4,
-                episodes: 32,
-                ..SpsaConfig::default()
-            },
+            spsa: SpsaConfig::default(),
             init: InitBound::FanIn,
             mode: ActionMode::Sample,
             peds: PedCount::Fixed(10),
@@ -215,7 +209,7 @@ pub fn run(
             Checkpoint {
                 parent_sha256: policy.file.sha256.clone(),
                 config: cfg.clone(),
-                state: SpsaState::new(theta, cfg.seed),
+                state: SpsaState::new(theta, cfg.spsa.bounds, cfg.seed),
                 curve: vec![],
             }
         }

@@ -140,37 +140,61 @@ fn risk_scores_posted_samples() {
     assert_eq!(json(&body)["field"], "samples");
 }
 
-/// `/openapi.json` documents every route the router has, and every documented route exists.
+/// `/openapi.json` documents exactly the router's routes and methods: the router's own table
+/// (it is built from it) against the document, then every method on every path against the
+/// live server — a documented method is served, any other is 405.
 #[test]
 fn the_openapi_document_matches_the_router() {
+    use std::collections::{BTreeMap, BTreeSet};
     let app = App::start(&scratch("api-openapi"));
     let (status, _, body) = http(app.addr, "GET", "/openapi.json", None);
     assert_eq!(status, 200);
     let doc = json(&body);
     assert_eq!(doc["openapi"], "3.1.0");
-    let documented: std::collections::BTreeSet<String> =
-        doc["paths"].as_object().unwrap().keys().cloned().collect();
-    // The router's own list: every `.route("…"` in the source that builds it.
-    let source = include_str!("../../src/api/mod.rs");
-    let routed: std::collections::BTreeSet<String> = source
-        .split(".route(")
-        .skip(1)
-        .filter_map(|s| s.trim_start().strip_prefix('"'))
-        .map(|s| s.split('"').next().unwrap().to_owned())
+    let documented: BTreeMap<String, BTreeSet<String>> = doc["paths"]
+        .as_object()
+        .unwrap()
+        .iter()
+        .map(|(p, ops)| {
+            (
+                p.clone(),
+                ops.as_object().unwrap().keys().cloned().collect(),
+            )
+        })
+        .collect();
+    let routed: BTreeMap<String, BTreeSet<String>> = cptrl::api::route_table()
+        .into_iter()
+        .map(|(p, ms)| (p.to_owned(), ms.iter().map(|m| m.to_string()).collect()))
         .collect();
     assert_eq!(documented, routed);
-    // And each documented operation is served (not the fallback's "no such route").
-    for (path, ops) in doc["paths"].as_object().unwrap() {
+    let auth = format!("Bearer {}", crate::service::TOKEN);
+    for (path, methods) in &routed {
         let concrete = path
             .replace("{id}", "1")
             .replace("{idx}", "0")
             .replace("{name}", "x");
-        for method in ops.as_object().unwrap().keys() {
-            if path.ends_with("events") {
+        for method in ["get", "post", "put", "delete", "patch"] {
+            if path.ends_with("events") && method == "get" {
                 continue; // streams stay open
             }
-            let (_, _, body) = http(app.addr, &method.to_uppercase(), &concrete, Some("{}"));
-            assert!(!body.contains("no such route"), "{method} {path}");
+            let r = request(
+                app.addr,
+                &method.to_uppercase(),
+                &concrete,
+                &[
+                    ("Content-Type", "application/json"),
+                    ("Authorization", &auth),
+                ],
+                b"{}",
+            );
+            assert_eq!(
+                r.status == 405,
+                !methods.contains(method),
+                "{method} {path}: {} {}",
+                r.status,
+                r.text()
+            );
+            assert!(!r.text().contains("no such route"), "{method} {path}");
         }
     }
 }

@@ -2,6 +2,7 @@
 
 mod api;
 mod cli;
+mod edge;
 mod fixtures;
 mod orca_rvo2;
 mod policy;

@@ -12,7 +12,7 @@ use serde_json::json;
 use crate::service::{TOKEN, request, scratch};
 
 /// Starts `cptrl serve` on a free loopback port over `dir`; returns the child and its address.
-fn serve(dir: &Path) -> (Child, SocketAddr) {
+pub fn serve_process(dir: &Path) -> (Child, SocketAddr) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_cptrl"))
         .args([
             "serve",
@@ -84,7 +84,7 @@ fn serve_refuses_a_public_address_without_a_token() {
 #[test]
 fn a_sigkilled_server_loses_no_committed_episodes() {
     let dir = scratch("serve-kill");
-    let (mut child, addr) = serve(&dir);
+    let (mut child, addr) = serve_process(&dir);
     let policy = request(addr, "GET", "/v1/policies", &[], b"").json()["items"][0]["id"].clone();
     let spec = json!({ "kind": "evaluate", "policy": policy,
         "evaluation": { "episodes": 300, "seed_base": 9000, "max_envs": 8 } });
@@ -97,7 +97,7 @@ fn a_sigkilled_server_loses_no_committed_episodes() {
     child.kill().unwrap(); // SIGKILL: no shutdown, no checkpoint on the way out
     child.wait().unwrap();
 
-    let (mut child, addr) = serve(&dir);
+    let (mut child, addr) = serve_process(&dir);
     let t = Instant::now();
     let done = loop {
         let j = job(addr, id);
@@ -170,12 +170,14 @@ fn chromium_run(browser: &str, url: &str, what: &str) -> Vec<u8> {
             "--no-first-run",
         ])
         .arg(format!("--user-data-dir={}", profile.display()))
-        .args([
-            "--window-size=1280,1800",
-            "--virtual-time-budget=15000",
-            what,
-            url,
-        ])
+        .args(["--window-size=1280,1800"])
+        // Pages with an open event stream never let virtual time settle: those get real time.
+        .arg(if url.ends_with("#jobs") {
+            "--timeout=10000"
+        } else {
+            "--virtual-time-budget=15000"
+        })
+        .args([what, url])
         .output()
         .unwrap();
     assert!(
@@ -262,7 +264,20 @@ fn the_ui_shows_policies_evaluations_and_comparisons_in_a_real_browser() {
         "the best value per column is marked"
     );
 
-    // The live SSE connection would keep the page loading forever: snapshot it without.
-    let dom = rendered(&browser, &format!("{base}/?live=0#jobs"), "jobs");
+    // Live updates on: the jobs page subscribes to /v1/events, and a job queued after the page
+    // loaded reaches it through the stream alone. The open stream keeps virtual time from
+    // settling, so this page is dumped after a real-time `--timeout`.
+    let url = format!("{base}/#jobs");
+    let b = browser.clone();
+    let page = std::thread::spawn(move || chromium_run(&b, &url, "--dump-dom"));
+    std::thread::sleep(Duration::from_secs(5));
+    let late = app.send("POST", "/v1/jobs", &spec).json()["id"]
+        .as_i64()
+        .unwrap();
+    let dom = String::from_utf8(page.join().unwrap()).unwrap();
     assert!(dom.contains("data-status=\"succeeded\""), "{dom}");
+    assert!(
+        dom.contains(&format!("data-job=\"{late}\"")),
+        "job {late}, queued after the page loaded, is shown live: {dom}"
+    );
 }

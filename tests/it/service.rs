@@ -54,6 +54,7 @@ impl App {
             seed: 0,
             chunk_episodes: 16,
             batch: Default::default(),
+            allowed_hosts: vec![],
         };
         adjust(&mut cfg);
         let (addr_tx, addr_rx) = std::sync::mpsc::channel();
@@ -175,9 +176,13 @@ pub fn request(
 ) -> Reply {
     let mut s = TcpStream::connect(addr).unwrap();
     let mut head = format!(
-        "{method} {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\nContent-Length: {}\r\n",
+        "{method} {path} HTTP/1.1\r\nConnection: close\r\nContent-Length: {}\r\n",
         body.len()
     );
+    // The address as the Host, unless the test sends its own.
+    if !headers.iter().any(|(k, _)| k.eq_ignore_ascii_case("host")) {
+        head.push_str(&format!("Host: {addr}\r\n"));
+    }
     for (k, v) in headers {
         head.push_str(&format!("{k}: {v}\r\n"));
     }

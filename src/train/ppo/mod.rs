@@ -186,7 +186,16 @@ impl PpoConfig {
         {
             return bad("lr and clip must be positive, gamma and lambda in [0, 1]");
         }
-        Ok(())
+        // A run of no update would store an untrained network as a Stage 1 policy.
+        if self.total_steps < self.steps_per_update() || self.stop_at_steps == Some(0) {
+            return Err(TrainError::Config(format!(
+                "total_steps must be at least one update's envs × window = {} steps, and stop_at_steps positive",
+                self.steps_per_update()
+            )));
+        }
+        self.scenario()
+            .validate()
+            .map_err(|e| TrainError::Config(e.to_string()))
     }
 
     /// Updates in the schedule (the annealing horizon).
