@@ -46,25 +46,42 @@ impl<S: Send + Sync, T: DeserializeOwned> FromRequestParts<S> for ApiQuery<T> {
 }
 
 /// Path parameters; a parameter that does not parse is a 422 naming it.
-#[derive(FromRequestParts)]
-#[from_request(via(axum::extract::Path), rejection(ApiError))]
 pub struct ApiPath<T>(pub T);
 
-impl From<PathRejection> for ApiError {
-    fn from(r: PathRejection) -> Self {
-        use axum::extract::path::ErrorKind;
-        match r {
-            PathRejection::FailedToDeserializePathParams(e) => {
-                let field = match e.kind() {
-                    ErrorKind::ParseErrorAtKey { key, .. }
-                    | ErrorKind::InvalidUtf8InPathParam { key }
-                    | ErrorKind::DeserializeError { key, .. } => key.clone(),
-                    _ => "path".to_owned(),
-                };
-                ApiError::invalid(field, e.body_text())
+impl<S: Send + Sync, T: DeserializeOwned + Send> FromRequestParts<S> for ApiPath<T> {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, ApiError> {
+        match axum::extract::Path::<T>::from_request_parts(parts, state).await {
+            Ok(axum::extract::Path(v)) => Ok(ApiPath(v)),
+            Err(r) => {
+                // A route's only parameter is reported without its name: look it up.
+                let only = axum::extract::RawPathParams::from_request_parts(parts, state)
+                    .await
+                    .ok()
+                    .and_then(|p| {
+                        let keys: Vec<String> = p.iter().map(|(k, _)| k.to_owned()).collect();
+                        (keys.len() == 1).then(|| keys[0].clone())
+                    });
+                Err(path_error(r, only))
             }
-            other => ApiError::invalid("path", other.body_text()),
         }
+    }
+}
+
+fn path_error(r: PathRejection, only: Option<String>) -> ApiError {
+    use axum::extract::path::ErrorKind;
+    match r {
+        PathRejection::FailedToDeserializePathParams(e) => {
+            let field = match e.kind() {
+                ErrorKind::ParseErrorAtKey { key, .. }
+                | ErrorKind::InvalidUtf8InPathParam { key }
+                | ErrorKind::DeserializeError { key, .. } => key.clone(),
+                _ => only.unwrap_or_else(|| "path".to_owned()),
+            };
+            ApiError::invalid(field, e.body_text())
+        }
+        other => ApiError::invalid("path", other.body_text()),
     }
 }
 
@@ -137,6 +154,7 @@ pub fn field_of(path: &str, msg: &str, root: &str) -> String {
         Some(path)
     };
     match (base, named) {
+        (Some(b), Some(n)) if b == n || b.ends_with(&format!(".{n}")) => b.to_owned(),
         (Some(b), Some(n)) => format!("{b}.{n}"),
         (Some(b), None) => b.to_owned(),
         (None, Some(n)) => n.to_owned(),

@@ -12,6 +12,17 @@ use serde_json::json;
 use crate::serve::serve_process;
 use crate::service::{App, Reply, TOKEN, request, scratch};
 
+/// A served process, killed when the test ends however it ends (a child left running would
+/// hold the test harness's output open).
+struct Served(std::process::Child);
+
+impl Drop for Served {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
 fn tiny_id(app: &App) -> String {
     app.get("/v1/policies").json()["items"][0]["id"]
         .as_str()
@@ -32,16 +43,34 @@ fn peak_rss_kb(pid: u32) -> u64 {
 
 /// Posts `body` while reading the answer: the server may answer (and stop reading) long before
 /// the body is all sent, so the writer runs on its own thread and its errors are expected.
-fn post_streaming(addr: SocketAddr, path: &str, body: Vec<u8>) -> (u16, String) {
+/// `chunked` sends no length up front, so only the decoder can refuse the body.
+fn post_streaming(addr: SocketAddr, path: &str, body: Vec<u8>, chunked: bool) -> (u16, String) {
     let mut s = TcpStream::connect(addr).unwrap();
+    let length = if chunked {
+        "Transfer-Encoding: chunked".to_owned()
+    } else {
+        format!("Content-Length: {}", body.len())
+    };
     let head = format!(
-        "POST {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n",
-        body.len()
+        "POST {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nContent-Type: application/json\r\n{length}\r\n\r\n"
     );
     s.write_all(head.as_bytes()).unwrap();
     let mut w = s.try_clone().unwrap();
     let writer = std::thread::spawn(move || {
-        let _ = w.write_all(&body);
+        if !chunked {
+            let _ = w.write_all(&body);
+            return;
+        }
+        for c in body.chunks(64 << 10) {
+            if w.write_all(format!("{:x}\r\n", c.len()).as_bytes())
+                .is_err()
+                || w.write_all(c).is_err()
+                || w.write_all(b"\r\n").is_err()
+            {
+                return;
+            }
+        }
+        let _ = w.write_all(b"0\r\n\r\n");
     });
     s.set_read_timeout(Some(Duration::from_secs(120))).unwrap();
     let mut raw = Vec::new();
@@ -73,13 +102,14 @@ fn post_streaming(addr: SocketAddr, path: &str, body: Vec<u8>) -> (u16, String) 
 #[test]
 fn a_64_mib_act_body_is_refused_early_in_bounded_memory() {
     let dir = scratch("edge-rss");
-    let (mut child, addr) = serve_process(&dir);
+    let (child, addr) = serve_process(&dir);
+    let child = Served(child);
     let id = request(addr, "GET", "/v1/policies", &[], b"").json()["items"][0]["id"]
         .as_str()
         .unwrap()
         .to_owned();
     let act = format!("/v1/policies/{id}/act");
-    let pid = child.id();
+    let pid = child.0.id();
     let before = peak_rss_kb(pid);
 
     // 33.5 M numbers in one flat array, as in the report.
@@ -89,8 +119,14 @@ fn a_64_mib_act_body_is_refused_early_in_bounded_memory() {
         flat.extend_from_slice(b"0,");
     }
     flat.extend_from_slice(b"0]}");
+    // Its declared length is over what a full batch can take: refused before a byte is read.
+    let (status, text) = post_streaming(addr, &act, flat.clone(), false);
+    assert_eq!(status, 413, "{text}");
+    assert!(text.contains("\"field\":\"body\""), "{text}");
+    // Sent without a length, the decoder refuses it at the first number (a flat array is not
+    // an observation's shape).
     let t = Instant::now();
-    let (status, text) = post_streaming(addr, &act, flat);
+    let (status, text) = post_streaming(addr, &act, flat, true);
     assert_eq!(status, 422, "{text}");
     assert!(text.contains("\"field\":\"observations\""), "{text}");
     let flat_s = t.elapsed();
@@ -102,7 +138,7 @@ fn a_64_mib_act_body_is_refused_early_in_bounded_memory() {
         "{{\"observations\": [{}]}}",
         vec![one.as_str(); 257].join(",")
     );
-    let (status, text) = post_streaming(addr, &act, too_many.into_bytes());
+    let (status, text) = post_streaming(addr, &act, too_many.into_bytes(), true);
     assert_eq!(status, 422, "{text}");
     assert!(text.contains("batch size"), "{text}");
 
@@ -111,7 +147,7 @@ fn a_64_mib_act_body_is_refused_early_in_bounded_memory() {
         "{{\"observations\": [{}], \"mode\": \"greedy\"}}",
         vec![one.as_str(); 256].join(",")
     );
-    let (status, text) = post_streaming(addr, &act, full.into_bytes());
+    let (status, text) = post_streaming(addr, &act, full.into_bytes(), false);
     assert_eq!(status, 200, "{}", &text[..text.len().min(500)]);
 
     let grown_kb = peak_rss_kb(pid).saturating_sub(before);
@@ -122,8 +158,6 @@ fn a_64_mib_act_body_is_refused_early_in_bounded_memory() {
         grown_kb < 64 * 1024,
         "peak RSS grew {grown_kb} kB: the body is not decoded in bounded memory"
     );
-    child.kill().unwrap();
-    child.wait().unwrap();
 }
 
 /// Stores `count` complete evaluations of `episodes` synthetic episodes (the same seeds) for
@@ -586,6 +620,10 @@ fn read_stream(addr: SocketAddr, path: &str, limit: Duration) -> (String, bool, 
             Ok(0) => return (String::from_utf8_lossy(&raw).into(), true, headers_at),
             Ok(n) => {
                 raw.extend_from_slice(&buf[..n]);
+                // The chunked body's last chunk: the response is complete.
+                if raw.ends_with(b"\r\n0\r\n\r\n") {
+                    return (String::from_utf8_lossy(&raw).into(), true, headers_at);
+                }
                 if headers_at.is_none() && raw.windows(4).any(|w| w == b"\r\n\r\n") {
                     headers_at = Some(t.elapsed());
                 }
@@ -602,7 +640,8 @@ fn read_stream(addr: SocketAddr, path: &str, limit: Duration) -> (String, bool, 
 #[test]
 fn a_shutdown_ends_open_event_streams_and_finishes() {
     let dir = scratch("edge-shutdown");
-    let (mut child, addr) = serve_process(&dir);
+    let (child, addr) = serve_process(&dir);
+    let mut child = Served(child);
     let policy = request(addr, "GET", "/v1/policies", &[], b"").json()["items"][0]["id"].clone();
     // A finished job's stream sends its state and closes.
     let auth = format!("Bearer {TOKEN}");
@@ -628,13 +667,13 @@ fn a_shutdown_ends_open_event_streams_and_finishes() {
         std::thread::spawn(move || read_stream(addr, "/v1/events", Duration::from_secs(30)));
     std::thread::sleep(Duration::from_millis(1500));
     let status = std::process::Command::new("kill")
-        .args(["-TERM", &child.id().to_string()])
+        .args(["-TERM", &child.0.id().to_string()])
         .status()
         .unwrap();
     assert!(status.success());
     let t = Instant::now();
     let exited = loop {
-        if let Some(s) = child.try_wait().unwrap() {
+        if let Some(s) = child.0.try_wait().unwrap() {
             break Some(s);
         }
         if t.elapsed() > Duration::from_secs(20) {
@@ -649,7 +688,6 @@ fn a_shutdown_ends_open_event_streams_and_finishes() {
     );
     assert!(ended, "the stream ends at shutdown: {text}");
     let Some(status) = exited else {
-        child.kill().unwrap();
         panic!("the server did not stop within 20 s of SIGTERM with a stream open");
     };
     assert!(status.success(), "{status:?}");
