@@ -170,14 +170,12 @@ fn chromium_run(browser: &str, url: &str, what: &str) -> Vec<u8> {
             "--no-first-run",
         ])
         .arg(format!("--user-data-dir={}", profile.display()))
-        .args(["--window-size=1280,1800"])
-        // Pages with an open event stream never let virtual time settle: those get real time.
-        .arg(if url.ends_with("#jobs") {
-            "--timeout=10000"
-        } else {
-            "--virtual-time-budget=15000"
-        })
-        .args([what, url])
+        .args([
+            "--window-size=1280,1800",
+            "--virtual-time-budget=15000",
+            what,
+            url,
+        ])
         .output()
         .unwrap();
     assert!(
@@ -265,19 +263,25 @@ fn the_ui_shows_policies_evaluations_and_comparisons_in_a_real_browser() {
     );
 
     // Live updates on: the jobs page subscribes to /v1/events, and a job queued after the page
-    // loaded reaches it through the stream alone. The open stream keeps virtual time from
-    // settling, so this page is dumped after a real-time `--timeout`.
-    let url = format!("{base}/#jobs");
-    let b = browser.clone();
-    let page = std::thread::spawn(move || chromium_run(&b, &url, "--dump-dom"));
-    std::thread::sleep(Duration::from_secs(5));
+    // showed its list reaches it through the stream alone. A page with an open stream never
+    // finishes loading, so its DOM is read over the DevTools protocol instead of --dump-dom.
+    let mut live = crate::cdp::Browser::start(&browser, &scratch("chromium-live"));
+    let page = live.open(&format!("{base}/#jobs"));
+    let dom = live.wait_for(&page, Duration::from_secs(30), |d| {
+        d.contains("data-status=\"succeeded\"")
+    });
+    assert!(dom.contains("data-status=\"succeeded\""), "{dom}");
     let late = app.send("POST", "/v1/jobs", &spec).json()["id"]
         .as_i64()
         .unwrap();
-    let dom = String::from_utf8(page.join().unwrap()).unwrap();
-    assert!(dom.contains("data-status=\"succeeded\""), "{dom}");
+    let shown = format!("data-job=\"{late}\"");
+    let dom = live.wait_for(&page, Duration::from_secs(30), |d| d.contains(&shown));
     assert!(
-        dom.contains(&format!("data-job=\"{late}\"")),
+        dom.contains(&shown),
         "job {late}, queued after the page loaded, is shown live: {dom}"
     );
+    // ... and its progress follows it to the end without a reload.
+    let done = format!("data-job=\"{late}\" data-status=\"succeeded\"");
+    let dom = live.wait_for(&page, Duration::from_secs(60), |d| d.contains(&done));
+    assert!(dom.contains(&done), "job {late} is shown finished: {dom}");
 }

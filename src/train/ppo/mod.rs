@@ -186,12 +186,12 @@ impl PpoConfig {
         {
             return bad("lr and clip must be positive, gamma and lambda in [0, 1]");
         }
-        // A run of no update would store an untrained network as a Stage 1 policy.
-        if self.total_steps < self.steps_per_update() || self.stop_at_steps == Some(0) {
-            return Err(TrainError::Config(format!(
-                "total_steps must be at least one update's envs × window = {} steps, and stop_at_steps positive",
-                self.steps_per_update()
-            )));
+        // A run of no update would store an untrained network as a Stage 1 policy (any positive
+        // count runs at least one update of envs × window steps).
+        if self.total_steps == 0 || self.stop_at_steps == Some(0) {
+            return bad(
+                "total_steps and stop_at_steps must be positive: a run needs at least one update",
+            );
         }
         self.scenario()
             .validate()
