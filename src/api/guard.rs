@@ -47,7 +47,7 @@ impl Hosts {
             Hosts::Any => true,
             Hosts::Only { names, loopback } => {
                 let name = host_name(host);
-                names.iter().any(|n| *n == name)
+                names.contains(&name)
                     || (*loopback && name.parse::<IpAddr>().is_ok_and(|ip| ip.is_loopback()))
             }
         }

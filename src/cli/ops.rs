@@ -21,7 +21,8 @@ pub struct ServeArgs {
     /// Folder of shipped `*.onnx` policies, imported at start (the same bytes only once).
     #[arg(long, env = "CPTRL_MODELS", default_value = "models")]
     models: PathBuf,
-    /// Job workers (default: the number of cores).
+    /// Job workers (default: the number of cores); 0 serves the API and queues jobs for the
+    /// workers of other processes on the same database.
     #[arg(long, env = "CPTRL_WORKERS")]
     workers: Option<usize>,
     /// Bearer token required by endpoints that change state. Required on a non-loopback address.

@@ -356,16 +356,19 @@ impl Queue {
         Ok(row)
     }
 
-    /// Puts orphaned running jobs back in the queue and starts the workers.
+    /// Puts orphaned running jobs back in the queue and starts the workers. With no workers
+    /// (an API-only process) nothing is requeued: running jobs belong to another process.
     pub async fn start(self: &Arc<Self>) -> Result<Vec<JoinHandle<()>>, JobError> {
-        self.library.store().requeue_running().await?;
+        if self.cfg.workers > 0 {
+            self.library.store().requeue_running().await?;
+        }
         std::fs::create_dir_all(&self.cfg.work_dir).map_err(|e| {
             JobError::Library(LibraryError::Io {
                 path: self.cfg.work_dir.display().to_string(),
                 cause: e,
             })
         })?;
-        Ok((0..self.cfg.workers.max(1))
+        Ok((0..self.cfg.workers)
             .map(|_| tokio::spawn(Arc::clone(self).worker()))
             .collect())
     }
