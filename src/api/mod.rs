@@ -424,19 +424,26 @@ fn panic_response(cause: Box<dyn std::any::Any + Send + 'static>) -> axum::respo
 
 /// The API's routes and the UI.
 pub fn router(state: Arc<AppState>) -> Router {
-    routes()
+    let routes = routes()
         .router
-        .fallback(|| async { ApiError::NotFound("no such route".into()) })
-        .method_not_allowed_fallback(|| async { ApiError::MethodNotAllowed })
-        .layer(axum::extract::DefaultBodyLimit::max(SMALL_BODY_BYTES))
         .layer(axum::middleware::from_fn_with_state(
             Arc::clone(&state),
             metrics::track,
         ))
+        .with_state(state);
+    defended(routes)
+}
+
+/// The layers every route gets: problem+json for unknown routes and methods, the default body
+/// limit, and a panic turned into a 500 problem (the last line of defence).
+fn defended(routes: Router) -> Router {
+    routes
+        .fallback(|| async { ApiError::NotFound("no such route".into()) })
+        .method_not_allowed_fallback(|| async { ApiError::MethodNotAllowed })
+        .layer(axum::extract::DefaultBodyLimit::max(SMALL_BODY_BYTES))
         .layer(tower_http::catch_panic::CatchPanicLayer::custom(
             panic_response,
         ))
-        .with_state(state)
 }
 
 /// A bound server: its address, and a future that serves until `shutdown` resolves.
@@ -498,5 +505,72 @@ impl Server {
                 Ok(())
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use axum::body::Body;
+    use axum::http::Request;
+    use tower::ServiceExt;
+
+    /// A panicking handler answers a 500 problem and the router keeps serving.
+    #[tokio::test]
+    async fn a_panic_in_a_handler_is_a_500_problem() {
+        let app = defended(Router::new().route(
+            "/boom",
+            get(|| async {
+                let v: Vec<String> = vec![];
+                v[1].clone()
+            }),
+        ));
+        let r = app
+            .clone()
+            .oneshot(Request::get("/boom").body(Body::empty()).unwrap())
+            .await
+            .unwrap();
+        assert_eq!(r.status(), StatusCode::INTERNAL_SERVER_ERROR);
+        assert_eq!(
+            r.headers()[header::CONTENT_TYPE],
+            "application/problem+json"
+        );
+        let r = app
+            .oneshot(Request::get("/nowhere").body(Body::empty()).unwrap())
+            .await
+            .unwrap();
+        assert_eq!(r.status(), StatusCode::NOT_FOUND);
+    }
+
+    /// Constraint violations are 409 in our words: the driver's text (table and column names)
+    /// stays in the log; a job failing on the store shows none either.
+    #[tokio::test]
+    async fn a_database_constraint_violation_is_a_409_without_driver_text() {
+        let pool = sqlx::SqlitePool::connect("sqlite::memory:").await.unwrap();
+        sqlx::query("CREATE TABLE t (k TEXT UNIQUE)")
+            .execute(&pool)
+            .await
+            .unwrap();
+        sqlx::query("INSERT INTO t VALUES ('a')")
+            .execute(&pool)
+            .await
+            .unwrap();
+        let e = sqlx::query("INSERT INTO t VALUES ('a')")
+            .execute(&pool)
+            .await
+            .unwrap_err();
+        let api = ApiError::from(crate::store::StoreError::Db(e));
+        assert!(matches!(api, ApiError::Conflict(_)), "{api:?}");
+        let r = api.into_response();
+        assert_eq!(r.status(), StatusCode::CONFLICT);
+        let body = axum::body::to_bytes(r.into_body(), 1 << 16).await.unwrap();
+        let text = String::from_utf8_lossy(&body);
+        assert!(!text.contains("UNIQUE") && !text.contains("t.k"), "{text}");
+        let e = sqlx::query("INSERT INTO nowhere VALUES (1)")
+            .execute(&pool)
+            .await
+            .unwrap_err();
+        let job = crate::jobs::JobError::Store(crate::store::StoreError::Db(e));
+        assert!(!job.public_message().contains("nowhere"));
     }
 }

@@ -150,7 +150,10 @@ pub async fn upload(
     }
     let name = q.name.unwrap_or_else(|| "uploaded".into());
     if name.is_empty() || name.chars().count() > 200 {
-        return Err(ApiError::invalid("name", "name must be 1 to 200 characters"));
+        return Err(ApiError::invalid(
+            "name",
+            "name must be 1 to 200 characters",
+        ));
     }
     let (row, created) = s.library.import(body.to_vec(), &name, None).await?;
     let location = format!("/v1/policies/{}", row.id);

@@ -269,3 +269,105 @@ fn the_shipped_models_meet_the_contract_and_their_lineage_holds() {
         );
     }
 }
+
+/// A 3-channel declaration (input and scenario metadata agreeing) before the 4-channel
+/// convolution of `tiny_proto`: every static check passes.
+fn lying_about_its_input() -> Vec<u8> {
+    let mut p = tiny_proto(1);
+    graph(&mut p).input[0] = cptrl::policy::build::value_info("obs", &[3, 32, 32]);
+    let scenario =
+        serde_json::json!({"observation": {"width_px": 32, "height_px": 32, "frames": 3}});
+    set_meta(&mut p, META_SCENARIO, scenario.to_string());
+    p.encode_to_vec()
+}
+
+/// Regression: `policy inspect` called a model valid whose declared input `[3, 32, 32]`
+/// contradicts its first convolution's 4-channel weights; only `evaluate` found out.
+#[test]
+fn a_model_whose_input_contradicts_its_weights_is_refused_on_load_upload_and_inspect() {
+    let bytes = lying_about_its_input();
+    // tract refuses it while optimising the graph; an engine that builds it anyway fails the
+    // zero-observation run that ends validation.
+    let refusal = |m: &str| {
+        m.contains("Impossible to unify") || m.contains("does not run on its declared input")
+    };
+    let e = Policy::from_bytes(&bytes).err().expect("refused");
+    assert!(refusal(&e.to_string()), "{e}");
+
+    let dir = crate::service::scratch("policy-lying");
+    let path = dir.join("lying.onnx");
+    std::fs::write(&path, &bytes).unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_cptrl"))
+        .args(["policy", "inspect"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(refusal(&String::from_utf8_lossy(&out.stderr)));
+
+    let app = crate::service::App::start(&dir);
+    let auth = format!("Bearer {}", crate::service::TOKEN);
+    let r = crate::service::request(
+        app.addr,
+        "POST",
+        "/v1/policies?name=lying",
+        &[
+            ("Authorization", &auth),
+            ("Content-Type", "application/octet-stream"),
+        ],
+        &bytes,
+    );
+    assert_eq!(r.status, 422, "{}", r.text());
+    assert_eq!(r.json()["field"], "onnx");
+}
+
+/// Regression: the size limit was checked after reading the whole file (a 2 GiB file cost
+/// 2.1 GB first). A sparse 1 TiB file is refused at once: reading it would not finish.
+#[test]
+fn a_model_file_over_the_limit_is_refused_before_it_is_read() {
+    let dir = crate::service::scratch("policy-huge");
+    let path = dir.join("huge.onnx");
+    std::fs::File::create(&path)
+        .unwrap()
+        .set_len(1 << 40)
+        .unwrap();
+    assert!(matches!(
+        cptrl::policy::read_model_file(&path),
+        Err(PolicyError::TooLarge {
+            limit: DEFAULT_MAX_BYTES,
+            ..
+        })
+    ));
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_cptrl"))
+        .args(["policy", "inspect"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("over the"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// Regression: `dims.iter().product()` on declared initializer shapes could overflow.
+#[test]
+fn initializer_shapes_that_overflow_or_go_negative_are_refused() {
+    for dims in [vec![i64::MAX, 4], vec![-1, 33], vec![1 << 32, 1 << 32]] {
+        let mut p = tiny_proto(1);
+        let init = graph(&mut p)
+            .initializer
+            .iter_mut()
+            .find(|t| t.dims.len() == 2)
+            .unwrap();
+        init.dims = dims.clone();
+        let bytes = p.encode_to_vec();
+        let r =
+            std::panic::catch_unwind(|| Policy::from_bytes(&bytes).err().map(|e| e.to_string()));
+        let msg = r
+            .unwrap_or_else(|_| panic!("dims {dims:?} panicked"))
+            .expect("refused");
+        assert!(!msg.is_empty(), "{dims:?}");
+    }
+}
