@@ -69,7 +69,10 @@ impl Ctx {
             let elapsed = self.started.elapsed().as_secs_f64();
             detail.eta_s = Some(elapsed / gained * (1.0 - fraction).max(0.0));
         }
-        let text = serde_json::to_string(&detail).expect("progress serialises");
+        // Plain data: serialising it cannot fail, and if it ever did the report is skipped.
+        let Ok(text) = serde_json::to_string(&detail) else {
+            return;
+        };
         match self.block(
             self.queue
                 .library
@@ -120,7 +123,7 @@ fn evaluate_into(
     span: Range<f64>,
 ) -> Result<i64, JobError> {
     let store = ctx.queue.library.store().clone();
-    let config = serde_json::to_string(cfg).expect("configs serialise");
+    let config = serde_json::to_string(cfg).map_err(|e| JobError::Params(e.to_string()))?;
     let row = ctx.block(store.evaluation_for_job(
         ctx.job.id,
         &policy.file.sha256,
@@ -267,7 +270,8 @@ fn reproduce(ctx: &mut Ctx, s: &ReproduceSpec) -> Result<Value, JobError> {
     }
     let mut loaded: Vec<(String, String, String, Vec<EpisodeOutcome>)> = vec![];
     for &condition in &cfg.conditions {
-        let config = serde_json::to_string(&cfg.test(condition)).expect("configs serialise");
+        let config = serde_json::to_string(&cfg.test(condition))
+            .map_err(|e| JobError::Params(e.to_string()))?;
         for (model, id) in &policies {
             let path = eval_path(&out, model, condition);
             let text = std::fs::read_to_string(&path).map_err(io(&path))?;

@@ -205,8 +205,8 @@ fn seed_evaluations(db: &std::path::Path, policy: &str, count: usize, episodes: 
 /// Regression: `/v1/risk` bootstraps and `/v1/compare` (8.5 s of CPU per request) ran on
 /// tokio's workers, so on 2 cores two of them stalled `/livez` until the health check killed
 /// the service. The bound is loose on purpose — a stalled runtime answers in seconds, a free one
-/// in milliseconds — so it holds on a loaded machine; the figure itself is measured by
-/// `cptrl bench livez`.
+/// in milliseconds — so it holds on a loaded machine; the figures (and the idle reference of the
+/// same run) are printed for the record.
 #[test]
 fn livez_answers_while_worst_case_risk_and_compare_requests_run() {
     let dir = scratch("edge-livez");
@@ -226,6 +226,15 @@ fn livez_answers_while_worst_case_risk_and_compare_requests_run() {
     let resamples = cptrl::api::MAX_BOOTSTRAP_DRAWS / samples.len();
     let risk = json!({ "samples": samples, "bootstrap": { "resamples": resamples } });
     let addr = app.addr;
+    // The reference, same run: /livez with nothing else going on.
+    let mut idle: Vec<Duration> = (0..200)
+        .map(|_| {
+            let t = Instant::now();
+            assert_eq!(app.get("/livez").status, 200);
+            t.elapsed()
+        })
+        .collect();
+    idle.sort();
     let heavy: Vec<_> = (0..8)
         .map(|k| {
             let (compare, risk) = (compare.clone(), risk.clone());
@@ -263,10 +272,12 @@ fn livez_answers_while_worst_case_risk_and_compare_requests_run() {
     latencies.sort();
     let p99 = latencies[(latencies.len() * 99 / 100).min(latencies.len() - 1)];
     eprintln!(
-        "/livez under load: {} probes, p50 {:?}, p99 {p99:?}, max {:?}",
+        "/livez under load: {} probes, p50 {:?}, p99 {p99:?}, max {:?} (idle: p50 {:?}, p99 {:?})",
         latencies.len(),
         latencies[latencies.len() / 2],
-        latencies.last().unwrap()
+        latencies.last().unwrap(),
+        idle[100],
+        idle[198]
     );
     assert!(p99 < Duration::from_millis(500), "/livez p99 {p99:?}");
     // And the compare answer is now cached: a repeat is cheap and identical.
