@@ -402,38 +402,15 @@ fn cross_site_writes_foreign_hosts_and_wrong_content_types_are_refused() {
         assert_eq!(r.status, status, "{}", r.text());
         assert_eq!(r.header("content-type"), Some("application/problem+json"));
     };
-    let r = request(
-        addr,
-        "POST",
-        &cancel,
-        &[("Origin", "http://evil.example")],
-        b"",
-    );
-    problem(&r, 403);
-    let r = request(
-        addr,
-        "POST",
-        &cancel,
-        &[("Sec-Fetch-Site", "cross-site")],
-        b"",
-    );
-    problem(&r, 403);
-    let r = request(
-        addr,
-        "GET",
-        "/v1/policies",
-        &[("Host", "evil.example")],
-        b"",
-    );
-    problem(&r, 403);
-    let r = request(
-        addr,
-        "GET",
-        "/v1/policies",
-        &[("Host", &format!("evil.example:{}", addr.port()))],
-        b"",
-    );
-    problem(&r, 403);
+    let evil_port = format!("evil.example:{}", addr.port());
+    for (method, path, header) in [
+        ("POST", cancel.as_str(), ("Origin", "http://evil.example")),
+        ("POST", cancel.as_str(), ("Sec-Fetch-Site", "cross-site")),
+        ("GET", "/v1/policies", ("Host", "evil.example")),
+        ("GET", "/v1/policies", ("Host", evil_port.as_str())),
+    ] {
+        problem(&request(addr, method, path, &[header], b""), 403);
+    }
     assert_eq!(
         app.get(&format!("/v1/jobs/{job}")).json()["cancel_requested"],
         false

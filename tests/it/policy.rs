@@ -270,6 +270,19 @@ fn the_shipped_models_meet_the_contract_and_their_lineage_holds() {
     }
 }
 
+/// `cptrl policy inspect FILE`: whether it succeeded, and its stderr.
+fn inspect(path: &std::path::Path) -> (bool, String) {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_cptrl"))
+        .args(["policy", "inspect"])
+        .arg(path)
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
 /// A 3-channel declaration (input and scenario metadata agreeing) before the 4-channel
 /// convolution of `tiny_proto`: every static check passes.
 fn lying_about_its_input() -> Vec<u8> {
@@ -297,13 +310,8 @@ fn a_model_whose_input_contradicts_its_weights_is_refused_on_load_upload_and_ins
     let dir = crate::service::scratch("policy-lying");
     let path = dir.join("lying.onnx");
     std::fs::write(&path, &bytes).unwrap();
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_cptrl"))
-        .args(["policy", "inspect"])
-        .arg(&path)
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    assert!(refusal(&String::from_utf8_lossy(&out.stderr)));
+    let (ok, stderr) = inspect(&path);
+    assert!(!ok && refusal(&stderr), "{stderr}");
 
     let app = crate::service::App::start(&dir);
     let auth = format!("Bearer {}", crate::service::TOKEN);
@@ -338,17 +346,8 @@ fn a_model_file_over_the_limit_is_refused_before_it_is_read() {
             ..
         })
     ));
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_cptrl"))
-        .args(["policy", "inspect"])
-        .arg(&path)
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    assert!(
-        String::from_utf8_lossy(&out.stderr).contains("over the"),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let (ok, stderr) = inspect(&path);
+    assert!(!ok && stderr.contains("over the"), "{stderr}");
 }
 
 /// Regression: `dims.iter().product()` on declared initializer shapes could overflow.
