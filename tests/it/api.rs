@@ -265,3 +265,55 @@ fn bodies_over_the_limit_are_refused() {
     );
     assert_eq!(json(&body)["field"], "body");
 }
+
+/// Regression: a number before arrays at the same depth passed the decoder (its only length
+/// check a `debug_assert`), joined a dynamic batch, and the engine's refusal of the concatenated
+/// input failed every request in that batch with 500. Each request is now checked in full first.
+#[test]
+fn a_malformed_observation_fails_its_own_request_not_its_batch() {
+    let app = App::start_with(&scratch("api-bad-batch"), |c| {
+        c.batch.max_batch = 64;
+        c.batch.max_delay = std::time::Duration::from_millis(300);
+    });
+    let id = json(&http(app.addr, "GET", "/v1/policies", None).2)["items"][0]["id"]
+        .as_str()
+        .unwrap()
+        .to_owned();
+    let path = format!("/v1/policies/{id}/act");
+    let row = format!("[{}]", vec!["0.5"; 32].join(","));
+    let plane = format!("[{}]", vec![row.as_str(); 32].join(","));
+    let good = format!(
+        "{{\"observations\": [{}]}}",
+        vec![plane.as_str(); 4].join(",")
+    );
+    // Four numbers where the first plane should be, then three planes: 4 × 32 × 32 values
+    // short of nothing but its shape.
+    let bad = format!(
+        "{{\"observations\": [0.5, 0.5, 0.5, 0.5, {}]}}",
+        vec![plane.as_str(); 3].join(",")
+    );
+    let addr = app.addr;
+    let answers: Vec<(u16, String)> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..6)
+            .map(|k| {
+                let (path, body) = (
+                    path.clone(),
+                    if k == 3 { bad.clone() } else { good.clone() },
+                );
+                s.spawn(move || {
+                    let (status, _, body) = http(addr, "POST", &path, Some(&body));
+                    (status, body)
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    for (k, (status, body)) in answers.iter().enumerate() {
+        if k == 3 {
+            assert_eq!(*status, 422, "{body}");
+            assert_eq!(json(body)["field"], "observations");
+        } else {
+            assert_eq!(*status, 200, "request {k}: {body}");
+        }
+    }
+}

@@ -684,3 +684,33 @@ fn a_shutdown_ends_open_event_streams_and_finishes() {
         t.elapsed()
     );
 }
+
+/// Regression: act-scene rendered up to 1,000 pedestrians of radius up to 100 m on the async
+/// runtime; scenes are now capped (256 pedestrians, radii ≤ 2 m) and rendered on the pool.
+#[test]
+fn oversized_scenes_are_refused_naming_the_field() {
+    let app = App::start(&scratch("edge-scene"));
+    let path = format!("/v1/policies/{}/act-scene", tiny_id(&app));
+    let crowd: Vec<[f64; 2]> = (0..257).map(|k| [k as f64 * 0.01, 1.0]).collect();
+    for (scene, field) in [
+        (
+            json!({ "robot": [0, -5], "goal": [0, 5], "pedestrians": crowd }),
+            "scenes[0].pedestrians",
+        ),
+        (
+            json!({ "robot": [0, -5], "goal": [0, 5], "pedestrians": [[1, 0]], "radii_m": [3.0] }),
+            "scenes[0].radii_m",
+        ),
+    ] {
+        let r = app.send(
+            "POST",
+            &path,
+            &json!({ "scenes": [scene], "start": [0, -5] }),
+        );
+        assert_eq!(r.status, 422, "{}", r.text());
+        assert_eq!(r.json()["field"], field);
+    }
+    let ok = json!({ "scenes": [{ "robot": [0, -5], "goal": [0, 5], "pedestrians": [[1, 0]], "radii_m": [2.0] }],
+        "start": [0, -5], "mode": "greedy" });
+    assert_eq!(app.send("POST", &path, &ok).status, 200);
+}
