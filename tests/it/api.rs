@@ -282,15 +282,12 @@ fn a_malformed_observation_fails_its_own_request_not_its_batch() {
     let path = format!("/v1/policies/{id}/act");
     let row = format!("[{}]", vec!["0.5"; 32].join(","));
     let plane = format!("[{}]", vec![row.as_str(); 32].join(","));
-    let good = format!(
-        "{{\"observations\": [{}]}}",
-        vec![plane.as_str(); 4].join(",")
-    );
-    // Four numbers where the first plane should be, then three planes: 4 × 32 × 32 values
-    // short of nothing but its shape.
+    let good = format!("{{\"observations\": [{}]}}", [plane.as_str(); 4].join(","));
+    // Four numbers where the first plane should be, then three planes: the wrong shape, which
+    // the old decoder let through (it compared only the total, and only in a debug assertion).
     let bad = format!(
         "{{\"observations\": [0.5, 0.5, 0.5, 0.5, {}]}}",
-        vec![plane.as_str(); 3].join(",")
+        [plane.as_str(); 3].join(",")
     );
     let addr = app.addr;
     let answers: Vec<(u16, String)> = std::thread::scope(|s| {
