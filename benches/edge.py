@@ -51,6 +51,38 @@ def post(url, body, ctype="application/json", timeout=300):
         return 0
 
 
+def post_raw(port, path, body):
+    """POSTs `body` while reading the answer (a server may answer before reading it all);
+    returns the status (0 if none came)."""
+    s = socket.create_connection(("127.0.0.1", port), timeout=300)
+    head = (f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nConnection: close\r\n"
+            f"Content-Type: application/json\r\nContent-Length: {len(body)}\r\n\r\n").encode()
+
+    def send():
+        try:
+            s.sendall(head + body)
+        except OSError:
+            pass
+
+    writer = threading.Thread(target=send)
+    writer.start()
+    raw = b""
+    try:
+        while b"\r\n" not in raw:
+            chunk = s.recv(4096)
+            if not chunk:
+                break
+            raw += chunk
+    except OSError:
+        pass
+    s.close()
+    writer.join()
+    try:
+        return int(raw.split(b" ")[1])
+    except (IndexError, ValueError):
+        return 0
+
+
 def get_ms(url):
     t = time.perf_counter()
     with urllib.request.urlopen(url, timeout=60) as r:
@@ -84,7 +116,7 @@ def measure(binary):
         before = peak_rss_kb(server.pid)
         body = b'{"observations": [' + b"0," * ((64 << 20) // 2 - 16) + b"0]}"
         t = time.perf_counter()
-        status = post(f"{base}/v1/policies/{policy}/act", body)
+        status = post_raw(port, f"/v1/policies/{policy}/act", body)
         act_s = time.perf_counter() - t
         grown = peak_rss_kb(server.pid) - before
 
