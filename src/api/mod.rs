@@ -160,6 +160,12 @@ impl Service {
             shutdown: CancellationToken::new(),
             allowed_hosts: cfg.allowed_hosts.clone(),
         });
+        // The one token: when a shutdown is asked for, the workers hear it at once.
+        let (queue, token) = (Arc::clone(&state.queue), state.shutdown.clone());
+        tokio::spawn(async move {
+            token.cancelled().await;
+            queue.stop();
+        });
         let s = Arc::clone(&state);
         let startup = tokio::spawn(async move {
             match warm_up(&s, &cfg.models_dir).await {

@@ -375,15 +375,22 @@ impl Queue {
 
     /// Stops the workers: running jobs checkpoint and return to the queue.
     pub async fn shutdown(&self, workers: Vec<JoinHandle<()>>) {
+        self.stop();
+        for w in workers {
+            let _ = w.await;
+        }
+    }
+
+    /// Tells every worker to stop (running jobs checkpoint and return to the queue) without
+    /// waiting for them: called the moment a shutdown is asked for, so the jobs checkpoint while
+    /// the server drains its connections.
+    pub fn stop(&self) {
         self.stopping.store(true, Ordering::SeqCst);
         for c in self.running.lock().values() {
             c.shutting_down.store(true, Ordering::SeqCst);
             c.stop.store(true, Ordering::SeqCst);
         }
         self.wake.notify_waiters();
-        for w in workers {
-            let _ = w.await;
-        }
     }
 
     async fn worker(self: Arc<Self>) {
