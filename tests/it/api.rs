@@ -199,11 +199,9 @@ fn the_openapi_document_matches_the_router() {
     }
 }
 
-/// Concurrent act requests are gathered into fewer engine calls, and each answer is what the
-/// request alone would get.
-#[test]
-fn concurrent_act_requests_are_batched_without_changing_answers() {
-    let app = App::start_with(&scratch("api-batch"), |c| {
+/// A service that holds act requests up to 300 ms to batch them, and its tiny policy's act path.
+fn batching_app(name: &str) -> (App, String) {
+    let app = App::start_with(&scratch(name), |c| {
         c.batch.max_batch = 64;
         c.batch.max_delay = std::time::Duration::from_millis(300);
     });
@@ -211,7 +209,14 @@ fn concurrent_act_requests_are_batched_without_changing_answers() {
         .as_str()
         .unwrap()
         .to_owned();
-    let path = format!("/v1/policies/{id}/act");
+    (app, format!("/v1/policies/{id}/act"))
+}
+
+/// Concurrent act requests are gathered into fewer engine calls, and each answer is what the
+/// request alone would get.
+#[test]
+fn concurrent_act_requests_are_batched_without_changing_answers() {
+    let (app, path) = batching_app("api-batch");
     let body = |k: usize| {
         let obs: Vec<f32> = (0..4 * 32 * 32)
             .map(|i| ((i * (k + 3)) % 17) as f32 / 17.0)
@@ -271,15 +276,7 @@ fn bodies_over_the_limit_are_refused() {
 /// input failed every request in that batch with 500. Each request is now checked in full first.
 #[test]
 fn a_malformed_observation_fails_its_own_request_not_its_batch() {
-    let app = App::start_with(&scratch("api-bad-batch"), |c| {
-        c.batch.max_batch = 64;
-        c.batch.max_delay = std::time::Duration::from_millis(300);
-    });
-    let id = json(&http(app.addr, "GET", "/v1/policies", None).2)["items"][0]["id"]
-        .as_str()
-        .unwrap()
-        .to_owned();
-    let path = format!("/v1/policies/{id}/act");
+    let (app, path) = batching_app("api-bad-batch");
     let row = format!("[{}]", vec!["0.5"; 32].join(","));
     let plane = format!("[{}]", vec![row.as_str(); 32].join(","));
     let good = format!("{{\"observations\": [{}]}}", [plane.as_str(); 4].join(","));
