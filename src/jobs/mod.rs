@@ -14,10 +14,9 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-
-use parking_lot::Mutex;
 use std::time::Duration;
 
+use parking_lot::Mutex;
 use serde::{Deserialize, Serialize};
 use sha2::Digest;
 use tokio::sync::{Notify, broadcast};
@@ -291,8 +290,9 @@ impl Queue {
         let params = serde_json::to_string(&spec).map_err(|e| JobError::Params(e.to_string()))?;
         // The request's identity for Idempotency-Key reuse: the normalised spec (aliases
         // resolved, defaults filled), so the same request spelled differently is the same.
-        let digest = sha2::Sha256::digest(format!("{}\n{params}", spec.kind()).as_bytes());
-        let request_sha256: String = digest.iter().map(|b| format!("{b:02x}")).collect();
+        let request_sha256 = crate::policy::contract::hex(&sha2::Sha256::digest(
+            format!("{}\n{params}", spec.kind()).as_bytes(),
+        ));
         let (row, created) = self
             .library
             .store()
