@@ -454,7 +454,9 @@ pub async fn act_scene(
         });
     }
     let start = req.start.map(|p| Vec2::new(p[0], p[1]));
-    if start.is_some_and(|p| !(p.x.is_finite() && p.y.is_finite() && p.norm() <= 1e6)) {
+    if start.is_some_and(|p| {
+        !(p.x.is_finite() && p.y.is_finite() && p.x.abs() <= 1e6 && p.y.abs() <= 1e6)
+    }) {
         return Err(ApiError::invalid(
             "start",
             "positions must be finite metres within ±1e6",
