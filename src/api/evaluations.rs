@@ -412,6 +412,45 @@ pub struct Comparison {
     items: Vec<Compared>,
 }
 
+/// Most episodes one comparison may bootstrap (at 2,000 resamples) that the cache does not
+/// already hold, summaries and paired differences counted apiece: eight evaluations of 25,000
+/// episodes fit (375,000). Cached results cost nothing and do not count.
+pub const MAX_UNCACHED_EPISODES: usize = 400_000;
+
+fn check_bootstrap_budget(
+    s: &AppState,
+    ids: &[i64],
+    rows: &[EvaluationRow],
+) -> Result<(), ApiError> {
+    let uncached: usize = rows
+        .iter()
+        .enumerate()
+        .map(|(k, r)| {
+            let n = usize::try_from(r.episodes_done).unwrap_or(0);
+            let summary = if s.summaries.summaries.lock().contains_key(&r.id) {
+                0
+            } else {
+                n
+            };
+            let paired = if k > 0 && !s.summaries.paired.lock().contains_key(&(ids[0], r.id)) {
+                n
+            } else {
+                0
+            };
+            summary + paired
+        })
+        .sum();
+    if uncached > MAX_UNCACHED_EPISODES {
+        return Err(ApiError::invalid(
+            "evaluations",
+            format!(
+                "this comparison would bootstrap {uncached} episodes not yet summarised; at most {MAX_UNCACHED_EPISODES} at once: compare fewer evaluations, or open each first (complete evaluations' summaries are kept)"
+            ),
+        ));
+    }
+    Ok(())
+}
+
 /// What the compute pool works out for one compared evaluation.
 struct ComparedStats {
     summary: Summary,
@@ -509,9 +548,14 @@ pub async fn compare(
             format!("bins must be in 1..={MAX_BINS}"),
         ));
     }
-    let mut loaded = Vec::with_capacity(ids.len());
+    let mut rows = Vec::with_capacity(ids.len());
     for &id in &ids {
-        let row = row(&s, id).await?;
+        rows.push(row(&s, id).await?);
+    }
+    // Counted from the rows, before any episode is read.
+    check_bootstrap_budget(&s, &ids, &rows)?;
+    let mut loaded = Vec::with_capacity(ids.len());
+    for (row, &id) in rows.into_iter().zip(&ids) {
         let episodes = s.library.store().episodes(id).await?;
         if episodes.is_empty() {
             return Err(ApiError::invalid(

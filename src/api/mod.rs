@@ -31,6 +31,7 @@ use sha2::Digest;
 use tokio_util::sync::CancellationToken;
 
 pub use error::ApiError;
+pub use evaluations::MAX_UNCACHED_EPISODES;
 pub use extract::{ApiJson, ApiPath, ApiQuery};
 pub use observations::MAX_BATCH;
 

@@ -714,3 +714,23 @@ fn oversized_scenes_are_refused_naming_the_field() {
         "start": [0, -5], "mode": "greedy" });
     assert_eq!(app.send("POST", &path, &ok).status, 200);
 }
+
+/// A comparison's uncached bootstrap work is bounded: beyond it the request is refused at once,
+/// before any CPU is spent, naming the field.
+#[test]
+fn a_comparison_over_the_bootstrap_budget_is_refused() {
+    let dir = scratch("edge-compare-cap");
+    let app = App::start(&dir);
+    let n = cptrl::api::MAX_UNCACHED_EPISODES / 3 + 1;
+    let ids = seed_evaluations(&dir.join("cptrl.db"), &tiny_id(&app), 2, n);
+    let t = Instant::now();
+    let r = app.get(&format!("/v1/compare?evaluations={},{}", ids[0], ids[1]));
+    assert_eq!(r.status, 422, "{}", r.text());
+    assert_eq!(r.json()["field"], "evaluations");
+    assert!(r.json()["detail"].as_str().unwrap().contains("at most"));
+    eprintln!(
+        "refused a {}-episode comparison in {:?}",
+        2 * n,
+        t.elapsed()
+    );
+}
