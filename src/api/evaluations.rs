@@ -111,23 +111,27 @@ fn remember<K: std::hash::Hash + Eq, V>(map: &Mutex<HashMap<K, V>>, k: K, v: V) 
     m.insert(k, v);
 }
 
-/// Table 1/2 statistics of stored episodes, on the compute pool (the bootstrap takes ~0.1 s per
-/// 5,000 episodes); cached once the evaluation is complete.
+/// Table 1/2 statistics of episodes: CPU work (the bootstrap takes ~0.1 s per 5,000 episodes),
+/// so callers run it on the compute pool.
+fn summary_now(
+    episodes: &[EpisodeOutcome],
+    full_m: f64,
+) -> Result<Summary, crate::risk::RiskError> {
+    let rows: Vec<_> = episodes.iter().map(stats_row).collect();
+    summarize(&rows, full_m, &Bootstrap::default())
+}
+
+/// The summary of an evaluation's stored episodes, computed on the compute pool and kept once
+/// the evaluation is complete (callers look in the cache first, before reading episodes).
 async fn summary_of(
     s: &AppState,
     row: &EvaluationRow,
-    episodes: Arc<Vec<EpisodeOutcome>>,
+    episodes: Vec<EpisodeOutcome>,
 ) -> Result<Summary, ApiError> {
-    if let Some(hit) = s.summaries.summaries.lock().get(&row.id) {
-        return Ok(*hit);
-    }
     let full_m = full_progress_m(s, row).await?;
     let summary = s
         .compute
-        .run(move || {
-            let rows: Vec<_> = episodes.iter().map(stats_row).collect();
-            summarize(&rows, full_m, &Bootstrap::default())
-        })
+        .run(move || summary_now(&episodes, full_m))
         .await?
         .map_err(|e| ApiError::invalid("evaluation", e.to_string()))?;
     if row.complete {
@@ -157,7 +161,7 @@ pub async fn get_one(
             if episodes.is_empty() {
                 None
             } else {
-                Some(summary_of(&s, &r, Arc::new(episodes)).await?)
+                Some(summary_of(&s, &r, episodes).await?)
             }
         }
     };
@@ -508,10 +512,7 @@ fn compare_stats(
         };
         let summary = match l.summary {
             Some(s) => s,
-            None => {
-                let rows: Vec<_> = l.episodes.iter().map(stats_row).collect();
-                summarize(&rows, l.full_m, &Bootstrap::default())?
-            }
+            None => summary_now(&l.episodes, l.full_m)?,
         };
         out.push(ComparedStats {
             summary,

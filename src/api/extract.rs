@@ -130,6 +130,14 @@ pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
     Ok(value)
 }
 
+/// Reads `T` from an already-parsed JSON value, the failing field's path in the error.
+pub fn from_value<T: DeserializeOwned>(value: serde_json::Value) -> Result<T, ApiError> {
+    serde_path_to_error::deserialize(value).map_err(|e| {
+        let path = e.path().to_string();
+        json_error(&path, e.into_inner())
+    })
+}
+
 fn json_error(path: &str, e: serde_json::Error) -> ApiError {
     use serde_json::error::Category;
     match e.classify() {

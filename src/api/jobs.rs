@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 use tokio_stream::wrappers::BroadcastStream;
 use tokio_stream::{Stream, StreamExt};
 
+use super::extract::from_value;
 use super::policies::{Page, page_limit};
 use super::{ApiError, ApiJson, ApiPath as Path, ApiQuery as Query, AppState, Authorized};
 use crate::jobs::{JobEvent, JobSpec, ProgressDetail, event};
@@ -102,18 +103,11 @@ fn parse_spec(mut body: serde_json::Value) -> Result<JobSpec, ApiError> {
         Some(_) => return Err(ApiError::invalid("kind", kinds)),
         None => return Err(ApiError::invalid("body", "a job is a JSON object")),
     };
-    fn variant<T: serde::de::DeserializeOwned>(body: serde_json::Value) -> Result<T, ApiError> {
-        serde_path_to_error::deserialize(body).map_err(|e| {
-            let path = e.path().to_string();
-            let msg = e.into_inner().to_string();
-            ApiError::invalid(super::extract::field_of(&path, &msg, "body"), msg)
-        })
-    }
     Ok(match kind.as_str() {
-        "evaluate" => JobSpec::Evaluate(variant(body)?),
-        "stage2" => JobSpec::Stage2(variant(body)?),
-        "train" => JobSpec::Train(variant(body)?),
-        "reproduce" => JobSpec::Reproduce(variant(body)?),
+        "evaluate" => JobSpec::Evaluate(from_value(body)?),
+        "stage2" => JobSpec::Stage2(from_value(body)?),
+        "train" => JobSpec::Train(from_value(body)?),
+        "reproduce" => JobSpec::Reproduce(from_value(body)?),
         _ => return Err(ApiError::invalid("kind", kinds)),
     })
 }

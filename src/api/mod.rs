@@ -227,10 +227,7 @@ async fn warm_up(s: &AppState, models_dir: &std::path::Path) -> Result<(), ApiEr
             let key = format!(
                 "shipped:{}:{}",
                 row.id,
-                digest[..8]
-                    .iter()
-                    .map(|b| format!("{b:02x}"))
-                    .collect::<String>()
+                crate::policy::contract::hex(&digest[..8])
             );
             let spec = crate::jobs::JobSpec::Evaluate(crate::jobs::EvaluateSpec {
                 policy: row.id.clone(),

@@ -467,6 +467,19 @@ impl ScenarioConfig {
 mod tests {
     use super::*;
 
+    /// By hand for the default arena: exclusion discs of diameter d = 2·0.3 + 0.1 = 0.7 m,
+    /// centres drawn within 6 − 0.3 m, region radius 5.7 + 0.35 = 6.05 m, so
+    /// ⌊0.3 · 6.05² / 0.35²⌋ = ⌊89.64⌋ = 89; one more is refused.
+    #[test]
+    fn the_default_arena_seats_89_pedestrians() {
+        let mut c = ScenarioConfig::default();
+        assert_eq!(c.max_placeable_peds(), 89);
+        c.peds = PedCount::Fixed(89);
+        c.validate().unwrap();
+        c.peds = PedCount::Range { min: 11, max: 90 };
+        assert!(c.validate().unwrap_err().to_string().contains("at most 89"));
+    }
+
     #[test]
     fn defaults_are_the_papers_and_valid() {
         let c = ScenarioConfig::default();

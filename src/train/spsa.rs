@@ -473,7 +473,7 @@ mod tests {
             g.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (g.len() - 1) as f64
         };
         let (with, without) = (spread(true), spread(false));
-        eprintln!(
+        println!(
             "gradient variance: with CRN {with:.4}, without {without:.4}, ratio {:.1}",
             without / with
         );

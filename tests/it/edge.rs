@@ -302,6 +302,28 @@ fn risk_requests_over_the_bootstrap_budget_are_refused_naming_the_field() {
     assert_eq!(r.json()["field"], "bootstrap.resamples");
 }
 
+/// Submits `spec` with the token and `key`; returns the status and the job id (-1 on error).
+fn submit_with_key(addr: SocketAddr, key: &str, spec: &str) -> (u16, i64) {
+    let auth = format!("Bearer {TOKEN}");
+    let r = request(
+        addr,
+        "POST",
+        "/v1/jobs",
+        &[
+            ("Authorization", &auth),
+            ("Content-Type", "application/json"),
+            ("Idempotency-Key", key),
+        ],
+        spec.as_bytes(),
+    );
+    let id = if r.status < 300 {
+        r.json()["id"].as_i64().unwrap()
+    } else {
+        -1
+    };
+    (r.status, id)
+}
+
 /// Regression: `enqueue` was a SELECT then an INSERT, so 20 concurrent submissions with one
 /// key gave 1–4 answers of 500 (`UNIQUE constraint failed`) in 3 runs of 7; and a reused key
 /// with another body silently returned the earlier job.
@@ -310,7 +332,8 @@ fn concurrent_submissions_with_one_key_make_one_job_and_no_500() {
     let app = App::start(&scratch("edge-idem"));
     let policy = tiny_id(&app);
     let spec = json!({ "kind": "evaluate", "policy": policy,
-        "evaluation": { "episodes": 1, "max_envs": 1 } });
+        "evaluation": { "episodes": 1, "max_envs": 1 } })
+    .to_string();
     let addr = app.addr;
     let (runs, racers) = (100, 20);
     let mut errors = 0;
@@ -318,29 +341,7 @@ fn concurrent_submissions_with_one_key_make_one_job_and_no_500() {
         let key = format!("race-{run}");
         let answers: Vec<(u16, i64)> = std::thread::scope(|s| {
             let handles: Vec<_> = (0..racers)
-                .map(|_| {
-                    let (key, spec) = (key.clone(), spec.to_string());
-                    s.spawn(move || {
-                        let auth = format!("Bearer {TOKEN}");
-                        let r = request(
-                            addr,
-                            "POST",
-                            "/v1/jobs",
-                            &[
-                                ("Authorization", &auth),
-                                ("Content-Type", "application/json"),
-                                ("Idempotency-Key", &key),
-                            ],
-                            spec.as_bytes(),
-                        );
-                        let id = if r.status < 300 {
-                            r.json()["id"].as_i64().unwrap()
-                        } else {
-                            -1
-                        };
-                        (r.status, id)
-                    })
-                })
+                .map(|_| s.spawn(|| submit_with_key(addr, &key, &spec)))
                 .collect();
             handles.into_iter().map(|h| h.join().unwrap()).collect()
         });
@@ -362,7 +363,7 @@ fn concurrent_submissions_with_one_key_make_one_job_and_no_500() {
     assert_eq!(errors, 0);
     eprintln!("{runs} runs of {racers} concurrent submissions: 0 answers of 5xx");
     // The same key for a different request is refused, not answered with the earlier job.
-    let other = json!({ "kind": "train", "ppo": { "total_steps": 2048 } });
+    let other = json!({ "kind": "train", "ppo": { "total_steps": 2048 } }).to_string();
     let auth = format!("Bearer {TOKEN}");
     let r = request(
         addr,
@@ -373,7 +374,7 @@ fn concurrent_submissions_with_one_key_make_one_job_and_no_500() {
             ("Content-Type", "application/json"),
             ("Idempotency-Key", "race-0"),
         ],
-        other.to_string().as_bytes(),
+        other.as_bytes(),
     );
     assert_eq!(r.status, 422, "{}", r.text());
     assert_eq!(r.json()["field"], "Idempotency-Key");
