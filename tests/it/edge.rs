@@ -302,10 +302,10 @@ fn risk_requests_over_the_bootstrap_budget_are_refused_naming_the_field() {
     assert_eq!(r.json()["field"], "bootstrap.resamples");
 }
 
-/// Submits `spec` with the token and `key`; returns the status and the job id (-1 on error).
-fn submit_with_key(addr: SocketAddr, key: &str, spec: &str) -> (u16, i64) {
+/// Submits `spec` with the token and `key`.
+fn submit_with_key(addr: SocketAddr, key: &str, spec: &str) -> Reply {
     let auth = format!("Bearer {TOKEN}");
-    let r = request(
+    request(
         addr,
         "POST",
         "/v1/jobs",
@@ -315,13 +315,7 @@ fn submit_with_key(addr: SocketAddr, key: &str, spec: &str) -> (u16, i64) {
             ("Idempotency-Key", key),
         ],
         spec.as_bytes(),
-    );
-    let id = if r.status < 300 {
-        r.json()["id"].as_i64().unwrap()
-    } else {
-        -1
-    };
-    (r.status, id)
+    )
 }
 
 /// Regression: `enqueue` was a SELECT then an INSERT, so 20 concurrent submissions with one
@@ -341,7 +335,17 @@ fn concurrent_submissions_with_one_key_make_one_job_and_no_500() {
         let key = format!("race-{run}");
         let answers: Vec<(u16, i64)> = std::thread::scope(|s| {
             let handles: Vec<_> = (0..racers)
-                .map(|_| s.spawn(|| submit_with_key(addr, &key, &spec)))
+                .map(|_| {
+                    s.spawn(|| {
+                        let r = submit_with_key(addr, &key, &spec);
+                        let id = if r.status < 300 {
+                            r.json()["id"].as_i64().unwrap()
+                        } else {
+                            -1
+                        };
+                        (r.status, id)
+                    })
+                })
                 .collect();
             handles.into_iter().map(|h| h.join().unwrap()).collect()
         });
@@ -364,18 +368,7 @@ fn concurrent_submissions_with_one_key_make_one_job_and_no_500() {
     eprintln!("{runs} runs of {racers} concurrent submissions: 0 answers of 5xx");
     // The same key for a different request is refused, not answered with the earlier job.
     let other = json!({ "kind": "train", "ppo": { "total_steps": 2048 } }).to_string();
-    let auth = format!("Bearer {TOKEN}");
-    let r = request(
-        addr,
-        "POST",
-        "/v1/jobs",
-        &[
-            ("Authorization", &auth),
-            ("Content-Type", "application/json"),
-            ("Idempotency-Key", "race-0"),
-        ],
-        other.as_bytes(),
-    );
+    let r = submit_with_key(addr, "race-0", &other);
     assert_eq!(r.status, 422, "{}", r.text());
     assert_eq!(r.json()["field"], "Idempotency-Key");
 }
