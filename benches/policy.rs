@@ -11,7 +11,7 @@ use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
 use cptrl::eval::{EpisodeJob, Rollout};
-use cptrl::policy::build::{CnnSpec, CnnWeights, HeadStyle, Naming, to_onnx};
+use cptrl::policy::build::{CnnSpec, CnnWeights, HeadStyle, to_onnx};
 use cptrl::policy::contract::standard_metadata;
 use cptrl::policy::{ActionMode, InferenceEngine, Lineage, Outputs, Policy, PolicyError};
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
@@ -20,7 +20,6 @@ use prost::Message;
 fn paper_policy() -> Policy {
     let proto = to_onnx(
         &CnnWeights::random(&CnnSpec::paper(), 0),
-        Naming::Cptrl,
         HeadStyle::Gemm,
         &standard_metadata(&cptrl::sim::ScenarioConfig::default(), &Lineage::default()),
     );

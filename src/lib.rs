@@ -1,20 +1,16 @@
 //! cptrl — Deep CPT-RL: crowd-navigation agents that weigh risk the way people do.
 //!
-//! Modules by domain (see `docs/ARCHITECTURE.md` for the map and its invariants): [`sim`]
-//! (CrowdSim: ORCA pedestrians, rendering), [`risk`] (CPT, CVaR, statistics), [`policy`] (the ONNX
-//! contract and inference), [`eval`] (lockstep rollouts), [`train`] (PPO, SPSA, Stage 2),
-//! [`experiment`] (the paper's protocol end to end), [`plot`] and [`fsio`] (figures and atomic
-//! files), and [`cli`], the command line at the binary's edge.
+//! This crate is the binary's edge ([`cli`]) and the umbrella over the workspace's layers (see
+//! `docs/ARCHITECTURE.md`), re-exported under their module names: [`sim`] (CrowdSim),
+//! [`risk`] (CPT, CVaR, statistics), [`policy`] (the ONNX contract and inference), the learning
+//! modules of `cptrl-learn` ([`eval`], [`train`], [`experiment`], [`plot`], [`fsio`]), [`store`]
+//! (SQL) and the service's [`jobs`] and [`api`].
 
-pub mod api;
 pub mod cli;
-pub mod eval;
-pub mod experiment;
-pub mod fsio;
-pub mod jobs;
-pub mod plot;
-pub mod policy;
-pub mod risk;
-pub mod sim;
-pub mod store;
-pub mod train;
+
+pub use cptrl_learn::{eval, experiment, fsio, plot, train};
+pub use cptrl_policy as policy;
+pub use cptrl_risk as risk;
+pub use cptrl_service::{api, jobs};
+pub use cptrl_sim as sim;
+pub use cptrl_store as store;

@@ -9,17 +9,17 @@ use std::sync::atomic::AtomicBool;
 use anyhow::{Context, Result, bail};
 use clap::Subcommand;
 
-use crate::eval::{self, EvalConfig};
-use crate::experiment::{self, ReproduceConfig};
-use crate::fsio;
-use crate::policy::build::{self, CnnSpec, CnnWeights, HeadStyle, Naming};
-use crate::policy::contract::standard_metadata;
-use crate::policy::{ActionMode, EngineKind, Lineage, Policy};
-use crate::risk::Objective;
-use crate::sim::{PedCount, ScenarioConfig};
-use crate::train::ppo::{self, PpoConfig, Preset};
-use crate::train::spsa::{AdamConfig, SpsaConfig};
-use crate::train::stage2::{self, Stage2Config};
+use cptrl_learn::eval::{self, EvalConfig};
+use cptrl_learn::experiment::{self, ReproduceConfig};
+use cptrl_learn::fsio;
+use cptrl_learn::train::ppo::{self, PpoConfig, Preset};
+use cptrl_learn::train::spsa::{AdamConfig, SpsaConfig};
+use cptrl_learn::train::stage2::{self, Stage2Config};
+use cptrl_policy::build::{self, CnnSpec, CnnWeights, HeadStyle};
+use cptrl_policy::contract::standard_metadata;
+use cptrl_policy::{ActionMode, EngineKind, Lineage, Policy};
+use cptrl_risk::Objective;
+use cptrl_sim::{PedCount, ScenarioConfig};
 
 #[derive(Debug, Subcommand)]
 pub(super) enum PolicyCommand {
@@ -146,7 +146,7 @@ fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
 }
 
 pub(super) fn policy_inspect(path: &std::path::Path) -> Result<()> {
-    let bytes = crate::policy::read_model_file(path)?;
+    let bytes = cptrl_policy::read_model_file(path)?;
     // Loading validates the whole contract, one inference on a zero observation included.
     let f = Policy::from_bytes(&bytes)?.file;
     println!(
@@ -184,7 +184,6 @@ pub(super) fn policy_random(out: &std::path::Path, size: usize, seed: u64) -> Re
     };
     let proto = build::to_onnx(
         &CnnWeights::random(&spec, seed),
-        Naming::Cptrl,
         HeadStyle::Gemm,
         &standard_metadata(&scenario, &lineage),
     );

@@ -19,10 +19,10 @@ use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use serde::{Deserialize, Serialize};
 
-use crate::risk::Objective;
-use crate::risk::report::{RiskRequest, SampleInput, report};
-use crate::sim::orca::CircleExample;
-use crate::sim::{
+use cptrl_risk::Objective;
+use cptrl_risk::report::{RiskRequest, SampleInput, report};
+use cptrl_sim::orca::CircleExample;
+use cptrl_sim::{
     Baseline, BaselineController, Env, Orca, OrcaAgent, OrcaParams, PedCount, ScenarioConfig, Vec2,
     picture, run_episode,
 };

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use base64::Engine;
 
-use crate::policy::{EngineKind, Policy};
+use cptrl_policy::{EngineKind, Policy};
 
 #[derive(clap::Args, Debug)]
 pub struct ServeArgs {
@@ -59,7 +59,7 @@ pub(super) fn serve(a: ServeArgs) -> Result<()> {
     let workers = a.workers.unwrap_or_else(|| {
         std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
     });
-    let cfg = crate::api::ServiceConfig {
+    let cfg = cptrl_service::api::ServiceConfig {
         db: a.db.clone(),
         models_dir: a.models.clone(),
         workers,
@@ -67,7 +67,7 @@ pub(super) fn serve(a: ServeArgs) -> Result<()> {
         engine: a.engine,
         seed: a.seed,
         chunk_episodes: a.chunk_episodes as usize,
-        batch: crate::policy::batch::BatchConfig {
+        batch: cptrl_policy::batch::BatchConfig {
             max_batch: a.max_batch as usize,
             max_delay: std::time::Duration::try_from_secs_f64(a.max_delay_ms / 1e3)
                 .ok()
@@ -78,12 +78,13 @@ pub(super) fn serve(a: ServeArgs) -> Result<()> {
     };
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async move {
-        let service = crate::api::Service::start(cfg)
+        let service = cptrl_service::api::Service::start(cfg)
             .await
             .with_context(|| format!("opening {}", a.db.display()))?;
-        let server = crate::api::Server::bind(a.addr, std::sync::Arc::clone(&service.state))
-            .await
-            .with_context(|| format!("binding {}", a.addr))?;
+        let server =
+            cptrl_service::api::Server::bind(a.addr, std::sync::Arc::clone(&service.state))
+                .await
+                .with_context(|| format!("binding {}", a.addr))?;
         tracing::info!(
             "cptrl serving on http://{} (database {}, models from {}, {workers} job workers)",
             server.local_addr,
@@ -158,17 +159,106 @@ pub enum BenchCommand {
         #[arg(long, env = "CPTRL_ENGINE", default_value = "tract")]
         engine: EngineKind,
     },
+    /// Steps ENVS CrowdSim environments in lockstep (rendering included, uniform random
+    /// actions, autoreset) in this process: the Rust rate the Python vector env is compared to
+    /// (`benches/python_env.py`).
+    Env {
+        #[arg(long, default_value_t = 64)]
+        envs: usize,
+        /// Observation side (pixels).
+        #[arg(long, default_value_t = 64)]
+        size: usize,
+        #[arg(long, default_value = "10")]
+        peds: cptrl_sim::PedCount,
+        /// Observations as `u8` (as SB3's CNN policies take them) rather than `f32`.
+        #[arg(long)]
+        uint8: bool,
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
+    },
 }
 
 pub(super) fn bench(cmd: BenchCommand) -> Result<()> {
-    let BenchCommand::Act {
-        addr,
-        policy,
-        concurrency,
-        seconds,
-        engine,
-    } = cmd;
-    let p = Policy::load(&policy, engine)?;
+    match cmd {
+        BenchCommand::Act {
+            addr,
+            policy,
+            concurrency,
+            seconds,
+            engine,
+        } => bench_act(addr, &policy, &concurrency, seconds, engine),
+        BenchCommand::Env {
+            envs,
+            size,
+            peds,
+            uint8,
+            seconds,
+        } => bench_env(envs, size, peds, uint8, seconds),
+    }
+}
+
+fn bench_env(
+    envs: usize,
+    size: usize,
+    peds: cptrl_sim::PedCount,
+    uint8: bool,
+    seconds: f64,
+) -> Result<()> {
+    use cptrl_sim::{EnvBatch, ObsBuf, ScenarioConfig, StepBufs};
+    use rand::{Rng, SeedableRng};
+    let mut cfg = ScenarioConfig {
+        peds,
+        ..ScenarioConfig::default()
+    };
+    cfg.observation.width_px = size;
+    cfg.observation.height_px = size;
+    let mut batch = EnvBatch::new(std::sync::Arc::new(cfg), envs, true)?;
+    let len = envs * batch.config().observation.len();
+    let (mut f32s, mut u8s) = (vec![0f32; len], vec![0u8; len]);
+    let mut obs = |step: &mut dyn FnMut(ObsBuf<'_>) -> Result<(), cptrl_sim::SimError>| {
+        step(if uint8 {
+            ObsBuf::U8(&mut u8s)
+        } else {
+            ObsBuf::F32(&mut f32s)
+        })
+    };
+    let seeds: Vec<u64> = (0..envs as u64).collect();
+    obs(&mut |buf| batch.reset(&seeds, None, buf))?;
+    let k = batch.config().num_actions();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let (mut rewards, mut terminated, mut truncated) =
+        (vec![0.0; envs], vec![false; envs], vec![false; envs]);
+    let (start, mut steps) = (Instant::now(), 0u64);
+    while start.elapsed().as_secs_f64() < seconds {
+        let actions: Vec<usize> = (0..envs).map(|_| rng.random_range(0..k)).collect();
+        obs(&mut |buf| {
+            let out = StepBufs {
+                obs: buf,
+                rewards: &mut rewards,
+                terminated: &mut terminated,
+                truncated: &mut truncated,
+            };
+            batch.step(&actions, out).map(drop)
+        })?;
+        steps += envs as u64;
+    }
+    let wall_s = start.elapsed().as_secs_f64();
+    println!(
+        "{}",
+        serde_json::json!({"envs": envs, "size": size, "uint8": uint8, "env_steps": steps,
+            "wall_s": wall_s, "env_steps_per_s": steps as f64 / wall_s})
+    );
+    Ok(())
+}
+
+fn bench_act(
+    addr: SocketAddr,
+    policy: &std::path::Path,
+    concurrency: &str,
+    seconds: f64,
+    engine: EngineKind,
+) -> Result<()> {
+    let p = Policy::load(policy, engine)?;
     let f = &p.file;
     let obs: Vec<f32> = (0..f.frames * f.height_px * f.width_px)
         .map(|i| ((i * 7) % 13) as f32 / 13.0)

@@ -434,7 +434,7 @@ fn cross_site_writes_foreign_hosts_and_wrong_content_types_are_refused() {
     // Bodies need their type.
     let onnx = crate::fixtures::tiny_model(
         5,
-        cptrl::policy::build::Naming::Cptrl,
+        crate::fixtures::Naming::Cptrl,
         cptrl::policy::build::HeadStyle::Gemm,
     );
     let r = request(

@@ -7,7 +7,9 @@ mod edge;
 mod fixtures;
 mod orca_rvo2;
 mod policy;
+#[cfg(feature = "stage1")]
 mod ppo;
+#[cfg(feature = "stage1")]
 mod reproduce;
 mod serve;
 mod service;

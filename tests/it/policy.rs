@@ -1,7 +1,7 @@
 //! The model contract and inference through tract, checked against the plain reference forward
 //! pass (an independent implementation) on models built in the test.
 
-use cptrl::policy::build::{HeadStyle, Naming};
+use cptrl::policy::build::HeadStyle;
 use cptrl::policy::contract::{DEFAULT_MAX_BYTES, META_SCENARIO, ModelFile, set_meta};
 use cptrl::policy::{Lineage, Policy, PolicyError};
 use cptrl::risk::Objective;
@@ -11,7 +11,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tract_onnx::pb;
 
-use crate::fixtures::{tiny_model, tiny_proto, tiny_scenario, tiny_weights};
+use crate::fixtures::{Naming, tiny_model, tiny_proto, tiny_scenario, tiny_weights};
 
 fn random_obs(n: usize, seed: u64) -> Vec<f32> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);

@@ -8,9 +8,9 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use cptrl::api::{Server, Service, ServiceConfig};
-use cptrl::policy::build::{HeadStyle, Naming};
+use cptrl::policy::build::HeadStyle;
 
-use crate::fixtures::tiny_model;
+use crate::fixtures::{Naming, tiny_model};
 
 pub const TOKEN: &str = "test-token";
 

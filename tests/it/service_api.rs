@@ -8,13 +8,13 @@ use std::time::Duration;
 
 use base64::Engine;
 use cptrl::eval::{EvalConfig, evaluate};
-use cptrl::policy::build::{HeadStyle, Naming};
+use cptrl::policy::build::HeadStyle;
 use cptrl::policy::{ActionMode, Policy};
 use cptrl::sim::{Env, EpisodeOutcome, PedCount};
 use serde_json::{Value, json};
 use sha2::Digest;
 
-use crate::fixtures::{tiny_model, tiny_scenario};
+use crate::fixtures::{Naming, tiny_model, tiny_scenario};
 use crate::service::{App, TOKEN, request, scratch};
 
 fn tiny_id() -> String {

@@ -4,14 +4,14 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
 use cptrl::eval::{EpisodeJob, EvalConfig, Rollout, evaluate};
-use cptrl::policy::build::{HeadStyle, Naming};
+use cptrl::policy::build::HeadStyle;
 use cptrl::policy::{ActionMode, Head, Policy};
 use cptrl::risk::Objective;
 use cptrl::sim::PedCount;
 use cptrl::train::spsa::{AdamConfig, SpsaConfig};
 use cptrl::train::stage2::{self, Stage2Config};
 
-use crate::fixtures::tiny_model;
+use crate::fixtures::{Naming, tiny_model};
 
 fn tiny_policy() -> Policy {
     Policy::from_bytes(&tiny_model(7, Naming::PyTorch, HeadStyle::Gemm)).unwrap()

@@ -1,0 +1,38 @@
+//! Training: Stage 1 PPO ([`ppo`], on the burn network of [`net`]), the Stage 2 optimiser ([`spsa`]: SPSA gradients averaged over perturbations, Adam)
+//! and Stage 2 of Algorithm 2 on a real policy ([`stage2`]).
+
+#[cfg(feature = "stage1")]
+pub mod net;
+pub mod ppo;
+pub mod spsa;
+pub mod stage2;
+
+/// What can go wrong while training.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error("invalid training settings: {0}")]
+    Config(String),
+    #[error("the objective could not be evaluated: {0}")]
+    Objective(String),
+    #[error("checkpoint {}: {source}", path.display())]
+    CheckpointIo {
+        path: std::path::PathBuf,
+        source: std::io::Error,
+    },
+    #[error("checkpoint {}: {source}", path.display())]
+    CheckpointFormat {
+        path: std::path::PathBuf,
+        source: serde_json::Error,
+    },
+    #[error(
+        "this build has no Stage 1 trainer: build cptrl with the cargo feature `stage1` (on by default)"
+    )]
+    NoTrainer,
+    /// The checkpoint is readable but belongs to another run.
+    #[error("checkpoint: {0}")]
+    CheckpointMismatch(&'static str),
+    #[error(transparent)]
+    Eval(#[from] crate::eval::EvalError),
+    #[error(transparent)]
+    Policy(#[from] cptrl_policy::PolicyError),
+}

@@ -1,0 +1,250 @@
+//! Stage 1's settings, presets, learning curve and checkpoint: plain data, built without
+//! the trainer (the service validates `train` jobs with them whatever the build).
+
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::train::TrainError;
+use cptrl_policy::build::{CnnSpec, CnnWeights, ConvSpec};
+use cptrl_sim::{FrameMode, PedCount, ScenarioConfig};
+
+/// Network and observation size.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Preset {
+    /// Paper §5.2: 126×126×4, conv 32/64/64 (kernels 12/4/3, strides 6/2/1), fc 512.
+    Paper,
+    /// Sized for a 2-core machine: 64×64×4, conv 16 (8, stride 4) and 32 (4, stride 2), fc 256.
+    Cpu,
+    /// For tests: 32×32×4, conv 8 (8, stride 4), fc 32.
+    Tiny,
+}
+
+impl std::str::FromStr for Preset {
+    type Err = TrainError;
+
+    fn from_str(s: &str) -> Result<Self, TrainError> {
+        match s {
+            "paper" => Ok(Preset::Paper),
+            "cpu" => Ok(Preset::Cpu),
+            "tiny" => Ok(Preset::Tiny),
+            _ => Err(TrainError::Config(format!(
+                "preset {s:?}: expected paper, cpu or tiny"
+            ))),
+        }
+    }
+}
+
+impl Preset {
+    pub fn spec(&self) -> CnnSpec {
+        let conv = |out_channels, kernel, stride| ConvSpec {
+            out_channels,
+            kernel,
+            stride,
+        };
+        match self {
+            Preset::Paper => CnnSpec::paper(),
+            Preset::Cpu => CnnSpec {
+                height_px: 64,
+                width_px: 64,
+                convs: vec![conv(16, 8, 4), conv(32, 4, 2)],
+                features: 256,
+                ..CnnSpec::paper()
+            },
+            Preset::Tiny => CnnSpec {
+                height_px: 32,
+                width_px: 32,
+                convs: vec![conv(8, 8, 4)],
+                features: 32,
+                ..CnnSpec::paper()
+            },
+        }
+    }
+}
+
+/// Every PPO setting, with the paper's / Atari defaults.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PpoConfig {
+    pub preset: Preset,
+    /// Environment steps of the schedule: the learning rate and clip range anneal to 0 over them.
+    pub total_steps: u64,
+    /// End the run after this many environment steps, before the schedule's end (`None`: at
+    /// `total_steps`). The schedule is unchanged, so a stopped run is exactly the first part of the
+    /// full one and can be extended later by raising or removing the stop.
+    pub stop_at_steps: Option<u64>,
+    /// Parallel environments ("windows per batch", paper: 64).
+    pub envs: usize,
+    /// Steps per window (paper: 16).
+    pub window: usize,
+    /// Epochs over each batch (Atari: 3; 4 as in the reference runs).
+    pub epochs: usize,
+    pub minibatch: usize,
+    pub gamma: f64,
+    /// GAE λ.
+    pub lambda: f64,
+    /// Clip range ε (Atari: 0.1), annealed with the learning rate.
+    pub clip: f64,
+    /// Adam step size (Atari: 2.5e-4), annealed linearly to 0.
+    pub lr: f64,
+    pub anneal: bool,
+    /// Value-loss coefficient (Atari: 1).
+    pub vf_coef: f64,
+    /// Entropy bonus (Atari: 0.01).
+    pub ent_coef: f64,
+    /// Gradient clipping (per-parameter L2 norm, burn's clipping; SB3 clips the global norm).
+    pub max_grad_norm: f64,
+    /// Pedestrians in training episodes.
+    pub peds: PedCount,
+    /// How the observation is framed. Robot-centred by default: with the robot always at the
+    /// image centre, "a pedestrian just ahead" is a fixed pixel region the fully-connected layer
+    /// can read directly; arena-centred frames make it a relation between two moving blobs, and
+    /// PPO on the `cpu` net settled for walking straight at the goal (see models/training).
+    pub frame: FrameMode,
+    pub seed: u64,
+    /// Evaluate on held-out seeds every this many updates (0: never).
+    pub eval_every: u64,
+    pub eval_episodes: usize,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        Self {
+            preset: Preset::Cpu,
+            total_steps: 2_000_000,
+            stop_at_steps: None,
+            envs: 64,
+            window: 16,
+            epochs: 4,
+            minibatch: 256,
+            gamma: 0.99,
+            lambda: 0.95,
+            clip: 0.1,
+            lr: 2.5e-4,
+            anneal: true,
+            vf_coef: 1.0,
+            ent_coef: 0.01,
+            max_grad_norm: 0.5,
+            peds: PedCount::Fixed(10),
+            frame: FrameMode::RobotCentred,
+            seed: 0,
+            eval_every: 25,
+            eval_episodes: 200,
+        }
+    }
+}
+
+/// Held-out evaluation seeds start here; training episodes use seeds below it.
+pub const HELD_OUT_SEED_BASE: u64 = 1 << 40;
+
+impl PpoConfig {
+    pub fn validate(&self) -> Result<(), TrainError> {
+        let bad = |m: &str| Err(TrainError::Config(m.into()));
+        if !(1..=4096).contains(&self.envs)
+            || !(1..=4096).contains(&self.window)
+            || self.epochs == 0
+            || self.minibatch == 0
+        {
+            return bad("envs and window must be in 1..=4096, epochs and minibatch positive");
+        }
+        if self.minibatch > self.envs * self.window {
+            return bad("minibatch must not exceed envs × window");
+        }
+        if !(self.lr > 0.0
+            && self.clip > 0.0
+            && (0.0..=1.0).contains(&self.gamma)
+            && (0.0..=1.0).contains(&self.lambda))
+        {
+            return bad("lr and clip must be positive, gamma and lambda in [0, 1]");
+        }
+        // A run of no update would store an untrained network as a Stage 1 policy (any positive
+        // count runs at least one update of envs × window steps).
+        if self.total_steps == 0 || self.stop_at_steps == Some(0) {
+            return bad(
+                "total_steps and stop_at_steps must be positive: a run needs at least one update",
+            );
+        }
+        self.scenario()
+            .validate()
+            .map_err(|e| TrainError::Config(e.to_string()))
+    }
+
+    /// Updates in the schedule (the annealing horizon).
+    pub fn updates(&self) -> u64 {
+        self.total_steps.div_ceil(self.steps_per_update())
+    }
+
+    /// Updates this run performs: the schedule's, or fewer when `stop_at_steps` ends it early.
+    pub fn run_updates(&self) -> u64 {
+        self.stop_at_steps.map_or(self.updates(), |s| {
+            s.div_ceil(self.steps_per_update()).min(self.updates())
+        })
+    }
+
+    /// Environment steps per update.
+    pub fn steps_per_update(&self) -> u64 {
+        (self.envs * self.window) as u64
+    }
+
+    /// The scenario trained on: the paper's, with the preset's observation size.
+    pub fn scenario(&self) -> ScenarioConfig {
+        let spec = self.preset.spec();
+        let mut s = ScenarioConfig {
+            peds: self.peds,
+            ..ScenarioConfig::default()
+        };
+        s.observation.height_px = spec.height_px;
+        s.observation.width_px = spec.width_px;
+        s.observation.frames = spec.frames;
+        s.observation.frame = self.frame;
+        s
+    }
+}
+
+/// One point of the learning curve (paper Figure 2).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CurvePoint {
+    pub update: u64,
+    pub env_steps: u64,
+    /// Episodes that finished during this update's rollout, and their statistics.
+    pub episodes: usize,
+    pub mean_reward: Option<f64>,
+    pub success_rate: Option<f64>,
+    pub mean_length: Option<f64>,
+    pub policy_loss: f64,
+    pub value_loss: f64,
+    pub entropy: f64,
+    pub approx_kl: f64,
+    pub clip_fraction: f64,
+    pub lr: f64,
+    pub steps_per_s: f64,
+    /// Share of the update's wall time in the network (forward and backward) rather than the
+    /// environment.
+    pub network_share: f64,
+    /// Held-out evaluation (greedy-free: the stochastic policy), when one ran this update.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub eval_mean_reward: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub eval_success_rate: Option<f64>,
+}
+
+/// The resumable state of a training run. Adam's moments are not kept: a resumed run restarts
+/// them (they adapt within a few dozen steps).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Checkpoint {
+    pub config: PpoConfig,
+    pub weights: CnnWeights,
+    pub update: u64,
+    pub next_seed: u64,
+    pub rng: ChaCha8Rng,
+    pub curve: Vec<CurvePoint>,
+}
+
+/// The policy file of `weights`, checked: tract's outputs on a few observations must match the
+
+/// Progress after each update.
+pub struct Progress<'a> {
+    pub update: u64,
+    pub updates: u64,
+    pub point: &'a CurvePoint,
+}

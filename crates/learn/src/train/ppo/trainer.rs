@@ -1,0 +1,459 @@
+//! The PPO trainer on burn's network (cargo feature `stage1`).
+
+use std::path::Path;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use burn::grad_clipping::GradientClippingConfig;
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::prelude::*;
+use burn::tensor::TensorData;
+use burn::tensor::activation::log_softmax;
+use prost::Message;
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use super::loss::{gae, normalise, ppo_loss};
+use crate::eval::{EvalConfig, evaluate};
+use crate::train::TrainError;
+use crate::train::net::Net;
+use cptrl_policy::build::{CnnSpec, CnnWeights, HeadStyle, to_onnx};
+use cptrl_policy::contract::standard_metadata;
+use cptrl_policy::{ActionMode, Lineage, Policy};
+use cptrl_sim::{Env, EpisodeOutcome, ScenarioConfig};
+
+use super::config::{Checkpoint, CurvePoint, HELD_OUT_SEED_BASE, PpoConfig, Progress};
+/// training network's (1e-4), or the export is refused.
+pub fn export(
+    net: &Net,
+    weights: &CnnWeights,
+    scenario: &ScenarioConfig,
+    lineage: &Lineage,
+    device: &Device,
+) -> Result<Vec<u8>, TrainError> {
+    let bytes = to_onnx(
+        weights,
+        HeadStyle::Gemm,
+        &standard_metadata(scenario, lineage),
+    )
+    .encode_to_vec();
+    let policy = Policy::from_bytes(&bytes)?;
+    let s = &weights.spec;
+    let len = s.frames * s.height_px * s.width_px;
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let obs: Vec<f32> = (0..3 * len).map(|_| rng.random()).collect();
+    let out = policy.engine.run(&obs, 3)?;
+    let (logits, value, _) = net.valid().forward(Tensor::from_data(
+        TensorData::new(obs, [3, s.frames, s.height_px, s.width_px]),
+        device,
+    ));
+    let get = |t: Tensor<2>| t.into_data().try_to_vec::<f32>().expect("float");
+    let worst = get(logits)
+        .iter()
+        .zip(&out.logits)
+        .chain(get(value).iter().zip(&out.value))
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    if worst > 1e-4 {
+        return Err(TrainError::Objective(format!(
+            "exported model differs from the trained network by {worst}"
+        )));
+    }
+    Ok(bytes)
+}
+
+/// Trains (or resumes from `checkpoint`) and returns the final checkpoint; `on_update` hears
+/// every update. Cancellation stops after the current update, checkpointed.
+pub fn train(
+    cfg: &PpoConfig,
+    checkpoint: Option<&Path>,
+    checkpoint_every: u64,
+    cancel: &AtomicBool,
+    mut on_update: impl FnMut(&Progress<'_>),
+) -> Result<Checkpoint, TrainError> {
+    cfg.validate()?;
+    let spec = cfg.preset.spec();
+    let scenario = Arc::new(cfg.scenario());
+    let mut run = open_run(cfg, checkpoint, &spec)?;
+    let device = Device::flex().autodiff();
+    let mut net = Net::from_weights(&run.weights, &device);
+    let mut optim = AdamConfig::new()
+        .with_epsilon(1e-5)
+        .with_grad_clipping(Some(GradientClippingConfig::Norm(cfg.max_grad_norm as f32)))
+        .init();
+    let obs_len = scenario.observation.len();
+    let mut envs: Vec<Env> = (0..cfg.envs)
+        .map(|_| Env::new(Arc::clone(&scenario)))
+        .collect::<Result<_, _>>()
+        .map_err(crate::eval::EvalError::from)?;
+    for env in &mut envs {
+        env.reset(run.next_seed)
+            .map_err(crate::eval::EvalError::from)?;
+        run.next_seed += 1;
+    }
+    let (updates, run_updates) = (cfg.updates(), cfg.run_updates());
+    let batch_n = cfg.envs * cfg.window;
+    while run.update < run_updates {
+        if cancel.load(Ordering::Relaxed) {
+            break;
+        }
+        let started = Instant::now();
+        let frac = if cfg.anneal {
+            1.0 - run.update as f64 / updates as f64
+        } else {
+            1.0
+        };
+        let (lr, clip) = (cfg.lr * frac, (cfg.clip * frac) as f32);
+        let rollout = collect_rollout(&net.valid(), &mut envs, &mut run, cfg, &spec)?;
+        let (advantages, returns) = gae(
+            &rollout.rewards,
+            &rollout.values,
+            &rollout.dones,
+            &rollout.last_values,
+            cfg.gamma as f32,
+            cfg.lambda as f32,
+        );
+
+        let mut order: Vec<usize> = (0..batch_n).collect();
+        let (mut sums, mut count) = ([0.0f64; 5], 0.0);
+        let t0 = Instant::now();
+        for _ in 0..cfg.epochs {
+            order.shuffle(&mut run.rng);
+            for mb in order.chunks(cfg.minibatch) {
+                let n = mb.len();
+                let mut x = Vec::with_capacity(n * obs_len);
+                for &k in mb {
+                    x.extend_from_slice(&rollout.obs[k * obs_len..(k + 1) * obs_len]);
+                }
+                let pick = |v: &[f32]| mb.iter().map(|&k| v[k]).collect::<Vec<f32>>();
+                let mut adv = pick(&advantages);
+                normalise(&mut adv);
+                let acts: Vec<i64> = mb.iter().map(|&k| rollout.actions[k]).collect();
+                let (logits, value, _) = net.forward(Tensor::from_data(
+                    TensorData::new(x, [n, spec.frames, spec.height_px, spec.width_px]),
+                    &device,
+                ));
+                let loss = ppo_loss(
+                    logits,
+                    value,
+                    &acts,
+                    &pick(&rollout.logps),
+                    &adv,
+                    &pick(&returns),
+                    clip,
+                    cfg.vf_coef as f32,
+                    cfg.ent_coef as f32,
+                );
+                let grads = GradientsParams::from_grads(loss.total.backward(), &net);
+                net = optim.step(lr, net, grads);
+                for (s, v) in sums.iter_mut().zip([
+                    loss.policy,
+                    loss.value,
+                    loss.entropy,
+                    loss.approx_kl,
+                    loss.clip_fraction,
+                ]) {
+                    *s += f64::from(v);
+                }
+                count += 1.0;
+            }
+        }
+        let net_time_s = rollout.net_time_s + t0.elapsed().as_secs_f64();
+        run.update += 1;
+        let wall_s = started.elapsed().as_secs_f64();
+        let losses = sums.map(|s| s / count);
+        let mut point = curve_point(&run, &rollout, batch_n, losses, lr, wall_s, net_time_s);
+        let last_update = run.update == run_updates || cancel.load(Ordering::Relaxed);
+        if (cfg.eval_every > 0 && run.update % cfg.eval_every == 0)
+            || last_update
+            || run.update % checkpoint_every.max(1) == 0
+        {
+            run.weights = net.to_weights(&spec);
+        }
+        // A cancelled run skips the evaluation (it would stop at once) and goes straight to its
+        // checkpoint.
+        if cfg.eval_every > 0
+            && (run.update % cfg.eval_every == 0 || last_update)
+            && cfg.eval_episodes > 0
+            && !cancel.load(Ordering::Relaxed)
+        {
+            let bytes = export(&net, &run.weights, &scenario, &Lineage::default(), &device)?;
+            held_out_evaluation(&Policy::from_bytes(&bytes)?, cfg, cancel, &mut point)?;
+        }
+        run.curve.push(point);
+        if let Some(p) = checkpoint
+            && (run.update % checkpoint_every.max(1) == 0 || last_update)
+        {
+            save_checkpoint(p, &run)?;
+        }
+        on_update(&Progress {
+            update: run.update,
+            updates: run_updates,
+            point: run.curve.last().expect("pushed"),
+        });
+    }
+    run.weights = net.to_weights(&spec);
+    Ok(run)
+}
+
+/// The run `checkpoint` holds (with `cfg`'s budget and evaluation settings, which may change
+/// between sessions), or a fresh one; a checkpoint of other settings is refused.
+fn open_run(
+    cfg: &PpoConfig,
+    checkpoint: Option<&Path>,
+    spec: &CnnSpec,
+) -> Result<Checkpoint, TrainError> {
+    let Some(p) = checkpoint.filter(|p| p.exists()) else {
+        return Ok(Checkpoint {
+            config: cfg.clone(),
+            weights: CnnWeights::random(spec, cfg.seed),
+            update: 0,
+            next_seed: 0,
+            rng: ChaCha8Rng::seed_from_u64(cfg.seed),
+            curve: vec![],
+        });
+    };
+    let bytes = std::fs::read(p).map_err(|source| TrainError::CheckpointIo {
+        path: p.to_owned(),
+        source,
+    })?;
+    let c: Checkpoint =
+        serde_json::from_slice(&bytes).map_err(|source| TrainError::CheckpointFormat {
+            path: p.to_owned(),
+            source,
+        })?;
+    let norm = |c: &PpoConfig| PpoConfig {
+        total_steps: 0,
+        stop_at_steps: None,
+        eval_every: 0,
+        eval_episodes: 0,
+        ..c.clone()
+    };
+    if norm(&c.config) != norm(cfg) {
+        return Err(TrainError::CheckpointMismatch(
+            "the checkpoint holds a run with other settings",
+        ));
+    }
+    Ok(Checkpoint {
+        config: cfg.clone(),
+        ..c
+    })
+}
+
+/// One update's experience, `envs × window` steps flattened step-major (`k = t·envs + i`).
+struct Rollout {
+    obs: Vec<f32>,
+    actions: Vec<i64>,
+    logps: Vec<f32>,
+    values: Vec<f32>,
+    rewards: Vec<f32>,
+    dones: Vec<bool>,
+    /// The critic's values of the observations after the last step (GAE's bootstrap).
+    last_values: Vec<f32>,
+    /// Episodes that ended during the rollout.
+    finished: Vec<EpisodeOutcome>,
+    /// Seconds spent in the network's forward passes.
+    net_time_s: f64,
+}
+
+/// Steps every environment `cfg.window` times with actions sampled from `policy_net` (one
+/// batched forward per step, the draws from `run.rng`), resetting ended episodes on the run's
+/// next seeds.
+fn collect_rollout(
+    policy_net: &Net,
+    envs: &mut [Env],
+    run: &mut Checkpoint,
+    cfg: &PpoConfig,
+    spec: &CnnSpec,
+) -> Result<Rollout, TrainError> {
+    let (e, t_len, a_n) = (envs.len(), cfg.window, spec.actions);
+    let obs_len = spec.frames * spec.height_px * spec.width_px;
+    let batch_n = e * t_len;
+    let mut r = Rollout {
+        obs: vec![0.0; batch_n * obs_len],
+        actions: vec![0; batch_n],
+        logps: vec![0.0; batch_n],
+        values: vec![0.0; batch_n],
+        rewards: vec![0.0; batch_n],
+        dones: vec![false; batch_n],
+        last_values: vec![],
+        finished: vec![],
+        net_time_s: 0.0,
+    };
+    let plain = policy_net.devices()[0].clone();
+    let mut step_obs = vec![0.0f32; e * obs_len];
+    let forward = |envs: &[Env], step_obs: &mut Vec<f32>, net_time_s: &mut f64| {
+        for (slot, env) in step_obs.chunks_exact_mut(obs_len).zip(envs) {
+            env.write_observation(slot);
+        }
+        let t0 = Instant::now();
+        let input = Tensor::<4>::from_data(
+            TensorData::new(
+                step_obs.clone(),
+                [e, spec.frames, spec.height_px, spec.width_px],
+            ),
+            &plain,
+        );
+        let out = policy_net.forward(input);
+        *net_time_s += t0.elapsed().as_secs_f64();
+        out
+    };
+    for t in 0..t_len {
+        let (logits, value, _) = forward(envs, &mut step_obs, &mut r.net_time_s);
+        r.obs[t * e * obs_len..(t + 1) * e * obs_len].copy_from_slice(&step_obs);
+        let t0 = Instant::now();
+        let logp_all = log_softmax(logits, 1)
+            .into_data()
+            .try_to_vec::<f32>()
+            .expect("float");
+        let value = value.into_data().try_to_vec::<f32>().expect("float");
+        r.net_time_s += t0.elapsed().as_secs_f64();
+        let picks: Vec<usize> = (0..e)
+            .map(|i| sample(&logp_all[i * a_n..(i + 1) * a_n], run.rng.random()))
+            .collect();
+        let results: Vec<_> = envs
+            .par_iter_mut()
+            .zip(&picks)
+            .map(|(env, &a)| env.step(a))
+            .collect::<Result<_, _>>()
+            .map_err(crate::eval::EvalError::from)?;
+        for (i, step) in results.iter().enumerate() {
+            let k = t * e + i;
+            r.actions[k] = picks[i] as i64;
+            r.logps[k] = logp_all[i * a_n + picks[i]];
+            r.values[k] = value[i];
+            r.rewards[k] = step.reward as f32;
+            r.dones[k] = step.termination.is_some();
+            if r.dones[k] {
+                r.finished.push(envs[i].world().outcome().expect("ended"));
+                envs[i]
+                    .reset(run.next_seed)
+                    .map_err(crate::eval::EvalError::from)?;
+                run.next_seed += 1;
+            }
+        }
+    }
+    let (_, last, _) = forward(envs, &mut step_obs, &mut r.net_time_s);
+    r.last_values = last.into_data().try_to_vec::<f32>().expect("float");
+    Ok(r)
+}
+
+/// The action whose cumulative probability first exceeds `u` (uniform in [0, 1)).
+fn sample(logp: &[f32], u: f32) -> usize {
+    let mut acc = 0.0;
+    logp.iter()
+        .position(|lp| {
+            acc += lp.exp();
+            u < acc
+        })
+        .unwrap_or(logp.len() - 1)
+}
+
+/// The learning curve's point of the update just made (losses averaged over its minibatches).
+fn curve_point(
+    run: &Checkpoint,
+    rollout: &Rollout,
+    batch_n: usize,
+    [policy_loss, value_loss, entropy, approx_kl, clip_fraction]: [f64; 5],
+    lr: f64,
+    wall_s: f64,
+    net_time_s: f64,
+) -> CurvePoint {
+    let finished = &rollout.finished;
+    let mean = |f: &dyn Fn(&EpisodeOutcome) -> f64| {
+        (!finished.is_empty()).then(|| finished.iter().map(f).sum::<f64>() / finished.len() as f64)
+    };
+    CurvePoint {
+        update: run.update,
+        env_steps: run.update * batch_n as u64,
+        episodes: finished.len(),
+        mean_reward: mean(&|o| o.reward),
+        success_rate: mean(&|o| f64::from(u8::from(o.success))),
+        mean_length: mean(&|o| f64::from(o.steps)),
+        policy_loss,
+        value_loss,
+        entropy,
+        approx_kl,
+        clip_fraction,
+        lr,
+        steps_per_s: batch_n as f64 / wall_s,
+        network_share: net_time_s / wall_s,
+        eval_mean_reward: None,
+        eval_success_rate: None,
+    }
+}
+
+/// The stochastic policy's mean reward and success on the held-out seeds, into `point`.
+fn held_out_evaluation(
+    policy: &Policy,
+    cfg: &PpoConfig,
+    cancel: &AtomicBool,
+    point: &mut CurvePoint,
+) -> Result<(), TrainError> {
+    let ecfg = EvalConfig {
+        episodes: cfg.eval_episodes,
+        peds: cfg.peds,
+        seed_base: HELD_OUT_SEED_BASE,
+        mode: ActionMode::Sample,
+        max_envs: 64,
+    };
+    let s = evaluate(policy, &ecfg, cancel, |_| {})?;
+    point.eval_mean_reward = Some(s.rewards.mean.mean);
+    point.eval_success_rate = Some(s.behaviour.success);
+    Ok(())
+}
+
+fn save_checkpoint(path: &Path, run: &Checkpoint) -> Result<(), TrainError> {
+    let json = serde_json::to_vec(run).expect("checkpoint serialises");
+    crate::fsio::write_atomic(path, &json).map_err(|source| TrainError::CheckpointIo {
+        path: path.to_owned(),
+        source,
+    })
+}
+
+/// The Stage 1 policy file of a finished (or interrupted) run.
+pub fn export_run(run: &Checkpoint) -> Result<Vec<u8>, TrainError> {
+    let device = Device::flex();
+    let net = Net::from_weights(&run.weights, &device);
+    let lineage = Lineage {
+        stage: "stage1".into(),
+        settings: Some(serde_json::to_value(&run.config).expect("serialises")),
+        ..Lineage::default()
+    };
+    export(
+        &net,
+        &run.weights,
+        &run.config.scenario(),
+        &lineage,
+        &device,
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::ppo::Preset;
+
+    #[test]
+    fn burn_and_cptrl_weights_round_trip_and_agree_with_the_reference_forward() {
+        let spec = Preset::Tiny.spec();
+        let w = CnnWeights::random(&spec, 3);
+        let device = Device::flex();
+        let net = Net::from_weights(&w, &device);
+        assert_eq!(net.to_weights(&spec), w);
+        let obs: Vec<f32> = (0..4 * 32 * 32)
+            .map(|k| ((k * 37) % 101) as f32 / 101.0)
+            .collect();
+        let (logits, value, _) = net.forward(Tensor::from_data(
+            TensorData::new(obs.clone(), [1, 4, 32, 32]),
+            &device,
+        ));
+        let (l_ref, v_ref, _) = w.forward(&obs);
+        let l = logits.into_data().try_to_vec::<f32>().unwrap();
+        assert!(l.iter().zip(&l_ref).all(|(a, b)| (a - b).abs() < 1e-4));
+        assert!((value.into_data().try_to_vec::<f32>().unwrap()[0] - v_ref).abs() < 1e-4);
+    }
+}

@@ -1,0 +1,171 @@
+//! Policies: the ONNX model contract ([`contract`]), writing conforming models ([`build`]),
+//! running them ([`engine`]) and the policy head with action selection ([`head`]). The only
+//! module that knows tract.
+
+pub mod batch;
+pub mod build;
+pub mod contract;
+pub mod engine;
+pub mod head;
+#[cfg(feature = "ort")]
+pub mod ort_engine;
+
+use std::path::Path;
+use std::sync::Arc;
+
+pub use contract::{Description, Lineage, ModelFile};
+pub use engine::{InferenceEngine, Outputs, TractEngine};
+pub use head::{ActionMode, Head};
+
+/// Why a policy could not be loaded or run.
+#[derive(Debug, thiserror::Error)]
+pub enum PolicyError {
+    #[error("model file is {bytes} bytes, over the {limit}-byte limit")]
+    TooLarge { bytes: usize, limit: usize },
+    #[error("not a conforming cptrl policy: {0}")]
+    Contract(String),
+    /// The engine's own failure, with its error (tract's carries its chain of causes).
+    #[error("inference engine {engine}: {source}")]
+    Runtime {
+        engine: &'static str,
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
+    /// The engine could not be reached or gave unusable output.
+    #[error("inference engine: {0}")]
+    Engine(String),
+    #[error("invalid input: {0}")]
+    Input(String),
+    #[error("{path}: {source}")]
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
+}
+
+/// A loaded policy: the validated file, its engine and its head.
+pub struct Policy {
+    pub file: ModelFile,
+    pub engine: Arc<dyn InferenceEngine>,
+    pub head: Head,
+}
+
+/// Which inference engine runs a policy.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EngineKind {
+    /// tract: pure Rust, always built.
+    #[default]
+    Tract,
+    /// onnxruntime, loaded from `ORT_DYLIB_PATH`; needs the `ort` cargo feature.
+    Ort,
+}
+
+impl std::str::FromStr for EngineKind {
+    type Err = PolicyError;
+
+    fn from_str(s: &str) -> Result<Self, PolicyError> {
+        match s {
+            "tract" => Ok(EngineKind::Tract),
+            "ort" | "onnxruntime" => Ok(EngineKind::Ort),
+            _ => Err(PolicyError::Input(format!(
+                "engine {s:?}: expected tract or ort"
+            ))),
+        }
+    }
+}
+
+/// Builds the engine `kind` for a validated file.
+pub fn engine(
+    kind: EngineKind,
+    file: &ModelFile,
+    bytes: &[u8],
+) -> Result<Arc<dyn InferenceEngine>, PolicyError> {
+    match kind {
+        EngineKind::Tract => Ok(Arc::new(TractEngine::new(file)?)),
+        #[cfg(feature = "ort")]
+        EngineKind::Ort => Ok(Arc::new(ort_engine::OrtEngine::new(
+            file,
+            bytes,
+            rayon::current_num_threads(),
+        )?)),
+        #[cfg(not(feature = "ort"))]
+        EngineKind::Ort => {
+            let _ = bytes;
+            Err(PolicyError::Engine(
+                "this cptrl was built without the `ort` feature (cargo build --features ort)"
+                    .into(),
+            ))
+        }
+    }
+}
+
+impl Policy {
+    /// Validates `bytes` and loads them into the default (tract) engine.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self, PolicyError> {
+        Self::from_bytes_with(bytes, EngineKind::Tract)
+    }
+
+    /// Validates `bytes` and loads them into the engine `kind`. Validation ends with one
+    /// inference on an all-zero observation: a file whose declared input contradicts its own
+    /// weights (say `[3, 126, 126]` before a 4-channel convolution) passes every static check
+    /// and fails only when run, so it is run here, before anyone relies on it.
+    pub fn from_bytes_with(bytes: &[u8], kind: EngineKind) -> Result<Self, PolicyError> {
+        let file = ModelFile::parse(bytes, contract::DEFAULT_MAX_BYTES)?;
+        let (w, b) = file.head_params()?;
+        let head = Head::from_rows(file.actions, file.features, &w, &b);
+        let engine = engine(kind, &file, bytes)?;
+        let policy = Self { file, engine, head };
+        policy.check_runs()?;
+        Ok(policy)
+    }
+
+    fn check_runs(&self) -> Result<(), PolicyError> {
+        let f = &self.file;
+        let obs = vec![0.0f32; f.frames * f.height_px * f.width_px];
+        let out = self.engine.run(&obs, 1).map_err(|e| {
+            PolicyError::Contract(format!("the model does not run on its declared input: {e}"))
+        })?;
+        let shapes = (out.logits.len(), out.value.len(), out.features.len());
+        if shapes != (f.actions, 1, f.features) {
+            return Err(PolicyError::Contract(format!(
+                "on one observation the model gave {} logits, {} values and {} features; its declaration says {}, 1 and {}",
+                shapes.0, shapes.1, shapes.2, f.actions, f.features
+            )));
+        }
+        Ok(())
+    }
+
+    pub fn load(path: &Path, kind: EngineKind) -> Result<Self, PolicyError> {
+        Self::from_bytes_with(&read_model_file(path)?, kind)
+    }
+}
+
+/// Reads a model file, refusing one over the contract's size limit before reading it (its
+/// length from the file system, then a read that stops at the limit in case it grows).
+pub fn read_model_file(path: &Path) -> Result<Vec<u8>, PolicyError> {
+    use std::io::Read;
+    let io = |source| PolicyError::Io {
+        path: path.display().to_string(),
+        source,
+    };
+    let limit = contract::DEFAULT_MAX_BYTES;
+    let file = std::fs::File::open(path).map_err(io)?;
+    let len = file.metadata().map_err(io)?.len();
+    if len > limit as u64 {
+        return Err(PolicyError::TooLarge {
+            bytes: usize::try_from(len).unwrap_or(usize::MAX),
+            limit,
+        });
+    }
+    let mut bytes = Vec::with_capacity(len as usize);
+    file.take(limit as u64 + 1)
+        .read_to_end(&mut bytes)
+        .map_err(io)?;
+    if bytes.len() > limit {
+        return Err(PolicyError::TooLarge {
+            bytes: bytes.len(),
+            limit,
+        });
+    }
+    Ok(bytes)
+}

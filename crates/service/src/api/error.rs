@@ -1,0 +1,169 @@
+//! The one error type of the HTTP API, rendered as RFC 9457 `application/problem+json`.
+
+use axum::Json;
+use axum::http::{HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use serde::Serialize;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ApiError {
+    /// A field of the request is invalid; `field` names it.
+    #[error("{detail}")]
+    Invalid { field: String, detail: String },
+    #[error("{0}")]
+    NotFound(String),
+    /// The change conflicts with the current state (a policy still in use).
+    #[error("{0}")]
+    Conflict(String),
+    #[error("this endpoint changes state: send `Authorization: Bearer <CPTRL_TOKEN>`")]
+    Unauthorized,
+    /// The body is over the route's limit; `field` is `body`.
+    #[error(
+        "the request body is over this route's limit: {} bytes for uploads and act, {} elsewhere",
+        super::MAX_BODY_BYTES,
+        super::SMALL_BODY_BYTES
+    )]
+    TooLarge,
+    #[error("the service is not ready yet")]
+    Unavailable,
+    /// Too much CPU work is already waiting; try again shortly.
+    #[error("the service is busy: try again in a second")]
+    Busy,
+    /// A cross-site request, or a `Host` this service does not answer to.
+    #[error("{0}")]
+    Forbidden(String),
+    #[error("the body's Content-Type must be {expected}")]
+    UnsupportedMediaType { expected: String },
+    #[error("this route does not take that method (see /openapi.json)")]
+    MethodNotAllowed,
+    #[error("the request body is not valid JSON for this endpoint: {0}")]
+    Body(String),
+    /// A failure on our side: logged, never sent in detail.
+    #[error("internal error")]
+    Internal(String),
+}
+
+impl ApiError {
+    pub fn invalid(field: impl Into<String>, detail: impl Into<String>) -> Self {
+        ApiError::Invalid {
+            field: field.into(),
+            detail: detail.into(),
+        }
+    }
+}
+
+#[derive(Serialize)]
+struct Problem<'a> {
+    r#type: &'a str,
+    title: &'a str,
+    status: u16,
+    detail: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    field: Option<&'a str>,
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let (status, title, field) = match &self {
+            ApiError::Invalid { field, .. } => (
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "Invalid request",
+                Some(field.as_str()),
+            ),
+            ApiError::NotFound(_) => (StatusCode::NOT_FOUND, "Not found", None),
+            ApiError::Conflict(_) => (StatusCode::CONFLICT, "Conflict", None),
+            ApiError::Unauthorized => (StatusCode::UNAUTHORIZED, "Unauthorized", None),
+            ApiError::TooLarge => (
+                StatusCode::PAYLOAD_TOO_LARGE,
+                "Request body too large",
+                Some("body"),
+            ),
+            ApiError::Unavailable => (StatusCode::SERVICE_UNAVAILABLE, "Not ready", None),
+            ApiError::Busy => (StatusCode::SERVICE_UNAVAILABLE, "Busy", None),
+            ApiError::Forbidden(_) => (StatusCode::FORBIDDEN, "Forbidden", None),
+            ApiError::UnsupportedMediaType { .. } => (
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "Unsupported media type",
+                Some("Content-Type"),
+            ),
+            ApiError::MethodNotAllowed => {
+                (StatusCode::METHOD_NOT_ALLOWED, "Method not allowed", None)
+            }
+            ApiError::Body(_) => (StatusCode::BAD_REQUEST, "Malformed request body", None),
+            ApiError::Internal(cause) => {
+                tracing::error!(%cause, "internal error");
+                (StatusCode::INTERNAL_SERVER_ERROR, "Internal error", None)
+            }
+        };
+        let body = Problem {
+            r#type: "about:blank",
+            title,
+            status: status.as_u16(),
+            detail: self.to_string(),
+            field,
+        };
+        let mut response = (
+            status,
+            [(header::CONTENT_TYPE, "application/problem+json")],
+            Json(body),
+        )
+            .into_response();
+        let headers = response.headers_mut();
+        match self {
+            ApiError::Unauthorized => {
+                headers.insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+            }
+            ApiError::Busy => {
+                headers.insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
+            }
+            _ => {}
+        }
+        response
+    }
+}
+
+impl From<cptrl_store::StoreError> for ApiError {
+    fn from(e: cptrl_store::StoreError) -> Self {
+        use cptrl_store::StoreError;
+        match e {
+            StoreError::NotFound(m) => ApiError::NotFound(m),
+            StoreError::Conflict(m) => ApiError::Conflict(m),
+            e if e.is_constraint_violation() => {
+                // The driver's text names tables and columns: log it, answer in our words.
+                tracing::warn!(cause = %e, "constraint violation");
+                ApiError::Conflict("the change conflicts with what is stored".into())
+            }
+            StoreError::KeyReused { key } => ApiError::invalid(
+                "Idempotency-Key",
+                format!(
+                    "the key {key:?} was used for a different request: send a new key for new work"
+                ),
+            ),
+            other => ApiError::Internal(other.to_string()),
+        }
+    }
+}
+
+impl From<crate::jobs::LibraryError> for ApiError {
+    fn from(e: crate::jobs::LibraryError) -> Self {
+        use crate::jobs::LibraryError;
+        match e {
+            LibraryError::Store(s) => s.into(),
+            LibraryError::NotFound(m) => ApiError::NotFound(m),
+            LibraryError::Policy(p) => ApiError::invalid("onnx", p.to_string()),
+            other => ApiError::Internal(other.to_string()),
+        }
+    }
+}
+
+impl From<crate::jobs::JobError> for ApiError {
+    fn from(e: crate::jobs::JobError) -> Self {
+        use crate::jobs::JobError;
+        match e {
+            JobError::Invalid { field, detail } => ApiError::Invalid { field, detail },
+            JobError::Library(l) => l.into(),
+            JobError::Store(s) => s.into(),
+            other => ApiError::Internal(other.to_string()),
+        }
+    }
+}

@@ -1,0 +1,598 @@
+//! Evaluations: Table 1/2 statistics, histograms, every episode (JSON or CSV), one episode's
+//! replay, and the comparison of several evaluations side by side.
+
+use std::sync::Arc;
+
+use std::collections::HashMap;
+
+use axum::Json;
+use axum::extract::State;
+use axum::http::header;
+use axum::response::{IntoResponse, Response};
+use base64::Engine;
+use serde::{Deserialize, Serialize};
+
+use parking_lot::Mutex;
+
+use super::{ApiError, ApiPath as Path, ApiQuery as Query, AppState};
+use cptrl_learn::eval::{EvalConfig, replay, stats_row};
+use cptrl_policy::Description;
+use cptrl_risk::stats::{
+    Bins, Bootstrap, Histogram, PairedDifference, Summary, histogram as bin, paired_difference,
+    summarize,
+};
+use cptrl_sim::{EpisodeOutcome, Trajectory};
+use cptrl_store::EvaluationRow;
+
+#[derive(Serialize)]
+pub struct EvaluationView {
+    #[serde(flatten)]
+    row: EvaluationRow,
+    config: serde_json::Value,
+    policy_name: Option<String>,
+    objective: Option<String>,
+}
+
+async fn row(s: &AppState, id: i64) -> Result<EvaluationRow, ApiError> {
+    s.library
+        .store()
+        .evaluation(id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound(format!("no evaluation {id}")))
+}
+
+async fn view(s: &AppState, row: EvaluationRow) -> Result<EvaluationView, ApiError> {
+    let policy = s.library.store().policy(&row.policy_id).await?;
+    Ok(EvaluationView {
+        config: serde_json::from_str(&row.config).unwrap_or_default(),
+        policy_name: policy.as_ref().map(|p| p.name.clone()),
+        objective: policy.and_then(|p| p.objective),
+        row,
+    })
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ListQuery {
+    policy: Option<String>,
+}
+
+pub async fn list(
+    State(s): State<Arc<AppState>>,
+    Query(q): Query<ListQuery>,
+) -> Result<Json<Vec<EvaluationView>>, ApiError> {
+    let policy = match q.policy {
+        Some(p) => Some(s.library.resolve(&p).await?),
+        None => None,
+    };
+    let rows = s
+        .library
+        .store()
+        .list_evaluations(policy.as_deref())
+        .await?;
+    let mut out = Vec::with_capacity(rows.len());
+    for r in rows {
+        out.push(view(&s, r).await?);
+    }
+    Ok(Json(out))
+}
+
+/// The start–goal distance the evaluated policy was trained for (m).
+async fn full_progress_m(s: &AppState, row: &EvaluationRow) -> Result<f64, ApiError> {
+    let p = s
+        .library
+        .store()
+        .policy(&row.policy_id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound(format!("policy {} is gone", row.policy_id)))?;
+    let d: Description =
+        serde_json::from_str(&p.info).map_err(|e| ApiError::Internal(e.to_string()))?;
+    Ok(d.scenario.full_progress_m())
+}
+
+/// Entries kept at most per map; beyond it a map is cleared (entries are a few hundred bytes and
+/// recomputed in well under a second, so a simple bound beats an LRU's bookkeeping).
+const CACHE_CAP: usize = 1024;
+
+/// Table 1/2 summaries and paired differences of complete evaluations: their episodes never
+/// change, so neither do these, and the bootstraps behind them are the costly part of a
+/// comparison.
+#[derive(Default)]
+pub struct SummaryCache {
+    summaries: Mutex<HashMap<i64, Summary>>,
+    paired: Mutex<HashMap<(i64, i64), PairedDifference>>,
+}
+
+fn remember<K: std::hash::Hash + Eq, V>(map: &Mutex<HashMap<K, V>>, k: K, v: V) {
+    let mut m = map.lock();
+    if m.len() >= CACHE_CAP {
+        m.clear();
+    }
+    m.insert(k, v);
+}
+
+/// Table 1/2 statistics of episodes: CPU work (the bootstrap takes ~0.1 s per 5,000 episodes),
+/// so callers run it on the compute pool.
+fn summary_now(episodes: &[EpisodeOutcome], full_m: f64) -> Result<Summary, cptrl_risk::RiskError> {
+    let rows: Vec<_> = episodes.iter().map(stats_row).collect();
+    summarize(&rows, full_m, &Bootstrap::default())
+}
+
+/// The summary of an evaluation's stored episodes, computed on the compute pool and kept once
+/// the evaluation is complete (callers look in the cache first, before reading episodes).
+async fn summary_of(
+    s: &AppState,
+    row: &EvaluationRow,
+    episodes: Vec<EpisodeOutcome>,
+) -> Result<Summary, ApiError> {
+    let full_m = full_progress_m(s, row).await?;
+    let summary = s
+        .compute
+        .run(move || summary_now(&episodes, full_m))
+        .await?
+        .map_err(|e| ApiError::invalid("evaluation", e.to_string()))?;
+    if row.complete {
+        remember(&s.summaries.summaries, row.id, summary);
+    }
+    Ok(summary)
+}
+
+#[derive(Serialize)]
+pub struct EvaluationDetail {
+    #[serde(flatten)]
+    view: EvaluationView,
+    /// Over the episodes stored so far (all of them once `complete`); absent before the first.
+    summary: Option<Summary>,
+}
+
+pub async fn get_one(
+    State(s): State<Arc<AppState>>,
+    Path(id): Path<i64>,
+) -> Result<Json<EvaluationDetail>, ApiError> {
+    let r = row(&s, id).await?;
+    let cached = s.summaries.summaries.lock().get(&id).copied();
+    let summary = match cached {
+        Some(hit) => Some(hit),
+        None => {
+            let episodes = s.library.store().episodes(id).await?;
+            if episodes.is_empty() {
+                None
+            } else {
+                Some(summary_of(&s, &r, episodes).await?)
+            }
+        }
+    };
+    Ok(Json(EvaluationDetail {
+        view: view(&s, r).await?,
+        summary,
+    }))
+}
+
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(rename_all = "snake_case")]
+pub enum Metric {
+    Reward,
+    Velocity,
+    Progress,
+    Time,
+}
+
+fn metric_of(m: Metric, e: &EpisodeOutcome) -> f64 {
+    match m {
+        Metric::Reward => e.reward,
+        Metric::Velocity => e.velocity_mps,
+        Metric::Progress => e.progress_m,
+        Metric::Time => e.time_s,
+    }
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HistogramQuery {
+    metric: Option<Metric>,
+    /// `auto` (Freedman–Diaconis) or a bin count.
+    bins: Option<String>,
+    /// With a count: the range's ends (default the data's).
+    lo: Option<f64>,
+    hi: Option<f64>,
+}
+
+const MAX_BINS: usize = 1000;
+
+fn parse_bins(q: &HistogramQuery) -> Result<Bins, ApiError> {
+    let count = match q.bins.as_deref() {
+        None | Some("auto") if q.lo.is_none() && q.hi.is_none() => return Ok(Bins::Auto),
+        None | Some("auto") => 30,
+        Some(b) => b
+            .parse::<usize>()
+            .ok()
+            .filter(|n| (1..=MAX_BINS).contains(n))
+            .ok_or_else(|| {
+                ApiError::invalid(
+                    "bins",
+                    format!("bins is `auto` or a count in 1..={MAX_BINS}"),
+                )
+            })?,
+    };
+    match (q.lo, q.hi) {
+        (None, None) => Ok(Bins::Count(count)),
+        (Some(lo), Some(hi)) if lo.is_finite() && hi.is_finite() && lo < hi => {
+            Ok(Bins::Edges(linspace(lo, hi, count)))
+        }
+        _ => Err(ApiError::invalid(
+            "lo",
+            "give both lo and hi, finite, with lo < hi",
+        )),
+    }
+}
+
+fn linspace(lo: f64, hi: f64, bins: usize) -> Vec<f64> {
+    (0..=bins)
+        .map(|i| lo + (hi - lo) * i as f64 / bins as f64)
+        .collect()
+}
+
+#[derive(Serialize)]
+pub struct HistogramView {
+    metric: Metric,
+    #[serde(flatten)]
+    histogram: Histogram,
+}
+
+pub async fn histogram(
+    State(s): State<Arc<AppState>>,
+    Path(id): Path<i64>,
+    Query(q): Query<HistogramQuery>,
+) -> Result<Json<HistogramView>, ApiError> {
+    row(&s, id).await?;
+    let metric = q.metric.unwrap_or(Metric::Reward);
+    let bins = parse_bins(&q)?;
+    let values: Vec<f64> = s
+        .library
+        .store()
+        .episodes(id)
+        .await?
+        .iter()
+        .map(|e| metric_of(metric, e))
+        .collect();
+    let histogram = s
+        .compute
+        .run(move || bin(&values, &bins))
+        .await?
+        .map_err(|e| ApiError::invalid("evaluation", e.to_string()))?;
+    Ok(Json(HistogramView { metric, histogram }))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EpisodesQuery {
+    /// `json` (default) or `csv`.
+    format: Option<String>,
+}
+
+pub async fn episodes(
+    State(s): State<Arc<AppState>>,
+    Path(id): Path<i64>,
+    Query(q): Query<EpisodesQuery>,
+) -> Result<Response, ApiError> {
+    row(&s, id).await?;
+    let episodes = s.library.store().episodes(id).await?;
+    match q.format.as_deref() {
+        None | Some("json") => Ok(Json(episodes).into_response()),
+        Some("csv") => {
+            let csv = s.compute.run(move || csv_of(&episodes)).await?;
+            Ok(([(header::CONTENT_TYPE, "text/csv; charset=utf-8")], csv).into_response())
+        }
+        Some(other) => Err(ApiError::invalid(
+            "format",
+            format!("format is json or csv, got {other:?}"),
+        )),
+    }
+}
+
+fn csv_of(episodes: &[EpisodeOutcome]) -> String {
+    use std::fmt::Write;
+    let mut csv =
+        String::from("seed,peds,steps,reward,progress_m,time_s,velocity_mps,outcome,success\n");
+    for e in episodes {
+        let outcome = match e.outcome {
+            cptrl_sim::Termination::Goal => "goal",
+            cptrl_sim::Termination::Collision => "collision",
+            cptrl_sim::Termination::Timeout => "timeout",
+        };
+        let _ = writeln!(
+            csv,
+            "{},{},{},{},{},{},{},{},{}",
+            e.seed,
+            e.peds,
+            e.steps,
+            e.reward,
+            e.progress_m,
+            e.time_s,
+            e.velocity_mps,
+            outcome,
+            e.success
+        );
+    }
+    csv
+}
+
+#[derive(Serialize)]
+pub struct ReplayView {
+    outcome: EpisodeOutcome,
+    /// Whether the re-simulated outcome equals the stored one (it must, bit for bit).
+    matches_stored: bool,
+    trajectory: Trajectory,
+    /// With `frames=true`: `[height, width]` and each step's newest observation frame as
+    /// base64 bytes (grey level × 255), reset frame first.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    frame_shape: Option<[usize; 2]>,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    frames_u8_base64: Vec<String>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReplayQuery {
+    #[serde(default)]
+    frames: bool,
+}
+
+#[derive(Deserialize)]
+pub struct EpisodePath {
+    id: i64,
+    idx: usize,
+}
+
+/// Re-simulates episode `idx` from its seed with the evaluated policy.
+pub async fn trajectory(
+    State(s): State<Arc<AppState>>,
+    Path(EpisodePath { id, idx }): Path<EpisodePath>,
+    Query(q): Query<ReplayQuery>,
+) -> Result<Json<ReplayView>, ApiError> {
+    let r = row(&s, id).await?;
+    let episodes = s.library.store().episodes(id).await?;
+    let stored = *episodes.get(idx).ok_or_else(|| {
+        ApiError::invalid(
+            "idx",
+            format!("episode {idx} is not stored ({} are)", episodes.len()),
+        )
+    })?;
+    let cfg: EvalConfig =
+        serde_json::from_str(&r.config).map_err(|e| ApiError::Internal(e.to_string()))?;
+    let policy = s.library.get(&r.policy_id).await?;
+    let shape = [policy.file.height_px, policy.file.width_px];
+    let replayed = s
+        .compute
+        .run(move || replay(&policy, &cfg, stored.seed, q.frames))
+        .await?
+        .map_err(|e| ApiError::Internal(e.to_string()))?;
+    let b64 = base64::engine::general_purpose::STANDARD;
+    Ok(Json(ReplayView {
+        matches_stored: replayed.outcome == stored,
+        outcome: replayed.outcome,
+        trajectory: replayed.trajectory,
+        frame_shape: q.frames.then_some(shape),
+        frames_u8_base64: replayed
+            .frames
+            .iter()
+            .map(|f| {
+                let bytes: Vec<u8> = f
+                    .iter()
+                    .map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
+                    .collect();
+                b64.encode(bytes)
+            })
+            .collect(),
+    }))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CompareQuery {
+    /// Comma-separated evaluation ids; the first is the baseline of the paired differences.
+    evaluations: String,
+    bins: Option<usize>,
+}
+
+const MAX_COMPARED: usize = 8;
+
+#[derive(Serialize)]
+pub struct Compared {
+    evaluation: EvaluationView,
+    summary: Summary,
+    /// Reward minus the baseline's, episode by episode, when both ran the same seeds.
+    paired_vs_first: Option<PairedDifference>,
+    reward_histogram: Histogram,
+    velocity_histogram: Histogram,
+}
+
+#[derive(Serialize)]
+pub struct Comparison {
+    same_seeds: bool,
+    items: Vec<Compared>,
+}
+
+/// Most episodes one comparison may bootstrap (at 2,000 resamples) that the cache does not
+/// already hold, summaries and paired differences counted apiece: eight evaluations of 25,000
+/// episodes fit (375,000). Cached results cost nothing and do not count.
+pub const MAX_UNCACHED_EPISODES: usize = 400_000;
+
+fn check_bootstrap_budget(
+    s: &AppState,
+    ids: &[i64],
+    rows: &[EvaluationRow],
+) -> Result<(), ApiError> {
+    let uncached: usize = rows
+        .iter()
+        .enumerate()
+        .map(|(k, r)| {
+            let n = usize::try_from(r.episodes_done).unwrap_or(0);
+            let summary = if s.summaries.summaries.lock().contains_key(&r.id) {
+                0
+            } else {
+                n
+            };
+            let paired = if k > 0 && !s.summaries.paired.lock().contains_key(&(ids[0], r.id)) {
+                n
+            } else {
+                0
+            };
+            summary + paired
+        })
+        .sum();
+    if uncached > MAX_UNCACHED_EPISODES {
+        return Err(ApiError::invalid(
+            "evaluations",
+            format!(
+                "this comparison would bootstrap {uncached} episodes not yet summarised; at most {MAX_UNCACHED_EPISODES} at once: compare fewer evaluations, or open each first (complete evaluations' summaries are kept)"
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// What the compute pool works out for one compared evaluation.
+struct ComparedStats {
+    summary: Summary,
+    paired_vs_first: Option<PairedDifference>,
+    reward_histogram: Histogram,
+    velocity_histogram: Histogram,
+}
+
+/// One compared evaluation's data, with what the cache already knew.
+struct Loaded {
+    row: EvaluationRow,
+    episodes: Vec<EpisodeOutcome>,
+    full_m: f64,
+    summary: Option<Summary>,
+    paired: Option<PairedDifference>,
+}
+
+/// The comparison's statistics (CPU work: bootstraps and histograms over every episode).
+fn compare_stats(
+    loaded: &[Loaded],
+    bins: usize,
+) -> Result<(bool, Vec<ComparedStats>), cptrl_risk::RiskError> {
+    let seeds = |e: &[EpisodeOutcome]| e.iter().map(|x| x.seed).collect::<Vec<_>>();
+    let base_seeds = seeds(&loaded[0].episodes);
+    let same_seeds = loaded.iter().all(|l| seeds(&l.episodes) == base_seeds);
+    let edges = |m: Metric| {
+        let all = loaded
+            .iter()
+            .flat_map(|l| l.episodes.iter().map(move |x| metric_of(m, x)));
+        let (lo, hi) = all.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+            (a.min(v), b.max(v))
+        });
+        let hi = if hi > lo { hi } else { lo + 1.0 };
+        Bins::Edges(linspace(lo, hi, bins))
+    };
+    let (reward_bins, velocity_bins) = (edges(Metric::Reward), edges(Metric::Velocity));
+    let base_rewards: Vec<f64> = loaded[0].episodes.iter().map(|e| e.reward).collect();
+    let mut out = Vec::with_capacity(loaded.len());
+    for (k, l) in loaded.iter().enumerate() {
+        let values = |m: Metric| {
+            l.episodes
+                .iter()
+                .map(|e| metric_of(m, e))
+                .collect::<Vec<_>>()
+        };
+        let rewards = values(Metric::Reward);
+        let paired_vs_first = match l.paired {
+            Some(p) => Some(p),
+            None if same_seeds && k > 0 => Some(paired_difference(
+                &rewards,
+                &base_rewards,
+                &Bootstrap::default(),
+            )?),
+            None => None,
+        };
+        let summary = match l.summary {
+            Some(s) => s,
+            None => summary_now(&l.episodes, l.full_m)?,
+        };
+        out.push(ComparedStats {
+            summary,
+            paired_vs_first,
+            reward_histogram: bin(&rewards, &reward_bins)?,
+            velocity_histogram: bin(&values(Metric::Velocity), &velocity_bins)?,
+        });
+    }
+    Ok((same_seeds, out))
+}
+
+pub async fn compare(
+    State(s): State<Arc<AppState>>,
+    Query(q): Query<CompareQuery>,
+) -> Result<Json<Comparison>, ApiError> {
+    let ids: Vec<i64> = q
+        .evaluations
+        .split(',')
+        .map(|t| t.trim().parse::<i64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| {
+            ApiError::invalid("evaluations", "a comma-separated list of evaluation ids")
+        })?;
+    if ids.is_empty() || ids.len() > MAX_COMPARED {
+        return Err(ApiError::invalid(
+            "evaluations",
+            format!("compare 1 to {MAX_COMPARED} evaluations, got {}", ids.len()),
+        ));
+    }
+    let bins = q.bins.unwrap_or(30);
+    if !(1..=MAX_BINS).contains(&bins) {
+        return Err(ApiError::invalid(
+            "bins",
+            format!("bins must be in 1..={MAX_BINS}"),
+        ));
+    }
+    let mut rows = Vec::with_capacity(ids.len());
+    for &id in &ids {
+        rows.push(row(&s, id).await?);
+    }
+    // Counted from the rows, before any episode is read.
+    check_bootstrap_budget(&s, &ids, &rows)?;
+    let mut loaded = Vec::with_capacity(ids.len());
+    for (row, &id) in rows.into_iter().zip(&ids) {
+        let episodes = s.library.store().episodes(id).await?;
+        if episodes.is_empty() {
+            return Err(ApiError::invalid(
+                "evaluations",
+                format!("evaluation {id} has no episodes yet"),
+            ));
+        }
+        let full_m = full_progress_m(&s, &row).await?;
+        let summary = s.summaries.summaries.lock().get(&id).copied();
+        let paired = s.summaries.paired.lock().get(&(ids[0], id)).copied();
+        loaded.push(Loaded {
+            row,
+            episodes,
+            full_m,
+            summary,
+            paired,
+        });
+    }
+    let (same_seeds, stats, loaded) = s
+        .compute
+        .run(move || compare_stats(&loaded, bins).map(|(same, st)| (same, st, loaded)))
+        .await?
+        .map_err(|e| ApiError::invalid("evaluations", e.to_string()))?;
+    let base_complete = loaded[0].row.complete;
+    let mut items = Vec::with_capacity(loaded.len());
+    for (l, st) in loaded.into_iter().zip(stats) {
+        if l.row.complete {
+            remember(&s.summaries.summaries, l.row.id, st.summary);
+            if let (Some(p), true) = (st.paired_vs_first, base_complete) {
+                remember(&s.summaries.paired, (ids[0], l.row.id), p);
+            }
+        }
+        items.push(Compared {
+            summary: st.summary,
+            evaluation: view(&s, l.row).await?,
+            paired_vs_first: st.paired_vs_first,
+            reward_histogram: st.reward_histogram,
+            velocity_histogram: st.velocity_histogram,
+        });
+    }
+    Ok(Json(Comparison { same_seeds, items }))
+}

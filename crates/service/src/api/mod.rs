@@ -1,0 +1,580 @@
+//! The HTTP API (`/v1`, JSON, RFC 9457 problem+json errors) and the browser UI's files: the only
+//! module that knows HTTP and JSON shapes. Handlers are thin: they validate, call the library,
+//! the queue or the risk maths, and shape the answer. See `docs/API.md`.
+
+mod compute;
+mod error;
+mod evaluations;
+mod extract;
+mod guard;
+mod jobs;
+mod metrics;
+mod observations;
+mod policies;
+mod ui;
+
+use std::collections::HashMap;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::Duration;
+
+use axum::extract::{FromRequestParts, State};
+use axum::http::request::Parts;
+use axum::http::{StatusCode, header};
+use axum::response::IntoResponse;
+use axum::routing::{MethodRouter, get, post, put};
+use axum::{Json, Router};
+use parking_lot::Mutex;
+use sha2::Digest;
+use tokio_util::sync::CancellationToken;
+
+pub use error::ApiError;
+pub use evaluations::MAX_UNCACHED_EPISODES;
+pub use extract::{ApiJson, ApiPath, ApiQuery};
+pub use observations::MAX_BATCH;
+
+use crate::jobs::{Library, Queue, QueueConfig};
+use cptrl_policy::batch::{BatchConfig, Batcher};
+use cptrl_policy::{EngineKind, Policy};
+use cptrl_risk::report::{RiskReport, RiskRequest, report};
+use cptrl_store::Store;
+
+/// Largest body of a policy upload.
+pub const MAX_BODY_BYTES: usize = 64 << 20;
+/// Largest body of every other route but act, whose limit follows its model's shape.
+pub const SMALL_BODY_BYTES: usize = 1 << 20;
+/// Most bootstrap work one `/v1/risk` request may ask for: samples × resamples (5,000 episodes
+/// at the default 2,000 resamples is 10 M; ~0.5 s of one core at this limit).
+pub const MAX_BOOTSTRAP_DRAWS: usize = 20_000_000;
+/// How long open connections (event streams included, which end at once) get to finish after
+/// a shutdown is asked for.
+pub const DRAIN: Duration = Duration::from_secs(10);
+/// Act bodies decoded at once; more wait (each holds at most one batch of observations).
+const CONCURRENT_ACT_DECODES: usize = 32;
+
+/// How the service runs.
+#[derive(Clone, Debug)]
+pub struct ServiceConfig {
+    pub db: PathBuf,
+    /// Shipped models imported at start-up (top-level `*.onnx`).
+    pub models_dir: PathBuf,
+    pub workers: usize,
+    /// Bearer token for state-changing endpoints; `None` leaves them open (loopback only).
+    pub token: Option<String>,
+    pub engine: EngineKind,
+    /// Seeds sampled actions of requests that bring no seed.
+    pub seed: u64,
+    /// Episodes an evaluation job commits at a time (what a crash can lose at most).
+    pub chunk_episodes: usize,
+    /// How concurrent act requests for one policy are batched.
+    pub batch: BatchConfig,
+    /// `Host` names answered besides the bound address's own (see [`guard::Hosts`]).
+    pub allowed_hosts: Vec<String>,
+}
+
+/// What the handlers share.
+pub struct AppState {
+    pub library: Arc<Library>,
+    pub queue: Arc<Queue>,
+    token: Option<String>,
+    ready: AtomicBool,
+    next_seed: AtomicU64,
+    metrics: Arc<metrics::Metrics>,
+    batch: BatchConfig,
+    batchers: Mutex<HashMap<String, Arc<Batcher>>>,
+    /// CPU work of requests (statistics, comparisons, rendering, replays).
+    compute: compute::Compute,
+    /// Act bodies being decoded.
+    act_decodes: tokio::sync::Semaphore,
+    /// Summaries of complete evaluations, which never change.
+    summaries: evaluations::SummaryCache,
+    /// Cancelled when the service stops: ends event streams and the server's drain.
+    shutdown: CancellationToken,
+    allowed_hosts: Vec<String>,
+}
+
+impl AppState {
+    /// The batcher of a loaded policy's engine, made on first use.
+    fn batcher(&self, policy: &Policy) -> Arc<Batcher> {
+        let mut all = self.batchers.lock();
+        if let Some(b) = all.get(&policy.file.sha256) {
+            return Arc::clone(b);
+        }
+        let metrics = Arc::clone(&self.metrics);
+        let b = Arc::new(Batcher::new(
+            Arc::clone(&policy.engine),
+            self.batch,
+            move |n| metrics.act_batch.observe(n as f64),
+        ));
+        all.insert(policy.file.sha256.clone(), Arc::clone(&b));
+        b
+    }
+}
+
+/// The running service: state, job workers, and the start-up import.
+pub struct Service {
+    pub state: Arc<AppState>,
+    workers: Vec<tokio::task::JoinHandle<()>>,
+    startup: tokio::task::JoinHandle<()>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    #[error(transparent)]
+    Store(#[from] cptrl_store::StoreError),
+    #[error(transparent)]
+    Jobs(#[from] crate::jobs::JobError),
+}
+
+impl Service {
+    /// Opens the database (applying migrations), starts the job workers (resuming orphaned
+    /// jobs), and in the background imports the shipped models and warms each up with one
+    /// inference — `/readyz` says when that is done.
+    pub async fn start(cfg: ServiceConfig) -> Result<Self, ServiceError> {
+        let store = Store::open(&cfg.db).await?;
+        let library = Arc::new(Library::new(store, cfg.engine));
+        let mut work_dir = cfg.db.clone().into_os_string();
+        work_dir.push(".work");
+        let queue = Queue::new(
+            Arc::clone(&library),
+            QueueConfig {
+                workers: cfg.workers,
+                work_dir: work_dir.into(),
+                chunk_episodes: cfg.chunk_episodes,
+            },
+        );
+        let workers = queue.start().await?;
+        let state = Arc::new(AppState {
+            library,
+            queue,
+            token: cfg.token.clone(),
+            ready: AtomicBool::new(false),
+            next_seed: AtomicU64::new(cfg.seed),
+            metrics: Arc::default(),
+            batch: cfg.batch,
+            batchers: Mutex::default(),
+            compute: compute::Compute::new(compute::Compute::default_threads()),
+            act_decodes: tokio::sync::Semaphore::new(CONCURRENT_ACT_DECODES),
+            summaries: evaluations::SummaryCache::default(),
+            shutdown: CancellationToken::new(),
+            allowed_hosts: cfg.allowed_hosts.clone(),
+        });
+        // The one token: when a shutdown is asked for, the workers hear it at once.
+        let (queue, token) = (Arc::clone(&state.queue), state.shutdown.clone());
+        tokio::spawn(async move {
+            token.cancelled().await;
+            queue.stop();
+        });
+        let s = Arc::clone(&state);
+        let startup = tokio::spawn(async move {
+            match warm_up(&s, &cfg.models_dir).await {
+                Ok(()) => s.ready.store(true, Ordering::SeqCst),
+                Err(e) => tracing::error!(
+                    models = %cfg.models_dir.display(),
+                    error = %e,
+                    "start-up import failed"
+                ),
+            }
+        });
+        Ok(Self {
+            state,
+            workers,
+            startup,
+        })
+    }
+
+    /// Waits for the start-up import (tests use it to start from a known state).
+    pub async fn ready(&mut self) {
+        let _ = (&mut self.startup).await;
+    }
+
+    /// Stops the workers (running jobs checkpoint and go back to the queue) and closes the pool.
+    pub async fn shutdown(self) {
+        self.state.shutdown.cancel();
+        self.startup.abort();
+        self.state.queue.shutdown(self.workers).await;
+        self.state.library.store().close().await;
+    }
+}
+
+/// The evaluations every shipped model gets (`models/evaluations.json`), so a fresh service can
+/// compare them without anyone submitting a job.
+#[derive(serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ShippedEvaluations {
+    evaluations: Vec<cptrl_learn::eval::EvalConfig>,
+}
+
+async fn warm_up(s: &AppState, models_dir: &std::path::Path) -> Result<(), ApiError> {
+    let rows = s.library.import_dir(models_dir).await?;
+    let manifest = models_dir.join("evaluations.json");
+    let shipped: Vec<cptrl_learn::eval::EvalConfig> = match std::fs::read(&manifest) {
+        Ok(bytes) => {
+            serde_json::from_slice::<ShippedEvaluations>(&bytes)
+                .map_err(|e| ApiError::invalid("evaluations.json", e.to_string()))?
+                .evaluations
+        }
+        Err(_) => vec![],
+    };
+    for row in &rows {
+        for cfg in &shipped {
+            // Idempotent per (model, settings): a restart queues nothing twice.
+            let settings =
+                serde_json::to_vec(cfg).map_err(|e| ApiError::Internal(e.to_string()))?;
+            let digest = sha2::Sha256::digest(&settings);
+            let key = format!(
+                "shipped:{}:{}",
+                row.id,
+                cptrl_policy::contract::hex(&digest[..8])
+            );
+            let spec = crate::jobs::JobSpec::Evaluate(crate::jobs::EvaluateSpec {
+                policy: row.id.clone(),
+                evaluation: cfg.clone(),
+            });
+            s.queue.submit(spec, Some(&key)).await?;
+        }
+    }
+    for row in rows {
+        let policy = s.library.get(&row.id).await?;
+        tokio::task::spawn_blocking(move || {
+            let obs =
+                vec![0.0f32; policy.file.frames * policy.file.height_px * policy.file.width_px];
+            policy.engine.run(&obs, 1).map(|_| ())
+        })
+        .await
+        .map_err(|e| ApiError::Internal(e.to_string()))?
+        .map_err(|e| ApiError::Internal(e.to_string()))?;
+    }
+    Ok(())
+}
+
+/// Proof that a request carries the service's bearer token (or that none is configured).
+pub struct Authorized;
+
+impl FromRequestParts<Arc<AppState>> for Authorized {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, s: &Arc<AppState>) -> Result<Self, ApiError> {
+        let Some(token) = &s.token else {
+            return Ok(Authorized);
+        };
+        let given = parts
+            .headers
+            .get(header::AUTHORIZATION)
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.strip_prefix("Bearer "));
+        match given {
+            Some(g) if constant_time_eq(g.as_bytes(), token.as_bytes()) => Ok(Authorized),
+            _ => Err(ApiError::Unauthorized),
+        }
+    }
+}
+
+/// Compares without an early exit, so response timing does not leak the token's prefix.
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+async fn risk(
+    State(s): State<Arc<AppState>>,
+    ApiJson(req): ApiJson<RiskRequest>,
+) -> Result<Json<RiskReport>, ApiError> {
+    let draws = req.samples.len().saturating_mul(req.bootstrap.resamples);
+    if draws > MAX_BOOTSTRAP_DRAWS {
+        return Err(ApiError::invalid(
+            "bootstrap.resamples",
+            format!(
+                "samples × bootstrap.resamples must be at most {MAX_BOOTSTRAP_DRAWS}, got {} × {}: lower the resamples",
+                req.samples.len(),
+                req.bootstrap.resamples
+            ),
+        ));
+    }
+    s.compute
+        .run(move || report(&req))
+        .await?
+        .map(Json)
+        .map_err(|e| ApiError::invalid("samples", e.to_string()))
+}
+
+async fn livez() -> &'static str {
+    "ok"
+}
+
+async fn readyz(State(s): State<Arc<AppState>>) -> Result<&'static str, ApiError> {
+    if s.ready.load(Ordering::SeqCst) {
+        Ok("ready")
+    } else {
+        Err(ApiError::Unavailable)
+    }
+}
+
+async fn openapi() -> impl IntoResponse {
+    (
+        StatusCode::OK,
+        [(header::CONTENT_TYPE, "application/json")],
+        include_str!("openapi.json"),
+    )
+}
+
+/// A router that records each route it serves: the router is built from this list, so the
+/// test comparing it with the OpenAPI document compares the router itself.
+struct Routes {
+    router: Router<Arc<AppState>>,
+    table: Vec<(&'static str, &'static [&'static str])>,
+}
+
+impl Routes {
+    fn add(
+        mut self,
+        path: &'static str,
+        methods: &'static [&'static str],
+        route: MethodRouter<Arc<AppState>>,
+    ) -> Self {
+        self.router = self.router.route(path, route);
+        self.table.push((path, methods));
+        self
+    }
+}
+
+fn routes() -> Routes {
+    let upload = axum::extract::DefaultBodyLimit::max(MAX_BODY_BYTES);
+    Routes {
+        router: Router::new(),
+        table: vec![],
+    }
+    .add("/livez", &["get"], get(livez))
+    .add("/readyz", &["get"], get(readyz))
+    .add("/metrics", &["get"], get(metrics::render))
+    .add("/openapi.json", &["get"], get(openapi))
+    .add(
+        "/v1/policies",
+        &["get", "post"],
+        get(policies::list).post(policies::upload).layer(upload),
+    )
+    .add(
+        "/v1/policies/{id}",
+        &["get", "delete"],
+        get(policies::get_one).delete(policies::delete),
+    )
+    .add("/v1/policies/{id}/onnx", &["get"], get(policies::download))
+    // The act body's limit follows the model's shape (`observations::body_limit`).
+    .add(
+        "/v1/policies/{id}/act",
+        &["post"],
+        post(policies::act).layer(axum::extract::DefaultBodyLimit::disable()),
+    )
+    .add(
+        "/v1/policies/{id}/act-scene",
+        &["post"],
+        post(policies::act_scene),
+    )
+    .add("/v1/aliases", &["get"], get(policies::list_aliases))
+    .add(
+        "/v1/aliases/{name}",
+        &["put", "delete"],
+        put(policies::put_alias).delete(policies::delete_alias),
+    )
+    .add(
+        "/v1/jobs",
+        &["get", "post"],
+        get(jobs::list).post(jobs::submit),
+    )
+    .add("/v1/jobs/{id}", &["get"], get(jobs::get_one))
+    .add("/v1/jobs/{id}/cancel", &["post"], post(jobs::cancel))
+    .add("/v1/jobs/{id}/events", &["get"], get(jobs::events))
+    .add("/v1/events", &["get"], get(jobs::all_events))
+    .add("/v1/evaluations", &["get"], get(evaluations::list))
+    .add("/v1/evaluations/{id}", &["get"], get(evaluations::get_one))
+    .add(
+        "/v1/evaluations/{id}/histogram",
+        &["get"],
+        get(evaluations::histogram),
+    )
+    .add(
+        "/v1/evaluations/{id}/episodes",
+        &["get"],
+        get(evaluations::episodes),
+    )
+    .add(
+        "/v1/evaluations/{id}/episodes/{idx}/trajectory",
+        &["get"],
+        get(evaluations::trajectory),
+    )
+    .add("/v1/compare", &["get"], get(evaluations::compare))
+    .add("/v1/risk", &["post"], post(risk))
+    .add("/", &["get"], get(ui::index))
+    .add("/static/app.js", &["get"], get(ui::app_js))
+    .add("/static/style.css", &["get"], get(ui::style_css))
+}
+
+/// Every route the router serves and its methods (lower case), for tests and docs.
+pub fn route_table() -> Vec<(&'static str, &'static [&'static str])> {
+    routes().table
+}
+
+/// The answer to a request that panicked: logged, and a plain 500 problem (the last line of
+/// defence: handlers return errors, they do not panic).
+fn panic_response(cause: Box<dyn std::any::Any + Send + 'static>) -> axum::response::Response {
+    let msg = cause
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| cause.downcast_ref::<String>().cloned())
+        .unwrap_or_default();
+    ApiError::Internal(format!("a request handler panicked: {msg}")).into_response()
+}
+
+/// The API's routes and the UI.
+pub fn router(state: Arc<AppState>) -> Router {
+    let routes = routes()
+        .router
+        .layer(axum::middleware::from_fn_with_state(
+            Arc::clone(&state),
+            metrics::track,
+        ))
+        .with_state(state);
+    defended(routes)
+}
+
+/// The layers every route gets: problem+json for unknown routes and methods, the default body
+/// limit, and a panic turned into a 500 problem (the last line of defence).
+fn defended(routes: Router) -> Router {
+    routes
+        .fallback(|| async { ApiError::NotFound("no such route".into()) })
+        .method_not_allowed_fallback(|| async { ApiError::MethodNotAllowed })
+        .layer(axum::extract::DefaultBodyLimit::max(SMALL_BODY_BYTES))
+        .layer(tower_http::catch_panic::CatchPanicLayer::custom(
+            panic_response,
+        ))
+}
+
+/// A bound server: its address, and a future that serves until `shutdown` resolves.
+pub struct Server {
+    pub local_addr: SocketAddr,
+    listener: tokio::net::TcpListener,
+    router: Router,
+    stop: CancellationToken,
+}
+
+impl Server {
+    /// Binds `addr`; the server answers only `Host` names of that address (and the configured
+    /// `allowed_hosts`) and refuses cross-site writes (`guard`).
+    pub async fn bind(addr: SocketAddr, state: Arc<AppState>) -> std::io::Result<Self> {
+        let listener = tokio::net::TcpListener::bind(addr).await?;
+        let local_addr = listener.local_addr()?;
+        let hosts = Arc::new(guard::Hosts::for_bind(local_addr, &state.allowed_hosts));
+        let stop = state.shutdown.clone();
+        let router = router(state).layer(axum::middleware::from_fn_with_state(
+            hosts,
+            guard::front_door,
+        ));
+        Ok(Self {
+            local_addr,
+            listener,
+            router,
+            stop,
+        })
+    }
+
+    /// Serves until `shutdown` resolves or the service stops: then event streams end, requests
+    /// in flight get [`DRAIN`] to finish, and whatever is still open is dropped.
+    pub async fn run_until_stopped(
+        self,
+        shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+    ) -> std::io::Result<()> {
+        use axum::serve::ListenerExt;
+        // Answers are small and latency-bound: do not let Nagle hold them back.
+        let listener = self.listener.tap_io(|tcp| {
+            let _ = tcp.set_nodelay(true);
+        });
+        let stop = self.stop.clone();
+        let signal = async move {
+            tokio::select! {
+                () = shutdown => {}
+                () = stop.cancelled() => {}
+            }
+            stop.cancel();
+        };
+        let serving = axum::serve(listener, self.router).with_graceful_shutdown(signal);
+        let drained = async {
+            self.stop.cancelled().await;
+            tokio::time::sleep(DRAIN).await;
+        };
+        tokio::select! {
+            r = serving => r,
+            () = drained => {
+                tracing::warn!("connections still open {DRAIN:?} after shutdown: dropping them");
+                Ok(())
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use axum::body::Body;
+    use axum::http::Request;
+    use tower::ServiceExt;
+
+    /// A panicking handler answers a 500 problem and the router keeps serving.
+    #[tokio::test]
+    async fn a_panic_in_a_handler_is_a_500_problem() {
+        let app = defended(Router::new().route(
+            "/boom",
+            get(|| async {
+                let v: Vec<String> = vec![];
+                v[1].clone()
+            }),
+        ));
+        let r = app
+            .clone()
+            .oneshot(Request::get("/boom").body(Body::empty()).unwrap())
+            .await
+            .unwrap();
+        assert_eq!(r.status(), StatusCode::INTERNAL_SERVER_ERROR);
+        assert_eq!(
+            r.headers()[header::CONTENT_TYPE],
+            "application/problem+json"
+        );
+        let r = app
+            .oneshot(Request::get("/nowhere").body(Body::empty()).unwrap())
+            .await
+            .unwrap();
+        assert_eq!(r.status(), StatusCode::NOT_FOUND);
+    }
+
+    /// Constraint violations are 409 in our words: the driver's text (table and column names)
+    /// stays in the log; a job failing on the store shows none either.
+    #[tokio::test]
+    async fn a_database_constraint_violation_is_a_409_without_driver_text() {
+        let pool = sqlx::SqlitePool::connect("sqlite::memory:").await.unwrap();
+        sqlx::query("CREATE TABLE t (k TEXT UNIQUE)")
+            .execute(&pool)
+            .await
+            .unwrap();
+        sqlx::query("INSERT INTO t VALUES ('a')")
+            .execute(&pool)
+            .await
+            .unwrap();
+        let e = sqlx::query("INSERT INTO t VALUES ('a')")
+            .execute(&pool)
+            .await
+            .unwrap_err();
+        let api = ApiError::from(cptrl_store::StoreError::Db(e));
+        assert!(matches!(api, ApiError::Conflict(_)), "{api:?}");
+        let r = api.into_response();
+        assert_eq!(r.status(), StatusCode::CONFLICT);
+        let body = axum::body::to_bytes(r.into_body(), 1 << 16).await.unwrap();
+        let text = String::from_utf8_lossy(&body);
+        assert!(!text.contains("UNIQUE") && !text.contains("t.k"), "{text}");
+        let e = sqlx::query("INSERT INTO nowhere VALUES (1)")
+            .execute(&pool)
+            .await
+            .unwrap_err();
+        let job = crate::jobs::JobError::Store(cptrl_store::StoreError::Db(e));
+        assert!(!job.public_message().contains("nowhere"));
+    }
+}

@@ -1,0 +1,240 @@
+//! Decoding an act request's body straight into the engine's `f32` buffer: compact base64 (`f32`
+//! little-endian or `u8` scaled by 1/255) with an explicit shape, or plain nested JSON arrays
+//! (`[C][H][W]` for one observation, `[N][C][H][W]` for a batch).
+//!
+//! The body is parsed as it arrives (never held whole), against the model's shape: every array's
+//! length and every value's range is checked as it is read, so a request is refused at the first
+//! value past what `N ≤ MAX_BATCH` observations can hold, and memory is the decoded batch at most
+//! (plus, for base64, the encoded string). A request is complete and valid before it can join a
+//! dynamic batch, so one bad request cannot fail the others.
+
+use std::cell::RefCell;
+use std::fmt;
+use std::io::{self, Read};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use axum::body::Body;
+use serde::de::{self, DeserializeSeed, MapAccess, SeqAccess, Visitor};
+use tokio_stream::StreamExt;
+
+mod encoded;
+mod nested;
+#[cfg(test)]
+mod tests;
+
+use encoded::decode_encoded;
+use nested::{Level, Nested};
+
+use super::ApiError;
+use cptrl_policy::ActionMode;
+
+/// At most this many observations per request.
+pub const MAX_BATCH: usize = 256;
+/// JSON bytes allowed per value of nested arrays: the longest shortest round-trip form of an
+/// `f64` in [0, 1] (`0.0039215688593685627`, 21 bytes — what numpy's `tolist()` of `f32` data
+/// gives) and a separator with a space.
+const NESTED_BYTES_PER_VALUE: usize = 24;
+/// Room for the rest of the request (field names, mode, seed, whitespace).
+const BODY_OVERHEAD_BYTES: usize = 64 << 10;
+/// A body that sends nothing for this long is dropped.
+const BODY_IDLE: Duration = Duration::from_secs(30);
+
+/// The largest act body for observations of shape `chw`: what `MAX_BATCH` of them take in the
+/// widest encoding (nested JSON). `None` when the shape's size overflows.
+pub fn body_limit(chw: [usize; 3]) -> Option<usize> {
+    let per = chw.iter().try_fold(1usize, |a, &d| a.checked_mul(d))?;
+    let nested = per.checked_mul(MAX_BATCH * NESTED_BYTES_PER_VALUE)?;
+    nested.checked_add(BODY_OVERHEAD_BYTES)
+}
+
+/// A decoded act request.
+#[derive(Debug)]
+pub struct ActBody {
+    /// `n × C × H × W` values in [0, 1].
+    pub obs: Vec<f32>,
+    pub n: usize,
+    pub mode: ActionMode,
+    pub seed: Option<u64>,
+}
+
+/// Reads and decodes an act body of at most `limit` bytes off the async runtime (the parse is
+/// CPU work, and the bytes are pulled from the connection as the parser needs them).
+pub async fn read_act(body: Body, limit: usize, chw: [usize; 3]) -> Result<ActBody, ApiError> {
+    let over = Arc::new(AtomicBool::new(false));
+    let stream = body.into_data_stream().timeout(BODY_IDLE).map(|r| match r {
+        Ok(chunk) => chunk.map_err(io::Error::other),
+        Err(_) => Err(io::Error::new(io::ErrorKind::TimedOut, "the body stalled")),
+    });
+    let reader =
+        tokio_util::io::SyncIoBridge::new(tokio_util::io::StreamReader::new(Box::pin(stream)));
+    let flag = Arc::clone(&over);
+    let decoded = tokio::task::spawn_blocking(move || {
+        let capped = Capped {
+            inner: io::BufReader::with_capacity(64 << 10, reader),
+            left: limit as u64,
+            over: flag,
+        };
+        decode_act(capped, chw)
+    })
+    .await
+    .map_err(|e| ApiError::Internal(format!("act decoder: {e}")))?;
+    match decoded {
+        Err(_) if over.load(Ordering::SeqCst) => Err(ApiError::TooLarge),
+        other => other,
+    }
+}
+
+/// A reader that fails once more than `left` bytes are asked of it.
+struct Capped<R> {
+    inner: R,
+    left: u64,
+    over: Arc<AtomicBool>,
+}
+
+impl<R: Read> Read for Capped<R> {
+    fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
+        let n = self.inner.read(buf)?;
+        if n as u64 > self.left {
+            self.over.store(true, Ordering::SeqCst);
+            return Err(io::Error::other("the body is over this route's limit"));
+        }
+        self.left -= n as u64;
+        Ok(n)
+    }
+}
+
+/// Decodes an act request from `reader` for observations of shape `chw`.
+pub fn decode_act(reader: impl Read, chw: [usize; 3]) -> Result<ActBody, ApiError> {
+    let slot = RefCell::new(None);
+    let mut de = serde_json::Deserializer::from_reader(reader);
+    let parsed = ActSeed { chw, slot: &slot }
+        .deserialize(&mut de)
+        .and_then(|body| de.end().map(|()| body));
+    match (parsed, slot.into_inner()) {
+        (_, Some(e)) => Err(e),
+        (Ok(body), None) => Ok(body),
+        (Err(e), None) => Err(match e.classify() {
+            serde_json::error::Category::Data => ApiError::invalid("body", e.to_string()),
+            _ => ApiError::Body(e.to_string()),
+        }),
+    }
+}
+
+type Slot<'a> = &'a RefCell<Option<ApiError>>;
+
+/// Records the precise error (field and reason) and hands serde an error that stops the parse.
+fn fail<E: de::Error>(slot: Slot<'_>, field: &str, detail: impl fmt::Display) -> E {
+    let mut s = slot.borrow_mut();
+    if s.is_none() {
+        *s = Some(ApiError::invalid(field, detail.to_string()));
+    }
+    E::custom(format!("{field}: {detail}"))
+}
+
+struct ActSeed<'a> {
+    chw: [usize; 3],
+    slot: Slot<'a>,
+}
+
+impl<'de> DeserializeSeed<'de> for ActSeed<'_> {
+    type Value = ActBody;
+    fn deserialize<D: de::Deserializer<'de>>(self, d: D) -> Result<ActBody, D::Error> {
+        d.deserialize_map(self)
+    }
+}
+
+impl<'de> Visitor<'de> for ActSeed<'_> {
+    type Value = ActBody;
+
+    fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+        f.write_str("an object with `observations` (and optionally `mode`, `seed`)")
+    }
+
+    fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<ActBody, A::Error> {
+        let slot = self.slot;
+        let (mut obs, mut mode, mut seed) = (None, None, None);
+        while let Some(key) = map.next_key::<String>()? {
+            match key.as_str() {
+                "observations" if obs.is_none() => {
+                    obs = Some(map.next_value_seed(ObsSeed {
+                        chw: self.chw,
+                        slot,
+                    })?);
+                }
+                "mode" if mode.is_none() => {
+                    mode = Some(
+                        map.next_value::<ActionMode>()
+                            .map_err(|e| fail::<A::Error>(slot, "mode", e))?,
+                    );
+                }
+                "seed" if seed.is_none() => {
+                    seed = Some(
+                        map.next_value::<Option<u64>>()
+                            .map_err(|e| fail::<A::Error>(slot, "seed", e))?,
+                    );
+                }
+                "observations" | "mode" | "seed" => {
+                    return Err(fail(slot, &key, "given twice"));
+                }
+                other => {
+                    return Err(fail(
+                        slot,
+                        other,
+                        "unknown field: an act request has `observations`, `mode` and `seed`",
+                    ));
+                }
+            }
+        }
+        let (obs, n) = obs.ok_or_else(|| fail(slot, "observations", "required"))?;
+        Ok(ActBody {
+            obs,
+            n,
+            mode: mode.unwrap_or_default(),
+            seed: seed.flatten(),
+        })
+    }
+}
+
+/// The `observations` value: nested arrays or an encoded object.
+struct ObsSeed<'a> {
+    chw: [usize; 3],
+    slot: Slot<'a>,
+}
+
+impl<'de> DeserializeSeed<'de> for ObsSeed<'_> {
+    type Value = (Vec<f32>, usize);
+    fn deserialize<D: de::Deserializer<'de>>(self, d: D) -> Result<Self::Value, D::Error> {
+        d.deserialize_any(self)
+    }
+}
+
+impl<'de> Visitor<'de> for ObsSeed<'_> {
+    type Value = (Vec<f32>, usize);
+
+    fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+        f.write_str("nested arrays [C][H][W] or [N][C][H][W], or {encoding, shape, data}")
+    }
+
+    fn visit_seq<A: SeqAccess<'de>>(self, seq: A) -> Result<Self::Value, A::Error> {
+        let mut nested = Nested {
+            chw: self.chw,
+            rank: None,
+            n: 0,
+            out: Vec::new(),
+            slot: self.slot,
+        };
+        Level {
+            st: &mut nested,
+            depth: 0,
+        }
+        .visit_seq(seq)?;
+        let n = if nested.rank == Some(4) { nested.n } else { 1 };
+        Ok((nested.out, n))
+    }
+
+    fn visit_map<A: MapAccess<'de>>(self, map: A) -> Result<Self::Value, A::Error> {
+        decode_encoded(map, self.chw, self.slot)
+    }
+}

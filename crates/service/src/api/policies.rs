@@ -1,0 +1,481 @@
+//! Policies: upload, list, inspect, download, delete, aliases, and acting — on posted
+//! observations or on posted scenes that the server renders as training did.
+
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+
+use axum::Json;
+use axum::body::{Body, Bytes};
+use axum::extract::State;
+use axum::http::{HeaderMap, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::extract::{body_rejection, require_content_type};
+use super::observations::{body_limit, read_act};
+use super::{ApiError, ApiJson, ApiPath as Path, ApiQuery as Query, AppState, Authorized};
+use cptrl_policy::head::{select, softmax};
+use cptrl_policy::{ActionMode, Policy};
+use cptrl_sim::{Disc, SceneState, Vec2, observe_scenes};
+use cptrl_store::{AliasRow, PolicyQuery, PolicyRow};
+
+/// A policy as the API shows it.
+#[derive(Serialize)]
+pub struct PolicyView {
+    #[serde(flatten)]
+    row: PolicyRow,
+    aliases: Vec<String>,
+    #[serde(flatten)]
+    description: serde_json::Value,
+}
+
+async fn view(s: &AppState, row: PolicyRow) -> Result<PolicyView, ApiError> {
+    let aliases = s.library.store().aliases().await?;
+    view_with(row, &aliases)
+}
+
+/// The view of `row` given every alias (read once per request, however many policies it shows).
+fn view_with(row: PolicyRow, all_aliases: &[AliasRow]) -> Result<PolicyView, ApiError> {
+    let aliases = all_aliases
+        .iter()
+        .filter(|a| a.policy_id == row.id)
+        .map(|a| a.name.clone())
+        .collect();
+    let description =
+        serde_json::from_str(&row.info).map_err(|e| ApiError::Internal(e.to_string()))?;
+    Ok(PolicyView {
+        row,
+        aliases,
+        description,
+    })
+}
+
+async fn row_of(s: &AppState, id_or_alias: &str) -> Result<PolicyRow, ApiError> {
+    let id = s.library.resolve(id_or_alias).await?;
+    s.library
+        .store()
+        .policy(&id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound(format!("no policy {id:?}")))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ListQuery {
+    /// Cursor from the previous page's `next`.
+    after: Option<i64>,
+    limit: Option<i64>,
+    /// Stage 2 objective label (`AVG`, `CPT`, `CVaR_0.25`).
+    objective: Option<String>,
+    /// Parent policy id.
+    parent: Option<String>,
+}
+
+pub const MAX_PAGE: i64 = 200;
+
+/// A page size: 50 unless asked, at most [`MAX_PAGE`].
+pub fn page_limit(limit: Option<i64>) -> Result<i64, ApiError> {
+    let limit = limit.unwrap_or(50);
+    if !(1..=MAX_PAGE).contains(&limit) {
+        return Err(ApiError::invalid(
+            "limit",
+            format!("limit must be in 1..={MAX_PAGE}, got {limit}"),
+        ));
+    }
+    Ok(limit)
+}
+
+#[derive(Serialize)]
+pub struct Page<T> {
+    pub items: Vec<T>,
+    /// Pass as `after` (policies) or `before` (jobs) for the next page; absent on the last.
+    pub next: Option<i64>,
+}
+
+pub async fn list(
+    State(s): State<Arc<AppState>>,
+    Query(q): Query<ListQuery>,
+) -> Result<Json<Page<PolicyView>>, ApiError> {
+    let limit = page_limit(q.limit)?;
+    let rows = s
+        .library
+        .store()
+        .list_policies(&PolicyQuery {
+            after: q.after.unwrap_or(0),
+            limit: limit + 1,
+            objective: q.objective,
+            parent_id: q.parent,
+        })
+        .await?;
+    let more = rows.len() as i64 > limit;
+    let aliases = s.library.store().aliases().await?;
+    let items = rows
+        .into_iter()
+        .take(limit as usize)
+        .map(|r| view_with(r, &aliases))
+        .collect::<Result<Vec<_>, _>>()?;
+    let next = more.then(|| items.last().map(|v| v.row.seq)).flatten();
+    Ok(Json(Page { items, next }))
+}
+
+pub async fn get_one(
+    State(s): State<Arc<AppState>>,
+    Path(id): Path<String>,
+) -> Result<Json<PolicyView>, ApiError> {
+    let row = row_of(&s, &id).await?;
+    Ok(Json(view(&s, row).await?))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UploadQuery {
+    name: Option<String>,
+}
+
+/// `POST /v1/policies` with the ONNX file as the body: 201 when new, 200 when the same bytes
+/// were uploaded before (the SHA-256 is the identity).
+pub async fn upload(
+    _: Authorized,
+    State(s): State<Arc<AppState>>,
+    Query(q): Query<UploadQuery>,
+    headers: HeaderMap,
+    body: Result<Bytes, axum::extract::rejection::BytesRejection>,
+) -> Result<Response, ApiError> {
+    require_content_type(&headers, &["application/octet-stream"])?;
+    let body = body.map_err(body_rejection)?;
+    if body.is_empty() {
+        return Err(ApiError::invalid("body", "the body must be an ONNX file"));
+    }
+    let name = q.name.unwrap_or_else(|| "uploaded".into());
+    if name.is_empty() || name.chars().count() > 200 {
+        return Err(ApiError::invalid(
+            "name",
+            "name must be 1 to 200 characters",
+        ));
+    }
+    let (row, created) = s.library.import(body.to_vec(), &name, None).await?;
+    let location = format!("/v1/policies/{}", row.id);
+    let status = if created {
+        StatusCode::CREATED
+    } else {
+        StatusCode::OK
+    };
+    let v = view(&s, row).await?;
+    Ok((status, [(header::LOCATION, location)], Json(v)).into_response())
+}
+
+pub async fn download(
+    State(s): State<Arc<AppState>>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let row = row_of(&s, &id).await?;
+    let bytes = s
+        .library
+        .store()
+        .policy_onnx(&row.id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound(format!("no policy {id:?}")))?;
+    let disposition = format!("attachment; filename=\"{}.onnx\"", &row.id[..16]);
+    Ok((
+        [
+            (header::CONTENT_TYPE, "application/octet-stream".to_string()),
+            (header::CONTENT_DISPOSITION, disposition),
+        ],
+        bytes,
+    )
+        .into_response())
+}
+
+pub async fn delete(
+    _: Authorized,
+    State(s): State<Arc<AppState>>,
+    Path(id): Path<String>,
+) -> Result<StatusCode, ApiError> {
+    s.library.store().delete_policy(&id).await?;
+    s.library.forget(&id);
+    Ok(StatusCode::NO_CONTENT)
+}
+
+pub async fn list_aliases(State(s): State<Arc<AppState>>) -> Result<Json<Vec<AliasRow>>, ApiError> {
+    Ok(Json(s.library.store().aliases().await?))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AliasBody {
+    /// Policy id, or another alias (resolved now).
+    policy: String,
+}
+
+fn check_alias(name: &str) -> Result<(), ApiError> {
+    let ok_chars = name
+        .bytes()
+        .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-' || b == b'_');
+    let looks_like_id = name.len() == 64 && name.bytes().all(|b| b.is_ascii_hexdigit());
+    if name.is_empty() || name.len() > 64 || !ok_chars || looks_like_id {
+        return Err(ApiError::invalid(
+            "name",
+            "an alias is 1 to 64 characters of a-z, 0-9, '-' and '_', and not a 64-digit hex id",
+        ));
+    }
+    Ok(())
+}
+
+pub async fn put_alias(
+    _: Authorized,
+    State(s): State<Arc<AppState>>,
+    Path(name): Path<String>,
+    ApiJson(body): ApiJson<AliasBody>,
+) -> Result<Json<AliasRow>, ApiError> {
+    check_alias(&name)?;
+    let id = s
+        .library
+        .resolve(&body.policy)
+        .await
+        .map_err(|e| ApiError::invalid("policy", e.to_string()))?;
+    Ok(Json(s.library.store().set_alias(&name, &id).await?))
+}
+
+pub async fn delete_alias(
+    _: Authorized,
+    State(s): State<Arc<AppState>>,
+    Path(name): Path<String>,
+) -> Result<StatusCode, ApiError> {
+    if s.library.store().delete_alias(&name).await? {
+        Ok(StatusCode::NO_CONTENT)
+    } else {
+        Err(ApiError::NotFound(format!("no alias {name:?}")))
+    }
+}
+
+#[derive(Serialize)]
+pub struct ActOutput {
+    action: usize,
+    /// The action's velocity (m/s): in the observation frame for `act` (goal up), in the world
+    /// frame for `act-scene`.
+    velocity_mps: [f64; 2],
+    probabilities: Vec<f32>,
+    value: f32,
+}
+
+#[derive(Serialize)]
+pub struct ActResponse {
+    policy: String,
+    mode: ActionMode,
+    seed: u64,
+    actions: Vec<ActOutput>,
+}
+
+/// Runs `n` observations through `policy` and picks actions; `to_world` maps an observation-frame
+/// velocity to the answer's frame.
+async fn decide(
+    s: &AppState,
+    policy: Arc<Policy>,
+    obs: Vec<f32>,
+    n: usize,
+    mode: ActionMode,
+    seed: Option<u64>,
+    to_world: impl Fn(Vec2) -> Vec2,
+) -> Result<ActResponse, ApiError> {
+    let seed = seed.unwrap_or_else(|| s.next_seed.fetch_add(1, Ordering::Relaxed));
+    let out = s
+        .batcher(&policy)
+        .run(obs, n)
+        .await
+        .map_err(|e| ApiError::Internal(e.to_string()))?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let f = policy.file.features;
+    let actions = (0..n)
+        .map(|k| {
+            // The head runs in nalgebra, like Stage 2's rollouts, so served actions equal them.
+            let logits = policy.head.logits(&out.features[k * f..(k + 1) * f]);
+            let action = select(&logits, mode, &mut rng);
+            let v = policy
+                .file
+                .scenario
+                .actions
+                .velocity_mps(action)
+                .unwrap_or_default();
+            let w = to_world(v);
+            ActOutput {
+                action,
+                velocity_mps: [w.x, w.y],
+                probabilities: softmax(&logits),
+                value: out.value[k],
+            }
+        })
+        .collect();
+    Ok(ActResponse {
+        policy: policy.file.sha256.clone(),
+        mode,
+        seed,
+        actions,
+    })
+}
+
+/// `POST /v1/policies/{id}/act`: the body is decoded as it arrives, against the model's
+/// shape, and refused at the first value past a full batch (`observations`).
+pub async fn act(
+    State(s): State<Arc<AppState>>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    body: Body,
+) -> Result<Json<ActResponse>, ApiError> {
+    require_content_type(&headers, &["application/json"])?;
+    let id = s.library.resolve(&id).await?;
+    let policy = s.library.get(&id).await?;
+    let f = &policy.file;
+    let chw = [f.frames, f.height_px, f.width_px];
+    let limit = body_limit(chw).ok_or(ApiError::TooLarge)?;
+    let declared = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    if declared.is_some_and(|n| n > limit as u64) {
+        return Err(ApiError::TooLarge);
+    }
+    let permit = s
+        .act_decodes
+        .acquire()
+        .await
+        .map_err(|_| ApiError::Unavailable)?;
+    let req = read_act(body, limit, chw).await?;
+    drop(permit);
+    Ok(Json(
+        decide(&s, policy, req.obs, req.n, req.mode, req.seed, |v| v).await?,
+    ))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SceneInput {
+    /// Robot centre (m, world frame).
+    robot: [f64; 2],
+    goal: [f64; 2],
+    /// Pedestrian centres (m).
+    #[serde(default)]
+    pedestrians: Vec<[f64; 2]>,
+    /// Pedestrian radii (m): one for all, or one per pedestrian; default the scenario's.
+    #[serde(default)]
+    radii_m: Vec<f64>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActSceneRequest {
+    /// The last 1 to `frames` scene states, oldest first.
+    scenes: Vec<SceneInput>,
+    /// The episode's start (m): needed by arena-centred models, whose frame is fixed by the
+    /// start–goal direction.
+    start: Option<[f64; 2]>,
+    #[serde(default)]
+    mode: ActionMode,
+    seed: Option<u64>,
+}
+
+/// Most pedestrians in one posted scene.
+pub const MAX_SCENE_PEDS: usize = 256;
+/// Largest pedestrian radius in a posted scene (m): a person, generously.
+pub const MAX_RADIUS_M: f64 = 2.0;
+
+pub async fn act_scene(
+    State(s): State<Arc<AppState>>,
+    Path(id): Path<String>,
+    ApiJson(req): ApiJson<ActSceneRequest>,
+) -> Result<Json<ActResponse>, ApiError> {
+    let id = s.library.resolve(&id).await?;
+    let policy = s.library.get(&id).await?;
+    let scenario = &policy.file.scenario;
+    let frames = policy.file.frames;
+    if req.scenes.is_empty() || req.scenes.len() > frames {
+        return Err(ApiError::invalid(
+            "scenes",
+            format!(
+                "give 1 to {frames} scenes (the model stacks {frames} frames), got {}",
+                req.scenes.len()
+            ),
+        ));
+    }
+    let mut states = Vec::with_capacity(req.scenes.len());
+    for (k, sc) in req.scenes.iter().enumerate() {
+        let field = |f: &str| format!("scenes[{k}].{f}");
+        let n = sc.pedestrians.len();
+        if n > MAX_SCENE_PEDS {
+            return Err(ApiError::invalid(
+                field("pedestrians"),
+                format!("at most {MAX_SCENE_PEDS} pedestrians, got {n}"),
+            ));
+        }
+        if !(sc.radii_m.is_empty() || sc.radii_m.len() == 1 || sc.radii_m.len() == n) {
+            return Err(ApiError::invalid(
+                field("radii_m"),
+                format!(
+                    "give no radius, one, or one per pedestrian ({n}), got {}",
+                    sc.radii_m.len()
+                ),
+            ));
+        }
+        let finite = |p: &[f64]| p.iter().all(|x| x.is_finite() && x.abs() <= 1e6);
+        if !finite(&sc.robot) || !finite(&sc.goal) || !sc.pedestrians.iter().all(|p| finite(p)) {
+            return Err(ApiError::invalid(
+                field("robot"),
+                "positions must be finite metres within ±1e6",
+            ));
+        }
+        if !sc
+            .radii_m
+            .iter()
+            .all(|r| r.is_finite() && *r > 0.0 && *r <= MAX_RADIUS_M)
+        {
+            return Err(ApiError::invalid(
+                field("radii_m"),
+                format!("radii must be in (0, {MAX_RADIUS_M}] m"),
+            ));
+        }
+        let radius = |i: usize| match sc.radii_m.len() {
+            0 => scenario.ped_radius_m,
+            1 => sc.radii_m[0],
+            _ => sc.radii_m[i],
+        };
+        states.push(SceneState {
+            robot: Vec2::new(sc.robot[0], sc.robot[1]),
+            goal: Vec2::new(sc.goal[0], sc.goal[1]),
+            peds: sc
+                .pedestrians
+                .iter()
+                .enumerate()
+                .map(|(i, p)| Disc {
+                    centre: Vec2::new(p[0], p[1]),
+                    radius_m: radius(i),
+                })
+                .collect(),
+        });
+    }
+    let start = req.start.map(|p| Vec2::new(p[0], p[1]));
+    if start.is_some_and(|p| {
+        !(p.x.is_finite() && p.y.is_finite() && p.x.abs() <= 1e6 && p.y.abs() <= 1e6)
+    }) {
+        return Err(ApiError::invalid(
+            "start",
+            "positions must be finite metres within ±1e6",
+        ));
+    }
+    let rendering = Arc::clone(&policy);
+    let (obs, frame) = s
+        .compute
+        .run(move || {
+            let scenario = &rendering.file.scenario;
+            let mut obs = vec![0.0f32; scenario.observation.len()];
+            observe_scenes(scenario, start, &states, &mut obs).map(|frame| (obs, frame))
+        })
+        .await?
+        .map_err(|e| ApiError::invalid("start", e.to_string()))?;
+    Ok(Json(
+        decide(&s, policy, obs, 1, req.mode, req.seed, move |v| {
+            frame.dir_to_world(v)
+        })
+        .await?,
+    ))
+}

@@ -1,0 +1,301 @@
+//! Executing one job on a blocking thread: the store is reached through the runtime's handle,
+//! progress is throttled, and every piece of finished work is committed before the next starts.
+
+use std::ops::Range;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+use serde_json::{Value, json};
+use tokio::runtime::Handle;
+
+use super::{
+    Control, EvaluateSpec, JobError, JobSpec, LibraryError, ProgressDetail, Queue, ReproduceSpec,
+    Stage2Spec, TrainSpec,
+};
+use cptrl_learn::eval::{EpisodeJob, EvalConfig, rollout};
+use cptrl_learn::experiment::{self, eval_path};
+use cptrl_learn::train::{ppo, stage2};
+use cptrl_policy::Policy;
+use cptrl_sim::EpisodeOutcome;
+use cptrl_store::JobRow;
+
+/// Progress is written at most this often (the heartbeat rides on it).
+const REPORT_EVERY: Duration = Duration::from_millis(500);
+
+pub(super) struct Ctx {
+    queue: Arc<Queue>,
+    job: JobRow,
+    control: Arc<Control>,
+    handle: Handle,
+    started: Instant,
+    start_fraction: f64,
+    last_report: Option<Instant>,
+}
+
+impl Ctx {
+    pub(super) fn new(queue: Arc<Queue>, job: JobRow, control: Arc<Control>) -> Self {
+        Self {
+            start_fraction: job.progress,
+            queue,
+            job,
+            control,
+            handle: Handle::current(),
+            started: Instant::now(),
+            last_report: None,
+        }
+    }
+
+    fn block<F: Future>(&self, f: F) -> F::Output {
+        self.handle.block_on(f)
+    }
+
+    fn checkpoint_path(&self, what: &str) -> PathBuf {
+        self.queue
+            .cfg
+            .work_dir
+            .join(format!("job-{}.{what}.json", self.job.id))
+    }
+
+    /// Reports `fraction` of the whole job; `force` bypasses the throttle (phase ends).
+    fn progress(&mut self, fraction: f64, mut detail: ProgressDetail, force: bool) {
+        if !force && self.last_report.is_some_and(|t| t.elapsed() < REPORT_EVERY) {
+            return;
+        }
+        self.last_report = Some(Instant::now());
+        let gained = fraction - self.start_fraction;
+        if gained > 1e-9 {
+            let elapsed = self.started.elapsed().as_secs_f64();
+            detail.eta_s = Some(elapsed / gained * (1.0 - fraction).max(0.0));
+        }
+        // Plain data: serialising it cannot fail, and if it ever did the report is skipped.
+        let Ok(text) = serde_json::to_string(&detail) else {
+            return;
+        };
+        match self.block(
+            self.queue
+                .library
+                .store()
+                .set_progress(self.job.id, fraction, &text),
+        ) {
+            Ok(true) => self.control.stop.store(true, Ordering::SeqCst),
+            Ok(false) => {}
+            Err(e) => tracing::warn!(job = self.job.id, error = %e, "recording progress"),
+        }
+        self.job.progress = fraction;
+        self.job.progress_detail = Some(text);
+        self.queue.emit(&self.job);
+    }
+
+    fn stopped(&self) -> bool {
+        self.control.stop.load(Ordering::SeqCst)
+    }
+}
+
+pub(super) fn execute(mut ctx: Ctx) -> Result<Value, JobError> {
+    let spec: JobSpec = serde_json::from_str(&ctx.job.params)
+        .map_err(JobError::params("the job's stored parameters"))?;
+    match spec {
+        JobSpec::Evaluate(s) => evaluate(&mut ctx, &s),
+        JobSpec::Stage2(s) => retrain(&mut ctx, &s),
+        JobSpec::Train(s) => train(&mut ctx, &s),
+        JobSpec::Reproduce(s) => reproduce(&mut ctx, &s),
+    }
+}
+
+fn load(ctx: &Ctx, id: &str) -> Result<Arc<Policy>, JobError> {
+    Ok(ctx.block(ctx.queue.library.get(id))?)
+}
+
+fn evaluate(ctx: &mut Ctx, s: &EvaluateSpec) -> Result<Value, JobError> {
+    let policy = load(ctx, &s.policy)?;
+    let id = evaluate_into(ctx, &policy, &s.evaluation, 0.0..1.0)?;
+    Ok(json!({ "evaluation": id }))
+}
+
+/// Runs (or resumes) the job's evaluation of `policy`, committing `chunk_episodes` at a time;
+/// its progress spans `span` of the job's.
+fn evaluate_into(
+    ctx: &mut Ctx,
+    policy: &Policy,
+    cfg: &EvalConfig,
+    span: Range<f64>,
+) -> Result<i64, JobError> {
+    let store = ctx.queue.library.store().clone();
+    let config =
+        serde_json::to_string(cfg).map_err(JobError::params("the evaluation's settings"))?;
+    let row = ctx.block(store.evaluation_for_job(
+        ctx.job.id,
+        &policy.file.sha256,
+        &config,
+        cfg.episodes as i64,
+    ))?;
+    let roll = rollout(policy, cfg);
+    let seeds: Vec<u64> = cfg.seeds().collect();
+    let total = seeds.len();
+    let mut done = row.episodes_done as usize;
+    let control = Arc::clone(&ctx.control);
+    let chunk = ctx.queue.cfg.chunk_episodes.max(1);
+    while done < total {
+        let jobs: Vec<EpisodeJob> = seeds[done..(done + chunk).min(total)]
+            .iter()
+            .map(|&seed| EpisodeJob { head: 0, seed })
+            .collect();
+        let outcomes = roll.run(
+            std::slice::from_ref(&policy.head),
+            &jobs,
+            &control.stop,
+            |_| {},
+        )?;
+        ctx.block(store.append_episodes(row.id, done as i64, &outcomes))?;
+        ctx.queue
+            .metrics
+            .episodes_simulated
+            .fetch_add(outcomes.len() as u64, Ordering::Relaxed);
+        done += outcomes.len();
+        let f = span.start + (span.end - span.start) * done as f64 / total as f64;
+        let detail = ProgressDetail {
+            phase: "evaluate".into(),
+            done: done as u64,
+            total: total as u64,
+            eta_s: None,
+            metric: None,
+        };
+        ctx.progress(f, detail, done == total);
+    }
+    ctx.block(store.complete_evaluation(row.id))?;
+    Ok(row.id)
+}
+
+/// Stage 2 up to 80 % of the job, then the evaluation of the result.
+fn retrain(ctx: &mut Ctx, s: &Stage2Spec) -> Result<Value, JobError> {
+    const TRAIN_SHARE: f64 = 0.8;
+    let parent = load(ctx, &s.policy)?;
+    let path = ctx.checkpoint_path("stage2");
+    let control = Arc::clone(&ctx.control);
+    let run = stage2::run(&parent, &s.stage2, Some(&path), &control.stop, |p| {
+        let detail = ProgressDetail {
+            phase: "stage2".into(),
+            done: p.update,
+            total: p.updates,
+            eta_s: None,
+            metric: Some(p.point.objective),
+        };
+        ctx.progress(
+            TRAIN_SHARE * p.update as f64 / p.updates as f64,
+            detail,
+            p.update == p.updates,
+        );
+    })?;
+    let bytes = stage2::export(&parent, &run)?;
+    let parent_row = ctx.block(ctx.queue.library.store().policy(&parent.file.sha256))?;
+    let name = format!(
+        "{} · {}",
+        parent_row.map_or_else(|| parent.file.sha256[..12].to_string(), |r| r.name),
+        s.stage2.objective.label()
+    );
+    let (row, _) = ctx.block(ctx.queue.library.import(bytes, &name, Some(ctx.job.id)))?;
+    let child = load(ctx, &row.id)?;
+    let evaluation = evaluate_into(ctx, &child, &s.evaluation, TRAIN_SHARE..1.0)?;
+    Ok(json!({ "policy": row.id, "evaluation": evaluation, "curve": run.curve }))
+}
+
+fn train(ctx: &mut Ctx, s: &TrainSpec) -> Result<Value, JobError> {
+    let path = ctx.checkpoint_path("ppo");
+    let control = Arc::clone(&ctx.control);
+    let run = ppo::train(&s.ppo, Some(&path), 5, &control.stop, |p| {
+        let detail = ProgressDetail {
+            phase: "train".into(),
+            done: p.update,
+            total: p.updates,
+            eta_s: None,
+            metric: p.point.mean_reward,
+        };
+        ctx.progress(p.update as f64 / p.updates as f64, detail, false);
+    })?;
+    // PPO stops after a checkpointed update when asked to; the job is then not finished.
+    if ctx.stopped() {
+        return Err(JobError::Stopped);
+    }
+    let bytes = ppo::export_run(&run)?;
+    let name = format!("stage1-{:?}-job{}", s.ppo.preset, ctx.job.id).to_lowercase();
+    let (row, _) = ctx.block(ctx.queue.library.import(bytes, &name, Some(ctx.job.id)))?;
+    Ok(json!({ "policy": row.id, "curve": run.curve }))
+}
+
+/// The experiment in the job's folder (resumable per artefact), then its models and test
+/// evaluations into the store, so the compare page shows it.
+fn reproduce(ctx: &mut Ctx, s: &ReproduceSpec) -> Result<Value, JobError> {
+    let out = ctx
+        .queue
+        .cfg
+        .work_dir
+        .join(format!("job-{}-reproduce", ctx.job.id));
+    let io = |path: &std::path::Path| {
+        let path = path.display().to_string();
+        move |cause: std::io::Error| JobError::Library(LibraryError::Io { path, cause })
+    };
+    std::fs::create_dir_all(&out).map_err(io(&out))?;
+    let store = ctx.queue.library.store().clone();
+    let given = match &s.stage1 {
+        Some(id) => {
+            let bytes = ctx
+                .block(store.policy_onnx(id))?
+                .ok_or_else(|| LibraryError::NotFound(format!("no policy {id:?}")))?;
+            let path = out.join("given-stage1.onnx");
+            cptrl_learn::fsio::write_atomic(&path, &bytes).map_err(io(&path))?;
+            Some(path)
+        }
+        None => None,
+    };
+    let cfg = &s.config;
+    let control = Arc::clone(&ctx.control);
+    let results = experiment::reproduce(cfg, &out, given.as_deref(), &control.stop, |p| {
+        let detail = ProgressDetail {
+            phase: p.stage.to_string(),
+            done: p.done,
+            total: p.total,
+            eta_s: None,
+            metric: None,
+        };
+        // The last 5 % is importing the models and storing their evaluations.
+        ctx.progress(0.95 * p.fraction, detail, p.done == 0);
+    })?;
+    let mut policies = vec![];
+    for (model, path) in cfg.models(&out) {
+        let bytes = cptrl_policy::read_model_file(&path).map_err(LibraryError::Policy)?;
+        let name = format!("reproduce-job{} · {model}", ctx.job.id);
+        let (row, _) = ctx.block(ctx.queue.library.import(bytes, &name, Some(ctx.job.id)))?;
+        policies.push((model, row.id));
+    }
+    let mut loaded: Vec<(String, String, String, Vec<EpisodeOutcome>)> = vec![];
+    for &condition in &cfg.conditions {
+        let config = serde_json::to_string(&cfg.test(condition))
+            .map_err(JobError::params("the test condition"))?;
+        for (model, id) in &policies {
+            let path = eval_path(&out, model, condition);
+            let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+            let episodes = text
+                .lines()
+                .map(serde_json::from_str)
+                .collect::<Result<Vec<EpisodeOutcome>, _>>()
+                .map_err(JobError::params(path.display().to_string()))?;
+            loaded.push((condition.to_string(), id.clone(), config.clone(), episodes));
+        }
+    }
+    let rows: Vec<(&str, &str, &[EpisodeOutcome])> = loaded
+        .iter()
+        .map(|(_, id, config, e)| (id.as_str(), config.as_str(), e.as_slice()))
+        .collect();
+    let ids = ctx.block(store.insert_evaluations(&rows))?;
+    let evaluations: Vec<Value> = loaded
+        .iter()
+        .zip(&ids)
+        .zip(policies.iter().cycle())
+        .map(|(((condition, policy, _, _), id), (model, _))| {
+            json!({ "model": model, "condition": condition, "policy": policy, "evaluation": id })
+        })
+        .collect();
+    Ok(json!({ "results": results, "evaluations": evaluations }))
+}

@@ -1,0 +1,261 @@
+//! Many environments of one scenario stepped in lockstep, in parallel, writing their
+//! observations straight into one caller-owned buffer: the Python vector env and
+//! `cptrl bench env` run this.
+
+use std::sync::Arc;
+
+use rayon::prelude::*;
+
+use super::SimError;
+use super::config::ScenarioConfig;
+use super::env::Env;
+use super::world::{EpisodeOutcome, Termination};
+
+/// The observation buffer of a whole batch, `[n, frames, height, width]` row-major: grey levels
+/// in [0, 1] as `f32`, or the same scaled by 255 and rounded as `u8`.
+pub enum ObsBuf<'a> {
+    F32(&'a mut [f32]),
+    U8(&'a mut [u8]),
+}
+
+impl ObsBuf<'_> {
+    fn len(&self) -> usize {
+        match self {
+            ObsBuf::F32(b) => b.len(),
+            ObsBuf::U8(b) => b.len(),
+        }
+    }
+
+    /// One chunk of `len` values per environment.
+    fn chunks(&mut self, len: usize) -> Vec<ObsBuf<'_>> {
+        match self {
+            ObsBuf::F32(b) => b.chunks_exact_mut(len).map(ObsBuf::F32).collect(),
+            ObsBuf::U8(b) => b.chunks_exact_mut(len).map(ObsBuf::U8).collect(),
+        }
+    }
+}
+
+/// Where a batch step's per-environment results go (one entry per environment).
+pub struct StepBufs<'a> {
+    pub obs: ObsBuf<'a>,
+    pub rewards: &'a mut [f64],
+    /// Gymnasium's `terminated`: the goal or a collision ended the episode.
+    pub terminated: &'a mut [bool],
+    /// Gymnasium's `truncated`: the time limit ended it.
+    pub truncated: &'a mut [bool],
+}
+
+struct Slot {
+    env: Env,
+    /// The `f32` observation, for `u8` output.
+    scratch: Vec<f32>,
+    /// The episode ended on the previous step.
+    done: bool,
+    /// An episode was started since construction.
+    started: bool,
+    /// Seed of this slot's next autoreset episode.
+    next_seed: u64,
+}
+
+impl Slot {
+    fn write_observation(&mut self, out: ObsBuf<'_>) {
+        match out {
+            ObsBuf::F32(dst) => self.env.write_observation(dst),
+            ObsBuf::U8(dst) => {
+                self.env.write_observation(&mut self.scratch);
+                for (d, &x) in dst.iter_mut().zip(&self.scratch) {
+                    *d = (x.clamp(0.0, 1.0) * 255.0).round() as u8;
+                }
+            }
+        }
+    }
+
+    fn reset(&mut self, seed: u64, stride: u64, obs: ObsBuf<'_>) -> Result<(), SimError> {
+        self.env.reset(seed)?;
+        self.done = false;
+        self.started = true;
+        self.next_seed = seed.wrapping_add(stride);
+        self.write_observation(obs);
+        Ok(())
+    }
+}
+
+/// `n` environments of one scenario. Environment `i` reset on seed `s` plays, with autoreset,
+/// `s`, `s + n`, `s + 2n`, … so seeds `base + i` enumerate `base, base + 1, …` across the batch,
+/// none repeated; every episode equals [`Env`]'s (and `cptrl sim run`'s) for its seed.
+pub struct EnvBatch {
+    slots: Vec<Slot>,
+    cfg: Arc<ScenarioConfig>,
+    autoreset: bool,
+}
+
+impl EnvBatch {
+    /// With `autoreset`, the step after an episode ends resets that environment (its action
+    /// ignored, reward 0, both flags false): gymnasium ≥ 1.0's default, "next-step" autoreset.
+    /// Without, stepping an environment whose episode ended is an error.
+    pub fn new(cfg: Arc<ScenarioConfig>, n: usize, autoreset: bool) -> Result<Self, SimError> {
+        cfg.validate()?;
+        let obs_len = cfg.observation.len();
+        let slots = (0..n)
+            .map(|_| {
+                Ok(Slot {
+                    env: Env::new(Arc::clone(&cfg))?,
+                    scratch: vec![0.0; obs_len],
+                    done: false,
+                    started: false,
+                    next_seed: 0,
+                })
+            })
+            .collect::<Result<_, SimError>>()?;
+        Ok(Self {
+            slots,
+            cfg,
+            autoreset,
+        })
+    }
+
+    pub fn len(&self) -> usize {
+        self.slots.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.slots.is_empty()
+    }
+
+    pub fn config(&self) -> &Arc<ScenarioConfig> {
+        &self.cfg
+    }
+
+    pub fn env(&self, i: usize) -> Option<&Env> {
+        self.slots.get(i).map(|s| &s.env)
+    }
+
+    fn check(&self, what: &str, len: usize, per_env: usize) -> Result<(), SimError> {
+        let want = self.slots.len() * per_env;
+        if len == want {
+            Ok(())
+        } else {
+            Err(SimError::Config(format!(
+                "{what} has {len} values; {} environments need {want}",
+                self.slots.len()
+            )))
+        }
+    }
+
+    /// Starts environment `i` on `seeds[i]` wherever `mask[i]` (all without a mask) and writes
+    /// those environments' first observations.
+    pub fn reset(
+        &mut self,
+        seeds: &[u64],
+        mask: Option<&[bool]>,
+        mut obs: ObsBuf<'_>,
+    ) -> Result<(), SimError> {
+        self.check("seeds", seeds.len(), 1)?;
+        if let Some(m) = mask {
+            self.check("mask", m.len(), 1)?;
+        }
+        let per = self.cfg.observation.len();
+        self.check("obs", obs.len(), per)?;
+        let stride = self.slots.len() as u64;
+        self.slots
+            .par_iter_mut()
+            .zip(obs.chunks(per))
+            .enumerate()
+            .filter(|(i, _)| mask.is_none_or(|m| m[*i]))
+            .try_for_each(|(i, (slot, chunk))| slot.reset(seeds[i], stride, chunk))
+    }
+
+    /// Resets, on their next seeds, the environments whose episode ended, writing only their
+    /// first observations; returns their indices (the "same-step" autoreset of
+    /// Stable-Baselines3, which resets as soon as an episode ends).
+    pub fn reset_ended(&mut self, mut obs: ObsBuf<'_>) -> Result<Vec<usize>, SimError> {
+        let per = self.cfg.observation.len();
+        self.check("obs", obs.len(), per)?;
+        let stride = self.slots.len() as u64;
+        let ended = (self.slots.iter().enumerate())
+            .filter(|(_, s)| s.done)
+            .map(|(i, _)| i)
+            .collect();
+        self.slots
+            .par_iter_mut()
+            .zip(obs.chunks(per))
+            .filter(|(slot, _)| slot.done)
+            .try_for_each(|(slot, chunk)| slot.reset(slot.next_seed, stride, chunk))?;
+        Ok(ended)
+    }
+
+    /// Writes the current observation of each environment where `mask[i]` (all without one).
+    pub fn observe(&mut self, mask: Option<&[bool]>, mut obs: ObsBuf<'_>) -> Result<(), SimError> {
+        if let Some(m) = mask {
+            self.check("mask", m.len(), 1)?;
+        }
+        let per = self.cfg.observation.len();
+        self.check("obs", obs.len(), per)?;
+        self.slots
+            .par_iter_mut()
+            .zip(obs.chunks(per))
+            .enumerate()
+            .filter(|(i, _)| mask.is_none_or(|m| m[*i]))
+            .for_each(|(_, (slot, chunk))| slot.write_observation(chunk));
+        Ok(())
+    }
+
+    /// Steps environment `i` with `actions[i]` (all checked before any moves) and writes its
+    /// observation, reward and flags; returns the outcome of each episode that ended.
+    pub fn step(
+        &mut self,
+        actions: &[usize],
+        out: StepBufs<'_>,
+    ) -> Result<Vec<Option<EpisodeOutcome>>, SimError> {
+        let StepBufs {
+            mut obs,
+            rewards,
+            terminated,
+            truncated,
+        } = out;
+        self.check("actions", actions.len(), 1)?;
+        self.check("rewards", rewards.len(), 1)?;
+        self.check("terminated", terminated.len(), 1)?;
+        self.check("truncated", truncated.len(), 1)?;
+        let per = self.cfg.observation.len();
+        self.check("obs", obs.len(), per)?;
+        let k = self.cfg.num_actions();
+        if let Some((i, &a)) = actions.iter().enumerate().find(|(_, a)| **a >= k) {
+            return Err(SimError::ActionAt {
+                index: i,
+                action: a,
+                actions: k,
+            });
+        }
+        let autoreset = self.autoreset;
+        if let Some(i) = (self.slots.iter()).position(|s| !s.started || (s.done && !autoreset)) {
+            return Err(SimError::NotRunning { index: i });
+        }
+        let stride = self.slots.len() as u64;
+        self.slots
+            .par_iter_mut()
+            .zip(obs.chunks(per))
+            .zip(rewards.par_iter_mut())
+            .zip(terminated.par_iter_mut().zip(truncated.par_iter_mut()))
+            .zip(actions.par_iter())
+            .map(|((((slot, obs), reward), (term, trunc)), &action)| {
+                if slot.done {
+                    // Autoreset: this step starts the slot's next episode.
+                    (*reward, *term, *trunc) = (0.0, false, false);
+                    slot.reset(slot.next_seed, stride, obs)?;
+                    return Ok(None);
+                }
+                let result = slot.env.step(action)?;
+                *reward = result.reward;
+                *term = matches!(
+                    result.termination,
+                    Some(Termination::Goal | Termination::Collision)
+                );
+                *trunc = result.termination == Some(Termination::Timeout);
+                slot.write_observation(obs);
+                slot.done = result.termination.is_some();
+                Ok(slot.env.world().outcome().filter(|_| slot.done))
+            })
+            .collect()
+    }
+}

@@ -1,0 +1,351 @@
+//! Rasterising a scene into grayscale observation frames, and the stack of recent frames.
+//!
+//! Discs get anti-aliased edges from an analytic coverage estimate: a pixel whose centre is `d`
+//! pixels from the disc's centre is covered `clamp(r' − d + ½, 0, 1)`, with
+//! `r' = √(r² − 1/12)`. That box-filter ramp integrates to `π(r'² + 1/12)` over the plane, so the
+//! correction makes the total coverage equal the disc's true area `πr²` — the edges carry
+//! sub-pixel position without supersampling cost. The static background (floor and the area
+//! outside the walls) is cached: for the arena-centred frame of a circular arena it never changes.
+
+use super::config::ObservationConfig;
+use super::geom::{Arena, Vec2};
+
+/// Bumped whenever the same scene would render to different pixels; models record it.
+pub const RENDERER_VERSION: u32 = 1;
+
+/// A rigid map from world coordinates to the observation frame: `f = R·(p − origin)`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Frame {
+    pub origin: Vec2,
+    cos: f64,
+    sin: f64,
+}
+
+impl Frame {
+    pub fn identity() -> Self {
+        Self {
+            origin: Vec2::zeros(),
+            cos: 1.0,
+            sin: 0.0,
+        }
+    }
+
+    /// Centred at `origin` and rotated so that `up` points along the frame's +y axis.
+    /// A zero `up` (robot exactly at its goal) keeps the world's orientation.
+    pub fn looking_along(origin: Vec2, up: Vec2) -> Self {
+        let n = up.norm();
+        if n == 0.0 {
+            return Self {
+                origin,
+                ..Self::identity()
+            };
+        }
+        // Rotation by π/2 − angle(up): cos = sin(angle), sin = cos(angle).
+        Self {
+            origin,
+            cos: up.y / n,
+            sin: up.x / n,
+        }
+    }
+
+    pub fn to_frame(&self, p: Vec2) -> Vec2 {
+        let d = p - self.origin;
+        Vec2::new(
+            self.cos * d.x - self.sin * d.y,
+            self.sin * d.x + self.cos * d.y,
+        )
+    }
+
+    /// A direction (or velocity) given in the frame, expressed in the world.
+    pub fn dir_to_world(&self, v: Vec2) -> Vec2 {
+        Vec2::new(
+            self.cos * v.x + self.sin * v.y,
+            -self.sin * v.x + self.cos * v.y,
+        )
+    }
+}
+
+/// A disc in world coordinates (m).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Disc {
+    pub centre: Vec2,
+    pub radius_m: f64,
+}
+
+/// Everything one frame shows, in world coordinates.
+#[derive(Clone, Copy, Debug)]
+pub struct Scene<'a> {
+    pub frame: Frame,
+    pub robot: Disc,
+    pub goal: Disc,
+    pub peds: &'a [Disc],
+}
+
+/// Draws scenes for one observation config and arena; holds the background cache.
+#[derive(Debug, Clone)]
+pub struct Renderer {
+    cfg: ObservationConfig,
+    arena: Arena,
+    px_per_m: f64,
+    background: Vec<f32>,
+    background_key: Option<Frame>,
+}
+
+impl Renderer {
+    pub fn new(cfg: ObservationConfig, arena: Arena) -> Self {
+        Self {
+            px_per_m: cfg.width_px as f64 / cfg.window_m,
+            background: vec![0.0; cfg.width_px * cfg.height_px],
+            background_key: None,
+            cfg,
+            arena,
+        }
+    }
+
+    pub fn config(&self) -> &ObservationConfig {
+        &self.cfg
+    }
+
+    /// Pixels of one frame, `height · width`.
+    pub fn frame_len(&self) -> usize {
+        self.cfg.width_px * self.cfg.height_px
+    }
+
+    /// Frame coordinates (m) to continuous pixel coordinates (x right, y down, pixel centres at +½).
+    fn to_pixel(&self, f: Vec2) -> (f64, f64) {
+        (
+            f.x * self.px_per_m + 0.5 * self.cfg.width_px as f64,
+            0.5 * self.cfg.height_px as f64 - f.y * self.px_per_m,
+        )
+    }
+
+    /// Renders `scene` into `out` (`height · width` grey levels, row-major, top row first).
+    pub fn render(&mut self, scene: &Scene<'_>, out: &mut [f32]) {
+        assert_eq!(out.len(), self.frame_len(), "frame buffer size");
+        self.ensure_background(&scene.frame);
+        out.copy_from_slice(&self.background);
+        let i = self.cfg.intensities;
+        self.draw_disc(out, &scene.frame, &scene.goal, i.goal);
+        for p in scene.peds {
+            self.draw_disc(out, &scene.frame, p, i.pedestrian);
+        }
+        self.draw_disc(out, &scene.frame, &scene.robot, i.robot);
+    }
+
+    fn ensure_background(&mut self, frame: &Frame) {
+        // A circle centred in the window looks the same at every rotation.
+        let key = match self.arena {
+            Arena::Circle { .. } if frame.origin == Vec2::zeros() => Frame::identity(),
+            _ => *frame,
+        };
+        if self.background_key == Some(key) {
+            return;
+        }
+        let (w, h) = (self.cfg.width_px, self.cfg.height_px);
+        let i = self.cfg.intensities;
+        for row in 0..h {
+            for col in 0..w {
+                let f = Vec2::new(
+                    (col as f64 + 0.5 - 0.5 * w as f64) / self.px_per_m,
+                    (0.5 * h as f64 - row as f64 - 0.5) / self.px_per_m,
+                );
+                let world = key.dir_to_world(f) + key.origin;
+                let inside =
+                    (self.arena.clearance_m(world) * self.px_per_m + 0.5).clamp(0.0, 1.0) as f32;
+                self.background[row * w + col] = i.outside + (i.free - i.outside) * inside;
+            }
+        }
+        self.background_key = Some(key);
+    }
+
+    fn draw_disc(&self, out: &mut [f32], frame: &Frame, disc: &Disc, intensity: f32) {
+        let (w, h) = (self.cfg.width_px, self.cfg.height_px);
+        let (cx, cy) = self.to_pixel(frame.to_frame(disc.centre));
+        let r_px = disc.radius_m * self.px_per_m;
+        let r_eff = (r_px * r_px - 1.0 / 12.0).max(0.0).sqrt();
+        let reach = r_eff + 0.5;
+        let x0 = (cx - reach).floor().max(0.0) as usize;
+        let y0 = (cy - reach).floor().max(0.0) as usize;
+        let x1 = ((cx + reach).ceil().max(0.0) as usize).min(w);
+        let y1 = ((cy + reach).ceil().max(0.0) as usize).min(h);
+        for row in y0..y1 {
+            let dy = row as f64 + 0.5 - cy;
+            let line = &mut out[row * w..(row + 1) * w];
+            for (col, px) in line.iter_mut().enumerate().take(x1).skip(x0) {
+                let dx = col as f64 + 0.5 - cx;
+                let c = (reach - (dx * dx + dy * dy).sqrt()).clamp(0.0, 1.0) as f32;
+                *px += (intensity - *px) * c;
+            }
+        }
+    }
+}
+
+/// The last `frames` rendered frames in a ring; the observation lists them oldest first.
+#[derive(Debug, Clone)]
+pub struct FrameStack {
+    data: Vec<f32>,
+    frame_len: usize,
+    frames: usize,
+    newest: usize,
+}
+
+impl FrameStack {
+    pub fn new(frames: usize, frame_len: usize) -> Self {
+        Self {
+            data: vec![0.0; frames * frame_len],
+            frame_len,
+            frames,
+            newest: 0,
+        }
+    }
+
+    /// Starts a new episode: `render` draws the first frame, which fills every slot.
+    pub fn reset(&mut self, render: impl FnOnce(&mut [f32])) {
+        self.newest = 0;
+        let (first, rest) = self.data.split_at_mut(self.frame_len);
+        render(first);
+        for slot in rest.chunks_exact_mut(self.frame_len) {
+            slot.copy_from_slice(first);
+        }
+    }
+
+    /// Drops the oldest frame and draws a new one in its place.
+    pub fn push(&mut self, render: impl FnOnce(&mut [f32])) {
+        self.newest = (self.newest + 1) % self.frames;
+        let at = self.newest * self.frame_len;
+        render(&mut self.data[at..at + self.frame_len]);
+    }
+
+    /// The newest frame.
+    pub fn newest(&self) -> &[f32] {
+        let at = self.newest * self.frame_len;
+        &self.data[at..at + self.frame_len]
+    }
+
+    /// Writes the stack as `[frames, height, width]`, oldest frame first.
+    pub fn write_observation(&self, out: &mut [f32]) {
+        assert_eq!(out.len(), self.data.len(), "observation buffer size");
+        for (k, dst) in out.chunks_exact_mut(self.frame_len).enumerate() {
+            let slot = (self.newest + 1 + k) % self.frames;
+            dst.copy_from_slice(&self.data[slot * self.frame_len..(slot + 1) * self.frame_len]);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Intensities;
+
+    fn renderer(arena_radius_m: f64) -> Renderer {
+        let cfg = ObservationConfig {
+            intensities: Intensities {
+                free: 0.0,
+                outside: 0.0,
+                goal: 0.0,
+                pedestrian: 1.0,
+                robot: 0.0,
+            },
+            ..ObservationConfig::default()
+        };
+        Renderer::new(
+            cfg,
+            Arena::Circle {
+                radius_m: arena_radius_m,
+            },
+        )
+    }
+
+    #[test]
+    fn a_disc_covers_its_area_in_pixels() {
+        let mut r = renderer(100.0);
+        let far = Disc {
+            centre: Vec2::new(50.0, 50.0),
+            radius_m: 0.1,
+        };
+        for (centre, radius_m) in [
+            (Vec2::new(0.0, 0.0), 0.3),
+            (Vec2::new(1.234, -2.71), 0.3),
+            (Vec2::new(-3.3, 0.77), 1.0),
+        ] {
+            let ped = [Disc { centre, radius_m }];
+            let scene = Scene {
+                frame: Frame::identity(),
+                robot: far,
+                goal: far,
+                peds: &ped,
+            };
+            let mut out = vec![0.0; r.frame_len()];
+            r.render(&scene, &mut out);
+            let covered: f64 = out.iter().map(|&v| v as f64).sum();
+            let r_px = radius_m * 126.0 / 12.0;
+            let area = std::f64::consts::PI * r_px * r_px;
+            assert!(
+                (covered - area).abs() / area < 0.01,
+                "covered {covered} px², disc area {area} px²"
+            );
+            // The centre pixel is fully covered, a pixel two radii away not at all.
+            let (cx, cy) = r.to_pixel(centre);
+            assert_eq!(out[cy as usize * 126 + cx as usize], 1.0);
+            assert_eq!(out[cy as usize * 126 + (cx + 2.0 * r_px) as usize], 0.0);
+        }
+    }
+
+    #[test]
+    fn looking_along_puts_the_direction_up() {
+        for angle in [0.0f64, 0.7, 2.0, -2.5, 3.1] {
+            let dir = Vec2::new(angle.cos(), angle.sin());
+            let f = Frame::looking_along(Vec2::new(1.0, 2.0), dir);
+            let up = f.to_frame(Vec2::new(1.0, 2.0) + 3.0 * dir);
+            assert!((up - Vec2::new(0.0, 3.0)).norm() < 1e-12, "{up:?}");
+            let back = f.dir_to_world(Vec2::new(0.0, 1.0));
+            assert!((back - dir).norm() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn outside_the_circular_wall_is_shaded() {
+        let cfg = ObservationConfig::default();
+        let mut r = Renderer::new(cfg, Arena::Circle { radius_m: 6.0 });
+        let far = Disc {
+            centre: Vec2::new(50.0, 50.0),
+            radius_m: 0.1,
+        };
+        let scene = Scene {
+            frame: Frame::identity(),
+            robot: far,
+            goal: far,
+            peds: &[],
+        };
+        let mut out = vec![0.0; r.frame_len()];
+        r.render(&scene, &mut out);
+        let i = cfg.intensities;
+        assert_eq!(out[0], i.outside, "corner is outside");
+        assert_eq!(out[63 * 126 + 63], i.free, "centre is floor");
+        // The shaded area is the window minus the disc: 126² − π·63² px².
+        let shaded: f64 = out
+            .iter()
+            .map(|&v| ((v - i.free) / (i.outside - i.free)) as f64)
+            .sum();
+        let expected = 126.0f64 * 126.0 - std::f64::consts::PI * 63.0 * 63.0;
+        assert!(
+            (shaded - expected).abs() / expected < 0.01,
+            "{shaded} vs {expected}"
+        );
+    }
+
+    #[test]
+    fn the_stack_lists_frames_oldest_first() {
+        let mut s = FrameStack::new(3, 2);
+        s.reset(|f| f.fill(1.0));
+        s.push(|f| f.fill(2.0));
+        let mut out = vec![0.0; 6];
+        s.write_observation(&mut out);
+        assert_eq!(out, [1.0, 1.0, 1.0, 1.0, 2.0, 2.0]);
+        s.push(|f| f.fill(3.0));
+        s.push(|f| f.fill(4.0));
+        s.write_observation(&mut out);
+        assert_eq!(out, [2.0, 2.0, 3.0, 3.0, 4.0, 4.0]);
+        assert_eq!(s.newest(), [4.0, 4.0]);
+    }
+}
