@@ -37,6 +37,7 @@ class CrowdNavSB3VecEnv(VecEnv):
         self.config = scenario_config(config, peds=peds, frame=frame, size=size, frames=frames)
         self._native = _native.VecEnv(json.dumps(self.config), int(num_envs), True)
         shape = self._native.obs_shape
+        self.render_mode = None  # read by SB3's VecEnv.__init__
         super().__init__(
             self._native.num_envs,
             observation_space(shape, obs_dtype),

@@ -8,11 +8,12 @@ import subprocess
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch", reason="the SB3 test needs torch (CI installs it)")
-from stable_baselines3 import PPO  # noqa: E402
+import onnxruntime as ort
+import torch
+from stable_baselines3 import PPO
 
-from cptrl.sb3 import CrowdNavSB3VecEnv, export_onnx  # noqa: E402
-from conftest import run_json  # noqa: E402
+from cptrl.sb3 import CrowdNavSB3VecEnv, export_onnx
+from conftest import run_json
 
 
 def test_sb3_ppo_trains_exports_and_evaluates(tmp_path, cptrl_bin):
@@ -32,16 +33,13 @@ def test_sb3_ppo_trains_exports_and_evaluates(tmp_path, cptrl_bin):
     # uint8 frames, /255 included).
     obs = env.reset()
     with torch.no_grad():
-        t_obs = torch.as_tensor(obs)
         dist = model.policy.get_distribution(model.policy.obs_to_tensor(obs)[0])
         torch_logits = dist.distribution.logits.numpy()
-    ort = pytest.importorskip("onnxruntime")
     sess = ort.InferenceSession(str(path))
     logits = sess.run(["logits"], {"obs": obs.astype(np.float32) / 255})[0]
     # SB3 stores normalised logits (log-probabilities): compare after log-softmax.
     log_softmax = logits - np.log(np.exp(logits - logits.max(1, keepdims=True)).sum(1, keepdims=True)) - logits.max(1, keepdims=True)
     np.testing.assert_allclose(log_softmax, torch_logits, atol=1e-4)
-    del t_obs
 
     out = tmp_path / "episodes.jsonl"
     proc = subprocess.run(

@@ -51,7 +51,7 @@ pub struct TractEngine {
 fn engine_err(e: tract_onnx::prelude::TractError) -> PolicyError {
     PolicyError::Runtime {
         engine: "tract",
-        source: e.into(),
+        cause: e.into(),
     }
 }
 

@@ -17,6 +17,18 @@ pub use contract::{Description, Lineage, ModelFile};
 pub use engine::{InferenceEngine, Outputs, TractEngine};
 pub use head::{ActionMode, Head};
 
+/// `e` and its causes, `": "`-separated.
+fn chain(e: &(dyn std::error::Error + 'static)) -> String {
+    let mut out = e.to_string();
+    let mut next = e.source();
+    while let Some(s) = next {
+        out.push_str(": ");
+        out.push_str(&s.to_string());
+        next = s.source();
+    }
+    out
+}
+
 /// Why a policy could not be loaded or run.
 #[derive(Debug, thiserror::Error)]
 pub enum PolicyError {
@@ -24,11 +36,12 @@ pub enum PolicyError {
     TooLarge { bytes: usize, limit: usize },
     #[error("not a conforming cptrl policy: {0}")]
     Contract(String),
-    /// The engine's own failure, with its error (tract's carries its chain of causes).
-    #[error("inference engine {engine}: {source}")]
+    /// The engine's own failure, with its error. The message spells the error's whole chain
+    /// (tract's says where analysis failed, then why), as callers show one line.
+    #[error("inference engine {engine}: {}", chain(.cause.as_ref()))]
     Runtime {
         engine: &'static str,
-        source: Box<dyn std::error::Error + Send + Sync>,
+        cause: Box<dyn std::error::Error + Send + Sync>,
     },
     /// The engine could not be reached or gave unusable output.
     #[error("inference engine: {0}")]

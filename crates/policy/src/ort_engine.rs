@@ -18,7 +18,7 @@ use super::engine::{InferenceEngine, Outputs};
 fn err(e: ort::Error) -> PolicyError {
     PolicyError::Runtime {
         engine: "onnxruntime",
-        source: Box::new(e),
+        cause: Box::new(e),
     }
 }
 

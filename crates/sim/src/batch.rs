@@ -259,3 +259,120 @@ impl EnvBatch {
             .collect()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn small() -> Arc<ScenarioConfig> {
+        let mut cfg = ScenarioConfig::default();
+        cfg.observation.width_px = 24;
+        cfg.observation.height_px = 24;
+        Arc::new(cfg)
+    }
+
+    /// Rewards of the episode of `seed` under `actions(step)`, stepped by one `Env`.
+    fn single(cfg: &Arc<ScenarioConfig>, seed: u64, actions: impl Fn(usize) -> usize) -> Vec<f64> {
+        let mut env = Env::new(Arc::clone(cfg)).unwrap();
+        env.reset(seed).unwrap();
+        let mut rewards = vec![];
+        for t in 0.. {
+            let r = env.step(actions(t)).unwrap();
+            rewards.push(r.reward);
+            if r.termination.is_some() {
+                break;
+            }
+        }
+        rewards
+    }
+
+    #[test]
+    fn a_batch_plays_each_envs_seeds_exactly_as_one_env_does_with_next_step_autoreset() {
+        let (n, cfg) = (3, small());
+        let mut batch = EnvBatch::new(Arc::clone(&cfg), n, true).unwrap();
+        let len = cfg.observation.len();
+        let mut obs = vec![0f32; n * len];
+        batch
+            .reset(&[10, 11, 12], None, ObsBuf::F32(&mut obs))
+            .unwrap();
+        let action = |t: usize, i: usize| (7 * t + 3 * i) % 33;
+        let (mut rewards, mut term, mut trunc) = (vec![0.0; n], vec![false; n], vec![false; n]);
+        let mut played: Vec<Vec<Vec<f64>>> = vec![vec![vec![]]; n];
+        let mut starts = vec![vec![0usize]; n];
+        let mut ended_before = vec![false; n];
+        for t in 0..250 {
+            let actions: Vec<usize> = (0..n).map(|i| action(t, i)).collect();
+            let bufs = StepBufs {
+                obs: ObsBuf::F32(&mut obs),
+                rewards: &mut rewards,
+                terminated: &mut term,
+                truncated: &mut trunc,
+            };
+            let outcomes = batch.step(&actions, bufs).unwrap();
+            for i in 0..n {
+                if ended_before[i] {
+                    assert_eq!((rewards[i], term[i], trunc[i]), (0.0, false, false));
+                    played[i].push(vec![]);
+                    starts[i].push(t + 1);
+                } else {
+                    played[i].last_mut().unwrap().push(rewards[i]);
+                }
+                ended_before[i] = term[i] || trunc[i];
+                assert_eq!(outcomes[i].is_some(), ended_before[i]);
+            }
+        }
+        for i in 0..n {
+            // Every finished episode: seed 10 + i + k·n, the same rewards as one Env gives.
+            let finished = played[i].len() - usize::from(!ended_before[i]);
+            assert!(finished >= 1, "env {i} finished no episode");
+            for k in 0..finished {
+                let seed = (10 + i + k * n) as u64;
+                let t0 = starts[i][k];
+                assert_eq!(
+                    played[i][k],
+                    single(&cfg, seed, |t| action(t0 + t, i)),
+                    "env {i} episode {k}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn bad_actions_and_unstarted_envs_are_refused_before_anything_moves() {
+        let cfg = small();
+        let len = cfg.observation.len();
+        let mut batch = EnvBatch::new(Arc::clone(&cfg), 2, false).unwrap();
+        let mut obs = vec![0u8; 2 * len];
+        let (mut r, mut a, mut b) = (vec![0.0; 2], vec![false; 2], vec![false; 2]);
+        let mut step = |batch: &mut EnvBatch, actions: &[usize]| {
+            let bufs = StepBufs {
+                obs: ObsBuf::U8(&mut obs),
+                rewards: &mut r,
+                terminated: &mut a,
+                truncated: &mut b,
+            };
+            batch.step(actions, bufs)
+        };
+        assert!(matches!(
+            step(&mut batch, &[0, 0]),
+            Err(SimError::NotRunning { index: 0 })
+        ));
+        let mut first = vec![0u8; 2 * len];
+        batch.reset(&[1, 2], None, ObsBuf::U8(&mut first)).unwrap();
+        let before = batch.env(1).unwrap().world().robot();
+        let e = step(&mut batch, &[1, 33]).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                SimError::ActionAt {
+                    index: 1,
+                    action: 33,
+                    actions: 33
+                }
+            ),
+            "{e}"
+        );
+        assert_eq!(batch.env(1).unwrap().world().robot(), before);
+        assert!(step(&mut batch, &[1]).is_err());
+    }
+}
