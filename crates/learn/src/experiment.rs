@@ -339,6 +339,9 @@ fn stage_one<F: FnMut(&StageProgress<'_>)>(
     Ok(curve)
 }
 
+/// Each Stage 2 run's objective curve: `(label, [(update, value)])`.
+type Curves = Vec<(String, Vec<(f64, f64)>)>;
+
 /// A Stage 2 head per objective (trained, resumed, or already there); returns each one's
 /// objective curve `(update, value)`.
 fn stage_two<F: FnMut(&StageProgress<'_>)>(
@@ -349,7 +352,7 @@ fn stage_two<F: FnMut(&StageProgress<'_>)>(
     cancel: &AtomicBool,
     tracker: &mut Tracker<F>,
     wall: &mut Wall,
-) -> Result<Vec<(String, Vec<(f64, f64)>)>, ExperimentError> {
+) -> Result<Curves, ExperimentError> {
     let mut curves = vec![];
     for (objective, (label, path)) in cfg.objectives.iter().zip(&models[1..]) {
         let s2 = Stage2Config {

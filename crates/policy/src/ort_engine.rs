@@ -15,10 +15,10 @@ use super::PolicyError;
 use super::contract::{ModelFile, OUT_FEATURES, OUT_LOGITS, OUT_VALUE};
 use super::engine::{InferenceEngine, Outputs};
 
-fn err(e: ort::Error) -> PolicyError {
+fn err(e: impl Into<ort::Error>) -> PolicyError {
     PolicyError::Runtime {
         engine: "onnxruntime",
-        cause: Box::new(e),
+        cause: Box::new(e.into()),
     }
 }
 

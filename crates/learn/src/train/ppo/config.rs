@@ -240,8 +240,6 @@ pub struct Checkpoint {
     pub curve: Vec<CurvePoint>,
 }
 
-/// The policy file of `weights`, checked: tract's outputs on a few observations must match the
-
 /// Progress after each update.
 pub struct Progress<'a> {
     pub update: u64,

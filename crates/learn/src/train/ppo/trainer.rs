@@ -26,6 +26,7 @@ use cptrl_policy::{ActionMode, Lineage, Policy};
 use cptrl_sim::{Env, EpisodeOutcome, ScenarioConfig};
 
 use super::config::{Checkpoint, CurvePoint, HELD_OUT_SEED_BASE, PpoConfig, Progress};
+/// The policy file of `weights`, checked: tract's outputs on a few observations must match the
 /// training network's (1e-4), or the export is refused.
 pub fn export(
     net: &Net,
