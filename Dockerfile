@@ -1,15 +1,20 @@
 # Multi-stage build: compile with the Rust toolchain, run on slim Debian as a non-root user.
-# Mirrors what CI builds (`cargo build --release`); no Docker engine runs in CI, so keep the
-# commands here the same as the README's.
+# Builds what the README's first command builds (the service without the Stage 1 trainer, half
+# the compile time); no Docker engine runs in CI, so keep the commands here the same as the
+# README's. `--build-arg FEATURES=` builds every default feature (`train` jobs included).
 FROM rust:1.95-slim-bookworm AS build
+ARG FEATURES=--no-default-features
 WORKDIR /src
 COPY Cargo.toml Cargo.lock ./
 COPY src ./src
+COPY crates ./crates
+# A workspace member: cargo reads its manifest even when it builds only the binary.
+COPY python ./python
 COPY benches ./benches
 COPY configs ./configs
 COPY migrations ./migrations
 COPY static ./static
-RUN cargo build --release --locked --bin cptrl
+RUN cargo build --release --locked --bin cptrl $FEATURES
 
 FROM debian:bookworm-slim
 RUN useradd --system --uid 10001 --home /var/lib/cptrl --create-home cptrl

@@ -52,6 +52,12 @@ def scenario_config(
     return json.loads(_native.VecEnv(json.dumps(cfg), 1, False).config_json)
 
 
+def native_batch(config, num_envs: int, autoreset: bool, **shortcuts):
+    """The validated scenario (see :func:`scenario_config`) and a native batch of it."""
+    cfg = scenario_config(config, **shortcuts)
+    return cfg, _native.VecEnv(json.dumps(cfg), int(num_envs), autoreset)
+
+
 def observation_space(shape: Tuple[int, int, int], dtype: str) -> spaces.Box:
     if dtype not in _DTYPES:
         raise ValueError(f"obs_dtype must be 'float32' or 'uint8', got {dtype!r}")
@@ -88,8 +94,9 @@ class CrowdNavEnv(gymnasium.Env):
     ):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.config = scenario_config(config, peds=peds, frame=frame, size=size, frames=frames)
-        self._native = _native.VecEnv(json.dumps(self.config), 1, False)
+        self.config, self._native = native_batch(
+            config, 1, False, peds=peds, frame=frame, size=size, frames=frames
+        )
         shape = self._native.obs_shape
         self.observation_space = observation_space(shape, obs_dtype)
         self.action_space = spaces.Discrete(self._native.num_actions)

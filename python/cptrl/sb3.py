@@ -6,14 +6,13 @@ Needs ``stable-baselines3``; not imported by ``import cptrl``."""
 from __future__ import annotations
 
 import json
-from typing import Any, List, Optional, Sequence
+from typing import Any, List, Optional
 
 import numpy as np
+from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
-from . import _native
-from .env import PedsArg, observation_space, scenario_config
-from gymnasium import spaces
+from .env import PedsArg, native_batch, observation_space
 
 
 class CrowdNavSB3VecEnv(VecEnv):
@@ -34,8 +33,9 @@ class CrowdNavSB3VecEnv(VecEnv):
         config: Optional[dict] = None,
         seed: int = 0,
     ):
-        self.config = scenario_config(config, peds=peds, frame=frame, size=size, frames=frames)
-        self._native = _native.VecEnv(json.dumps(self.config), int(num_envs), True)
+        self.config, self._native = native_batch(
+            config, num_envs, True, peds=peds, frame=frame, size=size, frames=frames
+        )
         shape = self._native.obs_shape
         self.render_mode = None  # read by SB3's VecEnv.__init__
         super().__init__(

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from typing import Any, Mapping, Optional, Sequence, Union
 
 import gymnasium
@@ -10,8 +9,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector.utils import batch_space
 
-from . import _native
-from .env import PedsArg, observation_space, scenario_config
+from .env import PedsArg, native_batch, observation_space
 
 try:  # gymnasium >= 1.1 names the autoreset modes
     from gymnasium.vector import AutoresetMode
@@ -51,8 +49,9 @@ class CrowdNavVectorEnv(gymnasium.vector.VectorEnv):
     ):
         if render_mode is not None:
             raise ValueError("the vector env does not render; use the single env's 'rgb_array'")
-        self.config = scenario_config(config, peds=peds, frame=frame, size=size, frames=frames)
-        self._native = _native.VecEnv(json.dumps(self.config), int(num_envs), True)
+        self.config, self._native = native_batch(
+            config, num_envs, True, peds=peds, frame=frame, size=size, frames=frames
+        )
         self.num_envs = self._native.num_envs
         shape = self._native.obs_shape
         self.single_observation_space = observation_space(shape, obs_dtype)
@@ -114,10 +113,28 @@ class CrowdNavVectorEnv(gymnasium.vector.VectorEnv):
         terminated = np.empty(self.num_envs, dtype=np.bool_)
         truncated = np.empty(self.num_envs, dtype=np.bool_)
         ended = self._native.step(actions, obs, rewards, terminated, truncated)
-        infos: dict = {}
-        for i, outcome in ended:
-            infos = self._add_info(infos, {"outcome": outcome}, i)
-        return obs, rewards, terminated, truncated, infos
+        return obs, rewards, terminated, truncated, self._outcome_infos(ended)
+
+    def _outcome_infos(self, ended) -> dict:
+        """gymnasium's batched infos of the ended episodes' records: ``infos["outcome"][key]``
+        an array over the envs with its mask ``infos["outcome"]["_" + key]``, and
+        ``infos["_outcome"]`` (what ``VectorEnv._add_info`` builds, built once per step)."""
+        if not ended:
+            return {}
+        mask = np.zeros(self.num_envs, dtype=np.bool_)
+        idx = [i for i, _ in ended]
+        mask[idx] = True
+        records = [o for _, o in ended]
+        outcome: dict = {}
+        for key, value in records[0].items():
+            if isinstance(value, str):
+                col = np.zeros(self.num_envs, dtype=object)
+                col[:] = None
+            else:
+                col = np.zeros(self.num_envs, dtype=np.asarray(value).dtype)
+            col[idx] = [r[key] for r in records]
+            outcome[key], outcome["_" + key] = col, mask
+        return {"outcome": outcome, "_outcome": mask}
 
     def state(self, i: int) -> dict:
         """Environment ``i``'s world in metres (robot, goal, start, pedestrians, time, seed)."""

@@ -6,7 +6,6 @@ import json
 import subprocess
 
 import numpy as np
-import pytest
 
 import onnxruntime as ort
 import torch

@@ -132,3 +132,24 @@ def test_step_releases_the_gil():
     inside = [t for t in ticks if t0 <= t <= t1]
     # With the GIL held through each step the ticker could run only between steps (<= ~40 ticks).
     assert len(inside) > 40 + 10, (len(inside), t1 - t0)
+
+
+def test_infos_are_what_gymnasium_batches_from_the_single_env_infos():
+    envs = cptrl.CrowdNavVectorEnv(num_envs=6, size=32, peds=0)
+    envs.reset(seed=3)
+    up = 12  # full speed toward the goal: every env ends within ~40 steps
+    for _ in range(60):
+        obs, rew, term, trunc, infos = envs.step(np.full(6, up))
+        ended = np.flatnonzero(term | trunc)
+        if len(ended) == 0:
+            continue
+        expected: dict = {}
+        for i in ended:
+            record = {k: v[i] for k, v in infos["outcome"].items() if not k.startswith("_")}
+            expected = envs._add_info(expected, {"outcome": {k: (v.item() if hasattr(v, "item") else v) for k, v in record.items()}}, int(i))
+        assert infos["_outcome"].tolist() == expected["_outcome"].tolist()
+        for key, col in expected["outcome"].items():
+            assert col.dtype == infos["outcome"][key].dtype, key
+            assert col.tolist() == infos["outcome"][key].tolist(), key
+        return
+    raise AssertionError("no episode ended")

@@ -45,6 +45,14 @@ pub struct StepBufs<'a> {
     pub truncated: &'a mut [bool],
 }
 
+/// `round(255·x)` for a grey level `x` in [0, 1], ties to even (numpy's `round`): adding 2²³
+/// leaves an `f32` no fraction bits, so the sum rounds as the FPU does, and the loop vectorises
+/// where `f32::round` would call libm per pixel (4× slower over a whole observation).
+fn to_u8(x: f32) -> u8 {
+    const NO_FRACTION: f32 = 8_388_608.0;
+    ((x.clamp(0.0, 1.0) * 255.0 + NO_FRACTION) - NO_FRACTION) as u8
+}
+
 struct Slot {
     env: Env,
     /// The `f32` observation, for `u8` output.
@@ -64,7 +72,7 @@ impl Slot {
             ObsBuf::U8(dst) => {
                 self.env.write_observation(&mut self.scratch);
                 for (d, &x) in dst.iter_mut().zip(&self.scratch) {
-                    *d = (x.clamp(0.0, 1.0) * 255.0).round() as u8;
+                    *d = to_u8(x);
                 }
             }
         }
