@@ -125,11 +125,13 @@ def rust_reference(cptrl, uint8):
 
 
 def vector_rate(envs, seconds=SECONDS):
-    rng = np.random.default_rng(0)
+    """env-steps/s of `envs` under uniform random actions (drawn before timing, as the Rust
+    reference draws its own outside the environments)."""
+    actions = np.random.default_rng(0).integers(0, 33, size=(1024, envs.num_envs))
     envs.reset(seed=0)
     steps, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        envs.step(rng.integers(0, 33, size=envs.num_envs))
+        envs.step(actions[(steps // envs.num_envs) % len(actions)])
         steps += envs.num_envs
     return steps / (time.perf_counter() - t0)
 

@@ -44,8 +44,9 @@ class VecEnv:
         rewards: npt.NDArray[np.float64],
         terminated: npt.NDArray[np.bool_],
         truncated: npt.NDArray[np.bool_],
-    ) -> list[tuple[int, dict]]:
-        """Steps every env; returns ``(index, outcome record)`` for the episodes that ended."""
+    ) -> Optional[tuple[npt.NDArray[np.bool_], dict[str, np.ndarray]]]:
+        """Steps every env; returns ``None`` when no episode ended, else ``(mask, columns)``: the
+        ended envs and their outcome records, one array per field over the batch."""
     def state(self, i: int) -> dict: ...
 
 def risk_report(request_json: str) -> str:

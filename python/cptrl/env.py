@@ -52,6 +52,11 @@ def scenario_config(
     return json.loads(_native.VecEnv(json.dumps(cfg), 1, False).config_json)
 
 
+def record(columns: dict, i: int) -> dict:
+    """Environment ``i``'s outcome record (plain Python values) from the native step's columns."""
+    return {k: v[i].item() if hasattr(v[i], "item") else v[i] for k, v in columns.items()}
+
+
 def native_batch(config, num_envs: int, autoreset: bool, **shortcuts):
     """The validated scenario (see :func:`scenario_config`) and a native batch of it."""
     cfg = scenario_config(config, **shortcuts)
@@ -121,14 +126,14 @@ class CrowdNavEnv(gymnasium.Env):
         return self._obs[0].copy(), {"seed": episode}
 
     def step(self, action):
-        outcomes = self._native.step(
+        ended = self._native.step(
             np.array([int(action)], dtype=np.int64),
             self._obs,
             self._reward,
             self._terminated,
             self._truncated,
         )
-        info = {"outcome": outcomes[0][1]} if outcomes else {}
+        info = {"outcome": record(ended[1], 0)} if ended else {}
         return (
             self._obs[0].copy(),
             float(self._reward[0]),

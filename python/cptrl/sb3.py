@@ -12,7 +12,7 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
-from .env import PedsArg, native_batch, observation_space
+from .env import PedsArg, native_batch, observation_space, record
 
 
 class CrowdNavSB3VecEnv(VecEnv):
@@ -70,7 +70,9 @@ class CrowdNavSB3VecEnv(VecEnv):
         truncated = np.empty(self.num_envs, dtype=np.bool_)
         ended = self._native.step(self._actions, obs, rewards, terminated, truncated)
         infos: List[dict] = [{} for _ in range(self.num_envs)]
-        for i, outcome in ended:
+        mask, columns = ended if ended is not None else (np.zeros(self.num_envs, bool), {})
+        for i in np.flatnonzero(mask):
+            outcome = record(columns, i)
             infos[i] = {
                 "outcome": outcome,
                 "terminal_observation": obs[i].copy(),

@@ -113,28 +113,14 @@ class CrowdNavVectorEnv(gymnasium.vector.VectorEnv):
         terminated = np.empty(self.num_envs, dtype=np.bool_)
         truncated = np.empty(self.num_envs, dtype=np.bool_)
         ended = self._native.step(actions, obs, rewards, terminated, truncated)
-        return obs, rewards, terminated, truncated, self._outcome_infos(ended)
-
-    def _outcome_infos(self, ended) -> dict:
-        """gymnasium's batched infos of the ended episodes' records: ``infos["outcome"][key]``
-        an array over the envs with its mask ``infos["outcome"]["_" + key]``, and
-        ``infos["_outcome"]`` (what ``VectorEnv._add_info`` builds, built once per step)."""
-        if not ended:
-            return {}
-        mask = np.zeros(self.num_envs, dtype=np.bool_)
-        idx = [i for i, _ in ended]
-        mask[idx] = True
-        records = [o for _, o in ended]
-        outcome: dict = {}
-        for key, value in records[0].items():
-            if isinstance(value, str):
-                col = np.zeros(self.num_envs, dtype=object)
-                col[:] = None
-            else:
-                col = np.zeros(self.num_envs, dtype=np.asarray(value).dtype)
-            col[idx] = [r[key] for r in records]
-            outcome[key], outcome["_" + key] = col, mask
-        return {"outcome": outcome, "_outcome": mask}
+        if ended is None:
+            return obs, rewards, terminated, truncated, {}
+        # gymnasium's batched infos (what VectorEnv._add_info builds from the single envs'
+        # infos), made in Rust as whole columns: infos["outcome"][key] with its mask
+        # infos["outcome"]["_" + key], and infos["_outcome"].
+        mask, columns = ended
+        outcome = {**columns, **{"_" + k: mask for k in columns}}
+        return obs, rewards, terminated, truncated, {"outcome": outcome, "_outcome": mask}
 
     def state(self, i: int) -> dict:
         """Environment ``i``'s world in metres (robot, goal, start, pedestrians, time, seed)."""

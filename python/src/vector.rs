@@ -6,7 +6,7 @@ use cptrl_sim::{EnvBatch, EpisodeOutcome, ObsBuf, ScenarioConfig, StepBufs, Term
 use numpy::{PyArray1, PyArray4, PyArrayMethods, PyReadonlyArray1, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyRuntimeError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
-use pyo3::types::PyDict;
+use pyo3::types::{PyDict, PyString};
 
 use super::value_error;
 
@@ -133,7 +133,10 @@ impl VecEnv {
 
     /// Steps every environment with `actions[i]` (an integer array) and writes observations,
     /// rewards and gymnasium's `terminated` (goal, collision) and `truncated` (time limit) flags
-    /// into the given arrays. Returns `[(i, outcome), …]` for the episodes that ended.
+    /// into the given arrays. Returns `None` when no episode ended, else `(mask, columns)`: the
+    /// ended environments and their outcome records as one array per field (`seed`, `steps`,
+    /// `time_s`, `reward`, `progress_m`, `velocity_mps`, `success`, `outcome`, `peds`), zero
+    /// (or `None`) where the mask is false.
     fn step<'py>(
         &mut self,
         py: Python<'py>,
@@ -142,7 +145,7 @@ impl VecEnv {
         rewards: &Bound<'py, PyArray1<f64>>,
         terminated: &Bound<'py, PyArray1<bool>>,
         truncated: &Bound<'py, PyArray1<bool>>,
-    ) -> PyResult<Vec<(usize, Bound<'py, PyDict>)>> {
+    ) -> PyResult<Option<Ended<'py>>> {
         let actions = indices(actions, self.batch.len())?;
         let mut rewards = rewards.try_readwrite()?;
         let mut terminated = terminated.try_readwrite()?;
@@ -167,11 +170,7 @@ impl VecEnv {
             cptrl_sim::SimError::NotRunning { .. } => PyRuntimeError::new_err(e.to_string()),
             e => value_error("step", &e),
         })?;
-        outcomes
-            .into_iter()
-            .enumerate()
-            .filter_map(|(i, o)| o.map(|o| outcome_dict(py, &o).map(|d| (i, d))))
-            .collect()
+        outcome_columns(py, &outcomes)
     }
 
     /// Environment `i`'s state in world coordinates (m): for checks and replays.
@@ -248,22 +247,58 @@ fn with_obs<R>(
     ))
 }
 
-/// The episode's record, as `cptrl sim run` prints it.
-fn outcome_dict<'py>(py: Python<'py>, o: &EpisodeOutcome) -> PyResult<Bound<'py, PyDict>> {
+/// `(mask, columns)`: which environments' episodes ended, and their records, one array per
+/// field over the batch (see `VecEnv::step`).
+type Ended<'py> = (Bound<'py, PyArray1<bool>>, Bound<'py, PyDict>);
+
+/// The ended episodes' records as columns over the batch (see `VecEnv::step`).
+fn outcome_columns<'py>(
+    py: Python<'py>,
+    outcomes: &[Option<EpisodeOutcome>],
+) -> PyResult<Option<Ended<'py>>> {
+    if outcomes.iter().all(Option::is_none) {
+        return Ok(None);
+    }
+    let col = |f: fn(&EpisodeOutcome) -> f64| -> Vec<f64> {
+        outcomes.iter().map(|o| o.as_ref().map_or(0.0, f)).collect()
+    };
+    // Counts as int64, as gymnasium batches Python ints; seeds as uint64, their full range.
+    let count = |f: fn(&EpisodeOutcome) -> u32| -> Vec<i64> {
+        outcomes
+            .iter()
+            .map(|o| o.as_ref().map_or(0, |o| i64::from(f(o))))
+            .collect()
+    };
+    let seeds: Vec<u64> = outcomes.iter().map(|o| o.map_or(0, |o| o.seed)).collect();
     let d = PyDict::new(py);
-    d.set_item("seed", o.seed)?;
-    d.set_item("peds", o.peds)?;
-    d.set_item("steps", o.steps)?;
-    d.set_item("time_s", o.time_s)?;
-    d.set_item("reward", o.reward)?;
-    d.set_item("progress_m", o.progress_m)?;
-    d.set_item("velocity_mps", o.velocity_mps)?;
-    let outcome = match o.outcome {
+    d.set_item("seed", PyArray1::from_vec(py, seeds))?;
+    d.set_item("peds", PyArray1::from_vec(py, count(|o| o.peds)))?;
+    d.set_item("steps", PyArray1::from_vec(py, count(|o| o.steps)))?;
+    d.set_item("time_s", PyArray1::from_vec(py, col(|o| o.time_s)))?;
+    d.set_item("reward", PyArray1::from_vec(py, col(|o| o.reward)))?;
+    d.set_item("progress_m", PyArray1::from_vec(py, col(|o| o.progress_m)))?;
+    d.set_item(
+        "velocity_mps",
+        PyArray1::from_vec(py, col(|o| o.velocity_mps)),
+    )?;
+    let success: Vec<bool> = outcomes
+        .iter()
+        .map(|o| o.is_some_and(|o| o.success))
+        .collect();
+    d.set_item("success", PyArray1::from_vec(py, success))?;
+    let name = |t: Termination| match t {
         Termination::Goal => "goal",
         Termination::Collision => "collision",
         Termination::Timeout => "timeout",
     };
-    d.set_item("outcome", outcome)?;
-    d.set_item("success", o.success)?;
-    Ok(d)
+    let names: Vec<PyObject> = outcomes
+        .iter()
+        .map(|o| match o {
+            Some(o) => PyString::new(py, name(o.outcome)).into_any().unbind(),
+            None => py.None(),
+        })
+        .collect();
+    d.set_item("outcome", PyArray1::from_vec(py, names))?;
+    let mask: Vec<bool> = outcomes.iter().map(Option::is_some).collect();
+    Ok(Some((PyArray1::from_vec(py, mask), d)))
 }

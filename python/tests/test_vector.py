@@ -149,7 +149,9 @@ def test_infos_are_what_gymnasium_batches_from_the_single_env_infos():
             expected = envs._add_info(expected, {"outcome": {k: (v.item() if hasattr(v, "item") else v) for k, v in record.items()}}, int(i))
         assert infos["_outcome"].tolist() == expected["_outcome"].tolist()
         for key, col in expected["outcome"].items():
-            assert col.dtype == infos["outcome"][key].dtype, key
+            # Seeds are uint64 (their whole range); gymnasium would make Python ints int64.
+            want = np.uint64 if key == "seed" else col.dtype
+            assert infos["outcome"][key].dtype == want, key
             assert col.tolist() == infos["outcome"][key].tolist(), key
         return
     raise AssertionError("no episode ended")
