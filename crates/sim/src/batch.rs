@@ -208,6 +208,79 @@ impl EnvBatch {
         Ok(())
     }
 
+    /// Records every agent's position at each step (for replays), in every environment.
+    pub fn set_recording(&mut self, on: bool) {
+        for s in &mut self.slots {
+            s.env.world_mut().set_recording(on);
+        }
+    }
+
+    /// Writes the observations of the environments `which`, one after another in that order,
+    /// into `out` (`f32`): the inference batch of the episodes still running.
+    pub fn observe_listed(&self, which: &[usize], out: &mut [f32]) -> Result<(), SimError> {
+        let per = self.cfg.observation.len();
+        if out.len() != which.len() * per {
+            return Err(SimError::Config(format!(
+                "obs has {} values; {} environments need {}",
+                out.len(),
+                which.len(),
+                which.len() * per
+            )));
+        }
+        for (chunk, &i) in out.chunks_exact_mut(per).zip(which) {
+            let slot = self.slots.get(i).ok_or(SimError::NotRunning { index: i })?;
+            slot.env.write_observation(chunk);
+        }
+        Ok(())
+    }
+
+    /// Steps the environments `which` (ascending) in parallel, each with the action `act(k, i,
+    /// state)` picks — `k` its position in `which`, `i` its index, `state` its entry of
+    /// `states` (one per environment) — and returns whether each one's episode ended.
+    pub fn step_listed<S: Send>(
+        &mut self,
+        which: &[usize],
+        states: &mut [S],
+        act: impl Fn(usize, usize, &mut S) -> usize + Sync,
+    ) -> Result<Vec<bool>, SimError> {
+        self.check("states", states.len(), 1)?;
+        if !which.windows(2).all(|w| w[0] < w[1]) || which.last() >= Some(&self.slots.len()) {
+            return Err(SimError::Config(
+                "environments to step must be ascending indices of the batch".into(),
+            ));
+        }
+        if let Some(&i) = which
+            .iter()
+            .find(|&&i| !self.slots[i].started || self.slots[i].done)
+        {
+            return Err(SimError::NotRunning { index: i });
+        }
+        let k_actions = self.cfg.num_actions();
+        let mut live = Vec::with_capacity(which.len());
+        let mut next = which.iter().peekable();
+        for (i, (slot, state)) in self.slots.iter_mut().zip(states.iter_mut()).enumerate() {
+            if next.peek() == Some(&&i) {
+                next.next();
+                live.push((live.len(), i, slot, state));
+            }
+        }
+        live.into_par_iter()
+            .map(|(k, i, slot, state)| {
+                let action = act(k, i, state);
+                if action >= k_actions {
+                    return Err(SimError::ActionAt {
+                        index: i,
+                        action,
+                        actions: k_actions,
+                    });
+                }
+                let ended = slot.env.step(action)?.termination.is_some();
+                slot.done = ended;
+                Ok(ended)
+            })
+            .collect()
+    }
+
     /// Steps environment `i` with `actions[i]` (all checked before any moves) and writes its
     /// observation, reward and flags; returns the outcome of each episode that ended.
     pub fn step(

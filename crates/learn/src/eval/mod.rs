@@ -11,14 +11,13 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use cptrl_policy::head::select;
 use cptrl_policy::{ActionMode, Head, InferenceEngine, Policy, PolicyError};
 use cptrl_risk::RiskError;
 use cptrl_risk::stats::{Bootstrap, Episode, Summary, summarize};
-use cptrl_sim::{Env, EpisodeOutcome, PedCount, ScenarioConfig, SimError};
+use cptrl_sim::{EnvBatch, EpisodeOutcome, ObsBuf, PedCount, ScenarioConfig, SimError};
 
 /// Stream of an episode's action sampler, distinct from its world's.
 const ACTION_STREAM: u64 = 0xac7_1075;
@@ -63,8 +62,7 @@ impl Rollout<'_> {
         cancel: &AtomicBool,
         mut on_done: impl FnMut(&[EpisodeOutcome]),
     ) -> Result<Vec<EpisodeOutcome>, EvalError> {
-        let (engine, scenario, mode, max_envs) =
-            (self.engine, &self.scenario, self.mode, self.max_envs);
+        let (scenario, max_envs) = (&self.scenario, self.max_envs);
         if max_envs == 0 {
             return Err(EvalError::Config("max_envs must be positive".into()));
         }
@@ -76,53 +74,25 @@ impl Rollout<'_> {
             )));
         }
         let obs_len = scenario.observation.len();
-        let mut envs: Vec<Env> = (0..max_envs.min(jobs.len()))
-            .map(|_| Env::new(Arc::clone(scenario)))
-            .collect::<Result<_, _>>()?;
-        let mut rngs = vec![ChaCha8Rng::seed_from_u64(0); envs.len()];
-        let mut batch = vec![0.0f32; envs.len() * obs_len];
+        let n_envs = max_envs.min(jobs.len()).max(1);
+        let mut envs = EnvBatch::new(Arc::clone(scenario), n_envs, false)?;
+        let mut rngs = vec![ChaCha8Rng::seed_from_u64(0); n_envs];
+        let mut batch = vec![0.0f32; n_envs * obs_len];
         let mut outcomes = Vec::with_capacity(jobs.len());
-        for chunk in jobs.chunks(envs.len().max(1)) {
-            let envs = &mut envs[..chunk.len()];
-            for ((env, rng), job) in envs.iter_mut().zip(rngs.iter_mut()).zip(chunk) {
-                env.reset(job.seed)?;
-                *rng = ChaCha8Rng::seed_from_u64(job.seed);
-                rng.set_stream(ACTION_STREAM);
+        for chunk in jobs.chunks(n_envs) {
+            let (mut seeds, mut mask) = (vec![0; n_envs], vec![false; n_envs]);
+            for (i, (job, rng)) in chunk.iter().zip(rngs.iter_mut()).enumerate() {
+                (seeds[i], mask[i]) = (job.seed, true);
+                *rng = action_rng(job.seed);
             }
+            envs.reset(&seeds, Some(&mask), ObsBuf::F32(&mut batch))?;
             let mut alive: Vec<usize> = (0..chunk.len()).collect();
             while !alive.is_empty() {
                 if cancel.load(Ordering::Relaxed) {
                     return Err(EvalError::Cancelled);
                 }
-                let n = alive.len();
-                for (slot, &i) in batch.chunks_exact_mut(obs_len).zip(&alive) {
-                    envs[i].write_observation(slot);
-                }
-                let out = engine.run(&batch[..n * obs_len], n)?;
-                let features = out.features.len() / n;
-                // Pair each live environment with its feature row, then step them in parallel.
-                let mut live: Vec<(&mut Env, &mut ChaCha8Rng, &EpisodeJob, &[f32])> =
-                    Vec::with_capacity(n);
-                let mut k = 0;
-                for (i, (env, rng)) in envs.iter_mut().zip(rngs.iter_mut()).enumerate() {
-                    if alive.get(k) == Some(&i) {
-                        live.push((
-                            env,
-                            rng,
-                            &chunk[i],
-                            &out.features[k * features..(k + 1) * features],
-                        ));
-                        k += 1;
-                    }
-                }
-                let ended: Vec<bool> = live
-                    .into_par_iter()
-                    .map(|(env, rng, job, f)| {
-                        let logits = heads[job.head].logits(f);
-                        let action = select(&logits, mode, rng);
-                        env.step(action).map(|r| r.termination.is_some())
-                    })
-                    .collect::<Result<_, _>>()?;
+                let head_of = |i: usize| &heads[chunk[i].head];
+                let ended = self.step(&mut envs, &alive, &mut rngs, &mut batch, head_of)?;
                 alive = alive
                     .into_iter()
                     .zip(ended)
@@ -130,10 +100,10 @@ impl Rollout<'_> {
                     .map(|(i, _)| i)
                     .collect();
             }
-            let done: Vec<EpisodeOutcome> = envs
-                .iter()
-                .map(|e| {
-                    e.world()
+            let done: Vec<EpisodeOutcome> = (0..chunk.len())
+                .map(|i| {
+                    let env = envs.env(i).expect("a slot of the batch");
+                    env.world()
                         .outcome()
                         .expect("every episode in the chunk ended")
                 })
@@ -143,6 +113,37 @@ impl Rollout<'_> {
         }
         Ok(outcomes)
     }
+
+    /// One lockstep step of the environments `alive`: their observations through the engine as
+    /// one batch, each one's action from its head (`head_of(i)`) and its own sampler, then the
+    /// environments stepped in parallel. Returns whether each episode ended. Evaluation and
+    /// replay both step through here, so a replay is its evaluation's episode by construction.
+    fn step<'h>(
+        &self,
+        envs: &mut EnvBatch,
+        alive: &[usize],
+        rngs: &mut [ChaCha8Rng],
+        batch: &mut [f32],
+        head_of: impl Fn(usize) -> &'h Head + Sync,
+    ) -> Result<Vec<bool>, EvalError> {
+        let n = alive.len();
+        let obs = &mut batch[..n * self.scenario.observation.len()];
+        envs.observe_listed(alive, obs)?;
+        let out = self.engine.run(obs, n)?;
+        let f = out.features.len() / n;
+        let mode = self.mode;
+        Ok(envs.step_listed(alive, rngs, |k, i, rng| {
+            let logits = head_of(i).logits(&out.features[k * f..(k + 1) * f]);
+            select(&logits, mode, rng)
+        })?)
+    }
+}
+
+/// An episode's action sampler: the episode seed's own stream, apart from its world's.
+fn action_rng(seed: u64) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(ACTION_STREAM);
+    rng
 }
 
 /// The statistics' view of an episode.
@@ -262,27 +263,25 @@ pub fn replay(
     with_frames: bool,
 ) -> Result<Replay, EvalError> {
     let roll = rollout(policy, cfg);
-    let mut env = Env::new(Arc::clone(&roll.scenario))?;
-    env.world_mut().set_recording(true);
-    env.reset(seed)?;
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    rng.set_stream(ACTION_STREAM);
+    let mut envs = EnvBatch::new(Arc::clone(&roll.scenario), 1, false)?;
+    envs.set_recording(true);
     let mut obs = vec![0.0f32; roll.scenario.observation.len()];
+    envs.reset(&[seed], None, ObsBuf::F32(&mut obs))?;
+    let mut rngs = [action_rng(seed)];
+    let newest = |envs: &EnvBatch| envs.env(0).expect("one env").newest_frame().to_vec();
     let mut frames = vec![];
     loop {
         if with_frames {
-            frames.push(env.newest_frame().to_vec());
+            frames.push(newest(&envs));
         }
-        env.write_observation(&mut obs);
-        let out = policy.engine.run(&obs, 1)?;
-        let action = select(&policy.head.logits(&out.features), cfg.mode, &mut rng);
-        if env.step(action)?.termination.is_some() {
+        if roll.step(&mut envs, &[0], &mut rngs, &mut obs, |_| &policy.head)?[0] {
             break;
         }
     }
     if with_frames {
-        frames.push(env.newest_frame().to_vec());
+        frames.push(newest(&envs));
     }
+    let env = envs.env(0).expect("one env");
     let world = env.world();
     Ok(Replay {
         outcome: world.outcome().expect("the episode ended"),

@@ -14,7 +14,6 @@ use prost::Message;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rayon::prelude::*;
 
 use super::loss::{gae, normalise, ppo_loss};
 use crate::eval::{EvalConfig, evaluate};
@@ -23,7 +22,7 @@ use crate::train::net::Net;
 use cptrl_policy::build::{CnnSpec, CnnWeights, HeadStyle, to_onnx};
 use cptrl_policy::contract::standard_metadata;
 use cptrl_policy::{ActionMode, Lineage, Policy};
-use cptrl_sim::{Env, EpisodeOutcome, ScenarioConfig};
+use cptrl_sim::{EnvBatch, EpisodeOutcome, ObsBuf, ScenarioConfig, StepBufs};
 
 use super::config::{Checkpoint, CurvePoint, HELD_OUT_SEED_BASE, PpoConfig, Progress};
 /// The policy file of `weights`, checked: tract's outputs on a few observations must match the
@@ -86,15 +85,13 @@ pub fn train(
         .with_grad_clipping(Some(GradientClippingConfig::Norm(cfg.max_grad_norm as f32)))
         .init();
     let obs_len = scenario.observation.len();
-    let mut envs: Vec<Env> = (0..cfg.envs)
-        .map(|_| Env::new(Arc::clone(&scenario)))
-        .collect::<Result<_, _>>()
-        .map_err(crate::eval::EvalError::from)?;
-    for env in &mut envs {
-        env.reset(run.next_seed)
-            .map_err(crate::eval::EvalError::from)?;
-        run.next_seed += 1;
-    }
+    // Episodes take the run's seeds in order: the first `envs` now, then one per ended episode.
+    let mut envs = EnvBatch::new(Arc::clone(&scenario), cfg.envs, false).map_err(sim_err)?;
+    let seeds: Vec<u64> = (run.next_seed..run.next_seed + cfg.envs as u64).collect();
+    let mut scratch = vec![0.0f32; cfg.envs * obs_len];
+    envs.reset(&seeds, None, ObsBuf::F32(&mut scratch))
+        .map_err(sim_err)?;
+    run.next_seed += cfg.envs as u64;
     let (updates, run_updates) = (cfg.updates(), cfg.run_updates());
     let batch_n = cfg.envs * cfg.window;
     while run.update < run_updates {
@@ -260,12 +257,16 @@ struct Rollout {
     net_time_s: f64,
 }
 
+fn sim_err(e: cptrl_sim::SimError) -> TrainError {
+    crate::eval::EvalError::from(e).into()
+}
+
 /// Steps every environment `cfg.window` times with actions sampled from `policy_net` (one
 /// batched forward per step, the draws from `run.rng`), resetting ended episodes on the run's
-/// next seeds.
+/// next seeds (in environment order) before the next step.
 fn collect_rollout(
     policy_net: &Net,
-    envs: &mut [Env],
+    envs: &mut EnvBatch,
     run: &mut Checkpoint,
     cfg: &PpoConfig,
     spec: &CnnSpec,
@@ -286,10 +287,10 @@ fn collect_rollout(
     };
     let plain = policy_net.devices()[0].clone();
     let mut step_obs = vec![0.0f32; e * obs_len];
-    let forward = |envs: &[Env], step_obs: &mut Vec<f32>, net_time_s: &mut f64| {
-        for (slot, env) in step_obs.chunks_exact_mut(obs_len).zip(envs) {
-            env.write_observation(slot);
-        }
+    let (mut rewards, mut terminated, mut truncated) =
+        (vec![0.0; e], vec![false; e], vec![false; e]);
+    let forward = |envs: &mut EnvBatch, step_obs: &mut Vec<f32>, net_time_s: &mut f64| {
+        envs.observe(None, ObsBuf::F32(step_obs))?;
         let t0 = Instant::now();
         let input = Tensor::<4>::from_data(
             TensorData::new(
@@ -300,10 +301,11 @@ fn collect_rollout(
         );
         let out = policy_net.forward(input);
         *net_time_s += t0.elapsed().as_secs_f64();
-        out
+        Ok::<_, cptrl_sim::SimError>(out)
     };
     for t in 0..t_len {
-        let (logits, value, _) = forward(envs, &mut step_obs, &mut r.net_time_s);
+        let (logits, value, _) =
+            forward(envs, &mut step_obs, &mut r.net_time_s).map_err(sim_err)?;
         r.obs[t * e * obs_len..(t + 1) * e * obs_len].copy_from_slice(&step_obs);
         let t0 = Instant::now();
         let logp_all = log_softmax(logits, 1)
@@ -315,29 +317,34 @@ fn collect_rollout(
         let picks: Vec<usize> = (0..e)
             .map(|i| sample(&logp_all[i * a_n..(i + 1) * a_n], run.rng.random()))
             .collect();
-        let results: Vec<_> = envs
-            .par_iter_mut()
-            .zip(&picks)
-            .map(|(env, &a)| env.step(a))
-            .collect::<Result<_, _>>()
-            .map_err(crate::eval::EvalError::from)?;
-        for (i, step) in results.iter().enumerate() {
+        let bufs = StepBufs {
+            obs: ObsBuf::F32(&mut step_obs),
+            rewards: &mut rewards,
+            terminated: &mut terminated,
+            truncated: &mut truncated,
+        };
+        let outcomes = envs.step(&picks, bufs).map_err(sim_err)?;
+        let mut seeds = vec![0; e];
+        for (i, outcome) in outcomes.into_iter().enumerate() {
             let k = t * e + i;
             r.actions[k] = picks[i] as i64;
             r.logps[k] = logp_all[i * a_n + picks[i]];
             r.values[k] = value[i];
-            r.rewards[k] = step.reward as f32;
-            r.dones[k] = step.termination.is_some();
-            if r.dones[k] {
-                r.finished.push(envs[i].world().outcome().expect("ended"));
-                envs[i]
-                    .reset(run.next_seed)
-                    .map_err(crate::eval::EvalError::from)?;
+            r.rewards[k] = rewards[i] as f32;
+            r.dones[k] = terminated[i] || truncated[i];
+            if let Some(o) = outcome {
+                r.finished.push(o);
+                seeds[i] = run.next_seed;
                 run.next_seed += 1;
             }
         }
+        let ended: Vec<bool> = r.dones[t * e..(t + 1) * e].to_vec();
+        if ended.contains(&true) {
+            envs.reset(&seeds, Some(&ended), ObsBuf::F32(&mut step_obs))
+                .map_err(sim_err)?;
+        }
     }
-    let (_, last, _) = forward(envs, &mut step_obs, &mut r.net_time_s);
+    let (_, last, _) = forward(envs, &mut step_obs, &mut r.net_time_s).map_err(sim_err)?;
     r.last_values = last.into_data().try_to_vec::<f32>().expect("float");
     Ok(r)
 }
