@@ -110,28 +110,31 @@ def test_uint8_vector_and_partial_reset():
 
 
 def test_step_releases_the_gil():
-    """A Python thread keeps running while Rust steps 64 environments."""
-    envs = cptrl.CrowdNavVectorEnv(num_envs=64, size=64)
+    """Python keeps running in another thread for most of one long native step (2,048 envs)."""
+    envs = cptrl.CrowdNavVectorEnv(num_envs=2048, size=64, obs_dtype="uint8")
     envs.reset(seed=0)
-    ticks = []
-    stop = threading.Event()
+    actions = np.full(2048, 12)
+    envs.step(actions)  # warm up
+    span = {}
 
-    def ticker():
-        while not stop.is_set():
-            ticks.append(time.perf_counter())
-            time.sleep(0.0005)
+    def worker():
+        span["start"] = time.perf_counter()
+        envs.step(actions)
+        span["end"] = time.perf_counter()
 
-    th = threading.Thread(target=ticker)
+    seen = []
+    th = threading.Thread(target=worker)
     th.start()
-    t0 = time.perf_counter()
-    for _ in range(40):
-        envs.step(np.full(64, 12))
-    t1 = time.perf_counter()
-    stop.set()
+    while th.is_alive():
+        if "start" in span:
+            seen.append(time.perf_counter())
     th.join()
-    inside = [t for t in ticks if t0 <= t <= t1]
-    # With the GIL held through each step the ticker could run only between steps (<= ~40 ticks).
-    assert len(inside) > 40 + 10, (len(inside), t1 - t0)
+    step_s = span["end"] - span["start"]
+    inside = [t for t in seen if span["start"] <= t <= span["end"]]
+    # Holding the GIL, the step would let this thread run only at a switch interval (5 ms):
+    # what it saw would span a sliver of the step, not most of it.
+    assert step_s > 0.02, step_s
+    assert inside and inside[-1] - inside[0] > 0.5 * step_s, (step_s, len(inside))
 
 
 def test_infos_are_what_gymnasium_batches_from_the_single_env_infos():
