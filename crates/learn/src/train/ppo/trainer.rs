@@ -286,26 +286,28 @@ fn collect_rollout(
         net_time_s: 0.0,
     };
     let plain = policy_net.devices()[0].clone();
+    // The current observations: written here once, then kept current by each step (and by the
+    // resets of ended episodes), so no step reads them twice.
     let mut step_obs = vec![0.0f32; e * obs_len];
+    envs.observe(None, ObsBuf::F32(&mut step_obs))
+        .map_err(sim_err)?;
     let (mut rewards, mut terminated, mut truncated) =
         (vec![0.0; e], vec![false; e], vec![false; e]);
-    let forward = |envs: &mut EnvBatch, step_obs: &mut Vec<f32>, net_time_s: &mut f64| {
-        envs.observe(None, ObsBuf::F32(step_obs))?;
+    let forward = |step_obs: &[f32], net_time_s: &mut f64| {
         let t0 = Instant::now();
         let input = Tensor::<4>::from_data(
             TensorData::new(
-                step_obs.clone(),
+                step_obs.to_vec(),
                 [e, spec.frames, spec.height_px, spec.width_px],
             ),
             &plain,
         );
         let out = policy_net.forward(input);
         *net_time_s += t0.elapsed().as_secs_f64();
-        Ok::<_, cptrl_sim::SimError>(out)
+        out
     };
     for t in 0..t_len {
-        let (logits, value, _) =
-            forward(envs, &mut step_obs, &mut r.net_time_s).map_err(sim_err)?;
+        let (logits, value, _) = forward(&step_obs, &mut r.net_time_s);
         r.obs[t * e * obs_len..(t + 1) * e * obs_len].copy_from_slice(&step_obs);
         let t0 = Instant::now();
         let logp_all = log_softmax(logits, 1)
@@ -344,7 +346,7 @@ fn collect_rollout(
                 .map_err(sim_err)?;
         }
     }
-    let (_, last, _) = forward(envs, &mut step_obs, &mut r.net_time_s).map_err(sim_err)?;
+    let (_, last, _) = forward(&step_obs, &mut r.net_time_s);
     r.last_values = last.into_data().try_to_vec::<f32>().expect("float");
     Ok(r)
 }
