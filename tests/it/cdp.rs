@@ -13,6 +13,8 @@ use serde_json::{Value, json};
 
 pub struct Browser {
     child: Child,
+    /// Where the browser's own messages go, quoted when it stops answering.
+    stderr: std::path::PathBuf,
     to: File,
     from: BufReader<File>,
     next_id: u64,
@@ -41,12 +43,21 @@ impl Browser {
         .arg(format!("--user-data-dir={}", profile.display()))
         .arg("about:blank")
         .stdout(Stdio::null())
-        .stderr(Stdio::null());
-        // SAFETY: only async-signal-safe dup2 calls between fork and exec; dup2 clears
-        // close-on-exec on the targets, so the browser inherits exactly fds 3 and 4.
+        .stderr(File::create(profile.join("chromium.stderr")).unwrap());
+        // SAFETY: only async-signal-safe fcntl/dup2 calls between fork and exec. The ends are
+        // first copied above fd 10 (close-on-exec), because pipe2 may have returned 3 or 4
+        // itself: dup2(4, 4) would keep close-on-exec set, and dup2(to_read, 3) could close
+        // `from_write` before it is moved. dup2 onto 3 and 4 then clears close-on-exec there,
+        // so the browser inherits exactly fds 3 and 4.
         unsafe {
             cmd.pre_exec(move || {
-                if libc::dup2(to_read, 3) < 0 || libc::dup2(from_write, 4) < 0 {
+                let read_end = libc::fcntl(to_read, libc::F_DUPFD_CLOEXEC, 10);
+                let write_end = libc::fcntl(from_write, libc::F_DUPFD_CLOEXEC, 10);
+                if read_end < 0
+                    || write_end < 0
+                    || libc::dup2(read_end, 3) < 0
+                    || libc::dup2(write_end, 4) < 0
+                {
                     return Err(std::io::Error::last_os_error());
                 }
                 Ok(())
@@ -60,6 +71,7 @@ impl Browser {
             (File::from_raw_fd(to_write), File::from_raw_fd(from_read))
         };
         Browser {
+            stderr: profile.join("chromium.stderr"),
             child,
             to,
             from: BufReader::new(from),
@@ -75,12 +87,15 @@ impl Browser {
         if let Some(s) = session {
             msg["sessionId"] = json!(s);
         }
-        self.to.write_all(msg.to_string().as_bytes()).unwrap();
-        self.to.write_all(&[0]).unwrap();
+        let mut framed = msg.to_string().into_bytes();
+        framed.push(0);
+        if let Err(e) = self.to.write_all(&framed) {
+            panic!("{method}: the browser stopped reading ({e}): {}", self.said());
+        }
         loop {
             let mut raw = Vec::new();
             self.from.read_until(0, &mut raw).unwrap();
-            assert!(!raw.is_empty(), "the browser closed its pipe");
+            assert!(!raw.is_empty(), "the browser closed its pipe: {}", self.said());
             raw.pop();
             let reply: Value = serde_json::from_slice(&raw).unwrap();
             if reply["id"] == id {
@@ -88,6 +103,13 @@ impl Browser {
                 return reply["result"].clone();
             }
         }
+    }
+
+    /// The browser's exit status, if it has exited, and what it wrote to stderr.
+    fn said(&mut self) -> String {
+        let status = self.child.try_wait().ok().flatten();
+        let stderr = std::fs::read_to_string(&self.stderr).unwrap_or_default();
+        format!("exit {status:?}; stderr: {stderr}")
     }
 
     /// Opens `url` in a new page; returns the page's session.
