@@ -1,6 +1,7 @@
 //! The command line: the binary's edge, where library errors become messages and exit codes.
 //! The learning commands (policy, train, stage2, evaluate, reproduce) live in [`learn`].
 
+mod bench_act;
 mod learn;
 mod ops;
 

@@ -1,15 +1,14 @@
-//! The service's commands: `serve`, the container `healthcheck`, and `bench act`, a load
-//! generator that drives a running service from a second process.
+//! The service's commands: `serve`, the container `healthcheck`, and `bench` (`act`, the load
+//! generator in `bench_act`, and `env`).
 
-use std::io::{BufRead, BufReader, Read, Write};
+use std::io::{BufRead, BufReader, Write};
 use std::net::{SocketAddr, TcpStream};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
-use base64::Engine;
 
-use cptrl_policy::{EngineKind, Policy};
+use cptrl_policy::EngineKind;
 
 #[derive(clap::Args, Debug)]
 pub struct ServeArgs {
@@ -141,11 +140,19 @@ pub(super) fn healthcheck(addr: SocketAddr) -> Result<()> {
 
 #[derive(clap::Subcommand, Debug)]
 pub enum BenchCommand {
-    /// Loads `POST /v1/policies/{id}/act` with batch-1 base64 observations from CONCURRENCY
-    /// keep-alive connections, and times the bare engine on the same model for reference.
+    /// Loads the act route with batch-1 observations from CONCURRENCY keep-alive connections,
+    /// in each of PROTOCOLS (`/v1` act with f32 or u8 base64, `/v2` infer with JSON or binary
+    /// tensors), and times the bare engine on the same model for reference.
     Act {
         #[arg(long, default_value = "127.0.0.1:8080")]
         addr: SocketAddr,
+        /// Comma-separated: v1-f32, v1-u8, v2-json, v2-binary.
+        #[arg(long, default_value = "v1-f32")]
+        protocols: String,
+        /// Post to this path instead of the protocol's own (a reference server that takes
+        /// `/v1` act bodies, such as `benches/fastapi_reference.py`).
+        #[arg(long)]
+        path: Option<String>,
         /// The served policy's ONNX file (its id is its SHA-256; the bare engine runs it too).
         #[arg(long)]
         policy: PathBuf,
@@ -182,11 +189,21 @@ pub(super) fn bench(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Act {
             addr,
+            protocols,
+            path,
             policy,
             concurrency,
             seconds,
             engine,
-        } => bench_act(addr, &policy, &concurrency, seconds, engine),
+        } => super::bench_act::run(super::bench_act::ActBench {
+            addr,
+            protocols: &protocols,
+            path: path.as_deref(),
+            policy: &policy,
+            concurrency: &concurrency,
+            seconds,
+            engine,
+        }),
         BenchCommand::Env {
             envs,
             size,
@@ -249,150 +266,4 @@ fn bench_env(
             "wall_s": wall_s, "env_steps_per_s": steps as f64 / wall_s})
     );
     Ok(())
-}
-
-fn bench_act(
-    addr: SocketAddr,
-    policy: &std::path::Path,
-    concurrency: &str,
-    seconds: f64,
-    engine: EngineKind,
-) -> Result<()> {
-    let p = Policy::load(policy, engine)?;
-    let f = &p.file;
-    let obs: Vec<f32> = (0..f.frames * f.height_px * f.width_px)
-        .map(|i| ((i * 7) % 13) as f32 / 13.0)
-        .collect();
-    let b64 = base64::engine::general_purpose::STANDARD.encode(
-        obs.iter()
-            .flat_map(|v| v.to_le_bytes())
-            .collect::<Vec<u8>>(),
-    );
-    let body = serde_json::json!({
-        "observations": {"encoding": "f32_base64", "shape": [f.frames, f.height_px, f.width_px], "data": b64},
-        "mode": "greedy"
-    })
-    .to_string();
-    let path = format!("/v1/policies/{}/act", f.sha256);
-    let window = Duration::from_secs_f64(seconds);
-    let mut rows = vec![];
-    for c in concurrency.split(',') {
-        let clients: usize = c.trim().parse().context("--concurrency: numbers")?;
-        rows.push(load(addr, &path, &body, clients, window)?);
-    }
-    // The bare engine on this machine, batch 1 and batch 64, for the ratio.
-    let engine_rate = |batch: usize| -> Result<f64> {
-        let input: Vec<f32> = obs
-            .iter()
-            .copied()
-            .cycle()
-            .take(obs.len() * batch)
-            .collect();
-        let t = Instant::now();
-        let mut n = 0usize;
-        while t.elapsed() < window / 2 {
-            p.engine.run(&input, batch)?;
-            n += batch;
-        }
-        Ok(n as f64 / t.elapsed().as_secs_f64())
-    };
-    let report = serde_json::json!({
-        "policy": f.sha256,
-        "engine": p.engine.name(),
-        "observation": [f.frames, f.height_px, f.width_px],
-        "server": rows,
-        "bare_engine_obs_per_s": {"batch_1": engine_rate(1)?, "batch_64": engine_rate(64)?},
-    });
-    println!("{}", serde_json::to_string_pretty(&report)?);
-    Ok(())
-}
-
-/// One keep-alive request; returns the status.
-fn post(conn: &mut BufReader<TcpStream>, path: &str, body: &str) -> Result<u16> {
-    let host = conn.get_ref().peer_addr()?;
-    write!(
-        conn.get_mut(),
-        "POST {path} HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
-        body.len()
-    )?;
-    let mut status = 0;
-    let mut length = 0usize;
-    let mut line = String::new();
-    loop {
-        line.clear();
-        if conn.read_line(&mut line)? == 0 {
-            bail!("the server closed the connection");
-        }
-        let l = line.trim_end();
-        if l.is_empty() {
-            break;
-        }
-        if status == 0 {
-            status = l
-                .split(' ')
-                .nth(1)
-                .and_then(|s| s.parse().ok())
-                .unwrap_or(0);
-        } else if let Some(v) = l.to_ascii_lowercase().strip_prefix("content-length: ") {
-            length = v.parse()?;
-        }
-    }
-    let mut sink = vec![0u8; length];
-    conn.read_exact(&mut sink)?;
-    Ok(status)
-}
-
-fn load(
-    addr: SocketAddr,
-    path: &str,
-    body: &str,
-    clients: usize,
-    window: Duration,
-) -> Result<serde_json::Value> {
-    let start = Instant::now();
-    let results: Vec<Result<(Vec<f64>, usize)>> = std::thread::scope(|s| {
-        let handles: Vec<_> = (0..clients)
-            .map(|_| {
-                s.spawn(move || -> Result<(Vec<f64>, usize)> {
-                    let mut conn = BufReader::new(TcpStream::connect(addr)?);
-                    conn.get_ref().set_nodelay(true)?;
-                    let (mut lat, mut errors) = (vec![], 0);
-                    while start.elapsed() < window {
-                        let t = Instant::now();
-                        if post(&mut conn, path, body)? == 200 {
-                            lat.push(t.elapsed().as_secs_f64() * 1e3);
-                        } else {
-                            errors += 1;
-                        }
-                    }
-                    Ok((lat, errors))
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| h.join().expect("client thread"))
-            .collect()
-    });
-    let wall = start.elapsed().as_secs_f64();
-    let mut lat = vec![];
-    let mut errors = 0;
-    for r in results {
-        let (l, e) = r?;
-        lat.extend(l);
-        errors += e;
-    }
-    lat.sort_by(f64::total_cmp);
-    let q = |p: f64| {
-        lat.get(((lat.len() as f64 - 1.0) * p).round() as usize)
-            .copied()
-    };
-    Ok(serde_json::json!({
-        "clients": clients,
-        "requests": lat.len(),
-        "errors": errors,
-        "requests_per_s": lat.len() as f64 / wall,
-        "p50_ms": q(0.5),
-        "p99_ms": q(0.99),
-    }))
 }

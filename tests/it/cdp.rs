@@ -90,12 +90,19 @@ impl Browser {
         let mut framed = msg.to_string().into_bytes();
         framed.push(0);
         if let Err(e) = self.to.write_all(&framed) {
-            panic!("{method}: the browser stopped reading ({e}): {}", self.said());
+            panic!(
+                "{method}: the browser stopped reading ({e}): {}",
+                self.said()
+            );
         }
         loop {
             let mut raw = Vec::new();
             self.from.read_until(0, &mut raw).unwrap();
-            assert!(!raw.is_empty(), "the browser closed its pipe: {}", self.said());
+            assert!(
+                !raw.is_empty(),
+                "the browser closed its pipe: {}",
+                self.said()
+            );
             raw.pop();
             let reply: Value = serde_json::from_slice(&raw).unwrap();
             if reply["id"] == id {

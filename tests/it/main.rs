@@ -15,4 +15,5 @@ mod serve;
 mod service;
 mod service_api;
 mod stage2;
+mod v2;
 mod world;

@@ -12,6 +12,7 @@ mod metrics;
 mod observations;
 mod policies;
 mod ui;
+mod v2;
 
 use std::collections::HashMap;
 use std::net::SocketAddr;
@@ -93,6 +94,8 @@ pub struct AppState {
     /// Cancelled when the service stops: ends event streams and the server's drain.
     shutdown: CancellationToken,
     allowed_hosts: Vec<String>,
+    /// The Open Inference Protocol's per-model statistics.
+    v2_stats: v2::Stats,
 }
 
 impl AppState {
@@ -160,6 +163,7 @@ impl Service {
             summaries: evaluations::SummaryCache::default(),
             shutdown: CancellationToken::new(),
             allowed_hosts: cfg.allowed_hosts.clone(),
+            v2_stats: v2::Stats::default(),
         });
         // The one token: when a shutdown is asked for, the workers hear it at once.
         let (queue, token) = (Arc::clone(&state.queue), state.shutdown.clone());
@@ -405,6 +409,44 @@ fn routes() -> Routes {
     )
     .add("/v1/compare", &["get"], get(evaluations::compare))
     .add("/v1/risk", &["post"], post(risk))
+    .add("/v2", &["get"], get(v2::server_metadata))
+    .add("/v2/health/live", &["get"], get(v2::live))
+    .add("/v2/health/ready", &["get"], get(v2::ready))
+    .add("/v2/models/stats", &["get"], get(v2::all_stats))
+    .add("/v2/models/{name}", &["get"], get(v2::model_metadata))
+    .add("/v2/models/{name}/ready", &["get"], get(v2::model_ready))
+    .add("/v2/models/{name}/stats", &["get"], get(v2::model_stats))
+    // Like act, the infer body's limit follows the model's shape.
+    .add(
+        "/v2/models/{name}/infer",
+        &["post"],
+        post(v2::infer).layer(axum::extract::DefaultBodyLimit::disable()),
+    )
+    .add(
+        "/v2/models/{name}/versions/{version}",
+        &["get"],
+        get(v2::version_metadata),
+    )
+    .add(
+        "/v2/models/{name}/versions/{version}/ready",
+        &["get"],
+        get(v2::version_ready),
+    )
+    .add(
+        "/v2/models/{name}/versions/{version}/stats",
+        &["get"],
+        get(v2::version_stats),
+    )
+    .add(
+        "/v2/models/{name}/versions/{version}/infer",
+        &["post"],
+        post(v2::infer_version).layer(axum::extract::DefaultBodyLimit::disable()),
+    )
+    .add(
+        "/v2/repository/index",
+        &["post"],
+        post(v2::repository_index),
+    )
     .add("/", &["get"], get(ui::index))
     .add("/static/app.js", &["get"], get(ui::app_js))
     .add("/static/style.css", &["get"], get(ui::style_css))

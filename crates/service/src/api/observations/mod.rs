@@ -62,6 +62,16 @@ pub struct ActBody {
 /// Reads and decodes an act body of at most `limit` bytes off the async runtime (the parse is
 /// CPU work, and the bytes are pulled from the connection as the parser needs them).
 pub async fn read_act(body: Body, limit: usize, chw: [usize; 3]) -> Result<ActBody, ApiError> {
+    decode_streamed(body, limit, move |reader| decode_act(reader, chw)).await
+}
+
+/// Runs `decode` on a blocking thread over a reader of `body` that fails past `limit` bytes
+/// (answered as [`ApiError::TooLarge`]) and when the body stalls for [`BODY_IDLE`].
+pub async fn decode_streamed<T: Send + 'static>(
+    body: Body,
+    limit: usize,
+    decode: impl FnOnce(&mut dyn Read) -> Result<T, ApiError> + Send + 'static,
+) -> Result<T, ApiError> {
     let over = Arc::new(AtomicBool::new(false));
     let stream = body.into_data_stream().timeout(BODY_IDLE).map(|r| match r {
         Ok(chunk) => chunk.map_err(io::Error::other),
@@ -71,15 +81,15 @@ pub async fn read_act(body: Body, limit: usize, chw: [usize; 3]) -> Result<ActBo
         tokio_util::io::SyncIoBridge::new(tokio_util::io::StreamReader::new(Box::pin(stream)));
     let flag = Arc::clone(&over);
     let decoded = tokio::task::spawn_blocking(move || {
-        let capped = Capped {
+        let mut capped = Capped {
             inner: io::BufReader::with_capacity(64 << 10, reader),
             left: limit as u64,
             over: flag,
         };
-        decode_act(capped, chw)
+        decode(&mut capped)
     })
     .await
-    .map_err(|e| ApiError::Internal(format!("act decoder: {e}")))?;
+    .map_err(|e| ApiError::Internal(format!("body decoder: {e}")))?;
     match decoded {
         Err(_) if over.load(Ordering::SeqCst) => Err(ApiError::TooLarge),
         other => other,
@@ -122,10 +132,10 @@ pub fn decode_act(reader: impl Read, chw: [usize; 3]) -> Result<ActBody, ApiErro
     }
 }
 
-type Slot<'a> = &'a RefCell<Option<ApiError>>;
+pub(crate) type Slot<'a> = &'a RefCell<Option<ApiError>>;
 
 /// Records the precise error (field and reason) and hands serde an error that stops the parse.
-fn fail<E: de::Error>(slot: Slot<'_>, field: &str, detail: impl fmt::Display) -> E {
+pub(crate) fn fail<E: de::Error>(slot: Slot<'_>, field: &str, detail: impl fmt::Display) -> E {
     let mut s = slot.borrow_mut();
     if s.is_none() {
         *s = Some(ApiError::invalid(field, detail.to_string()));

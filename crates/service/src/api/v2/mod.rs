@@ -1,0 +1,589 @@
+//! The Open Inference Protocol (KServe "V2", as Triton, KServe, MLServer and OpenVINO Model Server
+//! speak it) over HTTP, beside `/v1`: health, server and model metadata, inference with JSON
+//! tensors or the binary tensor data extension, the model repository index and per-model
+//! statistics. Errors are the protocol's `{"error": "…"}`. See `docs/API.md`.
+//!
+//! A model's name is a policy id or an alias. Its versions are its lineage, newest first: the
+//! policy the name resolves to, then its parent, and so on (a Stage 2 child's version list ends
+//! with the Stage 1 policy it was trained from). A version is named by policy id, so a client
+//! that pins one keeps getting that policy after the alias moves.
+//!
+//! Inference joins the same dynamic batches as `/v1` act, and `logits` are computed by the same
+//! head from the engine's `features`, so both routes give the same numbers.
+
+mod request;
+mod response;
+mod stats;
+#[cfg(test)]
+mod tests;
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use axum::Json;
+use axum::body::Body;
+use axum::extract::State;
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use super::extract::{ApiPath, body_rejection, parse_json};
+use super::observations::{body_limit, decode_streamed};
+use super::{ApiError, AppState};
+use cptrl_policy::Policy;
+pub use stats::Stats;
+
+/// The binary tensor data extension's header: the length of the JSON before the raw bytes.
+pub const HEADER_LENGTH: &str = "inference-header-content-length";
+/// Most policies a lineage walk follows (a guard against a cycle in hand-edited data).
+const MAX_LINEAGE: usize = 64;
+
+/// Policies read per store query when listing the repository.
+const INDEX_PAGE: i64 = 500;
+/// The extensions this server implements, as `GET /v2` lists them.
+const EXTENSIONS: &[&str] = &["binary_tensor_data", "model_repository", "statistics"];
+
+/// An input tensor's element type.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Datatype {
+    Fp32,
+    /// Pixels 0–255, scaled by 1/255 as `/v1`'s `u8_base64`.
+    Uint8,
+}
+
+impl Datatype {
+    fn bytes(self) -> usize {
+        match self {
+            Datatype::Fp32 => 4,
+            Datatype::Uint8 => 1,
+        }
+    }
+    fn name(self) -> &'static str {
+        match self {
+            Datatype::Fp32 => "FP32",
+            Datatype::Uint8 => "UINT8",
+        }
+    }
+}
+
+/// The model's outputs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum OutputName {
+    Logits,
+    Value,
+    Features,
+}
+
+impl OutputName {
+    const ALL: [OutputName; 3] = [OutputName::Logits, OutputName::Value, OutputName::Features];
+
+    fn as_str(self) -> &'static str {
+        match self {
+            OutputName::Logits => "logits",
+            OutputName::Value => "value",
+            OutputName::Features => "features",
+        }
+    }
+}
+
+/// An error as the protocol answers it: `{"error": "…"}` with the status `/v1` would give,
+/// except that an invalid request is the protocol's 400 rather than 422.
+pub fn error_response(e: ApiError) -> Response {
+    let status = match &e {
+        ApiError::Invalid { .. } | ApiError::Body(_) => StatusCode::BAD_REQUEST,
+        ApiError::NotFound(_) => StatusCode::NOT_FOUND,
+        ApiError::Conflict(_) => StatusCode::CONFLICT,
+        ApiError::Unauthorized => StatusCode::UNAUTHORIZED,
+        ApiError::TooLarge => StatusCode::PAYLOAD_TOO_LARGE,
+        ApiError::Unavailable | ApiError::Busy => StatusCode::SERVICE_UNAVAILABLE,
+        ApiError::Forbidden(_) => StatusCode::FORBIDDEN,
+        ApiError::UnsupportedMediaType { .. } => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+        ApiError::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
+        ApiError::Internal(cause) => {
+            tracing::error!(%cause, "internal error");
+            StatusCode::INTERNAL_SERVER_ERROR
+        }
+    };
+    let message = match &e {
+        ApiError::Invalid { field, detail } => format!("{field}: {detail}"),
+        other => other.to_string(),
+    };
+    (status, Json(json!({ "error": message }))).into_response()
+}
+
+fn answer<T: IntoResponse>(r: Result<T, ApiError>) -> Response {
+    match r {
+        Ok(v) => v.into_response(),
+        Err(e) => error_response(e),
+    }
+}
+
+/// `GET /v2/health/live`.
+pub async fn live() -> Response {
+    Json(json!({ "live": true })).into_response()
+}
+
+/// `GET /v2/health/ready`: 200 once the shipped models are imported and warm, else 400 (the
+/// protocol's "4xx is false").
+pub async fn ready(State(s): State<Arc<AppState>>) -> Response {
+    if s.ready.load(std::sync::atomic::Ordering::SeqCst) {
+        Json(json!({ "ready": true })).into_response()
+    } else {
+        (
+            StatusCode::BAD_REQUEST,
+            Json(json!({ "error": "the service is not ready yet" })),
+        )
+            .into_response()
+    }
+}
+
+/// `GET /v2`.
+pub async fn server_metadata() -> Response {
+    Json(json!({
+        "name": "cptrl",
+        "version": env!("CARGO_PKG_VERSION"),
+        "extensions": EXTENSIONS,
+    }))
+    .into_response()
+}
+
+/// The policy a model name (and version) designates.
+struct Model {
+    /// The policy id that runs.
+    id: String,
+    policy: Arc<Policy>,
+}
+
+/// The policy ids of `id`'s lineage, `id` first, as far as the store holds them.
+async fn lineage(s: &AppState, id: &str) -> Result<Vec<String>, ApiError> {
+    let mut out = vec![id.to_owned()];
+    while out.len() < MAX_LINEAGE {
+        let Some(row) = s.library.store().policy(&out[out.len() - 1]).await? else {
+            break;
+        };
+        match row.parent_id {
+            Some(parent)
+                if !out.contains(&parent) && s.library.store().policy(&parent).await?.is_some() =>
+            {
+                out.push(parent);
+            }
+            _ => break,
+        }
+    }
+    Ok(out)
+}
+
+async fn model(s: &AppState, name: &str, version: Option<&str>) -> Result<Model, ApiError> {
+    let head = s.library.resolve(name).await?;
+    let id = match version {
+        None => head,
+        Some(v) => {
+            let versions = lineage(s, &head).await?;
+            if !versions.iter().any(|id| id == v) {
+                return Err(ApiError::NotFound(format!(
+                    "model {name:?} has no version {v:?}: its versions are its lineage, {versions:?}"
+                )));
+            }
+            v.to_owned()
+        }
+    };
+    let policy = s.library.get(&id).await?;
+    Ok(Model { id, policy })
+}
+
+#[derive(Deserialize)]
+pub struct NameVersion {
+    name: String,
+    version: String,
+}
+
+#[derive(Serialize)]
+struct TensorMetadata {
+    name: &'static str,
+    datatype: &'static str,
+    shape: Vec<i64>,
+}
+
+async fn metadata(s: &AppState, name: &str, version: Option<&str>) -> Result<Response, ApiError> {
+    let m = model(s, name, version).await?;
+    let versions = match version {
+        Some(v) => vec![v.to_owned()],
+        None => lineage(s, &m.id).await?,
+    };
+    let f = &m.policy.file;
+    let obs = TensorMetadata {
+        name: "obs",
+        datatype: "FP32",
+        shape: vec![-1, f.frames as i64, f.height_px as i64, f.width_px as i64],
+    };
+    let out = |name, width: usize| TensorMetadata {
+        name,
+        datatype: "FP32",
+        shape: vec![-1, width as i64],
+    };
+    Ok(Json(json!({
+        "name": name,
+        "versions": versions,
+        "platform": "onnx",
+        "inputs": [obs],
+        "outputs": [out("logits", f.actions), out("value", 1), out("features", f.features)],
+        "parameters": { "engine": m.policy.engine.name(), "uint8_scale": "1/255" },
+    }))
+    .into_response())
+}
+
+/// `GET /v2/models/{name}`.
+pub async fn model_metadata(
+    State(s): State<Arc<AppState>>,
+    name: Result<ApiPath<String>, ApiError>,
+) -> Response {
+    answer(async { metadata(&s, &name?.0, None).await }.await)
+}
+
+/// `GET /v2/models/{name}/versions/{version}`.
+pub async fn version_metadata(
+    State(s): State<Arc<AppState>>,
+    p: Result<ApiPath<NameVersion>, ApiError>,
+) -> Response {
+    answer(
+        async {
+            let p = p?.0;
+            metadata(&s, &p.name, Some(&p.version)).await
+        }
+        .await,
+    )
+}
+
+async fn model_is_ready(s: &AppState, name: &str, version: Option<&str>) -> Response {
+    match model(s, name, version).await {
+        Ok(_) => Json(json!({ "name": name, "ready": true })).into_response(),
+        Err(e) => error_response(e),
+    }
+}
+
+/// `GET /v2/models/{name}/ready`: 200 when the model loads, 404 when there is none.
+pub async fn model_ready(
+    State(s): State<Arc<AppState>>,
+    name: Result<ApiPath<String>, ApiError>,
+) -> Response {
+    match name {
+        Ok(ApiPath(name)) => model_is_ready(&s, &name, None).await,
+        Err(e) => error_response(e),
+    }
+}
+
+/// `GET /v2/models/{name}/versions/{version}/ready`.
+pub async fn version_ready(
+    State(s): State<Arc<AppState>>,
+    p: Result<ApiPath<NameVersion>, ApiError>,
+) -> Response {
+    match p {
+        Ok(ApiPath(p)) => model_is_ready(&s, &p.name, Some(&p.version)).await,
+        Err(e) => error_response(e),
+    }
+}
+
+/// `POST /v2/models/{name}/infer`.
+pub async fn infer(
+    State(s): State<Arc<AppState>>,
+    name: Result<ApiPath<String>, ApiError>,
+    headers: HeaderMap,
+    body: Body,
+) -> Response {
+    match name {
+        Ok(ApiPath(name)) => run_infer(&s, &name, None, &headers, body).await,
+        Err(e) => error_response(e),
+    }
+}
+
+/// `POST /v2/models/{name}/versions/{version}/infer`.
+pub async fn infer_version(
+    State(s): State<Arc<AppState>>,
+    p: Result<ApiPath<NameVersion>, ApiError>,
+    headers: HeaderMap,
+    body: Body,
+) -> Response {
+    match p {
+        Ok(ApiPath(p)) => run_infer(&s, &p.name, Some(&p.version), &headers, body).await,
+        Err(e) => error_response(e),
+    }
+}
+
+async fn run_infer(
+    s: &AppState,
+    name: &str,
+    version: Option<&str>,
+    headers: &HeaderMap,
+    body: Body,
+) -> Response {
+    let start = Instant::now();
+    let m = match model(s, name, version).await {
+        Ok(m) => m,
+        Err(e) => return error_response(e),
+    };
+    match infer_on(s, name, version, &m, headers, body).await {
+        Ok((response, n, compute)) => {
+            s.v2_stats.success(&m.id, n, start.elapsed(), compute);
+            response
+        }
+        Err(e) => {
+            s.v2_stats.failure(&m.id, start.elapsed());
+            error_response(e)
+        }
+    }
+}
+
+/// A body's media type: JSON, raw bytes under the binary extension, or none (Triton's
+/// clients send none); the form types a cross-site page could post are refused.
+fn check_media_type(headers: &HeaderMap) -> Result<(), ApiError> {
+    let Some(given) = headers.get(header::CONTENT_TYPE) else {
+        return Ok(());
+    };
+    let media = given
+        .to_str()
+        .ok()
+        .and_then(|v| v.split(';').next())
+        .map(|v| v.trim().to_ascii_lowercase());
+    match media.as_deref() {
+        Some("application/json" | "application/octet-stream") => Ok(()),
+        _ => Err(ApiError::UnsupportedMediaType {
+            expected: "application/json or application/octet-stream (or none)".into(),
+        }),
+    }
+}
+
+fn header_length(headers: &HeaderMap, limit: usize) -> Result<Option<u64>, ApiError> {
+    let Some(v) = headers.get(HEADER_LENGTH) else {
+        return Ok(None);
+    };
+    let len = v
+        .to_str()
+        .ok()
+        .and_then(|v| v.trim().parse::<u64>().ok())
+        .ok_or_else(|| {
+            ApiError::invalid(
+                "Inference-Header-Content-Length",
+                "must be the JSON header's length in bytes",
+            )
+        })?;
+    if len > limit as u64 {
+        return Err(ApiError::TooLarge);
+    }
+    Ok(Some(len))
+}
+
+/// Decodes, runs and encodes one request; returns the response, its batch size and the time
+/// spent in the engine.
+async fn infer_on(
+    s: &AppState,
+    name: &str,
+    version: Option<&str>,
+    m: &Model,
+    headers: &HeaderMap,
+    body: Body,
+) -> Result<(Response, usize, std::time::Duration), ApiError> {
+    check_media_type(headers)?;
+    let f = &m.policy.file;
+    let chw = [f.frames, f.height_px, f.width_px];
+    let limit = body_limit(chw).ok_or(ApiError::TooLarge)?;
+    let declared = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    if declared.is_some_and(|n| n > limit as u64) {
+        return Err(ApiError::TooLarge);
+    }
+    let header_len = header_length(headers, limit)?;
+    let permit = s
+        .act_decodes
+        .acquire()
+        .await
+        .map_err(|_| ApiError::Unavailable)?;
+    let req = decode_streamed(body, limit, move |r| {
+        request::decode_infer(r, header_len, chw)
+    })
+    .await?;
+    drop(permit);
+    check_named(&req, name, version)?;
+    let n = req.n;
+    let engine_start = Instant::now();
+    let out = s
+        .batcher(&m.policy)
+        .run(req.obs, n)
+        .await
+        .map_err(|e| ApiError::Internal(e.to_string()))?;
+    let compute = engine_start.elapsed();
+    let policy = Arc::clone(&m.policy);
+    let (model_name, version, id, outputs) = (name.to_owned(), m.id.clone(), req.id, req.outputs);
+    // The head and the encoding are CPU work proportional to the batch: off the runtime.
+    let encoded = tokio::task::spawn_blocking(move || {
+        let tensors: Vec<response::Tensor> = outputs
+            .into_iter()
+            .map(|(name, binary)| {
+                let (width, values) = match name {
+                    OutputName::Logits => {
+                        (policy.file.actions, head_logits(&policy, &out.features, n))
+                    }
+                    OutputName::Value => (1, out.value.clone()),
+                    OutputName::Features => (policy.file.features, out.features.clone()),
+                };
+                response::Tensor {
+                    name,
+                    width,
+                    values,
+                    binary,
+                }
+            })
+            .collect();
+        response::encode(&model_name, &version, id.as_deref(), n, &tensors)
+    })
+    .await
+    .map_err(|e| ApiError::Internal(format!("response encoder: {e}")))?;
+    Ok((binary_response(encoded), n, compute))
+}
+
+/// A body that names a model or version (KServe's client names the model) must name the
+/// path's.
+fn check_named(
+    req: &request::InferRequest,
+    name: &str,
+    version: Option<&str>,
+) -> Result<(), ApiError> {
+    if let Some(n) = req.model_name.as_deref().filter(|n| *n != name) {
+        return Err(ApiError::invalid(
+            "model_name",
+            format!("the body names model {n:?} and the path {name:?}"),
+        ));
+    }
+    if let Some(v) = req.model_version.as_deref().filter(|v| Some(*v) != version) {
+        return Err(ApiError::invalid(
+            "model_version",
+            format!(
+                "the body names version {v:?} and the path {version:?}: pin a version in the path (/versions/{{version}})"
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// The logits `/v1` act computes: the policy's head on the engine's features.
+fn head_logits(policy: &Policy, features: &[f32], n: usize) -> Vec<f32> {
+    let f = policy.file.features;
+    (0..n)
+        .flat_map(|k| policy.head.logits(&features[k * f..(k + 1) * f]))
+        .collect()
+}
+
+fn binary_response(e: response::Encoded) -> Response {
+    let mut r = Response::new(Body::from(e.body));
+    let h = r.headers_mut();
+    match e.header_len {
+        Some(len) => {
+            h.insert(
+                header::CONTENT_TYPE,
+                HeaderValue::from_static("application/octet-stream"),
+            );
+            h.insert(HEADER_LENGTH, HeaderValue::from(len));
+        }
+        None => {
+            h.insert(
+                header::CONTENT_TYPE,
+                HeaderValue::from_static("application/json"),
+            );
+        }
+    }
+    r
+}
+
+#[derive(Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IndexRequest {
+    /// Only models that are ready (every stored policy is: each was validated and run once
+    /// when it was stored).
+    ready: Option<bool>,
+}
+
+/// `POST /v2/repository/index`: every stored policy by id, and every alias with the policy it
+/// names as its version.
+pub async fn repository_index(
+    State(s): State<Arc<AppState>>,
+    body: Result<axum::body::Bytes, axum::extract::rejection::BytesRejection>,
+) -> Response {
+    match body {
+        Ok(body) => answer(index(&s, &body).await),
+        Err(r) => error_response(body_rejection(r)),
+    }
+}
+
+async fn index(s: &AppState, body: &[u8]) -> Result<Json<Vec<serde_json::Value>>, ApiError> {
+    let req: IndexRequest = if body.iter().all(u8::is_ascii_whitespace) {
+        IndexRequest::default()
+    } else {
+        parse_json(body)?
+    };
+    // Every stored policy is ready, so `ready: true` lists the same models.
+    let _ = req.ready;
+    let store = s.library.store();
+    let mut out = vec![];
+    let mut after = 0;
+    loop {
+        let page = store
+            .list_policies(&cptrl_store::PolicyQuery {
+                after,
+                limit: INDEX_PAGE,
+                objective: None,
+                parent_id: None,
+            })
+            .await?;
+        out.extend(
+            page.iter()
+                .map(|p| json!({ "name": p.id, "version": p.id, "state": "READY" })),
+        );
+        match page.last() {
+            Some(last) if page.len() == INDEX_PAGE as usize => after = last.seq,
+            _ => break,
+        }
+    }
+    for a in store.aliases().await? {
+        out.push(json!({ "name": a.name, "version": a.policy_id, "state": "READY" }));
+    }
+    Ok(Json(out))
+}
+
+/// `GET /v2/models/stats`: every model served through `/v2` since the process started.
+pub async fn all_stats(State(s): State<Arc<AppState>>) -> Response {
+    Json(json!({ "model_stats": s.v2_stats.all() })).into_response()
+}
+
+/// `GET /v2/models/{name}/stats`.
+pub async fn model_stats(
+    State(s): State<Arc<AppState>>,
+    name: Result<ApiPath<String>, ApiError>,
+) -> Response {
+    answer(
+        async {
+            let name = name?.0;
+            let id = s.library.resolve(&name).await?;
+            Ok(Json(json!({ "model_stats": [s.v2_stats.of(&name, &id)] })))
+        }
+        .await,
+    )
+}
+
+/// `GET /v2/models/{name}/versions/{version}/stats`.
+pub async fn version_stats(
+    State(s): State<Arc<AppState>>,
+    p: Result<ApiPath<NameVersion>, ApiError>,
+) -> Response {
+    answer(
+        async {
+            let p = p?.0;
+            let m = model(&s, &p.name, Some(&p.version)).await?;
+            Ok(Json(
+                json!({ "model_stats": [s.v2_stats.of(&p.name, &m.id)] }),
+            ))
+        }
+        .await,
+    )
+}
