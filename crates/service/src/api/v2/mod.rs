@@ -501,7 +501,8 @@ fn binary_response(e: response::Encoded) -> Response {
 pub struct IndexRequest {
     /// Only models that are ready (every stored policy is: each was validated and run once
     /// when it was stored).
-    ready: Option<bool>,
+    #[serde(default)]
+    ready: bool,
 }
 
 /// `POST /v2/repository/index`: every stored policy by id, and every alias with the policy it
@@ -520,6 +521,11 @@ async fn index(s: &AppState, body: &[u8]) -> Result<Json<Vec<serde_json::Value>>
     let req: IndexRequest = if body.iter().all(u8::is_ascii_whitespace) {
         IndexRequest::default()
     } else {
+        // serde would also take a struct from an array (`[]`): only an object is a request.
+        let v: serde_json::Value = parse_json(body)?;
+        if !v.is_object() {
+            return Err(ApiError::invalid("body", "the request is a JSON object"));
+        }
         parse_json(body)?
     };
     // Every stored policy is ready, so `ready: true` lists the same models.
