@@ -11,6 +11,19 @@ use std::time::Duration;
 
 use serde_json::{Value, json};
 
+/// How the tests start Chromium: headless, and without the background traffic (update checks,
+/// sync, QUIC) that a machine with a closed network refuses, many connections at a time.
+pub const FLAGS: &[&str] = &[
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--no-first-run",
+    "--disable-quic",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+];
+
 pub struct Browser {
     child: Child,
     /// Where the browser's own messages go, quoted when it stops answering.
@@ -32,18 +45,12 @@ impl Browser {
         let (to_read, to_write) = pipe();
         let (from_read, from_write) = pipe();
         let mut cmd = Command::new(path);
-        cmd.args([
-            "--headless",
-            "--no-sandbox",
-            "--disable-gpu",
-            "--no-first-run",
-            "--remote-debugging-pipe",
-            "--window-size=1280,1800",
-        ])
-        .arg(format!("--user-data-dir={}", profile.display()))
-        .arg("about:blank")
-        .stdout(Stdio::null())
-        .stderr(File::create(profile.join("chromium.stderr")).unwrap());
+        cmd.args(FLAGS)
+            .args(["--remote-debugging-pipe", "--window-size=1280,1800"])
+            .arg(format!("--user-data-dir={}", profile.display()))
+            .arg("about:blank")
+            .stdout(Stdio::null())
+            .stderr(File::create(profile.join("chromium.stderr")).unwrap());
         // SAFETY: only async-signal-safe fcntl/dup2 calls between fork and exec. The ends are
         // first copied above fd 10 (close-on-exec), because pipe2 may have returned 3 or 4
         // itself: dup2(4, 4) would keep close-on-exec set, and dup2(to_read, 3) could close

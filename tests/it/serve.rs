@@ -163,12 +163,7 @@ fn chromium() -> Option<String> {
 fn chromium_run(browser: &str, url: &str, what: &str) -> Vec<u8> {
     let profile = scratch("chromium-profile");
     let out = Command::new(browser)
-        .args([
-            "--headless",
-            "--no-sandbox",
-            "--disable-gpu",
-            "--no-first-run",
-        ])
+        .args(crate::cdp::FLAGS)
         .arg(format!("--user-data-dir={}", profile.display()))
         .args([
             "--window-size=1280,1800",

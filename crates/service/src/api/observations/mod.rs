@@ -65,12 +65,17 @@ pub async fn read_act(body: Body, limit: usize, chw: [usize; 3]) -> Result<ActBo
     decode_streamed(body, limit, move |reader| decode_act(reader, chw)).await
 }
 
+/// The reader a streamed body is decoded from: buffered over the capped body, so a parser
+/// that reads byte by byte is served from the buffer (a concrete type: a `dyn Read` per byte
+/// made the base64 act path 2.5× slower).
+pub type BodyReader = io::BufReader<Capped<Box<dyn Read + Send>>>;
+
 /// Runs `decode` on a blocking thread over a reader of `body` that fails past `limit` bytes
 /// (answered as [`ApiError::TooLarge`]) and when the body stalls for [`BODY_IDLE`].
 pub async fn decode_streamed<T: Send + 'static>(
     body: Body,
     limit: usize,
-    decode: impl FnOnce(&mut dyn Read) -> Result<T, ApiError> + Send + 'static,
+    decode: impl FnOnce(&mut BodyReader) -> Result<T, ApiError> + Send + 'static,
 ) -> Result<T, ApiError> {
     let over = Arc::new(AtomicBool::new(false));
     let stream = body.into_data_stream().timeout(BODY_IDLE).map(|r| match r {
@@ -81,12 +86,12 @@ pub async fn decode_streamed<T: Send + 'static>(
         tokio_util::io::SyncIoBridge::new(tokio_util::io::StreamReader::new(Box::pin(stream)));
     let flag = Arc::clone(&over);
     let decoded = tokio::task::spawn_blocking(move || {
-        let mut capped = Capped {
-            inner: io::BufReader::with_capacity(64 << 10, reader),
+        let capped = Capped {
+            inner: Box::new(reader) as Box<dyn Read + Send>,
             left: limit as u64,
             over: flag,
         };
-        decode(&mut capped)
+        decode(&mut io::BufReader::with_capacity(64 << 10, capped))
     })
     .await
     .map_err(|e| ApiError::Internal(format!("body decoder: {e}")))?;
@@ -97,7 +102,7 @@ pub async fn decode_streamed<T: Send + 'static>(
 }
 
 /// A reader that fails once more than `left` bytes are asked of it.
-struct Capped<R> {
+pub struct Capped<R> {
     inner: R,
     left: u64,
     over: Arc<AtomicBool>,

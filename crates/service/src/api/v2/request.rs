@@ -44,13 +44,13 @@ pub struct InferRequest {
 
 /// Decodes a request for a model whose observations have shape `chw`. `header_len` is the
 /// `Inference-Header-Content-Length` header: the JSON's length when binary data follows it.
-pub fn decode_infer(
-    reader: &mut dyn Read,
+pub fn decode_infer<R: Read>(
+    reader: &mut R,
     header_len: Option<u64>,
     chw: [usize; 3],
 ) -> Result<InferRequest, ApiError> {
     let raw = match header_len {
-        Some(len) => parse_json(reader.take(len), chw)?,
+        Some(len) => parse_json(reader.by_ref().take(len), chw)?,
         None => parse_json(&mut *reader, chw)?,
     };
     let per = chw[0] * chw[1] * chw[2];
@@ -106,7 +106,7 @@ fn input_values(
     chw: [usize; 3],
     per: usize,
     has_header: bool,
-    reader: &mut dyn Read,
+    reader: &mut impl Read,
 ) -> Result<(Vec<f32>, usize), ApiError> {
     if input.name.as_deref() != Some("obs") {
         return Err(ApiError::invalid(
@@ -198,7 +198,7 @@ fn from_json(values: Vec<f32>, datatype: Datatype, count: usize) -> Result<Vec<f
 }
 
 fn from_binary(
-    reader: &mut dyn Read,
+    reader: &mut impl Read,
     size: u64,
     datatype: Datatype,
     count: usize,
