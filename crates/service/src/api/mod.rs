@@ -425,22 +425,22 @@ fn routes() -> Routes {
     .add(
         "/v2/models/{name}/versions/{version}",
         &["get"],
-        get(v2::version_metadata),
+        get(v2::model_metadata),
     )
     .add(
         "/v2/models/{name}/versions/{version}/ready",
         &["get"],
-        get(v2::version_ready),
+        get(v2::model_ready),
     )
     .add(
         "/v2/models/{name}/versions/{version}/stats",
         &["get"],
-        get(v2::version_stats),
+        get(v2::model_stats),
     )
     .add(
         "/v2/models/{name}/versions/{version}/infer",
         &["post"],
-        post(v2::infer_version).layer(axum::extract::DefaultBodyLimit::disable()),
+        post(v2::infer).layer(axum::extract::DefaultBodyLimit::disable()),
     )
     .add(
         "/v2/repository/index",

@@ -14,7 +14,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::extract::{body_rejection, require_content_type};
-use super::observations::{body_limit, read_act};
+use super::observations::{checked_limit, read_act};
 use super::{ApiError, ApiJson, ApiPath as Path, ApiQuery as Query, AppState, Authorized};
 use cptrl_policy::head::{select, softmax};
 use cptrl_policy::{ActionMode, Policy};
@@ -328,14 +328,7 @@ pub async fn act(
     let policy = s.library.get(&id).await?;
     let f = &policy.file;
     let chw = [f.frames, f.height_px, f.width_px];
-    let limit = body_limit(chw).ok_or(ApiError::TooLarge)?;
-    let declared = headers
-        .get(header::CONTENT_LENGTH)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.parse::<u64>().ok());
-    if declared.is_some_and(|n| n > limit as u64) {
-        return Err(ApiError::TooLarge);
-    }
+    let limit = checked_limit(chw, &headers)?;
     let permit = s
         .act_decodes
         .acquire()

@@ -16,6 +16,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use axum::body::Body;
+use axum::http::{HeaderMap, header};
 use serde::de::{self, DeserializeSeed, MapAccess, SeqAccess, Visitor};
 use tokio_stream::StreamExt;
 
@@ -47,6 +48,20 @@ pub fn body_limit(chw: [usize; 3]) -> Option<usize> {
     let per = chw.iter().try_fold(1usize, |a, &d| a.checked_mul(d))?;
     let nested = per.checked_mul(MAX_BATCH * NESTED_BYTES_PER_VALUE)?;
     nested.checked_add(BODY_OVERHEAD_BYTES)
+}
+
+/// The body limit for observations of shape `chw` ([`body_limit`]), refusing a request whose
+/// declared `Content-Length` is over it before a byte is read.
+pub fn checked_limit(chw: [usize; 3], headers: &HeaderMap) -> Result<usize, ApiError> {
+    let limit = body_limit(chw).ok_or(ApiError::TooLarge)?;
+    let declared = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    if declared.is_some_and(|n| n > limit as u64) {
+        return Err(ApiError::TooLarge);
+    }
+    Ok(limit)
 }
 
 /// A decoded act request.

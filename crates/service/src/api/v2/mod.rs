@@ -29,7 +29,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use super::extract::{ApiPath, body_rejection, parse_json};
-use super::observations::{body_limit, decode_streamed};
+use super::observations::{checked_limit, decode_streamed};
 use super::{ApiError, AppState};
 use cptrl_policy::Policy;
 pub use stats::Stats;
@@ -192,10 +192,11 @@ async fn model(s: &AppState, name: &str, version: Option<&str>) -> Result<Model,
     Ok(Model { id, policy })
 }
 
+/// `{name}` and, on the `/versions/{version}` routes, `{version}`: one handler serves both.
 #[derive(Deserialize)]
-pub struct NameVersion {
+pub struct ModelPath {
     name: String,
-    version: String,
+    version: Option<String>,
 }
 
 #[derive(Serialize)]
@@ -233,79 +234,45 @@ async fn metadata(s: &AppState, name: &str, version: Option<&str>) -> Result<Res
     .into_response())
 }
 
-/// `GET /v2/models/{name}`.
+/// `GET /v2/models/{name}[/versions/{version}]`.
 pub async fn model_metadata(
     State(s): State<Arc<AppState>>,
-    name: Result<ApiPath<String>, ApiError>,
-) -> Response {
-    answer(async { metadata(&s, &name?.0, None).await }.await)
-}
-
-/// `GET /v2/models/{name}/versions/{version}`.
-pub async fn version_metadata(
-    State(s): State<Arc<AppState>>,
-    p: Result<ApiPath<NameVersion>, ApiError>,
+    p: Result<ApiPath<ModelPath>, ApiError>,
 ) -> Response {
     answer(
         async {
             let p = p?.0;
-            metadata(&s, &p.name, Some(&p.version)).await
+            metadata(&s, &p.name, p.version.as_deref()).await
         }
         .await,
     )
 }
 
-async fn model_is_ready(s: &AppState, name: &str, version: Option<&str>) -> Response {
-    match model(s, name, version).await {
-        Ok(_) => Json(json!({ "name": name, "ready": true })).into_response(),
-        Err(e) => error_response(e),
-    }
-}
-
-/// `GET /v2/models/{name}/ready`: 200 when the model loads, 404 when there is none.
+/// `GET /v2/models/{name}[/versions/{version}]/ready`: 200 when the model loads, 404 when
+/// there is none.
 pub async fn model_ready(
     State(s): State<Arc<AppState>>,
-    name: Result<ApiPath<String>, ApiError>,
+    p: Result<ApiPath<ModelPath>, ApiError>,
 ) -> Response {
-    match name {
-        Ok(ApiPath(name)) => model_is_ready(&s, &name, None).await,
-        Err(e) => error_response(e),
-    }
+    answer(
+        async {
+            let p = p?.0;
+            model(&s, &p.name, p.version.as_deref()).await?;
+            Ok(Json(json!({ "name": p.name, "ready": true })))
+        }
+        .await,
+    )
 }
 
-/// `GET /v2/models/{name}/versions/{version}/ready`.
-pub async fn version_ready(
-    State(s): State<Arc<AppState>>,
-    p: Result<ApiPath<NameVersion>, ApiError>,
-) -> Response {
-    match p {
-        Ok(ApiPath(p)) => model_is_ready(&s, &p.name, Some(&p.version)).await,
-        Err(e) => error_response(e),
-    }
-}
-
-/// `POST /v2/models/{name}/infer`.
+/// `POST /v2/models/{name}[/versions/{version}]/infer`.
 pub async fn infer(
     State(s): State<Arc<AppState>>,
-    name: Result<ApiPath<String>, ApiError>,
-    headers: HeaderMap,
-    body: Body,
-) -> Response {
-    match name {
-        Ok(ApiPath(name)) => run_infer(&s, &name, None, &headers, body).await,
-        Err(e) => error_response(e),
-    }
-}
-
-/// `POST /v2/models/{name}/versions/{version}/infer`.
-pub async fn infer_version(
-    State(s): State<Arc<AppState>>,
-    p: Result<ApiPath<NameVersion>, ApiError>,
+    p: Result<ApiPath<ModelPath>, ApiError>,
     headers: HeaderMap,
     body: Body,
 ) -> Response {
     match p {
-        Ok(ApiPath(p)) => run_infer(&s, &p.name, Some(&p.version), &headers, body).await,
+        Ok(ApiPath(p)) => run_infer(&s, &p.name, p.version.as_deref(), &headers, body).await,
         Err(e) => error_response(e),
     }
 }
@@ -386,14 +353,7 @@ async fn infer_on(
     check_media_type(headers)?;
     let f = &m.policy.file;
     let chw = [f.frames, f.height_px, f.width_px];
-    let limit = body_limit(chw).ok_or(ApiError::TooLarge)?;
-    let declared = headers
-        .get(header::CONTENT_LENGTH)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.parse::<u64>().ok());
-    if declared.is_some_and(|n| n > limit as u64) {
-        return Err(ApiError::TooLarge);
-    }
+    let limit = checked_limit(chw, headers)?;
     let header_len = header_length(headers, limit)?;
     let permit = s
         .act_decodes
@@ -562,32 +522,20 @@ pub async fn all_stats(State(s): State<Arc<AppState>>) -> Response {
     Json(json!({ "model_stats": s.v2_stats.all() })).into_response()
 }
 
-/// `GET /v2/models/{name}/stats`.
+/// `GET /v2/models/{name}[/versions/{version}]/stats`.
 pub async fn model_stats(
     State(s): State<Arc<AppState>>,
-    name: Result<ApiPath<String>, ApiError>,
-) -> Response {
-    answer(
-        async {
-            let name = name?.0;
-            let id = s.library.resolve(&name).await?;
-            Ok(Json(json!({ "model_stats": [s.v2_stats.of(&name, &id)] })))
-        }
-        .await,
-    )
-}
-
-/// `GET /v2/models/{name}/versions/{version}/stats`.
-pub async fn version_stats(
-    State(s): State<Arc<AppState>>,
-    p: Result<ApiPath<NameVersion>, ApiError>,
+    p: Result<ApiPath<ModelPath>, ApiError>,
 ) -> Response {
     answer(
         async {
             let p = p?.0;
-            let m = model(&s, &p.name, Some(&p.version)).await?;
+            let id = match p.version.as_deref() {
+                None => s.library.resolve(&p.name).await?,
+                version => model(&s, &p.name, version).await?.id,
+            };
             Ok(Json(
-                json!({ "model_stats": [s.v2_stats.of(&p.name, &m.id)] }),
+                json!({ "model_stats": [s.v2_stats.of(&p.name, &id)] }),
             ))
         }
         .await,
