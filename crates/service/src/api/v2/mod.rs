@@ -157,18 +157,16 @@ struct Model {
 
 /// The policy ids of `id`'s lineage, `id` first, as far as the store holds them.
 async fn lineage(s: &AppState, id: &str) -> Result<Vec<String>, ApiError> {
+    let store = s.library.store();
     let mut out = vec![id.to_owned()];
-    while out.len() < MAX_LINEAGE {
-        let Some(row) = s.library.store().policy(&out[out.len() - 1]).await? else {
+    let mut row = store.policy(id).await?;
+    while let Some(parent) = row.and_then(|r| r.parent_id) {
+        if out.contains(&parent) || out.len() == MAX_LINEAGE {
             break;
-        };
-        match row.parent_id {
-            Some(parent)
-                if !out.contains(&parent) && s.library.store().policy(&parent).await?.is_some() =>
-            {
-                out.push(parent);
-            }
-            _ => break,
+        }
+        row = store.policy(&parent).await?;
+        if row.is_some() {
+            out.push(parent);
         }
     }
     Ok(out)
@@ -360,7 +358,7 @@ async fn infer_on(
         .acquire()
         .await
         .map_err(|_| ApiError::Unavailable)?;
-    let req = decode_streamed(body, limit, move |r| {
+    let mut req = decode_streamed(body, limit, move |r| {
         request::decode_infer(r, header_len, chw)
     })
     .await?;
@@ -370,37 +368,55 @@ async fn infer_on(
     let engine_start = Instant::now();
     let out = s
         .batcher(&m.policy)
-        .run(req.obs, n)
+        .run(std::mem::take(&mut req.obs), n)
         .await
         .map_err(|e| ApiError::Internal(e.to_string()))?;
     let compute = engine_start.elapsed();
     let policy = Arc::clone(&m.policy);
-    let (model_name, version, id, outputs) = (name.to_owned(), m.id.clone(), req.id, req.outputs);
+    let (model_name, version) = (name.to_owned(), m.id.clone());
     // The head and the encoding are CPU work proportional to the batch: off the runtime.
     let encoded = tokio::task::spawn_blocking(move || {
-        let tensors: Vec<response::Tensor> = outputs
-            .into_iter()
-            .map(|(name, binary)| {
-                let (width, values) = match name {
-                    OutputName::Logits => {
-                        (policy.file.actions, head_logits(&policy, &out.features, n))
-                    }
-                    OutputName::Value => (1, out.value.clone()),
-                    OutputName::Features => (policy.file.features, out.features.clone()),
-                };
-                response::Tensor {
-                    name,
-                    width,
-                    values,
-                    binary,
-                }
-            })
-            .collect();
-        response::encode(&model_name, &version, id.as_deref(), n, &tensors)
+        encode_outputs(
+            &policy,
+            &out,
+            &req.outputs,
+            &model_name,
+            &version,
+            req.id.as_deref(),
+        )
     })
     .await
     .map_err(|e| ApiError::Internal(format!("response encoder: {e}")))?;
     Ok((binary_response(encoded), n, compute))
+}
+
+/// The requested outputs of `out`, encoded as asked (JSON or binary).
+fn encode_outputs(
+    policy: &Policy,
+    out: &cptrl_policy::Outputs,
+    outputs: &[(OutputName, bool)],
+    model_name: &str,
+    version: &str,
+    id: Option<&str>,
+) -> response::Encoded {
+    let n = out.n;
+    let tensors: Vec<response::Tensor> = outputs
+        .iter()
+        .map(|&(name, binary)| {
+            let (width, values) = match name {
+                OutputName::Logits => (policy.file.actions, head_logits(policy, &out.features, n)),
+                OutputName::Value => (1, out.value.clone()),
+                OutputName::Features => (policy.file.features, out.features.clone()),
+            };
+            response::Tensor {
+                name,
+                width,
+                values,
+                binary,
+            }
+        })
+        .collect();
+    response::encode(model_name, version, id, n, &tensors)
 }
 
 /// A body that names a model or version (KServe's client names the model) must name the
