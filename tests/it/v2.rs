@@ -194,3 +194,58 @@ fn metadata_health_and_errors_speak_the_protocol() {
     assert_eq!(r.status, 413, "{}", r.text());
     assert!(r.json()["error"].is_string());
 }
+
+/// A `/v1` act and a `/v2` infer that arrive together run in one engine call: the policy's
+/// batcher is shared, so `/v2` costs no second queue (the batch-size histogram counts one batch
+/// of 1 + 2 observations).
+#[test]
+fn v1_and_v2_requests_share_one_dynamic_batch() {
+    let app = App::start_with(&scratch("v2-batch"), |cfg| {
+        cfg.batch = cptrl::policy::batch::BatchConfig {
+            max_batch: 64,
+            max_delay: std::time::Duration::from_millis(1500),
+        };
+    });
+    let (id, chw) = tiny(&app);
+    let (one, two) = (observations(1, chw), observations(2, chw));
+    let v1 = json!({ "observations": { "encoding": "f32_base64", "shape": [1, chw[0], chw[1], chw[2]],
+        "data": base64::Engine::encode(&base64::engine::general_purpose::STANDARD,
+            one.iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>()) } });
+    let v2 = json!({ "inputs": [{ "name": "obs", "shape": [2, chw[0], chw[1], chw[2]],
+        "datatype": "FP32", "data": two }] });
+    let (a, b) = std::thread::scope(|s| {
+        let a = s.spawn(|| app.send("POST", &format!("/v1/policies/{id}/act"), &v1));
+        let b = s.spawn(|| {
+            post(
+                &app,
+                &format!("/v2/models/{id}/infer"),
+                &[],
+                v2.to_string().as_bytes(),
+            )
+        });
+        (a.join().unwrap(), b.join().unwrap())
+    });
+    assert_eq!(
+        (a.status, b.status),
+        (200, 200),
+        "{} {}",
+        a.text(),
+        b.text()
+    );
+    let metrics = app.get("/metrics").text();
+    let line = |name: &str| {
+        metrics
+            .lines()
+            .find(|l| l.starts_with(name))
+            .unwrap_or_else(|| panic!("{name} in {metrics}"))
+            .to_owned()
+    };
+    assert_eq!(
+        line("cptrl_act_batch_size_count"),
+        "cptrl_act_batch_size_count 1"
+    );
+    assert_eq!(
+        line("cptrl_act_batch_size_sum"),
+        "cptrl_act_batch_size_sum 3"
+    );
+}
