@@ -62,38 +62,51 @@ struct Problem<'a> {
     field: Option<&'a str>,
 }
 
+impl ApiError {
+    /// The status this error answers with (the same on `/v1` and, but for `Invalid`, `/v2`).
+    pub fn status(&self) -> StatusCode {
+        match self {
+            ApiError::Invalid { .. } => StatusCode::UNPROCESSABLE_ENTITY,
+            ApiError::NotFound(_) => StatusCode::NOT_FOUND,
+            ApiError::Conflict(_) => StatusCode::CONFLICT,
+            ApiError::Unauthorized => StatusCode::UNAUTHORIZED,
+            ApiError::TooLarge => StatusCode::PAYLOAD_TOO_LARGE,
+            ApiError::Unavailable | ApiError::Busy => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::Forbidden(_) => StatusCode::FORBIDDEN,
+            ApiError::UnsupportedMediaType { .. } => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            ApiError::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
+            ApiError::Body(_) => StatusCode::BAD_REQUEST,
+            ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+        }
+    }
+
+    /// Logs a failure on our side (whose cause is never sent).
+    pub fn log_internal(&self) {
+        if let ApiError::Internal(cause) = self {
+            tracing::error!(%cause, "internal error");
+        }
+    }
+}
+
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
-        let (status, title, field) = match &self {
-            ApiError::Invalid { field, .. } => (
-                StatusCode::UNPROCESSABLE_ENTITY,
-                "Invalid request",
-                Some(field.as_str()),
-            ),
-            ApiError::NotFound(_) => (StatusCode::NOT_FOUND, "Not found", None),
-            ApiError::Conflict(_) => (StatusCode::CONFLICT, "Conflict", None),
-            ApiError::Unauthorized => (StatusCode::UNAUTHORIZED, "Unauthorized", None),
-            ApiError::TooLarge => (
-                StatusCode::PAYLOAD_TOO_LARGE,
-                "Request body too large",
-                Some("body"),
-            ),
-            ApiError::Unavailable => (StatusCode::SERVICE_UNAVAILABLE, "Not ready", None),
-            ApiError::Busy => (StatusCode::SERVICE_UNAVAILABLE, "Busy", None),
-            ApiError::Forbidden(_) => (StatusCode::FORBIDDEN, "Forbidden", None),
-            ApiError::UnsupportedMediaType { .. } => (
-                StatusCode::UNSUPPORTED_MEDIA_TYPE,
-                "Unsupported media type",
-                Some("Content-Type"),
-            ),
-            ApiError::MethodNotAllowed => {
-                (StatusCode::METHOD_NOT_ALLOWED, "Method not allowed", None)
+        self.log_internal();
+        let status = self.status();
+        let (title, field) = match &self {
+            ApiError::Invalid { field, .. } => ("Invalid request", Some(field.as_str())),
+            ApiError::NotFound(_) => ("Not found", None),
+            ApiError::Conflict(_) => ("Conflict", None),
+            ApiError::Unauthorized => ("Unauthorized", None),
+            ApiError::TooLarge => ("Request body too large", Some("body")),
+            ApiError::Unavailable => ("Not ready", None),
+            ApiError::Busy => ("Busy", None),
+            ApiError::Forbidden(_) => ("Forbidden", None),
+            ApiError::UnsupportedMediaType { .. } => {
+                ("Unsupported media type", Some("Content-Type"))
             }
-            ApiError::Body(_) => (StatusCode::BAD_REQUEST, "Malformed request body", None),
-            ApiError::Internal(cause) => {
-                tracing::error!(%cause, "internal error");
-                (StatusCode::INTERNAL_SERVER_ERROR, "Internal error", None)
-            }
+            ApiError::MethodNotAllowed => ("Method not allowed", None),
+            ApiError::Body(_) => ("Malformed request body", None),
+            ApiError::Internal(_) => ("Internal error", None),
         };
         let body = Problem {
             r#type: "about:blank",

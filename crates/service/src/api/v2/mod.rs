@@ -28,7 +28,7 @@ use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
-use super::extract::{ApiPath, body_rejection, parse_json};
+use super::extract::{ApiPath, body_rejection, parse_json, require_content_type};
 use super::observations::{checked_limit, decode_streamed};
 use super::{ApiError, AppState};
 use cptrl_policy::Policy;
@@ -90,20 +90,10 @@ impl OutputName {
 /// An error as the protocol answers it: `{"error": "…"}` with the status `/v1` would give,
 /// except that an invalid request is the protocol's 400 rather than 422.
 pub fn error_response(e: ApiError) -> Response {
+    e.log_internal();
     let status = match &e {
-        ApiError::Invalid { .. } | ApiError::Body(_) => StatusCode::BAD_REQUEST,
-        ApiError::NotFound(_) => StatusCode::NOT_FOUND,
-        ApiError::Conflict(_) => StatusCode::CONFLICT,
-        ApiError::Unauthorized => StatusCode::UNAUTHORIZED,
-        ApiError::TooLarge => StatusCode::PAYLOAD_TOO_LARGE,
-        ApiError::Unavailable | ApiError::Busy => StatusCode::SERVICE_UNAVAILABLE,
-        ApiError::Forbidden(_) => StatusCode::FORBIDDEN,
-        ApiError::UnsupportedMediaType { .. } => StatusCode::UNSUPPORTED_MEDIA_TYPE,
-        ApiError::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
-        ApiError::Internal(cause) => {
-            tracing::error!(%cause, "internal error");
-            StatusCode::INTERNAL_SERVER_ERROR
-        }
+        ApiError::Invalid { .. } => StatusCode::BAD_REQUEST,
+        other => other.status(),
     };
     let message = match &e {
         ApiError::Invalid { field, detail } => format!("{field}: {detail}"),
@@ -302,20 +292,10 @@ async fn run_infer(
 /// A body's media type: JSON, raw bytes under the binary extension, or none (Triton's
 /// clients send none); the form types a cross-site page could post are refused.
 fn check_media_type(headers: &HeaderMap) -> Result<(), ApiError> {
-    let Some(given) = headers.get(header::CONTENT_TYPE) else {
+    if !headers.contains_key(header::CONTENT_TYPE) {
         return Ok(());
-    };
-    let media = given
-        .to_str()
-        .ok()
-        .and_then(|v| v.split(';').next())
-        .map(|v| v.trim().to_ascii_lowercase());
-    match media.as_deref() {
-        Some("application/json" | "application/octet-stream") => Ok(()),
-        _ => Err(ApiError::UnsupportedMediaType {
-            expected: "application/json or application/octet-stream (or none)".into(),
-        }),
     }
+    require_content_type(headers, &["application/json", "application/octet-stream"])
 }
 
 fn header_length(headers: &HeaderMap, limit: usize) -> Result<Option<u64>, ApiError> {

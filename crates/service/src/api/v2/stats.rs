@@ -3,7 +3,7 @@
 //! count and nanoseconds).
 
 use std::collections::HashMap;
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::time::Duration;
 
 use parking_lot::Mutex;
 use serde::Serialize;
@@ -33,7 +33,7 @@ struct InferenceStats {
 
 #[derive(Clone, Copy, Default)]
 struct Counters {
-    last_inference_ms: u64,
+    last_inference_ms: i64,
     /// Observations inferred.
     inference_count: u64,
     /// Requests run.
@@ -46,7 +46,7 @@ struct Counters {
 pub struct ModelStats {
     name: String,
     version: String,
-    last_inference: u64,
+    last_inference: i64,
     inference_count: u64,
     execution_count: u64,
     inference_stats: InferenceStats,
@@ -58,18 +58,11 @@ pub struct Stats {
     by_policy: Mutex<HashMap<String, Counters>>,
 }
 
-fn now_ms() -> u64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_millis() as u64)
-        .unwrap_or(0)
-}
-
 impl Stats {
     pub fn success(&self, id: &str, n: usize, total: Duration, compute: Duration) {
         let mut all = self.by_policy.lock();
         let c = all.entry(id.to_owned()).or_default();
-        c.last_inference_ms = now_ms();
+        c.last_inference_ms = cptrl_store::now_ms();
         c.inference_count += n as u64;
         c.execution_count += 1;
         c.stats.success.add(total);
