@@ -44,6 +44,10 @@ enum Command {
     /// Runs the service: policies in SQLite, actions over HTTP, the job queue and the browser UI
     /// (see docs/API.md). Every flag is also an environment variable.
     Serve(ops::ServeArgs),
+    /// Runs job workers only (no HTTP) on the database that `serve` processes use: add them on
+    /// any machine to run evaluations and training sooner. Every flag is also an environment
+    /// variable.
+    Worker(ops::QueueArgs),
     /// Exits 0 when the service at ADDR answers `/livez` (for container health checks).
     Healthcheck {
         #[arg(long, env = "CPTRL_ADDR", default_value = "127.0.0.1:8080")]
@@ -197,6 +201,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Stage2(args) => stage2(args),
         Command::Train(args) => train(args),
         Command::Serve(args) => ops::serve(args),
+        Command::Worker(args) => ops::worker(args),
         Command::Healthcheck { addr } => ops::healthcheck(addr),
         Command::Bench(cmd) => ops::bench(cmd),
         Command::Reproduce {

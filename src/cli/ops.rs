@@ -1,4 +1,4 @@
-//! The service's commands: `serve`, the container `healthcheck`, and `bench` (`act`, the load
+//! The service's commands: `serve`, `worker`, the container `healthcheck`, and `bench` (`act`, the load
 //! generator in `bench_act`, and `env`).
 
 use std::io::{BufRead, BufReader, Write};
@@ -10,31 +10,61 @@ use anyhow::{Context, Result, bail};
 
 use cptrl_policy::EngineKind;
 
+/// What every process that runs jobs is told: the database, its workers and their leases.
+#[derive(clap::Args, Debug)]
+pub struct QueueArgs {
+    /// The SQLite database (created, and migrated, when missing). Every `serve` and `worker`
+    /// process on one database shares its policies and its job queue.
+    #[arg(long, env = "CPTRL_DB", default_value = "cptrl.db")]
+    db: PathBuf,
+    /// Job workers (default: the number of cores). For `serve`, 0 serves the API and queues
+    /// jobs for the workers of other processes on the same database.
+    #[arg(long, env = "CPTRL_WORKERS")]
+    workers: Option<usize>,
+    #[arg(long, env = "CPTRL_ENGINE", default_value = "tract")]
+    engine: EngineKind,
+    /// Episodes an evaluation job commits at a time: at most this much work is lost to a crash.
+    #[arg(long, env = "CPTRL_CHUNK_EPISODES", default_value_t = 256, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+    chunk_episodes: u64,
+    /// Seconds a worker's claim on a job lasts unless renewed (it renews every third of it). A
+    /// job whose worker died is taken over this long after its last renewal.
+    #[arg(long, env = "CPTRL_LEASE_S", default_value_t = 30, value_parser = clap::value_parser!(u64).range(1..=3600))]
+    lease_s: u64,
+    /// Claims a job gets (workers lost, or retryable failures) before it fails for good.
+    #[arg(long, env = "CPTRL_MAX_ATTEMPTS", default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..=100))]
+    max_attempts: u32,
+}
+
+impl QueueArgs {
+    fn workers(&self) -> usize {
+        self.workers.unwrap_or_else(|| {
+            std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
+        })
+    }
+
+    fn lease(&self) -> cptrl_store::LeaseTerms {
+        cptrl_store::LeaseTerms {
+            duration: Duration::from_secs(self.lease_s),
+            max_attempts: self.max_attempts,
+        }
+    }
+}
+
 #[derive(clap::Args, Debug)]
 pub struct ServeArgs {
     #[arg(long, env = "CPTRL_ADDR", default_value = "127.0.0.1:8080")]
     addr: std::net::SocketAddr,
-    /// The SQLite database (created, and migrated, when missing).
-    #[arg(long, env = "CPTRL_DB", default_value = "cptrl.db")]
-    db: PathBuf,
+    #[command(flatten)]
+    queue: QueueArgs,
     /// Folder of shipped `*.onnx` policies, imported at start (the same bytes only once).
     #[arg(long, env = "CPTRL_MODELS", default_value = "models")]
     models: PathBuf,
-    /// Job workers (default: the number of cores); 0 serves the API and queues jobs for the
-    /// workers of other processes on the same database.
-    #[arg(long, env = "CPTRL_WORKERS")]
-    workers: Option<usize>,
     /// Bearer token required by endpoints that change state. Required on a non-loopback address.
     #[arg(long, env = "CPTRL_TOKEN", hide_env_values = true)]
     token: Option<String>,
-    #[arg(long, env = "CPTRL_ENGINE", default_value = "tract")]
-    engine: EngineKind,
     /// Seeds sampled actions of requests that give no seed.
     #[arg(long, env = "CPTRL_SEED", default_value_t = 0)]
     seed: u64,
-    /// Episodes an evaluation job commits at a time: at most this much work is lost to a crash.
-    #[arg(long, env = "CPTRL_CHUNK_EPISODES", default_value_t = 256, value_parser = clap::value_parser!(u64).range(1..=100_000))]
-    chunk_episodes: u64,
     /// Act requests for one policy are batched up to this many observations...
     #[arg(long, env = "CPTRL_MAX_BATCH", default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..=4096))]
     max_batch: u64,
@@ -55,17 +85,17 @@ pub(super) fn serve(a: ServeArgs) -> Result<()> {
             a.addr
         );
     }
-    let workers = a.workers.unwrap_or_else(|| {
-        std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
-    });
+    let workers = a.queue.workers();
+    let db = a.queue.db.clone();
     let cfg = cptrl_service::api::ServiceConfig {
-        db: a.db.clone(),
+        db: db.clone(),
         models_dir: a.models.clone(),
         workers,
         token: a.token,
-        engine: a.engine,
+        engine: a.queue.engine,
         seed: a.seed,
-        chunk_episodes: a.chunk_episodes as usize,
+        chunk_episodes: a.queue.chunk_episodes as usize,
+        lease: a.queue.lease(),
         batch: cptrl_policy::batch::BatchConfig {
             max_batch: a.max_batch as usize,
             max_delay: std::time::Duration::try_from_secs_f64(a.max_delay_ms / 1e3)
@@ -79,7 +109,7 @@ pub(super) fn serve(a: ServeArgs) -> Result<()> {
     runtime.block_on(async move {
         let service = cptrl_service::api::Service::start(cfg)
             .await
-            .with_context(|| format!("opening {}", a.db.display()))?;
+            .with_context(|| format!("opening {}", db.display()))?;
         let server =
             cptrl_service::api::Server::bind(a.addr, std::sync::Arc::clone(&service.state))
                 .await
@@ -87,7 +117,7 @@ pub(super) fn serve(a: ServeArgs) -> Result<()> {
         tracing::info!(
             "cptrl serving on http://{} (database {}, models from {}, {workers} job workers)",
             server.local_addr,
-            a.db.display(),
+            db.display(),
             a.models.display()
         );
         server
@@ -96,6 +126,38 @@ pub(super) fn serve(a: ServeArgs) -> Result<()> {
             .context("serving")?;
         tracing::info!("stopping: running jobs checkpoint and return to the queue");
         service.shutdown().await;
+        Ok(())
+    })
+}
+
+/// `cptrl worker`: job workers on the database, no HTTP, until ctrl-c or SIGTERM (then running
+/// jobs checkpoint and go back to the queue).
+pub(super) fn worker(a: QueueArgs) -> Result<()> {
+    let workers = a.workers();
+    if workers == 0 {
+        bail!("--workers must be at least 1 for `cptrl worker`");
+    }
+    let cfg = cptrl_service::jobs::QueueConfig {
+        workers,
+        name: cptrl_service::jobs::process_name(),
+        lease: a.lease(),
+        work_dir: cptrl_service::jobs::QueueConfig::work_dir_for(&a.db),
+        chunk_episodes: a.chunk_episodes as usize,
+    };
+    let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+    runtime.block_on(async move {
+        let name = cfg.name.clone();
+        let (queue, handles) = cptrl_service::jobs::Queue::open(&a.db, a.engine, cfg)
+            .await
+            .with_context(|| format!("opening {}", a.db.display()))?;
+        tracing::info!(
+            "cptrl worker {name}: {workers} job workers on database {}",
+            a.db.display()
+        );
+        shutdown_signal().await;
+        tracing::info!("stopping: running jobs checkpoint and return to the queue");
+        queue.shutdown(handles).await;
+        queue.library().store().close().await;
         Ok(())
     })
 }

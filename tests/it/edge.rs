@@ -196,7 +196,7 @@ fn seed_evaluations(db: &std::path::Path, policy: &str, count: usize, episodes: 
             .iter()
             .map(|s| (policy, cfg.as_str(), s.as_slice()))
             .collect();
-        let ids = store.insert_evaluations(&rows).await.unwrap();
+        let ids = store.insert_evaluations(None, &rows).await.unwrap();
         store.close().await;
         ids
     })

@@ -11,6 +11,7 @@ mod policy;
 mod ppo;
 #[cfg(feature = "stage1")]
 mod reproduce;
+mod roles;
 mod serve;
 mod service;
 mod service_api;

@@ -11,38 +11,29 @@ use serde_json::json;
 
 use crate::service::{TOKEN, request, scratch};
 
-/// Starts `cptrl serve` on a free loopback port over `dir`; returns the child and its address.
+/// Starts `cptrl serve` on a free loopback port over `dir` (one worker, 2 s leases); returns
+/// the child and its address.
 pub fn serve_process(dir: &Path) -> (Child, SocketAddr) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_cptrl"))
-        .args([
-            "serve",
-            "--addr",
-            "127.0.0.1:0",
-            "--workers",
-            "1",
-            "--chunk-episodes",
-            "16",
-        ])
-        .arg("--db")
-        .arg(dir.join("cptrl.db"))
-        .arg("--models")
-        .arg(dir.join("models"))
-        .env("CPTRL_TOKEN", TOKEN)
-        .stderr(Stdio::piped())
-        .spawn()
+    serve_process_with(dir, &["--workers", "1"])
+}
+
+/// As [`serve_process`], with `args` added (`--workers 0` for an API-only replica).
+pub fn serve_process_with(dir: &Path, args: &[&str]) -> (Child, SocketAddr) {
+    let (child, line) = cptrl_process(
+        dir,
+        "serve",
+        &[&["--addr", "127.0.0.1:0"], args].concat(),
+        "http://",
+    );
+    let addr = line
+        .split("http://")
+        .nth(1)
+        .unwrap()
+        .split_whitespace()
+        .next()
+        .unwrap()
+        .parse()
         .unwrap();
-    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
-    let addr = loop {
-        let line = lines
-            .next()
-            .expect("the server printed its address")
-            .unwrap();
-        if let Some(rest) = line.split("http://").nth(1) {
-            break rest.split_whitespace().next().unwrap().parse().unwrap();
-        }
-    };
-    // Keep draining stderr so the server never blocks on a full pipe.
-    std::thread::spawn(move || lines.for_each(drop));
     let t = Instant::now();
     while request(addr, "GET", "/readyz", &[], b"").status != 200 {
         assert!(t.elapsed() < Duration::from_secs(60), "not ready");
@@ -51,7 +42,48 @@ pub fn serve_process(dir: &Path) -> (Child, SocketAddr) {
     (child, addr)
 }
 
-fn post_json(addr: SocketAddr, path: &str, body: &serde_json::Value) -> serde_json::Value {
+/// Starts `cptrl worker` (one worker) on `dir`'s database, once it says it runs.
+pub fn worker_process(dir: &Path) -> Child {
+    cptrl_process(
+        dir,
+        "worker",
+        &["--workers", "1"],
+        "job workers on database",
+    )
+    .0
+}
+
+/// `cptrl <command>` on `dir/cptrl.db` with 2 s leases and 16-episode chunks, once its log shows
+/// a line with `ready_mark` (returned); its log is drained after that.
+fn cptrl_process(dir: &Path, command: &str, args: &[&str], ready_mark: &str) -> (Child, String) {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_cptrl"));
+    cmd.arg(command)
+        .args(["--chunk-episodes", "16", "--lease-s", "2"])
+        .args(args)
+        .arg("--db")
+        .arg(dir.join("cptrl.db"));
+    if command == "serve" {
+        cmd.arg("--models")
+            .arg(dir.join("models"))
+            .env("CPTRL_TOKEN", TOKEN);
+    }
+    let mut child = cmd.stderr(Stdio::piped()).spawn().unwrap();
+    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+    let line = loop {
+        let line = lines
+            .next()
+            .unwrap_or_else(|| panic!("cptrl {command} exited before it started"))
+            .unwrap();
+        if line.contains(ready_mark) {
+            break line;
+        }
+    };
+    // Keep draining stderr so the process never blocks on a full pipe.
+    std::thread::spawn(move || lines.for_each(drop));
+    (child, line)
+}
+
+pub fn post_json(addr: SocketAddr, path: &str, body: &serde_json::Value) -> serde_json::Value {
     let auth = format!("Bearer {TOKEN}");
     request(
         addr,
@@ -66,7 +98,7 @@ fn post_json(addr: SocketAddr, path: &str, body: &serde_json::Value) -> serde_js
     .json()
 }
 
-fn job(addr: SocketAddr, id: i64) -> serde_json::Value {
+pub fn job(addr: SocketAddr, id: i64) -> serde_json::Value {
     request(addr, "GET", &format!("/v1/jobs/{id}"), &[], b"").json()
 }
 

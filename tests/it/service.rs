@@ -53,6 +53,7 @@ impl App {
             engine: Default::default(),
             seed: 0,
             chunk_episodes: 16,
+            lease: Default::default(),
             batch: Default::default(),
             allowed_hosts: vec![],
         };

@@ -1,10 +1,11 @@
-//! Evaluations and their episodes: chunked appends for running jobs, whole inserts for finished
-//! experiments, and reads in index order.
+//! Evaluations and their episodes: chunked appends for running jobs (fenced by their lease),
+//! whole inserts for finished experiments, and reads in index order. Episodes go in with
+//! multi-row inserts.
 
 use serde::Serialize;
 use sqlx::{FromRow, Row};
 
-use super::{Result, Store, StoreError, now_ms};
+use super::{Lease, Result, Store, StoreError, now_ms};
 use cptrl_sim::{EpisodeOutcome, Termination};
 
 #[derive(Clone, Debug, PartialEq, FromRow, Serialize)]
@@ -41,31 +42,38 @@ fn termination_from(s: &str) -> sqlx::Result<Termination> {
     })
 }
 
+/// Rows per multi-row `INSERT`: 11 parameters each, well under SQLite's 32,766 (and
+/// PostgreSQL's 65,535) bound parameters per statement.
+const ROWS_PER_INSERT: usize = 512;
+
+/// Inserts episodes `first_idx..` with one multi-row statement per [`ROWS_PER_INSERT`].
 async fn insert_episodes(
     tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
     evaluation_id: i64,
     first_idx: i64,
     episodes: &[EpisodeOutcome],
 ) -> Result<()> {
-    for (k, e) in episodes.iter().enumerate() {
-        sqlx::query(
+    for (c, chunk) in episodes.chunks(ROWS_PER_INSERT).enumerate() {
+        let base = first_idx + (c * ROWS_PER_INSERT) as i64;
+        let mut q = sqlx::QueryBuilder::<sqlx::Sqlite>::new(
             "INSERT INTO episodes (evaluation_id, idx, seed, peds, steps, reward, progress_m, time_s,
-                 velocity_mps, outcome, success) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-        )
-        .bind(evaluation_id)
-        .bind(first_idx + k as i64)
-        // Seeds are u64; SQLite integers are i64: the cast keeps every bit both ways.
-        .bind(e.seed as i64)
-        .bind(e.peds as i64)
-        .bind(e.steps as i64)
-        .bind(e.reward)
-        .bind(e.progress_m)
-        .bind(e.time_s)
-        .bind(e.velocity_mps)
-        .bind(termination_str(e.outcome))
-        .bind(e.success)
-        .execute(&mut **tx)
-        .await?;
+                 velocity_mps, outcome, success) ",
+        );
+        q.push_values(chunk.iter().enumerate(), |mut b, (k, e)| {
+            b.push_bind(evaluation_id)
+                .push_bind(base + k as i64)
+                // Seeds are u64; SQL integers are i64: the cast keeps every bit both ways.
+                .push_bind(e.seed as i64)
+                .push_bind(i64::from(e.peds))
+                .push_bind(i64::from(e.steps))
+                .push_bind(e.reward)
+                .push_bind(e.progress_m)
+                .push_bind(e.time_s)
+                .push_bind(e.velocity_mps)
+                .push_bind(termination_str(e.outcome))
+                .push_bind(e.success);
+        });
+        q.build().execute(&mut **tx).await?;
     }
     Ok(())
 }
@@ -98,26 +106,33 @@ impl Store {
         .await?)
     }
 
-    /// Appends episodes `first_idx..` in one transaction: a chunk is stored whole or not at all.
+    /// Appends episodes `first_idx..` in one transaction fenced by the job's lease: a chunk is
+    /// stored whole or not at all, and never by a worker that lost the job.
     pub async fn append_episodes(
         &self,
+        lease: &Lease,
         evaluation_id: i64,
         first_idx: i64,
         episodes: &[EpisodeOutcome],
     ) -> Result<()> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.fenced(lease).await?;
         insert_episodes(&mut tx, evaluation_id, first_idx, episodes).await?;
         tx.commit().await?;
         Ok(())
     }
 
     /// Stores finished evaluations — `(policy id, JSON config, episodes)` — all in one
-    /// transaction (all of them or none), complete; returns their ids in order.
+    /// transaction (all of them or none), complete; returns their ids in order. A job's write
+    /// brings its lease and is refused without it.
     pub async fn insert_evaluations(
         &self,
+        lease: Option<&Lease>,
         evaluations: &[(&str, &str, &[EpisodeOutcome])],
     ) -> Result<Vec<i64>> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = match lease {
+            Some(l) => self.fenced(l).await?,
+            None => self.pool.begin().await?,
+        };
         let mut ids = Vec::with_capacity(evaluations.len());
         for (policy_id, config, episodes) in evaluations {
             let id: i64 = sqlx::query_scalar(
@@ -137,11 +152,14 @@ impl Store {
         Ok(ids)
     }
 
-    pub async fn complete_evaluation(&self, id: i64) -> Result<()> {
+    /// Marks a job's evaluation complete, fenced by the job's lease.
+    pub async fn complete_evaluation(&self, lease: &Lease, id: i64) -> Result<()> {
+        let mut tx = self.fenced(lease).await?;
         sqlx::query("UPDATE evaluations SET complete = 1 WHERE id = ?")
             .bind(id)
-            .execute(&self.pool)
+            .execute(&mut *tx)
             .await?;
+        tx.commit().await?;
         Ok(())
     }
 

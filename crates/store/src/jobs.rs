@@ -1,4 +1,5 @@
-//! The job queue's table: enqueue, atomic claim, progress and heartbeat, finish, cancel.
+//! The job queue's table: enqueue, atomic claim under a lease with an owner, renewal, fenced
+//! progress and finish, retries with backoff, cancel.
 
 use std::str::FromStr;
 use std::time::Duration;
@@ -68,6 +69,12 @@ pub struct JobRow {
     pub started_ms: Option<i64>,
     pub heartbeat_ms: Option<i64>,
     pub finished_ms: Option<i64>,
+    /// The worker holding (or last holding) the job's lease.
+    pub lease_owner: Option<String>,
+    /// When the lease runs out unless renewed (the database's clock).
+    pub lease_until_ms: Option<i64>,
+    /// Why the last attempt ended in a retry, if one did.
+    pub last_error: Option<String>,
 }
 
 impl<'r> FromRow<'r, sqlx::sqlite::SqliteRow> for JobRow {
@@ -91,6 +98,9 @@ impl<'r> FromRow<'r, sqlx::sqlite::SqliteRow> for JobRow {
             started_ms: r.try_get("started_ms")?,
             heartbeat_ms: r.try_get("heartbeat_ms")?,
             finished_ms: r.try_get("finished_ms")?,
+            lease_owner: r.try_get("lease_owner")?,
+            lease_until_ms: r.try_get("lease_until_ms")?,
+            last_error: r.try_get("last_error")?,
         })
     }
 }
@@ -104,8 +114,74 @@ pub struct NewJob<'a> {
     pub request_sha256: &'a str,
 }
 
-/// A job whose heartbeat is older than this is taken to have lost its worker.
-pub const STALE_AFTER: Duration = Duration::from_secs(60);
+/// The database's clock in Unix milliseconds, as SQL: every lease deadline is taken from it,
+/// never from a worker's clock, so workers whose clocks disagree still agree on who holds what.
+pub(crate) const DB_NOW_MS: &str = "CAST(unixepoch('subsec') * 1000 AS INTEGER)";
+
+/// A worker's name in the job table: unique per worker (process and slot), so a lease names
+/// exactly one thread of work.
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+pub struct WorkerId(String);
+
+impl WorkerId {
+    /// The longest name stored.
+    pub const MAX_LEN: usize = 200;
+
+    pub fn new(name: impl Into<String>) -> std::result::Result<Self, String> {
+        let name = name.into();
+        if name.is_empty() || name.len() > Self::MAX_LEN {
+            return Err(format!(
+                "a worker id has 1 to {} bytes, not {}",
+                Self::MAX_LEN,
+                name.len()
+            ));
+        }
+        Ok(Self(name))
+    }
+
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+}
+
+impl std::fmt::Display for WorkerId {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+/// A claimed job: the right to write it while `owner` still holds its lease. Every write of a
+/// running job takes one and is refused with [`StoreError::LeaseLost`] once another worker
+/// has claimed the job (or it was finished without us).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Lease {
+    pub job_id: i64,
+    pub owner: WorkerId,
+}
+
+/// How long a lease lasts unless renewed, and how many claims a job gets.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LeaseTerms {
+    pub duration: Duration,
+    /// Claims before a job whose workers keep disappearing (or failing it with a retryable
+    /// error) is failed for good.
+    pub max_attempts: u32,
+}
+
+impl Default for LeaseTerms {
+    fn default() -> Self {
+        Self {
+            duration: Duration::from_secs(30),
+            max_attempts: 3,
+        }
+    }
+}
+
+impl LeaseTerms {
+    fn duration_ms(&self) -> i64 {
+        self.duration.as_millis().min(i64::MAX as u128) as i64
+    }
+}
 
 impl Store {
     /// Queues a job; with an idempotency key already used for the same request (the same
@@ -151,83 +227,174 @@ impl Store {
         Ok((row, false))
     }
 
-    /// Atomically takes the oldest queued job — or a running one whose heartbeat went stale —
-    /// and marks it running.
-    pub async fn claim(&self) -> Result<Option<JobRow>> {
-        let now = now_ms();
-        let stale = now - STALE_AFTER.as_millis() as i64;
-        Ok(sqlx::query_as(
-            "UPDATE jobs SET status = 'running', attempts = attempts + 1, started_ms = COALESCE(started_ms, ?),
-                 heartbeat_ms = ?
+    /// Ends running jobs whose lease ran out after their last allowed attempt: `failed` with
+    /// the reason (or `cancelled`, if that was asked). Returns them, for their subscribers.
+    pub async fn reap_expired(&self, terms: &LeaseTerms) -> Result<Vec<JobRow>> {
+        Ok(sqlx::query_as(&format!(
+            "UPDATE jobs SET
+                 status = CASE WHEN cancel_requested THEN 'cancelled' ELSE 'failed' END,
+                 error = CASE WHEN cancel_requested THEN 'cancelled'
+                     ELSE 'gave up after ' || attempts || ' attempts: ' ||
+                          COALESCE(last_error, 'each worker stopped renewing its lease') END,
+                 finished_ms = {DB_NOW_MS}
+             WHERE status = 'running' AND lease_until_ms < {DB_NOW_MS} AND attempts >= ?
+             RETURNING *"
+        ))
+        .bind(i64::from(terms.max_attempts))
+        .fetch_all(&self.pool)
+        .await?)
+    }
+
+    /// Atomically takes the oldest job that is queued (and due), or running under a lease that
+    /// ran out, for `owner`: one statement, so two workers never both get it.
+    pub async fn claim(&self, owner: &WorkerId, terms: &LeaseTerms) -> Result<Option<JobRow>> {
+        Ok(sqlx::query_as(&format!(
+            "UPDATE jobs SET status = 'running', attempts = attempts + 1,
+                 started_ms = COALESCE(started_ms, {DB_NOW_MS}), heartbeat_ms = {DB_NOW_MS},
+                 lease_owner = ?, lease_until_ms = {DB_NOW_MS} + ?
              WHERE id = (SELECT id FROM jobs
-                         WHERE (status = 'queued' AND cancel_requested = 0)
-                            OR (status = 'running' AND heartbeat_ms < ?)
+                         WHERE (status = 'queued' AND cancel_requested = 0 AND run_after_ms <= {DB_NOW_MS})
+                            OR (status = 'running' AND lease_until_ms < {DB_NOW_MS} AND attempts < ?)
                          ORDER BY id LIMIT 1)
-             RETURNING *",
-        )
-        .bind(now)
-        .bind(now)
-        .bind(stale)
+             RETURNING *"
+        ))
+        .bind(owner.as_str())
+        .bind(terms.duration_ms())
+        .bind(i64::from(terms.max_attempts))
         .fetch_optional(&self.pool)
         .await?)
     }
 
-    /// Puts jobs found running back in the queue: called at start-up, when no worker of this
-    /// database can still be alive. Returns how many.
-    pub async fn requeue_running(&self) -> Result<u64> {
-        Ok(
-            sqlx::query("UPDATE jobs SET status = 'queued' WHERE status = 'running'")
-                .execute(&self.pool)
-                .await?
-                .rows_affected(),
-        )
-    }
-
-    /// Gives a running job back to the queue (the server is stopping; the job checkpointed).
-    pub async fn requeue(&self, id: i64) -> Result<()> {
-        sqlx::query("UPDATE jobs SET status = 'queued' WHERE id = ? AND status = 'running'")
-            .bind(id)
-            .execute(&self.pool)
-            .await?;
-        Ok(())
-    }
-
-    /// Records progress and a heartbeat; returns whether cancellation was requested.
-    pub async fn set_progress(&self, id: i64, progress: f64, detail: &str) -> Result<bool> {
-        let cancel: Option<bool> = sqlx::query_scalar(
-            "UPDATE jobs SET progress = ?, progress_detail = ?, heartbeat_ms = ?
-             WHERE id = ? RETURNING cancel_requested",
-        )
-        .bind(progress)
-        .bind(detail)
-        .bind(now_ms())
-        .bind(id)
+    /// Extends the lease (the heartbeat); returns whether cancellation was requested.
+    pub async fn renew(&self, lease: &Lease, terms: &LeaseTerms) -> Result<bool> {
+        let cancel: Option<bool> = sqlx::query_scalar(&format!(
+            "UPDATE jobs SET lease_until_ms = {DB_NOW_MS} + ?, heartbeat_ms = {DB_NOW_MS}
+             WHERE id = ? AND lease_owner = ? AND status = 'running' RETURNING cancel_requested"
+        ))
+        .bind(terms.duration_ms())
+        .bind(lease.job_id)
+        .bind(lease.owner.as_str())
         .fetch_optional(&self.pool)
         .await?;
-        Ok(cancel.unwrap_or(true))
+        cancel.ok_or(StoreError::LeaseLost {
+            job_id: lease.job_id,
+        })
     }
 
+    /// Gives a running job back to the queue at once, not counting this attempt (the worker is
+    /// stopping and the job checkpointed).
+    pub async fn release(&self, lease: &Lease) -> Result<JobRow> {
+        sqlx::query_as(
+            "UPDATE jobs SET status = 'queued', attempts = MAX(attempts - 1, 0),
+                 lease_owner = NULL, lease_until_ms = NULL
+             WHERE id = ? AND lease_owner = ? AND status = 'running' RETURNING *",
+        )
+        .bind(lease.job_id)
+        .bind(lease.owner.as_str())
+        .fetch_optional(&self.pool)
+        .await?
+        .ok_or(StoreError::LeaseLost {
+            job_id: lease.job_id,
+        })
+    }
+
+    /// Puts a job that failed for a reason that may pass (the database, a crash) back in the
+    /// queue, due after `delay`; past its last attempt it fails with `error` instead.
+    pub async fn retry_later(
+        &self,
+        lease: &Lease,
+        terms: &LeaseTerms,
+        delay: Duration,
+        error: &str,
+    ) -> Result<JobRow> {
+        sqlx::query_as(&format!(
+            "UPDATE jobs SET
+                 status = CASE WHEN attempts >= ?1 THEN 'failed' ELSE 'queued' END,
+                 error = CASE WHEN attempts >= ?1 THEN 'gave up after ' || attempts || ' attempts: ' || ?2 END,
+                 finished_ms = CASE WHEN attempts >= ?1 THEN {DB_NOW_MS} END,
+                 last_error = ?2, run_after_ms = {DB_NOW_MS} + ?3,
+                 lease_owner = CASE WHEN attempts >= ?1 THEN lease_owner END, lease_until_ms = NULL
+             WHERE id = ?4 AND lease_owner = ?5 AND status = 'running' RETURNING *"
+        ))
+        .bind(i64::from(terms.max_attempts))
+        .bind(error)
+        .bind(delay.as_millis().min(i64::MAX as u128) as i64)
+        .bind(lease.job_id)
+        .bind(lease.owner.as_str())
+        .fetch_optional(&self.pool)
+        .await?
+        .ok_or(StoreError::LeaseLost {
+            job_id: lease.job_id,
+        })
+    }
+
+    /// Records progress (and a heartbeat); returns whether cancellation was requested.
+    pub async fn set_progress(&self, lease: &Lease, progress: f64, detail: &str) -> Result<bool> {
+        let cancel: Option<bool> = sqlx::query_scalar(&format!(
+            "UPDATE jobs SET progress = ?, progress_detail = ?, heartbeat_ms = {DB_NOW_MS}
+             WHERE id = ? AND lease_owner = ? AND status = 'running' RETURNING cancel_requested"
+        ))
+        .bind(progress)
+        .bind(detail)
+        .bind(lease.job_id)
+        .bind(lease.owner.as_str())
+        .fetch_optional(&self.pool)
+        .await?;
+        cancel.ok_or(StoreError::LeaseLost {
+            job_id: lease.job_id,
+        })
+    }
+
+    /// Ends a running job the lease holds: succeeded (progress 1), failed or cancelled.
     pub async fn finish_job(
         &self,
-        id: i64,
+        lease: &Lease,
         status: JobStatus,
         result: Option<&str>,
         error: Option<&str>,
     ) -> Result<JobRow> {
-        sqlx::query_as(
-            "UPDATE jobs SET status = ?, result = ?, error = ?, finished_ms = ?,
+        sqlx::query_as(&format!(
+            "UPDATE jobs SET status = ?, result = ?, error = ?, finished_ms = {DB_NOW_MS},
                  progress = CASE WHEN ? = 'succeeded' THEN 1.0 ELSE progress END
-             WHERE id = ? RETURNING *",
-        )
+             WHERE id = ? AND lease_owner = ? AND status = 'running' RETURNING *"
+        ))
         .bind(status.as_str())
         .bind(result)
         .bind(error)
-        .bind(now_ms())
         .bind(status.as_str())
-        .bind(id)
+        .bind(lease.job_id)
+        .bind(lease.owner.as_str())
         .fetch_optional(&self.pool)
         .await?
-        .ok_or_else(|| StoreError::NotFound(format!("no job {id}")))
+        .ok_or(StoreError::LeaseLost {
+            job_id: lease.job_id,
+        })
+    }
+
+    /// Opens a transaction whose first statement proves the lease is still held (and
+    /// refreshes the heartbeat): the row lock it takes lasts until commit, so nobody can claim
+    /// the job between the check and the writes that follow it.
+    pub(crate) async fn fenced(
+        &self,
+        lease: &Lease,
+    ) -> Result<sqlx::Transaction<'static, sqlx::Sqlite>> {
+        let mut tx = self.pool.begin().await?;
+        let held = sqlx::query(&format!(
+            "UPDATE jobs SET heartbeat_ms = {DB_NOW_MS}
+             WHERE id = ? AND lease_owner = ? AND status = 'running'"
+        ))
+        .bind(lease.job_id)
+        .bind(lease.owner.as_str())
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        if held == 0 {
+            tx.rollback().await?;
+            return Err(StoreError::LeaseLost {
+                job_id: lease.job_id,
+            });
+        }
+        Ok(tx)
     }
 
     /// Asks a job to stop: a queued job is cancelled at once, a running one is flagged for its

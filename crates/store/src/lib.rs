@@ -15,7 +15,7 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions};
 
 pub use evaluations::EvaluationRow;
-pub use jobs::{JobRow, JobStatus, NewJob, STALE_AFTER};
+pub use jobs::{JobRow, JobStatus, Lease, LeaseTerms, NewJob, WorkerId};
 pub use policies::{AliasRow, NewPolicy, PolicyQuery, PolicyRow};
 
 #[derive(Debug, thiserror::Error)]
@@ -32,6 +32,10 @@ pub enum StoreError {
     /// An idempotency key already names a job queued for a different request.
     #[error("idempotency key {key:?} was used for a different request")]
     KeyReused { key: String },
+    /// A write of a running job by a worker that no longer holds its lease: another worker
+    /// claimed it, or it was finished. The write was refused and nothing changed.
+    #[error("job {job_id}: this worker no longer holds its lease")]
+    LeaseLost { job_id: i64 },
 }
 
 impl StoreError {
@@ -51,8 +55,6 @@ pub fn now_ms() -> i64 {
         .duration_since(UNIX_EPOCH)
         .map_or(0, |d| d.as_millis() as i64)
 }
-
-/// A policy as stored, without its bytes.
 
 #[derive(Clone, Debug)]
 pub struct Store {
@@ -81,3 +83,6 @@ impl Store {
         self.pool.close().await;
     }
 }
+
+#[cfg(test)]
+mod tests;

@@ -35,6 +35,9 @@ pub struct JobView {
     started_ms: Option<i64>,
     heartbeat_ms: Option<i64>,
     finished_ms: Option<i64>,
+    worker: Option<String>,
+    lease_until_ms: Option<i64>,
+    last_error: Option<String>,
 }
 
 fn view(j: JobRow) -> JobView {
@@ -60,6 +63,9 @@ fn view(j: JobRow) -> JobView {
         started_ms: j.started_ms,
         heartbeat_ms: j.heartbeat_ms,
         finished_ms: j.finished_ms,
+        worker: j.lease_owner,
+        lease_until_ms: j.lease_until_ms,
+        last_error: j.last_error,
     }
 }
 

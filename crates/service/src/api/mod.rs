@@ -69,6 +69,8 @@ pub struct ServiceConfig {
     pub seed: u64,
     /// Episodes an evaluation job commits at a time (what a crash can lose at most).
     pub chunk_episodes: usize,
+    /// How long a worker's claim on a job lasts unless renewed, and claims per job.
+    pub lease: cptrl_store::LeaseTerms,
     /// How concurrent act requests for one policy are batched.
     pub batch: BatchConfig,
     /// `Host` names answered besides the bound address's own (see [`guard::Hosts`]).
@@ -138,13 +140,13 @@ impl Service {
     pub async fn start(cfg: ServiceConfig) -> Result<Self, ServiceError> {
         let store = Store::open(&cfg.db).await?;
         let library = Arc::new(Library::new(store, cfg.engine));
-        let mut work_dir = cfg.db.clone().into_os_string();
-        work_dir.push(".work");
         let queue = Queue::new(
             Arc::clone(&library),
             QueueConfig {
                 workers: cfg.workers,
-                work_dir: work_dir.into(),
+                name: crate::jobs::process_name(),
+                lease: cfg.lease,
+                work_dir: QueueConfig::work_dir_for(&cfg.db),
                 chunk_episodes: cfg.chunk_episodes,
             },
         );

@@ -1,11 +1,14 @@
 //! The background job queue: evaluations, Stage 2 retraining and Stage 1 training, run by a pool
 //! of workers off the async runtime, durable in the store.
 //!
-//! A job is claimed atomically from the `jobs` table. Its work is cut into resumable pieces — an
-//! evaluation commits its episodes chunk by chunk, training writes checkpoints — so a job whose
-//! worker died (found running at start-up, or with a stale heartbeat) is resumed where it was and
-//! killing the server loses no finished work. Progress goes to the store (with the heartbeat)
-//! and to subscribers (the API's Server-Sent Events) as [`JobEvent`]s.
+//! A job is claimed atomically from the `jobs` table under a lease that names its worker and
+//! runs out on the database's clock unless a ticker renews it. Every write of the running job
+//! is fenced by that lease, so a worker that lost it (killed, partitioned away, paused past its
+//! deadline) cannot write over the worker that claimed the job next. Work is cut into
+//! resumable pieces — an evaluation commits its episodes chunk by chunk, training writes
+//! checkpoints — so a job whose worker died is resumed where it was by whichever worker claims
+//! it, and killing a process loses no finished work. Progress goes to the store and to
+//! subscribers (the API's Server-Sent Events) as [`JobEvent`]s.
 
 pub mod library;
 mod run;
@@ -30,7 +33,8 @@ use cptrl_learn::train::TrainError;
 use cptrl_learn::train::ppo::{self, PpoConfig};
 use cptrl_learn::train::stage2::Stage2Config;
 use cptrl_sim::ScenarioConfig;
-use cptrl_store::{JobRow, JobStatus, NewJob, StoreError};
+use cptrl_store::{JobRow, JobStatus, Lease, LeaseTerms, NewJob, StoreError, WorkerId};
+use tokio_util::sync::CancellationToken;
 
 /// What a job does, as submitted (`kind` tags it).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -192,6 +196,28 @@ impl JobError {
     }
 }
 
+impl JobError {
+    /// Whether another attempt may succeed: the database or the worker failed, not the job.
+    pub fn is_retryable(&self) -> bool {
+        match self {
+            JobError::Store(e) | JobError::Library(LibraryError::Store(e)) => {
+                !matches!(e, StoreError::LeaseLost { .. } | StoreError::NotFound(_))
+            }
+            JobError::Panicked(_) | JobError::Library(LibraryError::Join(_)) => true,
+            _ => false,
+        }
+    }
+
+    /// This worker's lease was taken over: the job is someone else's now.
+    pub fn is_lease_lost(&self) -> bool {
+        matches!(
+            self,
+            JobError::Store(StoreError::LeaseLost { .. })
+                | JobError::Library(LibraryError::Store(StoreError::LeaseLost { .. }))
+        )
+    }
+}
+
 /// A progress report: the phase, how far it is, and an estimate of what is left.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ProgressDetail {
@@ -218,18 +244,58 @@ pub struct JobEvent {
 #[derive(Clone, Debug)]
 pub struct QueueConfig {
     pub workers: usize,
+    /// This process's name in leases; worker `k` is `<name>/<k>`.
+    pub name: String,
+    /// How long a claim lasts unless renewed, and how many claims a job gets.
+    pub lease: LeaseTerms,
     /// Where training checkpoints live (beside the database).
     pub work_dir: PathBuf,
     /// Episodes committed together by an evaluation.
     pub chunk_episodes: usize,
 }
 
-/// How a running job is told to stop: cancelled by a user, or interrupted by shutdown (then it
-/// goes back to the queue).
+impl QueueConfig {
+    /// Where the workers of the database `db` keep training checkpoints: beside it.
+    pub fn work_dir_for(db: &std::path::Path) -> PathBuf {
+        let mut dir = db.as_os_str().to_owned();
+        dir.push(".work");
+        dir.into()
+    }
+}
+
+/// How a running job is told to stop: cancelled by a user, interrupted by shutdown (then it
+/// goes back to the queue), or taken over by another worker (then it writes nothing more).
 #[derive(Default)]
 struct Control {
     stop: AtomicBool,
     shutting_down: AtomicBool,
+    lost: AtomicBool,
+}
+
+impl Control {
+    fn lose(&self) {
+        self.lost.store(true, Ordering::SeqCst);
+        self.stop.store(true, Ordering::SeqCst);
+    }
+}
+
+/// A name for this process in leases: host, process id and start time, so a restarted process
+/// (same host, maybe the same pid) never passes for its predecessor.
+pub fn process_name() -> String {
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .ok()
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .map_or_else(|| "host".into(), |h| h.trim().to_owned());
+    let started = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_micros());
+    format!("{host}:{}:{started:x}", std::process::id())
+}
+
+/// The wait before retry `attempt` (1, 2, ...): 1 s doubling, at most a minute.
+fn backoff(attempt: i64) -> Duration {
+    let doublings = (attempt.max(1) - 1).min(6) as u32;
+    Duration::from_secs(1 << doublings).min(Duration::from_secs(60))
 }
 
 /// Counters for `/metrics`.
@@ -265,6 +331,19 @@ impl Queue {
             stopping: AtomicBool::new(false),
             metrics: JobMetrics::default(),
         })
+    }
+
+    /// Opens the database `db` and starts `cfg.workers` workers on it: a process that runs
+    /// jobs and serves nothing (`cptrl worker`).
+    pub async fn open(
+        db: &std::path::Path,
+        engine: cptrl_policy::EngineKind,
+        cfg: QueueConfig,
+    ) -> Result<(Arc<Self>, Vec<JoinHandle<()>>), JobError> {
+        let store = cptrl_store::Store::open(db).await?;
+        let queue = Self::new(Arc::new(Library::new(store, engine)), cfg);
+        let workers = queue.start().await?;
+        Ok((queue, workers))
     }
 
     pub fn library(&self) -> &Arc<Library> {
@@ -372,20 +451,25 @@ impl Queue {
         Ok(row)
     }
 
-    /// Puts orphaned running jobs back in the queue and starts the workers. With no workers
-    /// (an API-only process) nothing is requeued: running jobs belong to another process.
+    /// Starts the workers. Nothing is requeued: a job found running belongs to whichever worker
+    /// holds its lease, and is claimed again only once that lease runs out.
     pub async fn start(self: &Arc<Self>) -> Result<Vec<JoinHandle<()>>, JobError> {
-        if self.cfg.workers > 0 {
-            self.library.store().requeue_running().await?;
-        }
         std::fs::create_dir_all(&self.cfg.work_dir).map_err(|e| {
             JobError::Library(LibraryError::Io {
                 path: self.cfg.work_dir.display().to_string(),
                 cause: e,
             })
         })?;
-        Ok((0..self.cfg.workers)
-            .map(|_| tokio::spawn(Arc::clone(self).worker()))
+        let ids = (0..self.cfg.workers)
+            .map(|k| WorkerId::new(format!("{}/{k}", self.cfg.name)))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|detail| JobError::Invalid {
+                field: "name".into(),
+                detail,
+            })?;
+        Ok(ids
+            .into_iter()
+            .map(|id| tokio::spawn(Arc::clone(self).worker(id)))
             .collect())
     }
 
@@ -409,10 +493,21 @@ impl Queue {
         self.wake.notify_waiters();
     }
 
-    async fn worker(self: Arc<Self>) {
+    async fn worker(self: Arc<Self>, id: WorkerId) {
+        let terms = self.cfg.lease;
         while !self.stopping.load(Ordering::SeqCst) {
-            match self.library.store().claim().await {
-                Ok(Some(job)) => self.execute(job).await,
+            match self.library.store().reap_expired(&terms).await {
+                Ok(rows) => rows.iter().for_each(|r| self.emit(r)),
+                Err(e) => tracing::error!(error = %e, "job queue: ending abandoned jobs"),
+            }
+            match self.library.store().claim(&id, &terms).await {
+                Ok(Some(job)) => {
+                    let lease = Lease {
+                        job_id: job.id,
+                        owner: id.clone(),
+                    };
+                    self.execute(job, lease).await
+                }
                 Ok(None) => {
                     tokio::select! {
                         _ = self.wake.notified() => {}
@@ -427,7 +522,7 @@ impl Queue {
         }
     }
 
-    async fn execute(self: &Arc<Self>, job: JobRow) {
+    async fn execute(self: &Arc<Self>, job: JobRow, lease: Lease) {
         let control = Arc::new(Control::default());
         if job.cancel_requested || self.stopping.load(Ordering::SeqCst) {
             control.stop.store(true, Ordering::SeqCst);
@@ -435,40 +530,28 @@ impl Queue {
         self.running.lock().insert(job.id, Arc::clone(&control));
         self.emit(&job);
         let started = std::time::Instant::now();
-        let ctx = run::Ctx::new(Arc::clone(self), job.clone(), Arc::clone(&control));
+        let done = CancellationToken::new();
+        let ticker =
+            tokio::spawn(Arc::clone(self).hold(lease.clone(), Arc::clone(&control), done.clone()));
+        let ctx = run::Ctx::new(
+            Arc::clone(self),
+            job.clone(),
+            lease.clone(),
+            Arc::clone(&control),
+        );
         let outcome = tokio::task::spawn_blocking(move || run::execute(ctx))
             .await
             .unwrap_or_else(|e| Err(JobError::Panicked(e)));
+        done.cancel();
+        let _ = ticker.await;
         self.running.lock().remove(&job.id);
-        let store = self.library.store();
-        let finished = match outcome {
-            Ok(result) => {
-                let result = serde_json::to_string(&result).unwrap_or_else(|_| "null".into());
-                store
-                    .finish_job(job.id, JobStatus::Succeeded, Some(&result), None)
-                    .await
-            }
-            Err(_) if control.shutting_down.load(Ordering::SeqCst) => {
-                match store.requeue(job.id).await {
-                    Ok(()) => store.job(job.id).await.and_then(|j| {
-                        j.ok_or_else(|| StoreError::NotFound(format!("job {} is gone", job.id)))
-                    }),
-                    Err(e) => Err(e),
-                }
-            }
-            Err(_) if control.stop.load(Ordering::SeqCst) => {
-                store
-                    .finish_job(job.id, JobStatus::Cancelled, None, Some("cancelled"))
-                    .await
-            }
-            Err(e) => {
-                tracing::warn!(job = job.id, error = %e, "job failed");
-                store
-                    .finish_job(job.id, JobStatus::Failed, None, Some(&e.public_message()))
-                    .await
-            }
-        };
-        match finished {
+        if control.lost.load(Ordering::SeqCst)
+            || outcome.as_ref().is_err_and(JobError::is_lease_lost)
+        {
+            tracing::warn!(job = job.id, worker = %lease.owner, "lease lost: the job is its new owner's");
+            return;
+        }
+        match self.record_end(&job, &lease, &control, outcome).await {
             Ok(row) => {
                 if row.status.is_finished() {
                     self.metrics.jobs_finished.fetch_add(1, Ordering::Relaxed);
@@ -477,6 +560,75 @@ impl Queue {
                 self.emit(&row)
             }
             Err(e) => tracing::error!(job = job.id, error = %e, "recording a job's end"),
+        }
+    }
+
+    /// Writes how an attempt ended: succeeded, back in the queue (shutdown, or a retryable
+    /// failure after a backoff), cancelled, or failed.
+    async fn record_end(
+        &self,
+        job: &JobRow,
+        lease: &Lease,
+        control: &Control,
+        outcome: Result<serde_json::Value, JobError>,
+    ) -> Result<JobRow, StoreError> {
+        let store = self.library.store();
+        match outcome {
+            Ok(result) => {
+                let result = serde_json::to_string(&result).unwrap_or_else(|_| "null".into());
+                store
+                    .finish_job(lease, JobStatus::Succeeded, Some(&result), None)
+                    .await
+            }
+            Err(_) if control.shutting_down.load(Ordering::SeqCst) => store.release(lease).await,
+            Err(_) if control.stop.load(Ordering::SeqCst) => {
+                store
+                    .finish_job(lease, JobStatus::Cancelled, None, Some("cancelled"))
+                    .await
+            }
+            Err(e) if e.is_retryable() => {
+                tracing::warn!(job = job.id, attempt = job.attempts, error = %e, "job attempt failed; retrying");
+                let (terms, delay) = (self.cfg.lease, backoff(job.attempts));
+                store
+                    .retry_later(lease, &terms, delay, &e.public_message())
+                    .await
+            }
+            Err(e) => {
+                tracing::warn!(job = job.id, error = %e, "job failed");
+                store
+                    .finish_job(lease, JobStatus::Failed, None, Some(&e.public_message()))
+                    .await
+            }
+        }
+    }
+
+    /// Renews a running job's lease every third of its term until `done`. A renewal refused
+    /// (the job was claimed by another worker or finished) stops the job at once; renewals
+    /// failing for a whole term (the database unreachable) stop it too, since by the
+    /// database's clock the lease has then run out and another worker may hold it.
+    async fn hold(self: Arc<Self>, lease: Lease, control: Arc<Control>, done: CancellationToken) {
+        let terms = self.cfg.lease;
+        let mut last_held = tokio::time::Instant::now();
+        loop {
+            tokio::select! {
+                _ = done.cancelled() => return,
+                _ = tokio::time::sleep(terms.duration / 3) => {}
+            }
+            match self.library.store().renew(&lease, &terms).await {
+                Ok(cancel) => {
+                    last_held = tokio::time::Instant::now();
+                    if cancel {
+                        control.stop.store(true, Ordering::SeqCst);
+                    }
+                }
+                Err(StoreError::LeaseLost { .. }) => return control.lose(),
+                Err(e) => {
+                    tracing::warn!(job = lease.job_id, error = %e, "renewing a lease");
+                    if last_held.elapsed() >= terms.duration {
+                        return control.lose();
+                    }
+                }
+            }
         }
     }
 }

@@ -19,14 +19,16 @@ use cptrl_learn::experiment::{self, eval_path};
 use cptrl_learn::train::{ppo, stage2};
 use cptrl_policy::Policy;
 use cptrl_sim::EpisodeOutcome;
-use cptrl_store::JobRow;
+use cptrl_store::{JobRow, Lease, StoreError};
 
-/// Progress is written at most this often (the heartbeat rides on it).
+/// Progress is written at most this often (the lease is renewed apart from it).
 const REPORT_EVERY: Duration = Duration::from_millis(500);
 
 pub(super) struct Ctx {
     queue: Arc<Queue>,
     job: JobRow,
+    /// Every write of this job goes through it: refused once another worker holds the job.
+    lease: Lease,
     control: Arc<Control>,
     handle: Handle,
     started: Instant,
@@ -35,11 +37,12 @@ pub(super) struct Ctx {
 }
 
 impl Ctx {
-    pub(super) fn new(queue: Arc<Queue>, job: JobRow, control: Arc<Control>) -> Self {
+    pub(super) fn new(queue: Arc<Queue>, job: JobRow, lease: Lease, control: Arc<Control>) -> Self {
         Self {
             start_fraction: job.progress,
             queue,
             job,
+            lease,
             control,
             handle: Handle::current(),
             started: Instant::now(),
@@ -77,10 +80,11 @@ impl Ctx {
             self.queue
                 .library
                 .store()
-                .set_progress(self.job.id, fraction, &text),
+                .set_progress(&self.lease, fraction, &text),
         ) {
             Ok(true) => self.control.stop.store(true, Ordering::SeqCst),
             Ok(false) => {}
+            Err(StoreError::LeaseLost { .. }) => return self.control.lose(),
             Err(e) => tracing::warn!(job = self.job.id, error = %e, "recording progress"),
         }
         self.job.progress = fraction;
@@ -148,7 +152,7 @@ fn evaluate_into(
             &control.stop,
             |_| {},
         )?;
-        ctx.block(store.append_episodes(row.id, done as i64, &outcomes))?;
+        ctx.block(store.append_episodes(&ctx.lease, row.id, done as i64, &outcomes))?;
         ctx.queue
             .metrics
             .episodes_simulated
@@ -164,7 +168,7 @@ fn evaluate_into(
         };
         ctx.progress(f, detail, done == total);
     }
-    ctx.block(store.complete_evaluation(row.id))?;
+    ctx.block(store.complete_evaluation(&ctx.lease, row.id))?;
     Ok(row.id)
 }
 
@@ -288,7 +292,7 @@ fn reproduce(ctx: &mut Ctx, s: &ReproduceSpec) -> Result<Value, JobError> {
         .iter()
         .map(|(_, id, config, e)| (id.as_str(), config.as_str(), e.as_slice()))
         .collect();
-    let ids = ctx.block(store.insert_evaluations(&rows))?;
+    let ids = ctx.block(store.insert_evaluations(Some(&ctx.lease), &rows))?;
     let evaluations: Vec<Value> = loaded
         .iter()
         .zip(&ids)

@@ -1,0 +1,296 @@
+//! The job queue's leases and the episode writes, against real database files. Two `Store`s
+//! opened on one file are two connection pools, as two processes have.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use cptrl_sim::{EpisodeOutcome, Termination};
+
+use super::*;
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("cptrl-store-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join("cptrl.db")
+}
+
+fn worker(name: &str) -> WorkerId {
+    WorkerId::new(name).unwrap()
+}
+
+fn terms(lease_ms: u64, max_attempts: u32) -> LeaseTerms {
+    LeaseTerms {
+        duration: Duration::from_millis(lease_ms),
+        max_attempts,
+    }
+}
+
+async fn enqueue(store: &Store, n: usize) -> Vec<i64> {
+    let mut ids = vec![];
+    for k in 0..n {
+        let params = format!("{{\"k\":{k}}}");
+        let job = NewJob {
+            kind: "evaluate",
+            params: &params,
+            policy_id: None,
+            idempotency_key: None,
+            request_sha256: &params,
+        };
+        ids.push(store.enqueue(&job).await.unwrap().0.id);
+    }
+    ids
+}
+
+fn episode(k: u64) -> EpisodeOutcome {
+    EpisodeOutcome {
+        seed: u64::MAX - k,
+        peds: 10,
+        steps: k as u32,
+        time_s: 0.1 * k as f64,
+        reward: -1.0 / (k as f64 + 3.0),
+        progress_m: 1.0 + k as f64,
+        velocity_mps: 0.5,
+        outcome: [
+            Termination::Goal,
+            Termination::Collision,
+            Termination::Timeout,
+        ][k as usize % 3],
+        success: k % 3 == 0,
+    }
+}
+
+/// A policy row for evaluations to point at (its bytes are never read here).
+async fn policy(store: &Store) -> String {
+    let id = "ab".repeat(32);
+    store
+        .insert_policy(&NewPolicy {
+            id: &id,
+            name: "test",
+            onnx: b"onnx",
+            stage: "stage1",
+            objective: None,
+            parent_id: None,
+            job_id: None,
+            info: "{}",
+        })
+        .await
+        .unwrap();
+    id
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn racing_workers_on_two_pools_claim_each_job_exactly_once() {
+    let db = scratch("race");
+    let a = Store::open(&db).await.unwrap();
+    let b = Store::open(&db).await.unwrap();
+    let jobs = enqueue(&a, 40).await;
+    let long = terms(60_000, 3);
+    let mut tasks = vec![];
+    for w in 0..8 {
+        let store = if w % 2 == 0 { a.clone() } else { b.clone() };
+        tasks.push(tokio::spawn(async move {
+            let me = worker(&format!("w{w}"));
+            let mut mine = vec![];
+            while let Some(job) = store.claim(&me, &long).await.unwrap() {
+                assert_eq!(job.lease_owner.as_deref(), Some(me.as_str()));
+                mine.push(job.id);
+            }
+            mine
+        }));
+    }
+    let mut claimed = vec![];
+    for t in tasks {
+        claimed.extend(t.await.unwrap());
+    }
+    claimed.sort();
+    assert_eq!(claimed, jobs, "every job once, none twice");
+    for id in jobs {
+        let row = a.job(id).await.unwrap().unwrap();
+        assert_eq!((row.status, row.attempts), (JobStatus::Running, 1));
+    }
+}
+
+#[tokio::test]
+async fn a_held_lease_is_not_claimed_and_an_expired_one_is_taken_over() {
+    let db = scratch("takeover");
+    let store = Store::open(&db).await.unwrap();
+    let id = enqueue(&store, 1).await[0];
+    let short = terms(150, 3);
+    let first = store.claim(&worker("a"), &short).await.unwrap().unwrap();
+    assert_eq!(first.id, id);
+    assert!(first.lease_until_ms.unwrap() - first.heartbeat_ms.unwrap() >= 150);
+    assert_eq!(store.claim(&worker("b"), &short).await.unwrap(), None);
+    // Renewing keeps it: 3 renewals over 300 ms, each inside the 150 ms lease.
+    let a = Lease {
+        job_id: id,
+        owner: worker("a"),
+    };
+    for _ in 0..3 {
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        assert!(!store.renew(&a, &short).await.unwrap());
+        assert_eq!(store.claim(&worker("b"), &short).await.unwrap(), None);
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let second = store.claim(&worker("b"), &short).await.unwrap().unwrap();
+    assert_eq!(
+        (second.id, second.attempts, second.lease_owner.as_deref()),
+        (id, 2, Some("b"))
+    );
+}
+
+#[tokio::test]
+async fn a_worker_that_lost_its_lease_is_refused_every_write() {
+    let db = scratch("fence");
+    let store = Store::open(&db).await.unwrap();
+    let policy = policy(&store).await;
+    let id = enqueue(&store, 1).await[0];
+    let short = terms(50, 3);
+    store.claim(&worker("a"), &short).await.unwrap().unwrap();
+    let a = Lease {
+        job_id: id,
+        owner: worker("a"),
+    };
+    let evaluation = store
+        .evaluation_for_job(id, &policy, "{}", 4)
+        .await
+        .unwrap();
+    store
+        .append_episodes(&a, evaluation.id, 0, &[episode(0)])
+        .await
+        .unwrap();
+    tokio::time::sleep(Duration::from_millis(120)).await;
+    store.claim(&worker("b"), &terms(60_000, 3)).await.unwrap();
+    let b = Lease {
+        job_id: id,
+        owner: worker("b"),
+    };
+
+    let lost = |r: Result<()>| matches!(r, Err(StoreError::LeaseLost { job_id }) if job_id == id);
+    assert!(lost(store.renew(&a, &short).await.map(drop)));
+    assert!(lost(store.set_progress(&a, 0.9, "{}").await.map(drop)));
+    assert!(lost(
+        store
+            .append_episodes(&a, evaluation.id, 1, &[episode(1)])
+            .await
+    ));
+    assert!(lost(store.complete_evaluation(&a, evaluation.id).await));
+    assert!(lost(
+        store
+            .finish_job(&a, JobStatus::Succeeded, Some("{}"), None)
+            .await
+            .map(drop)
+    ));
+    assert!(lost(store.release(&a).await.map(drop)));
+    assert!(lost(
+        store
+            .insert_evaluations(Some(&a), &[(&policy, "{}", &[episode(2)][..])])
+            .await
+            .map(drop)
+    ));
+    // Nothing of a's late writes landed; b carries on from a's committed chunk.
+    assert_eq!(
+        store.episodes(evaluation.id).await.unwrap(),
+        vec![episode(0)]
+    );
+    assert_eq!(store.job(id).await.unwrap().unwrap().progress, 0.0);
+    store
+        .append_episodes(&b, evaluation.id, 1, &[episode(1), episode(2), episode(3)])
+        .await
+        .unwrap();
+    store.complete_evaluation(&b, evaluation.id).await.unwrap();
+    let done = store
+        .finish_job(&b, JobStatus::Succeeded, Some("{}"), None)
+        .await
+        .unwrap();
+    assert_eq!(
+        (done.status, done.progress, done.lease_owner.as_deref()),
+        (JobStatus::Succeeded, 1.0, Some("b"))
+    );
+    assert_eq!(
+        store.episodes(evaluation.id).await.unwrap(),
+        (0..4).map(episode).collect::<Vec<_>>()
+    );
+}
+
+#[tokio::test]
+async fn a_job_whose_workers_keep_vanishing_fails_after_its_last_attempt() {
+    let db = scratch("attempts");
+    let store = Store::open(&db).await.unwrap();
+    let id = enqueue(&store, 1).await[0];
+    let t = terms(30, 2);
+    for w in ["a", "b"] {
+        assert_eq!(store.claim(&worker(w), &t).await.unwrap().unwrap().id, id);
+        tokio::time::sleep(Duration::from_millis(60)).await;
+    }
+    assert_eq!(store.claim(&worker("c"), &t).await.unwrap(), None);
+    let reaped = store.reap_expired(&t).await.unwrap();
+    assert_eq!(reaped.len(), 1);
+    assert_eq!(reaped[0].status, JobStatus::Failed);
+    assert_eq!(
+        reaped[0].error.as_deref(),
+        Some("gave up after 2 attempts: each worker stopped renewing its lease")
+    );
+    assert!(store.reap_expired(&t).await.unwrap().is_empty());
+}
+
+#[tokio::test]
+async fn a_retry_waits_its_backoff_and_a_release_costs_no_attempt() {
+    let db = scratch("retry");
+    let store = Store::open(&db).await.unwrap();
+    let id = enqueue(&store, 1).await[0];
+    let t = terms(60_000, 2);
+    let a = Lease {
+        job_id: id,
+        owner: worker("a"),
+    };
+    store.claim(&a.owner, &t).await.unwrap().unwrap();
+    let released = store.release(&a).await.unwrap();
+    assert_eq!((released.status, released.attempts), (JobStatus::Queued, 0));
+
+    store.claim(&a.owner, &t).await.unwrap().unwrap();
+    let queued = store
+        .retry_later(&a, &t, Duration::from_millis(300), "database busy")
+        .await
+        .unwrap();
+    assert_eq!(queued.status, JobStatus::Queued);
+    assert_eq!(queued.last_error.as_deref(), Some("database busy"));
+    assert_eq!(store.claim(&worker("b"), &t).await.unwrap(), None);
+    tokio::time::sleep(Duration::from_millis(350)).await;
+    let b = Lease {
+        job_id: id,
+        owner: worker("b"),
+    };
+    assert_eq!(
+        store.claim(&b.owner, &t).await.unwrap().unwrap().attempts,
+        2
+    );
+    let failed = store
+        .retry_later(&b, &t, Duration::from_millis(1), "database busy")
+        .await
+        .unwrap();
+    assert_eq!(failed.status, JobStatus::Failed);
+    assert_eq!(
+        failed.error.as_deref(),
+        Some("gave up after 2 attempts: database busy")
+    );
+}
+
+#[tokio::test]
+async fn episodes_round_trip_through_multi_row_inserts() {
+    let db = scratch("bulk");
+    let store = Arc::new(Store::open(&db).await.unwrap());
+    let policy = policy(&store).await;
+    // 1,300 crosses two statement boundaries (512 rows each); seeds near u64::MAX keep their
+    // top bit through SQL's i64.
+    let episodes: Vec<EpisodeOutcome> = (0..1300).map(episode).collect();
+    let ids = store
+        .insert_evaluations(None, &[(&policy, "{}", &episodes), (&policy, "{}", &[])])
+        .await
+        .unwrap();
+    assert_eq!(store.episodes(ids[0]).await.unwrap(), episodes);
+    assert!(store.episodes(ids[1]).await.unwrap().is_empty());
+    let row = store.evaluation(ids[0]).await.unwrap().unwrap();
+    assert_eq!((row.episodes_done, row.complete), (1300, true));
+}

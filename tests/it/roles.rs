@@ -1,0 +1,136 @@
+//! Many processes on one database: `serve` replicas (with or without workers) and `cptrl worker`
+//! processes share one job queue through leases, and a killed process's job is taken over by
+//! another without losing or duplicating an episode.
+
+use std::net::SocketAddr;
+use std::process::Child;
+use std::time::{Duration, Instant};
+
+use serde_json::{Value, json};
+
+use crate::serve::{job, post_json, serve_process, serve_process_with, worker_process};
+use crate::service::{request, scratch};
+
+fn policy(addr: SocketAddr) -> Value {
+    request(addr, "GET", "/v1/policies", &[], b"").json()["items"][0]["id"].clone()
+}
+
+fn evaluation(policy: &Value, episodes: u32) -> Value {
+    json!({ "kind": "evaluate", "policy": policy,
+        "evaluation": { "episodes": episodes, "seed_base": 4000, "max_envs": 8 } })
+}
+
+fn wait_for(addr: SocketAddr, id: i64, what: &str, done: impl Fn(&Value) -> bool) -> Value {
+    let t = Instant::now();
+    loop {
+        let j = job(addr, id);
+        if done(&j) {
+            return j;
+        }
+        assert!(t.elapsed() < Duration::from_secs(300), "{what}: {j}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn episodes(addr: SocketAddr, job_id: i64) -> Value {
+    let e = job(addr, job_id)["result"]["evaluation"].as_i64().unwrap();
+    request(
+        addr,
+        "GET",
+        &format!("/v1/evaluations/{e}/episodes"),
+        &[],
+        b"",
+    )
+    .json()
+}
+
+/// The process id in a lease's worker name, `host:pid:start/slot`.
+fn worker_pid(j: &Value) -> u32 {
+    j["worker"]
+        .as_str()
+        .unwrap()
+        .split(':')
+        .nth(1)
+        .unwrap()
+        .parse()
+        .unwrap()
+}
+
+fn kill(mut child: Child) {
+    child.kill().unwrap();
+    child.wait().unwrap();
+}
+
+#[test]
+fn an_api_only_server_queues_jobs_that_a_worker_process_runs() {
+    let dir = scratch("roles-worker");
+    let (api, addr) = serve_process_with(&dir, &["--workers", "0"]);
+    let spec = evaluation(&policy(addr), 48);
+    let id = post_json(addr, "/v1/jobs", &spec)["id"].as_i64().unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    assert_eq!(job(addr, id)["status"], "queued", "no worker, no run");
+
+    let worker = worker_process(&dir);
+    let done = wait_for(addr, id, "the worker runs it", |j| {
+        j["status"] == "succeeded"
+    });
+    assert_eq!(worker_pid(&done), worker.id());
+    assert_eq!(done["attempts"], 1);
+    assert_eq!(episodes(addr, id).as_array().unwrap().len(), 48);
+    kill(worker);
+    kill(api);
+}
+
+#[test]
+fn two_servers_on_one_file_run_each_job_once_and_take_over_a_killed_ones_job() {
+    let dir = scratch("roles-two");
+    let (a, addr_a) = serve_process(&dir);
+    // The second imports the same shipped models: the same bytes are stored once.
+    let (b, addr_b) = serve_process(&dir);
+    let policies = request(addr_b, "GET", "/v1/policies", &[], b"").json();
+    assert_eq!(policies["items"].as_array().unwrap().len(), 1);
+
+    // A few small jobs submitted through both: each runs exactly once, on either server.
+    let small: Vec<i64> = (0..4)
+        .map(|k| {
+            let addr = if k % 2 == 0 { addr_a } else { addr_b };
+            post_json(addr, "/v1/jobs", &evaluation(&policy(addr), 16 + k))["id"]
+                .as_i64()
+                .unwrap()
+        })
+        .collect();
+    for &id in &small {
+        let j = wait_for(addr_a, id, "small job", |j| j["status"] == "succeeded");
+        assert_eq!(j["attempts"], 1, "{j}");
+        assert_eq!(
+            episodes(addr_b, id).as_array().unwrap().len() as i64,
+            16 + (id - small[0])
+        );
+    }
+
+    // A long one: kill -9 whichever server holds it, mid-run.
+    let spec = evaluation(&policy(addr_a), 300);
+    let id = post_json(addr_a, "/v1/jobs", &spec)["id"].as_i64().unwrap();
+    let running = wait_for(addr_a, id, "progress", |j| {
+        j["progress"].as_f64().unwrap() >= 0.2 && j["worker"].is_string()
+    });
+    let holder = worker_pid(&running);
+    let (victim, survivor, addr) = if holder == a.id() {
+        (a, b, addr_b)
+    } else {
+        (b, a, addr_a)
+    };
+    assert_eq!(victim.id(), holder);
+    kill(victim);
+    let done = wait_for(addr, id, "taken over", |j| j["status"] == "succeeded");
+    assert_eq!(done["attempts"], 2);
+    assert_eq!(worker_pid(&done), survivor.id());
+
+    // The same evaluation again, uninterrupted, is the truth the taken-over one must equal.
+    let again = post_json(addr, "/v1/jobs", &spec)["id"].as_i64().unwrap();
+    wait_for(addr, again, "fresh run", |j| j["status"] == "succeeded");
+    let (resumed, fresh) = (episodes(addr, id), episodes(addr, again));
+    assert_eq!(resumed.as_array().unwrap().len(), 300);
+    assert_eq!(resumed, fresh);
+    kill(survivor);
+}
