@@ -30,6 +30,10 @@ pub struct QueueArgs {
     /// job whose worker died is taken over this long after its last renewal.
     #[arg(long, env = "CPTRL_LEASE_S", default_value_t = 30, value_parser = clap::value_parser!(u64).range(1..=3600))]
     lease_s: u64,
+    /// How often an idle worker looks for work that no one woke it for: jobs queued through
+    /// another process, chunks of another worker's evaluation, leases run out (ms).
+    #[arg(long, env = "CPTRL_POLL_MS", default_value_t = 1000, value_parser = clap::value_parser!(u64).range(10..=60_000))]
+    poll_ms: u64,
     /// Claims a job gets (workers lost, or retryable failures) before it fails for good.
     #[arg(long, env = "CPTRL_MAX_ATTEMPTS", default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..=100))]
     max_attempts: u32,
@@ -96,6 +100,7 @@ pub(super) fn serve(a: ServeArgs) -> Result<()> {
         seed: a.seed,
         chunk_episodes: a.queue.chunk_episodes as usize,
         lease: a.queue.lease(),
+        poll: Duration::from_millis(a.queue.poll_ms),
         batch: cptrl_policy::batch::BatchConfig {
             max_batch: a.max_batch as usize,
             max_delay: std::time::Duration::try_from_secs_f64(a.max_delay_ms / 1e3)
@@ -141,6 +146,7 @@ pub(super) fn worker(a: QueueArgs) -> Result<()> {
         workers,
         name: cptrl_service::jobs::process_name(),
         lease: a.lease(),
+        poll: Duration::from_millis(a.poll_ms),
         work_dir: cptrl_service::jobs::QueueConfig::work_dir_for(&a.db),
         chunk_episodes: a.chunk_episodes as usize,
     };

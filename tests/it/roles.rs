@@ -56,21 +56,37 @@ fn worker_pid(j: &Value) -> u32 {
         .unwrap()
 }
 
-fn kill(mut child: Child) {
-    child.kill().unwrap();
-    child.wait().unwrap();
+/// A child process killed (SIGKILL) when dropped, so a failing test leaves none behind.
+struct Proc(Child);
+
+impl Proc {
+    fn id(&self) -> u32 {
+        self.0.id()
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn kill(p: Proc) {
+    drop(p)
 }
 
 #[test]
 fn an_api_only_server_queues_jobs_that_a_worker_process_runs() {
     let dir = scratch("roles-worker");
     let (api, addr) = serve_process_with(&dir, &["--workers", "0"]);
+    let api = Proc(api);
     let spec = evaluation(&policy(addr), 48);
     let id = post_json(addr, "/v1/jobs", &spec)["id"].as_i64().unwrap();
     std::thread::sleep(Duration::from_millis(1500));
     assert_eq!(job(addr, id)["status"], "queued", "no worker, no run");
 
-    let worker = worker_process(&dir);
+    let worker = Proc(worker_process(&dir));
     let done = wait_for(addr, id, "the worker runs it", |j| {
         j["status"] == "succeeded"
     });
@@ -85,8 +101,10 @@ fn an_api_only_server_queues_jobs_that_a_worker_process_runs() {
 fn two_servers_on_one_file_run_each_job_once_and_take_over_a_killed_ones_job() {
     let dir = scratch("roles-two");
     let (a, addr_a) = serve_process(&dir);
+    let a = Proc(a);
     // The second imports the same shipped models: the same bytes are stored once.
     let (b, addr_b) = serve_process(&dir);
+    let b = Proc(b);
     let policies = request(addr_b, "GET", "/v1/policies", &[], b"").json();
     assert_eq!(policies["items"].as_array().unwrap().len(), 1);
 
@@ -133,4 +151,46 @@ fn two_servers_on_one_file_run_each_job_once_and_take_over_a_killed_ones_job() {
     assert_eq!(resumed.as_array().unwrap().len(), 300);
     assert_eq!(resumed, fresh);
     kill(survivor);
+}
+
+#[test]
+fn two_worker_processes_share_one_evaluation_and_store_what_one_alone_stores() {
+    let dir = scratch("roles-chunks");
+    let (api, addr) = serve_process_with(&dir, &["--workers", "0"]);
+    let api = Proc(api);
+    let (w1, w2) = (Proc(worker_process(&dir)), Proc(worker_process(&dir)));
+    let spec = evaluation(&policy(addr), 400);
+    let shared = post_json(addr, "/v1/jobs", &spec)["id"].as_i64().unwrap();
+    let done = wait_for(addr, shared, "two workers", |j| j["status"] == "succeeded");
+    let e = done["result"]["evaluation"].as_i64().unwrap();
+    let view = request(addr, "GET", &format!("/v1/evaluations/{e}"), &[], b"").json();
+    let pids: std::collections::BTreeSet<u32> = view["workers"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|w| {
+            w.as_str()
+                .unwrap()
+                .split(':')
+                .nth(1)
+                .unwrap()
+                .parse()
+                .unwrap()
+        })
+        .collect();
+    assert_eq!(
+        pids,
+        [w1.id(), w2.id()].into(),
+        "both processes committed chunks of it: {view}"
+    );
+    kill(w2);
+
+    // The same evaluation by one worker alone is the truth, bit for bit.
+    let alone = post_json(addr, "/v1/jobs", &spec)["id"].as_i64().unwrap();
+    wait_for(addr, alone, "one worker", |j| j["status"] == "succeeded");
+    let (together, single) = (episodes(addr, shared), episodes(addr, alone));
+    assert_eq!(together.as_array().unwrap().len(), 400);
+    assert_eq!(together, single);
+    kill(w1);
+    kill(api);
 }

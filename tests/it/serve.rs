@@ -53,12 +53,19 @@ pub fn worker_process(dir: &Path) -> Child {
     .0
 }
 
-/// `cptrl <command>` on `dir/cptrl.db` with 2 s leases and 16-episode chunks, once its log shows
+/// `cptrl <command>` on `dir/cptrl.db` with 2 s leases, 16-episode chunks and 50 ms polls, once its log shows
 /// a line with `ready_mark` (returned); its log is drained after that.
 fn cptrl_process(dir: &Path, command: &str, args: &[&str], ready_mark: &str) -> (Child, String) {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_cptrl"));
     cmd.arg(command)
-        .args(["--chunk-episodes", "16", "--lease-s", "2"])
+        .args([
+            "--chunk-episodes",
+            "16",
+            "--lease-s",
+            "2",
+            "--poll-ms",
+            "50",
+        ])
         .args(args)
         .arg("--db")
         .arg(dir.join("cptrl.db"));

@@ -54,6 +54,7 @@ impl App {
             seed: 0,
             chunk_episodes: 16,
             lease: Default::default(),
+            poll: Duration::from_millis(100),
             batch: Default::default(),
             allowed_hosts: vec![],
         };

@@ -363,7 +363,8 @@ fn a_cancelled_job_stops_and_a_stopped_server_resumes_where_it_was() {
     let app = App::start(&dir);
     let job = app.wait_job(resumed, Duration::from_secs(300));
     assert_eq!(job["status"], "succeeded", "{job}");
-    assert_eq!(job["attempts"], 2, "{job}");
+    // A graceful stop gives the job back without spending one of its attempts.
+    assert_eq!(job["attempts"], 1, "{job}");
     let evaluation = job["result"]["evaluation"].as_i64().unwrap();
     assert_eq!(stored_outcomes(&app, evaluation), reference_outcomes(&cfg));
 }

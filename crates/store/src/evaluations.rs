@@ -5,7 +5,8 @@
 use serde::Serialize;
 use sqlx::{FromRow, Row};
 
-use super::{Lease, Result, Store, StoreError, now_ms};
+use super::jobs::DB_NOW_MS;
+use super::{Lease, LeaseTerms, Result, Store, StoreError, WorkerId, now_ms};
 use cptrl_sim::{EpisodeOutcome, Termination};
 
 #[derive(Clone, Debug, PartialEq, FromRow, Serialize)]
@@ -212,5 +213,176 @@ impl Store {
             })
             .collect::<sqlx::Result<_>>()
             .map_err(StoreError::from)
+    }
+}
+
+/// A chunk of an evaluation claimed by a worker: episodes `first_idx..first_idx + episodes`,
+/// with what it takes to run them (the policy and the JSON `EvalConfig`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ChunkClaim {
+    pub lease: ChunkLease,
+    pub episodes: i64,
+    pub job_id: i64,
+    pub policy_id: String,
+    pub config: String,
+}
+
+/// The right to commit one chunk while `owner` holds it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ChunkLease {
+    pub evaluation_id: i64,
+    pub first_idx: i64,
+    pub owner: WorkerId,
+}
+
+impl Store {
+    /// Cuts episodes `from_idx..total` of a job's evaluation into chunks of `chunk` (once: a
+    /// resumed job finds its chunks already there), fenced by the job's lease.
+    pub async fn plan_chunks(
+        &self,
+        lease: &Lease,
+        evaluation_id: i64,
+        from_idx: i64,
+        total: i64,
+        chunk: i64,
+    ) -> Result<()> {
+        let mut tx = self.fenced(lease).await?;
+        let planned: i64 =
+            sqlx::query_scalar("SELECT COUNT(*) FROM evaluation_chunks WHERE evaluation_id = ?")
+                .bind(evaluation_id)
+                .fetch_one(&mut *tx)
+                .await?;
+        let starts: Vec<i64> = (from_idx..total).step_by(chunk.max(1) as usize).collect();
+        if planned == 0 {
+            for part in starts.chunks(ROWS_PER_INSERT) {
+                let mut q = sqlx::QueryBuilder::<sqlx::Sqlite>::new(
+                    "INSERT INTO evaluation_chunks (evaluation_id, first_idx, episodes) ",
+                );
+                q.push_values(part, |mut b, &first| {
+                    b.push_bind(evaluation_id)
+                        .push_bind(first)
+                        .push_bind(chunk.min(total - first));
+                });
+                q.build().execute(&mut *tx).await?;
+            }
+        }
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// Takes the first chunk nobody holds (or whose lease ran out) of a running job's
+    /// evaluation — of `evaluation_id` only, if given — for `owner`, in one statement.
+    pub async fn claim_chunk(
+        &self,
+        owner: &WorkerId,
+        terms: &LeaseTerms,
+        evaluation_id: Option<i64>,
+    ) -> Result<Option<ChunkClaim>> {
+        let claimed: Option<(i64, i64, i64)> = sqlx::query_as(&format!(
+            "UPDATE evaluation_chunks SET lease_owner = ?, lease_until_ms = {DB_NOW_MS} + ?
+             WHERE (evaluation_id, first_idx) = (
+                 SELECT c.evaluation_id, c.first_idx FROM evaluation_chunks c
+                 JOIN evaluations e ON e.id = c.evaluation_id JOIN jobs j ON j.id = e.job_id
+                 WHERE c.done = 0 AND (c.lease_owner IS NULL OR c.lease_until_ms < {DB_NOW_MS})
+                   AND j.status = 'running' AND j.cancel_requested = 0
+                   AND (? IS NULL OR c.evaluation_id = ?)
+                 ORDER BY c.evaluation_id, c.first_idx LIMIT 1)
+             RETURNING evaluation_id, first_idx, episodes"
+        ))
+        .bind(owner.as_str())
+        .bind(terms.duration_ms())
+        .bind(evaluation_id)
+        .bind(evaluation_id)
+        .fetch_optional(&self.pool)
+        .await?;
+        let Some((evaluation_id, first_idx, episodes)) = claimed else {
+            return Ok(None);
+        };
+        let (job_id, policy_id, config): (Option<i64>, String, String) =
+            sqlx::query_as("SELECT job_id, policy_id, config FROM evaluations WHERE id = ?")
+                .bind(evaluation_id)
+                .fetch_one(&self.pool)
+                .await?;
+        Ok(Some(ChunkClaim {
+            lease: ChunkLease {
+                evaluation_id,
+                first_idx,
+                owner: owner.clone(),
+            },
+            episodes,
+            job_id: job_id.unwrap_or_default(),
+            policy_id,
+            config,
+        }))
+    }
+
+    /// Extends a chunk's lease; returns whether its job was asked to stop.
+    pub async fn renew_chunk(&self, c: &ChunkLease, terms: &LeaseTerms) -> Result<bool> {
+        let cancel: Option<bool> = sqlx::query_scalar(&format!(
+            "UPDATE evaluation_chunks SET lease_until_ms = {DB_NOW_MS} + ?
+             WHERE evaluation_id = ? AND first_idx = ? AND lease_owner = ? AND done = 0
+             RETURNING (SELECT j.cancel_requested OR j.status <> 'running' FROM jobs j
+                        JOIN evaluations e ON e.job_id = j.id WHERE e.id = evaluation_id)"
+        ))
+        .bind(terms.duration_ms())
+        .bind(c.evaluation_id)
+        .bind(c.first_idx)
+        .bind(c.owner.as_str())
+        .fetch_optional(&self.pool)
+        .await?;
+        cancel.ok_or(StoreError::ChunkLost {
+            evaluation_id: c.evaluation_id,
+            first_idx: c.first_idx,
+        })
+    }
+
+    /// Stores a chunk's episodes and marks it done, in one transaction that the chunk's owner
+    /// alone can commit: a chunk is stored once, whole, by the worker holding it.
+    pub async fn commit_chunk(&self, c: &ChunkLease, episodes: &[EpisodeOutcome]) -> Result<()> {
+        let mut tx = self.pool.begin().await?;
+        let held = sqlx::query(
+            "UPDATE evaluation_chunks SET done = 1
+             WHERE evaluation_id = ? AND first_idx = ? AND lease_owner = ? AND done = 0
+               AND episodes = ?",
+        )
+        .bind(c.evaluation_id)
+        .bind(c.first_idx)
+        .bind(c.owner.as_str())
+        .bind(episodes.len() as i64)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        if held == 0 {
+            tx.rollback().await?;
+            return Err(StoreError::ChunkLost {
+                evaluation_id: c.evaluation_id,
+                first_idx: c.first_idx,
+            });
+        }
+        insert_episodes(&mut tx, c.evaluation_id, c.first_idx, episodes).await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// The workers that committed an evaluation's chunks, in name order.
+    pub async fn evaluation_workers(&self, evaluation_id: i64) -> Result<Vec<String>> {
+        Ok(sqlx::query_scalar(
+            "SELECT DISTINCT lease_owner FROM evaluation_chunks
+             WHERE evaluation_id = ? AND done = 1 ORDER BY lease_owner",
+        )
+        .bind(evaluation_id)
+        .fetch_all(&self.pool)
+        .await?)
+    }
+
+    /// Chunks of an evaluation not yet done, and episodes stored.
+    pub async fn chunks_left(&self, evaluation_id: i64) -> Result<(i64, i64)> {
+        Ok(sqlx::query_as(
+            "SELECT (SELECT COUNT(*) FROM evaluation_chunks WHERE evaluation_id = ?1 AND done = 0),
+                    (SELECT COUNT(*) FROM episodes WHERE evaluation_id = ?1)",
+        )
+        .bind(evaluation_id)
+        .fetch_one(&self.pool)
+        .await?)
     }
 }

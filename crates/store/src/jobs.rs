@@ -178,7 +178,7 @@ impl Default for LeaseTerms {
 }
 
 impl LeaseTerms {
-    fn duration_ms(&self) -> i64 {
+    pub(crate) fn duration_ms(&self) -> i64 {
         self.duration.as_millis().min(i64::MAX as u128) as i64
     }
 }

@@ -14,7 +14,7 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions};
 
-pub use evaluations::EvaluationRow;
+pub use evaluations::{ChunkClaim, ChunkLease, EvaluationRow};
 pub use jobs::{JobRow, JobStatus, Lease, LeaseTerms, NewJob, WorkerId};
 pub use policies::{AliasRow, NewPolicy, PolicyQuery, PolicyRow};
 
@@ -36,6 +36,11 @@ pub enum StoreError {
     /// claimed it, or it was finished. The write was refused and nothing changed.
     #[error("job {job_id}: this worker no longer holds its lease")]
     LeaseLost { job_id: i64 },
+    /// As [`StoreError::LeaseLost`], for one chunk of an evaluation.
+    #[error(
+        "evaluation {evaluation_id}, chunk at episode {first_idx}: this worker no longer holds it"
+    )]
+    ChunkLost { evaluation_id: i64, first_idx: i64 },
 }
 
 impl StoreError {

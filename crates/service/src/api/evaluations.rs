@@ -31,6 +31,8 @@ pub struct EvaluationView {
     config: serde_json::Value,
     policy_name: Option<String>,
     objective: Option<String>,
+    /// The workers that rolled out its episodes (one per chunk at least).
+    workers: Vec<String>,
 }
 
 async fn row(s: &AppState, id: i64) -> Result<EvaluationRow, ApiError> {
@@ -43,7 +45,9 @@ async fn row(s: &AppState, id: i64) -> Result<EvaluationRow, ApiError> {
 
 async fn view(s: &AppState, row: EvaluationRow) -> Result<EvaluationView, ApiError> {
     let policy = s.library.store().policy(&row.policy_id).await?;
+    let workers = s.library.store().evaluation_workers(row.id).await?;
     Ok(EvaluationView {
+        workers,
         config: serde_json::from_str(&row.config).unwrap_or_default(),
         policy_name: policy.as_ref().map(|p| p.name.clone()),
         objective: policy.and_then(|p| p.objective),

@@ -71,6 +71,8 @@ pub struct ServiceConfig {
     pub chunk_episodes: usize,
     /// How long a worker's claim on a job lasts unless renewed, and claims per job.
     pub lease: cptrl_store::LeaseTerms,
+    /// How often idle workers look for work no one woke them for.
+    pub poll: Duration,
     /// How concurrent act requests for one policy are batched.
     pub batch: BatchConfig,
     /// `Host` names answered besides the bound address's own (see [`guard::Hosts`]).
@@ -146,6 +148,7 @@ impl Service {
                 workers: cfg.workers,
                 name: crate::jobs::process_name(),
                 lease: cfg.lease,
+                poll: cfg.poll,
                 work_dir: QueueConfig::work_dir_for(&cfg.db),
                 chunk_episodes: cfg.chunk_episodes,
             },

@@ -248,6 +248,9 @@ pub struct QueueConfig {
     pub name: String,
     /// How long a claim lasts unless renewed, and how many claims a job gets.
     pub lease: LeaseTerms,
+    /// How often an idle worker looks for work it was not woken for (jobs queued by another
+    /// process, chunks of another worker's evaluation, leases run out).
+    pub poll: Duration,
     /// Where training checkpoints live (beside the database).
     pub work_dir: PathBuf,
     /// Episodes committed together by an evaluation.
@@ -309,16 +312,13 @@ pub struct JobMetrics {
 pub struct Queue {
     library: Arc<Library>,
     cfg: QueueConfig,
-    running: Mutex<HashMap<i64, Arc<Control>>>,
+    /// What each of this process's workers is doing: the job it runs or helps, and how to stop it.
+    running: Mutex<HashMap<WorkerId, (i64, Arc<Control>)>>,
     wake: Notify,
     events: broadcast::Sender<JobEvent>,
     stopping: AtomicBool,
     pub metrics: JobMetrics,
 }
-
-/// How often an idle worker looks for work it was not woken for (jobs of another process, or a
-/// stale heartbeat).
-const POLL: Duration = Duration::from_secs(2);
 
 impl Queue {
     pub fn new(library: Arc<Library>, cfg: QueueConfig) -> Arc<Self> {
@@ -444,8 +444,10 @@ impl Queue {
     /// Cancels a queued job at once, or tells a running one to stop (it does within ~1 s).
     pub async fn cancel(&self, id: i64) -> Result<JobRow, JobError> {
         let row = self.library.store().request_cancel(id).await?;
-        if let Some(c) = self.running.lock().get(&id) {
-            c.stop.store(true, Ordering::Relaxed);
+        for (job, c) in self.running.lock().values() {
+            if *job == id {
+                c.stop.store(true, Ordering::Relaxed);
+            }
         }
         self.emit(&row);
         Ok(row)
@@ -486,7 +488,7 @@ impl Queue {
     /// the server drains its connections.
     pub fn stop(&self) {
         self.stopping.store(true, Ordering::SeqCst);
-        for c in self.running.lock().values() {
+        for (_, c) in self.running.lock().values() {
             c.shutting_down.store(true, Ordering::SeqCst);
             c.stop.store(true, Ordering::SeqCst);
         }
@@ -508,15 +510,16 @@ impl Queue {
                     };
                     self.execute(job, lease).await
                 }
+                Ok(None) if self.help(&id).await => {}
                 Ok(None) => {
                     tokio::select! {
                         _ = self.wake.notified() => {}
-                        _ = tokio::time::sleep(POLL) => {}
+                        _ = tokio::time::sleep(self.cfg.poll) => {}
                     }
                 }
                 Err(e) => {
                     tracing::error!(error = %e, "job queue: claiming a job");
-                    tokio::time::sleep(POLL).await;
+                    tokio::time::sleep(self.cfg.poll).await;
                 }
             }
         }
@@ -527,7 +530,9 @@ impl Queue {
         if job.cancel_requested || self.stopping.load(Ordering::SeqCst) {
             control.stop.store(true, Ordering::SeqCst);
         }
-        self.running.lock().insert(job.id, Arc::clone(&control));
+        self.running
+            .lock()
+            .insert(lease.owner.clone(), (job.id, Arc::clone(&control)));
         self.emit(&job);
         let started = std::time::Instant::now();
         let done = CancellationToken::new();
@@ -544,7 +549,7 @@ impl Queue {
             .unwrap_or_else(|e| Err(JobError::Panicked(e)));
         done.cancel();
         let _ = ticker.await;
-        self.running.lock().remove(&job.id);
+        self.running.lock().remove(&lease.owner);
         if control.lost.load(Ordering::SeqCst)
             || outcome.as_ref().is_err_and(JobError::is_lease_lost)
         {
@@ -602,31 +607,98 @@ impl Queue {
         }
     }
 
-    /// Renews a running job's lease every third of its term until `done`. A renewal refused
-    /// (the job was claimed by another worker or finished) stops the job at once; renewals
-    /// failing for a whole term (the database unreachable) stop it too, since by the
-    /// database's clock the lease has then run out and another worker may hold it.
+    /// Renews the job's lease until `done`: a cancellation heard stops the job, and a lease
+    /// lost stops it without another write.
     async fn hold(self: Arc<Self>, lease: Lease, control: Arc<Control>, done: CancellationToken) {
-        let terms = self.cfg.lease;
-        let mut last_held = tokio::time::Instant::now();
-        loop {
-            tokio::select! {
-                _ = done.cancelled() => return,
-                _ = tokio::time::sleep(terms.duration / 3) => {}
+        let (store, terms) = (self.library.store().clone(), self.cfg.lease);
+        let what = format!("job {}", lease.job_id);
+        let renew = move || {
+            let (store, lease) = (store.clone(), lease.clone());
+            async move { store.renew(&lease, &terms).await }
+        };
+        keep_renewing(terms, done, what, renew, move |r| match r {
+            Renewal::Held { stop: true } => control.stop.store(true, Ordering::SeqCst),
+            Renewal::Held { stop: false } => {}
+            Renewal::Lost => control.lose(),
+        })
+        .await
+    }
+
+    /// With no job to claim, rolls out one chunk of another worker's evaluation; returns
+    /// whether there was one. The chunk is this worker's to commit until its lease runs out.
+    async fn help(self: &Arc<Self>, id: &WorkerId) -> bool {
+        let store = self.library.store();
+        let claim = match store.claim_chunk(id, &self.cfg.lease, None).await {
+            Ok(Some(c)) => c,
+            Ok(None) => return false,
+            Err(e) => {
+                tracing::error!(error = %e, "job queue: claiming a chunk");
+                return false;
             }
-            match self.library.store().renew(&lease, &terms).await {
-                Ok(cancel) => {
-                    last_held = tokio::time::Instant::now();
-                    if cancel {
-                        control.stop.store(true, Ordering::SeqCst);
-                    }
-                }
-                Err(StoreError::LeaseLost { .. }) => return control.lose(),
-                Err(e) => {
-                    tracing::warn!(job = lease.job_id, error = %e, "renewing a lease");
-                    if last_held.elapsed() >= terms.duration {
-                        return control.lose();
-                    }
+        };
+        let control = Arc::new(Control::default());
+        if self.stopping.load(Ordering::SeqCst) {
+            control.stop.store(true, Ordering::SeqCst);
+        }
+        self.running
+            .lock()
+            .insert(id.clone(), (claim.job_id, Arc::clone(&control)));
+        let queue = Arc::clone(self);
+        let (job_id, first) = (claim.job_id, claim.lease.first_idx);
+        let ran = tokio::task::spawn_blocking(move || run::help(&queue, &claim, control))
+            .await
+            .unwrap_or_else(|e| Err(JobError::Panicked(e)));
+        self.running.lock().remove(id);
+        match ran {
+            Ok(n) => tracing::debug!(job = job_id, first, episodes = n, "helped with a chunk"),
+            Err(e) => {
+                tracing::info!(job = job_id, first, error = %e, "a helped chunk was not committed")
+            }
+        }
+        true
+    }
+}
+
+/// What a renewal found.
+enum Renewal {
+    /// Still held; `stop` when the work was asked to stop.
+    Held { stop: bool },
+    /// Taken by another worker, finished, or unrenewed for a whole term.
+    Lost,
+}
+
+/// Calls `renew` every third of the lease's term until `done`, telling `on` what it found. A
+/// refusal is final; renewals failing for a whole term (the database unreachable) count as a
+/// loss too, since by the database's clock the lease has then run out and another worker may
+/// hold it.
+async fn keep_renewing<F, Fut>(
+    terms: LeaseTerms,
+    done: CancellationToken,
+    what: String,
+    renew: F,
+    on: impl Fn(Renewal),
+) where
+    F: Fn() -> Fut,
+    Fut: Future<Output = Result<bool, StoreError>>,
+{
+    let mut last_held = tokio::time::Instant::now();
+    loop {
+        tokio::select! {
+            _ = done.cancelled() => return,
+            _ = tokio::time::sleep(terms.duration / 3) => {}
+        }
+        match renew().await {
+            Ok(stop) => {
+                last_held = tokio::time::Instant::now();
+                on(Renewal::Held { stop });
+            }
+            Err(StoreError::LeaseLost { .. } | StoreError::ChunkLost { .. }) => {
+                return on(Renewal::Lost);
+            }
+            Err(e) => {
+                tracing::warn!(lease = %what, error = %e, "renewing a lease");
+                if last_held.elapsed() >= terms.duration {
+                    return on(Renewal::Lost);
                 }
             }
         }

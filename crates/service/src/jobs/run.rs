@@ -10,16 +10,21 @@ use std::time::{Duration, Instant};
 use serde_json::{Value, json};
 use tokio::runtime::Handle;
 
+use std::sync::atomic::AtomicBool;
+
+use tokio_util::sync::CancellationToken;
+
 use super::{
-    Control, EvaluateSpec, JobError, JobSpec, LibraryError, ProgressDetail, Queue, ReproduceSpec,
-    Stage2Spec, TrainSpec,
+    Control, EvaluateSpec, JobError, JobSpec, LibraryError, ProgressDetail, Queue, Renewal,
+    ReproduceSpec, Stage2Spec, TrainSpec, keep_renewing,
 };
-use cptrl_learn::eval::{EpisodeJob, EvalConfig, rollout};
+use cptrl_learn::eval::{EpisodeJob, EvalConfig, Rollout, rollout};
 use cptrl_learn::experiment::{self, eval_path};
 use cptrl_learn::train::{ppo, stage2};
+use cptrl_policy::Head;
 use cptrl_policy::Policy;
 use cptrl_sim::EpisodeOutcome;
-use cptrl_store::{JobRow, Lease, StoreError};
+use cptrl_store::{ChunkClaim, JobRow, Lease, StoreError};
 
 /// Progress is written at most this often (the lease is renewed apart from it).
 const REPORT_EVERY: Duration = Duration::from_millis(500);
@@ -118,8 +123,10 @@ fn evaluate(ctx: &mut Ctx, s: &EvaluateSpec) -> Result<Value, JobError> {
     Ok(json!({ "evaluation": id }))
 }
 
-/// Runs (or resumes) the job's evaluation of `policy`, committing `chunk_episodes` at a time;
-/// its progress spans `span` of the job's.
+/// Runs (or resumes) the job's evaluation of `policy`: its episodes are cut into chunks of
+/// `chunk_episodes`, each claimed and committed under its own lease, so idle workers of any
+/// process on the database roll out chunks of it too ([`help`]). Its progress spans `span` of
+/// the job's.
 fn evaluate_into(
     ctx: &mut Ctx,
     policy: &Policy,
@@ -129,36 +136,37 @@ fn evaluate_into(
     let store = ctx.queue.library.store().clone();
     let config =
         serde_json::to_string(cfg).map_err(JobError::params("the evaluation's settings"))?;
-    let row = ctx.block(store.evaluation_for_job(
-        ctx.job.id,
-        &policy.file.sha256,
-        &config,
-        cfg.episodes as i64,
-    ))?;
+    let total = cfg.episodes as i64;
+    let row =
+        ctx.block(store.evaluation_for_job(ctx.job.id, &policy.file.sha256, &config, total))?;
+    let chunk = ctx.queue.cfg.chunk_episodes.max(1) as i64;
+    ctx.block(store.plan_chunks(&ctx.lease, row.id, row.episodes_done, total, chunk))?;
     let roll = rollout(policy, cfg);
-    let seeds: Vec<u64> = cfg.seeds().collect();
-    let total = seeds.len();
-    let mut done = row.episodes_done as usize;
-    let control = Arc::clone(&ctx.control);
-    let chunk = ctx.queue.cfg.chunk_episodes.max(1);
-    while done < total {
-        let jobs: Vec<EpisodeJob> = seeds[done..(done + chunk).min(total)]
-            .iter()
-            .map(|&seed| EpisodeJob { head: 0, seed })
-            .collect();
-        let outcomes = roll.run(
-            std::slice::from_ref(&policy.head),
-            &jobs,
-            &control.stop,
-            |_| {},
-        )?;
-        ctx.block(store.append_episodes(&ctx.lease, row.id, done as i64, &outcomes))?;
-        ctx.queue
-            .metrics
-            .episodes_simulated
-            .fetch_add(outcomes.len() as u64, Ordering::Relaxed);
-        done += outcomes.len();
-        let f = span.start + (span.end - span.start) * done as f64 / total as f64;
+    let (owner, terms) = (ctx.lease.owner.clone(), ctx.queue.cfg.lease);
+    loop {
+        if ctx.stopped() {
+            return Err(JobError::Stopped);
+        }
+        match ctx.block(store.claim_chunk(&owner, &terms, Some(row.id)))? {
+            // Losing one of its own chunks (renewals failed for a term) costs the chunk, which
+            // is claimed again; the job's own lease decides whether the job goes on.
+            Some(claim) => match run_chunk(
+                &ctx.queue,
+                &roll,
+                &policy.head,
+                cfg,
+                &claim,
+                &ctx.control.stop,
+                |_| {},
+            ) {
+                Ok(_) | Err(JobError::Store(StoreError::ChunkLost { .. })) => {}
+                Err(e) => return Err(e),
+            },
+            // Every chunk left is held by a helper: wait for them (or for their leases to run out).
+            None => std::thread::sleep(HELPERS_POLL),
+        }
+        let (left, done) = ctx.block(store.chunks_left(row.id))?;
+        let f = span.start + (span.end - span.start) * done as f64 / total.max(1) as f64;
         let detail = ProgressDetail {
             phase: "evaluate".into(),
             done: done as u64,
@@ -166,10 +174,85 @@ fn evaluate_into(
             eta_s: None,
             metric: None,
         };
-        ctx.progress(f, detail, done == total);
+        ctx.progress(f, detail, left == 0);
+        if left == 0 {
+            break;
+        }
     }
     ctx.block(store.complete_evaluation(&ctx.lease, row.id))?;
     Ok(row.id)
+}
+
+/// How often a job whose remaining chunks are all held by helpers looks again.
+const HELPERS_POLL: Duration = Duration::from_millis(100);
+
+/// Rolls out a claimed chunk and commits it, renewing the chunk's lease meanwhile (`on` hears
+/// each renewal); returns the episodes committed.
+fn run_chunk(
+    queue: &Arc<Queue>,
+    roll: &Rollout<'_>,
+    head: &Head,
+    cfg: &EvalConfig,
+    claim: &ChunkClaim,
+    stop: &AtomicBool,
+    on: impl Fn(Renewal) + Send + 'static,
+) -> Result<usize, JobError> {
+    let jobs: Vec<EpisodeJob> = cfg
+        .seeds()
+        .skip(claim.lease.first_idx as usize)
+        .take(claim.episodes as usize)
+        .map(|seed| EpisodeJob { head: 0, seed })
+        .collect();
+    let (store, terms) = (queue.library.store().clone(), queue.cfg.lease);
+    let done = CancellationToken::new();
+    let lease = claim.lease.clone();
+    let what = format!(
+        "evaluation {} chunk {}",
+        lease.evaluation_id, lease.first_idx
+    );
+    let renew = move || {
+        let (store, lease) = (store.clone(), lease.clone());
+        async move { store.renew_chunk(&lease, &terms).await }
+    };
+    let handle = Handle::current();
+    let ticker = handle.spawn(keep_renewing(terms, done.clone(), what, renew, on));
+    let outcomes = roll.run(std::slice::from_ref(head), &jobs, stop, |_| {});
+    done.cancel();
+    let _ = handle.block_on(ticker);
+    let outcomes = outcomes?;
+    handle.block_on(queue.library.store().commit_chunk(&claim.lease, &outcomes))?;
+    queue
+        .metrics
+        .episodes_simulated
+        .fetch_add(outcomes.len() as u64, Ordering::Relaxed);
+    Ok(outcomes.len())
+}
+
+/// A helper's chunk of another worker's evaluation: the policy and settings come from the
+/// evaluation's row; a cancellation or a lost lease stops it uncommitted.
+pub(super) fn help(
+    queue: &Arc<Queue>,
+    claim: &ChunkClaim,
+    control: Arc<Control>,
+) -> Result<usize, JobError> {
+    let handle = Handle::current();
+    let policy = handle.block_on(queue.library.get(&claim.policy_id))?;
+    let cfg: EvalConfig = serde_json::from_str(&claim.config)
+        .map_err(JobError::params("the evaluation's stored settings"))?;
+    let roll = rollout(&policy, &cfg);
+    let flag = Arc::clone(&control);
+    run_chunk(
+        queue,
+        &roll,
+        &policy.head,
+        &cfg,
+        claim,
+        &control.stop,
+        move |r| match r {
+            Renewal::Held { stop: true } | Renewal::Lost => flag.stop.store(true, Ordering::SeqCst),
+            Renewal::Held { stop: false } => {}
+        },
+    )
 }
 
 /// Stage 2 up to 80 % of the job, then the evaluation of the result.
