@@ -8,8 +8,11 @@ use std::time::{Duration, Instant};
 
 use serde_json::{Value, json};
 
+use cptrl::policy::build::HeadStyle;
+
+use crate::fixtures::{Naming, tiny_model};
 use crate::serve::{job, post_json, serve_process, serve_process_with, worker_process};
-use crate::service::{request, scratch};
+use crate::service::{TOKEN, request, scratch};
 
 fn policy(addr: SocketAddr) -> Value {
     request(addr, "GET", "/v1/policies", &[], b"").json()["items"][0]["id"].clone()
@@ -193,4 +196,83 @@ fn two_worker_processes_share_one_evaluation_and_store_what_one_alone_stores() {
     assert_eq!(together, single);
     kill(w1);
     kill(api);
+}
+
+/// The `data:` payloads of a Server-Sent Events body.
+fn sse_data(body: &str) -> Vec<Value> {
+    body.lines()
+        .filter_map(|l| l.strip_prefix("data:"))
+        .map(|d| serde_json::from_str(d.trim()).unwrap())
+        .collect()
+}
+
+#[test]
+fn replicas_follow_jobs_run_elsewhere_and_forget_policies_deleted_elsewhere() {
+    let dir = scratch("roles-feed");
+    let (a, addr_a) = serve_process_with(&dir, &["--workers", "0"]);
+    let a = Proc(a);
+    let (b, addr_b) = serve_process_with(&dir, &["--workers", "0"]);
+    let b = Proc(b);
+    let worker = Proc(worker_process(&dir));
+
+    // Submitted through a, run by the worker, followed through b to its end.
+    let id = post_json(addr_a, "/v1/jobs", &evaluation(&policy(addr_a), 200))["id"]
+        .as_i64()
+        .unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = tx.send(request(addr_b, "GET", &format!("/v1/jobs/{id}/events"), &[], b"").text());
+    });
+    let body = rx
+        .recv_timeout(Duration::from_secs(120))
+        .expect("b's stream ends when the job does");
+    let events = sse_data(&body);
+    assert_eq!(events.last().unwrap()["status"], "succeeded", "{body}");
+    let progress: Vec<f64> = events
+        .iter()
+        .map(|e| e["progress"].as_f64().unwrap())
+        .collect();
+    assert!(progress.windows(2).all(|w| w[0] <= w[1]), "{progress:?}");
+    assert!(
+        events
+            .iter()
+            .any(|e| e["status"] == "running" && e["progress"].as_f64().unwrap() > 0.0),
+        "progress of a job on another process: {body}"
+    );
+
+    // A policy loaded by b (acted on), then deleted through a: b stops serving it.
+    let bytes = tiny_model(99, Naming::PyTorch, HeadStyle::MatMulAdd);
+    let auth = format!("Bearer {TOKEN}");
+    let headers = [
+        ("Authorization", auth.as_str()),
+        ("Content-Type", "application/octet-stream"),
+    ];
+    let up = request(addr_a, "POST", "/v1/policies?name=other", &headers, &bytes);
+    assert_eq!(up.status, 201, "{}", up.text());
+    let other = up.json()["id"].as_str().unwrap().to_owned();
+    let act = format!("/v1/policies/{other}/act");
+    let obs = json!({ "observations": vec![vec![vec![0.5f32; 32]; 32]; 4], "mode": "greedy" });
+    let json_headers = [("Content-Type", "application/json")];
+    let body = obs.to_string();
+    assert_eq!(
+        request(addr_b, "POST", &act, &json_headers, body.as_bytes()).status,
+        200
+    );
+    let gone = request(
+        addr_a,
+        "DELETE",
+        &format!("/v1/policies/{other}"),
+        &headers[..1],
+        b"",
+    );
+    assert_eq!(gone.status, 204, "{}", gone.text());
+    let t = Instant::now();
+    while request(addr_b, "POST", &act, &json_headers, body.as_bytes()).status != 404 {
+        assert!(
+            t.elapsed() < Duration::from_secs(10),
+            "b still serves a deleted policy"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    drop((worker, a, b));
 }

@@ -5,6 +5,7 @@
 //! transaction — so a Postgres backend can be put behind the same methods. JSON columns hold
 //! values the caller already validated; this module stores and returns them as text.
 
+mod changes;
 mod evaluations;
 mod jobs;
 mod policies;
@@ -14,6 +15,7 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions};
 
+pub use changes::{Change, ChangeKind};
 pub use evaluations::{ChunkClaim, ChunkLease, EvaluationRow};
 pub use jobs::{JobRow, JobStatus, Lease, LeaseTerms, NewJob, WorkerId};
 pub use policies::{AliasRow, NewPolicy, PolicyQuery, PolicyRow};

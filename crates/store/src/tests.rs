@@ -294,3 +294,56 @@ async fn episodes_round_trip_through_multi_row_inserts() {
     let row = store.evaluation(ids[0]).await.unwrap().unwrap();
     assert_eq!((row.episodes_done, row.complete), (1300, true));
 }
+
+#[tokio::test]
+async fn the_change_feed_records_state_and_progress_but_not_renewals() {
+    let db = scratch("changes");
+    let store = Store::open(&db).await.unwrap();
+    let start = store.latest_change().await.unwrap();
+    let policy = policy(&store).await;
+    let id = enqueue(&store, 1).await[0];
+    let t = terms(60_000, 3);
+    store.claim(&worker("a"), &t).await.unwrap().unwrap();
+    let a = Lease {
+        job_id: id,
+        owner: worker("a"),
+    };
+    store.renew(&a, &t).await.unwrap();
+    store.set_progress(&a, 0.5, "{}").await.unwrap();
+    store.set_alias("prod", &policy).await.unwrap();
+    store.delete_alias("prod").await.unwrap();
+    store.delete_policy(&policy).await.unwrap();
+    let kinds: Vec<ChangeKind> = store
+        .changes_since(start, 100)
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|c| c.kind)
+        .collect();
+    assert_eq!(
+        kinds,
+        vec![
+            ChangeKind::Job(id), // queued
+            ChangeKind::Job(id), // claimed: running
+            ChangeKind::Job(id), // progress (the renewal before it is not a change)
+            ChangeKind::Alias("prod".into()),
+            ChangeKind::Alias("prod".into()),
+            ChangeKind::PolicyDeleted(policy),
+        ]
+    );
+    let all = store.changes_since(start, 100).await.unwrap();
+    assert!(all.windows(2).all(|w| w[0].rev < w[1].rev));
+    assert_eq!(store.changes_since(all[2].rev, 2).await.unwrap(), all[3..5]);
+    assert_eq!(
+        store
+            .prune_changes(Duration::from_secs(3600))
+            .await
+            .unwrap(),
+        0
+    );
+    tokio::time::sleep(Duration::from_millis(20)).await;
+    assert_eq!(
+        store.prune_changes(Duration::from_millis(1)).await.unwrap(),
+        all.len() as u64
+    );
+}

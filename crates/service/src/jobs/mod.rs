@@ -33,7 +33,7 @@ use cptrl_learn::train::TrainError;
 use cptrl_learn::train::ppo::{self, PpoConfig};
 use cptrl_learn::train::stage2::Stage2Config;
 use cptrl_sim::ScenarioConfig;
-use cptrl_store::{JobRow, JobStatus, Lease, LeaseTerms, NewJob, StoreError, WorkerId};
+use cptrl_store::{ChangeKind, JobRow, JobStatus, Lease, LeaseTerms, NewJob, StoreError, WorkerId};
 use tokio_util::sync::CancellationToken;
 
 /// What a job does, as submitted (`kind` tags it).
@@ -257,6 +257,15 @@ pub struct QueueConfig {
     pub chunk_episodes: usize,
 }
 
+/// How often the change feed looks for changes made by other processes.
+const FEED_POLL: Duration = Duration::from_millis(200);
+/// Changes read per look.
+const FEED_BATCH: i64 = 1000;
+/// Changes are kept this long for processes that fell behind, then pruned.
+const FEED_KEEP: Duration = Duration::from_secs(600);
+/// Jobs whose last event is remembered (for not repeating it); beyond it, forgotten at once.
+const SENT_REMEMBERED: usize = 10_000;
+
 impl QueueConfig {
     /// Where the workers of the database `db` keep training checkpoints: beside it.
     pub fn work_dir_for(db: &std::path::Path) -> PathBuf {
@@ -316,6 +325,9 @@ pub struct Queue {
     running: Mutex<HashMap<WorkerId, (i64, Arc<Control>)>>,
     wake: Notify,
     events: broadcast::Sender<JobEvent>,
+    /// The last event sent of each job, so the change feed does not repeat what this process
+    /// already said.
+    sent: Mutex<HashMap<i64, JobEvent>>,
     stopping: AtomicBool,
     pub metrics: JobMetrics,
 }
@@ -328,6 +340,7 @@ impl Queue {
             running: Mutex::new(HashMap::new()),
             wake: Notify::new(),
             events: broadcast::channel(1024).0,
+            sent: Mutex::new(HashMap::new()),
             stopping: AtomicBool::new(false),
             metrics: JobMetrics::default(),
         })
@@ -354,9 +367,68 @@ impl Queue {
         self.events.subscribe()
     }
 
+    /// Tells subscribers of a job's new state, once: the same state again (heard from the
+    /// change feed after this process wrote it) is not repeated.
     fn emit(&self, job: &JobRow) {
+        let e = event(job);
+        {
+            let mut sent = self.sent.lock();
+            if sent.get(&e.id) == Some(&e) {
+                return;
+            }
+            if sent.len() >= SENT_REMEMBERED {
+                sent.clear();
+            }
+            sent.insert(e.id, e.clone());
+        }
         // No subscribers is not an error.
-        let _ = self.events.send(event(job));
+        let _ = self.events.send(e);
+    }
+
+    /// Follows the database's change feed until the queue stops: job changes made by other
+    /// processes become events here, and a policy deleted through another process leaves
+    /// this one's cache.
+    async fn follow_changes(self: Arc<Self>) {
+        let store = self.library.store().clone();
+        let mut rev = match store.latest_change().await {
+            Ok(r) => r,
+            Err(e) => {
+                tracing::error!(error = %e, "change feed: finding where to start");
+                0
+            }
+        };
+        let mut last_prune = tokio::time::Instant::now();
+        while !self.stopping.load(Ordering::SeqCst) {
+            tokio::time::sleep(FEED_POLL).await;
+            match store.changes_since(rev, FEED_BATCH).await {
+                Ok(changes) => {
+                    for c in changes {
+                        rev = c.rev;
+                        self.apply(c.kind).await;
+                    }
+                }
+                Err(e) => tracing::warn!(error = %e, "change feed: reading changes"),
+            }
+            if last_prune.elapsed() >= FEED_KEEP / 10 {
+                last_prune = tokio::time::Instant::now();
+                if let Err(e) = store.prune_changes(FEED_KEEP).await {
+                    tracing::warn!(error = %e, "change feed: pruning");
+                }
+            }
+        }
+    }
+
+    async fn apply(&self, change: ChangeKind) {
+        match change {
+            ChangeKind::Job(id) => match self.library.store().job(id).await {
+                Ok(Some(row)) => self.emit(&row),
+                Ok(None) => {}
+                Err(e) => tracing::warn!(job = id, error = %e, "change feed: reading a job"),
+            },
+            ChangeKind::PolicyDeleted(id) => self.library.forget(&id),
+            // Aliases are resolved in the database on every request: nothing is cached.
+            ChangeKind::Alias(_) => {}
+        }
     }
 
     /// Validates and queues a job (the policy alias resolved to its id).
@@ -453,7 +525,7 @@ impl Queue {
         Ok(row)
     }
 
-    /// Starts the workers. Nothing is requeued: a job found running belongs to whichever worker
+    /// Starts the workers and the change feed. Nothing is requeued: a job found running belongs to whichever worker
     /// holds its lease, and is claimed again only once that lease runs out.
     pub async fn start(self: &Arc<Self>) -> Result<Vec<JoinHandle<()>>, JobError> {
         std::fs::create_dir_all(&self.cfg.work_dir).map_err(|e| {
@@ -462,6 +534,7 @@ impl Queue {
                 cause: e,
             })
         })?;
+        tokio::spawn(Arc::clone(self).follow_changes());
         let ids = (0..self.cfg.workers)
             .map(|k| WorkerId::new(format!("{}/{k}", self.cfg.name)))
             .collect::<Result<Vec<_>, _>>()
