@@ -34,6 +34,10 @@ pub struct QueueArgs {
     /// another process, chunks of another worker's evaluation, leases run out (ms).
     #[arg(long, env = "CPTRL_POLL_MS", default_value_t = 1000, value_parser = clap::value_parser!(u64).range(10..=60_000))]
     poll_ms: u64,
+    /// Memory the loaded policies may take, in MiB: beyond it the least recently used are
+    /// dropped (and reloaded from the database when next asked for).
+    #[arg(long, env = "CPTRL_MODEL_CACHE_MB", default_value_t = 1024, value_parser = clap::value_parser!(u64).range(1..=1_048_576))]
+    model_cache_mb: u64,
     /// Claims a job gets (workers lost, or retryable failures) before it fails for good.
     #[arg(long, env = "CPTRL_MAX_ATTEMPTS", default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..=100))]
     max_attempts: u32,
@@ -101,6 +105,7 @@ pub(super) fn serve(a: ServeArgs) -> Result<()> {
         chunk_episodes: a.queue.chunk_episodes as usize,
         lease: a.queue.lease(),
         poll: Duration::from_millis(a.queue.poll_ms),
+        registry_bytes: (a.queue.model_cache_mb as usize) << 20,
         batch: cptrl_policy::batch::BatchConfig {
             max_batch: a.max_batch as usize,
             max_delay: std::time::Duration::try_from_secs_f64(a.max_delay_ms / 1e3)
@@ -153,9 +158,14 @@ pub(super) fn worker(a: QueueArgs) -> Result<()> {
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async move {
         let name = cfg.name.clone();
-        let (queue, handles) = cptrl_service::jobs::Queue::open(&a.db, a.engine, cfg)
-            .await
-            .with_context(|| format!("opening {}", a.db.display()))?;
+        let (queue, handles) = cptrl_service::jobs::Queue::open(
+            &a.db,
+            a.engine,
+            (a.model_cache_mb as usize) << 20,
+            cfg,
+        )
+        .await
+        .with_context(|| format!("opening {}", a.db.display()))?;
         tracing::info!(
             "cptrl worker {name}: {workers} job workers on database {}",
             a.db.display()

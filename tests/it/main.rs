@@ -9,6 +9,7 @@ mod orca_rvo2;
 mod policy;
 #[cfg(feature = "stage1")]
 mod ppo;
+mod registry;
 #[cfg(feature = "stage1")]
 mod reproduce;
 mod roles;

@@ -55,6 +55,7 @@ impl App {
             chunk_episodes: 16,
             lease: Default::default(),
             poll: Duration::from_millis(100),
+            registry_bytes: cptrl::jobs::library::DEFAULT_REGISTRY_BYTES,
             batch: Default::default(),
             allowed_hosts: vec![],
         };

@@ -14,7 +14,6 @@ mod policies;
 mod ui;
 mod v2;
 
-use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -27,7 +26,6 @@ use axum::http::{StatusCode, header};
 use axum::response::IntoResponse;
 use axum::routing::{MethodRouter, get, post, put};
 use axum::{Json, Router};
-use parking_lot::Mutex;
 use sha2::Digest;
 use tokio_util::sync::CancellationToken;
 
@@ -73,6 +71,8 @@ pub struct ServiceConfig {
     pub lease: cptrl_store::LeaseTerms,
     /// How often idle workers look for work no one woke them for.
     pub poll: Duration,
+    /// Memory the loaded policies may take (least recently used evicted first).
+    pub registry_bytes: usize,
     /// How concurrent act requests for one policy are batched.
     pub batch: BatchConfig,
     /// `Host` names answered besides the bound address's own (see [`guard::Hosts`]).
@@ -88,7 +88,6 @@ pub struct AppState {
     next_seed: AtomicU64,
     metrics: Arc<metrics::Metrics>,
     batch: BatchConfig,
-    batchers: Mutex<HashMap<String, Arc<Batcher>>>,
     /// CPU work of requests (statistics, comparisons, rendering, replays).
     compute: compute::Compute,
     /// Act bodies being decoded.
@@ -103,20 +102,14 @@ pub struct AppState {
 }
 
 impl AppState {
-    /// The batcher of a loaded policy's engine, made on first use.
-    fn batcher(&self, policy: &Policy) -> Arc<Batcher> {
-        let mut all = self.batchers.lock();
-        if let Some(b) = all.get(&policy.file.sha256) {
-            return Arc::clone(b);
-        }
-        let metrics = Arc::clone(&self.metrics);
-        let b = Arc::new(Batcher::new(
-            Arc::clone(&policy.engine),
-            self.batch,
-            move |n| metrics.act_batch.observe(n as f64),
-        ));
-        all.insert(policy.file.sha256.clone(), Arc::clone(&b));
-        b
+    /// The batcher of a loaded policy's engine, kept by the model registry with the policy.
+    fn batcher(&self, policy: &Arc<Policy>) -> Arc<Batcher> {
+        self.library.batcher(policy, || {
+            let metrics = Arc::clone(&self.metrics);
+            Batcher::new(Arc::clone(&policy.engine), self.batch, move |n| {
+                metrics.act_batch.observe(n as f64)
+            })
+        })
     }
 }
 
@@ -141,7 +134,7 @@ impl Service {
     /// inference — `/readyz` says when that is done.
     pub async fn start(cfg: ServiceConfig) -> Result<Self, ServiceError> {
         let store = Store::open(&cfg.db).await?;
-        let library = Arc::new(Library::new(store, cfg.engine));
+        let library = Arc::new(Library::new(store, cfg.engine, cfg.registry_bytes));
         let queue = Queue::new(
             Arc::clone(&library),
             QueueConfig {
@@ -162,7 +155,6 @@ impl Service {
             next_seed: AtomicU64::new(cfg.seed),
             metrics: Arc::default(),
             batch: cfg.batch,
-            batchers: Mutex::default(),
             compute: compute::Compute::new(compute::Compute::default_threads()),
             act_decodes: tokio::sync::Semaphore::new(CONCURRENT_ACT_DECODES),
             summaries: evaluations::SummaryCache::default(),

@@ -1,12 +1,15 @@
 //! The policy library: validates ONNX files against the model contract before they reach the
-//! store, and keeps loaded (optimised, warmed) policies in memory so acting and jobs share them.
+//! store, and is the process's one model registry — loaded (optimised, warmed) policies, each
+//! with the batcher that gathers its act requests, kept least-recently-used first within a
+//! memory bound — so acting and jobs share them.
 
 use std::collections::HashMap;
 use std::path::Path;
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 use parking_lot::Mutex;
 
+use cptrl_policy::batch::Batcher;
 use cptrl_policy::{EngineKind, Policy, PolicyError};
 use cptrl_store::{NewPolicy, PolicyRow, Store, StoreError};
 
@@ -25,22 +28,92 @@ pub enum LibraryError {
     Join(#[from] tokio::task::JoinError),
 }
 
-/// Loaded policies kept at most; beyond it the cache is cleared (policies are a few MB each and
-/// reload in milliseconds, so a simple bound beats an LRU's bookkeeping).
-const CACHE_CAP: usize = 32;
+/// What a loaded policy is taken to hold in memory, per byte of its ONNX file: the weights as
+/// parsed, the engine's optimised copy, and their working buffers.
+const MEMORY_PER_FILE_BYTE: usize = 3;
+
+/// The default memory bound of the registry.
+pub const DEFAULT_REGISTRY_BYTES: usize = 1 << 30;
+
+/// A loaded policy and, once something acts on it, its batcher. Dropping the last handle ends
+/// the batcher's gathering task.
+struct Entry {
+    policy: Arc<Policy>,
+    batcher: OnceLock<Arc<Batcher>>,
+    bytes: usize,
+    /// The registry's clock at the last use: the smallest is evicted first.
+    used: u64,
+}
+
+#[derive(Default)]
+struct Registry {
+    entries: HashMap<String, Entry>,
+    bytes: usize,
+    clock: u64,
+}
+
+impl Registry {
+    fn touch(&mut self, id: &str) -> Option<&Entry> {
+        self.clock += 1;
+        let now = self.clock;
+        let e = self.entries.get_mut(id)?;
+        e.used = now;
+        Some(e)
+    }
+
+    /// Adds (or keeps) `policy`, then evicts the least recently used others until the bound
+    /// holds; a policy alone above the bound is still kept (it is in use).
+    fn insert(&mut self, policy: Arc<Policy>, file_bytes: usize, cap_bytes: usize) -> Arc<Policy> {
+        let id = policy.file.sha256.clone();
+        if let Some(e) = self.touch(&id) {
+            return Arc::clone(&e.policy);
+        }
+        let bytes = file_bytes.saturating_mul(MEMORY_PER_FILE_BYTE);
+        self.bytes += bytes;
+        let entry = Entry {
+            policy: Arc::clone(&policy),
+            batcher: OnceLock::new(),
+            bytes,
+            used: self.clock,
+        };
+        self.entries.insert(id.clone(), entry);
+        while self.bytes > cap_bytes {
+            let Some(oldest) = self
+                .entries
+                .iter()
+                .filter(|(k, _)| **k != id)
+                .min_by_key(|(_, e)| e.used)
+                .map(|(k, _)| k.clone())
+            else {
+                break;
+            };
+            self.remove(&oldest);
+        }
+        policy
+    }
+
+    fn remove(&mut self, id: &str) {
+        if let Some(e) = self.entries.remove(id) {
+            self.bytes -= e.bytes;
+        }
+    }
+}
 
 pub struct Library {
     store: Store,
     engine: EngineKind,
-    cache: Mutex<HashMap<String, Arc<Policy>>>,
+    registry: Mutex<Registry>,
+    cap_bytes: usize,
 }
 
 impl Library {
-    pub fn new(store: Store, engine: EngineKind) -> Self {
+    /// A library over `store` whose loaded policies take about `cap_bytes` of memory at most.
+    pub fn new(store: Store, engine: EngineKind, cap_bytes: usize) -> Self {
         Self {
             store,
             engine,
-            cache: Mutex::new(HashMap::new()),
+            registry: Mutex::default(),
+            cap_bytes,
         }
     }
 
@@ -48,13 +121,30 @@ impl Library {
         &self.store
     }
 
-    fn remember(&self, policy: Arc<Policy>) -> Arc<Policy> {
-        let mut cache = self.cache.lock();
-        if cache.len() >= CACHE_CAP {
-            cache.clear();
+    fn remember(&self, policy: Arc<Policy>, file_bytes: usize) -> Arc<Policy> {
+        self.registry
+            .lock()
+            .insert(policy, file_bytes, self.cap_bytes)
+    }
+
+    /// The batcher of the loaded policy `policy`, made by `make` on first use. A policy the
+    /// registry no longer holds gets a batcher of its own for this call.
+    pub fn batcher(&self, policy: &Arc<Policy>, make: impl FnOnce() -> Batcher) -> Arc<Batcher> {
+        let mut registry = self.registry.lock();
+        match registry.touch(&policy.file.sha256) {
+            Some(e) if Arc::ptr_eq(&e.policy, policy) => {
+                Arc::clone(e.batcher.get_or_init(|| Arc::new(make())))
+            }
+            _ => Arc::new(make()),
         }
-        cache.insert(policy.file.sha256.clone(), Arc::clone(&policy));
-        policy
+    }
+
+    /// The ids of the loaded policies, and the memory they are taken to hold.
+    pub fn loaded(&self) -> (Vec<String>, usize) {
+        let registry = self.registry.lock();
+        let mut ids: Vec<String> = registry.entries.keys().cloned().collect();
+        ids.sort();
+        (ids, registry.bytes)
     }
 
     /// Validates `onnx` and stores it (once: the same bytes again return the stored row, `false`).
@@ -92,7 +182,7 @@ impl Library {
                 info: &info,
             })
             .await?;
-        self.remember(Arc::new(policy));
+        self.remember(Arc::new(policy), onnx.len());
         Ok(row)
     }
 
@@ -125,25 +215,25 @@ impl Library {
 
     /// The loaded policy `id` (a SHA-256, already resolved from any alias).
     pub async fn get(&self, id: &str) -> Result<Arc<Policy>, LibraryError> {
-        if let Some(p) = self.cache.lock().get(id) {
-            return Ok(Arc::clone(p));
+        if let Some(e) = self.registry.lock().touch(id) {
+            return Ok(Arc::clone(&e.policy));
         }
         let bytes = self
             .store
             .policy_onnx(id)
             .await?
             .ok_or_else(|| LibraryError::NotFound(format!("no policy {id:?}")))?;
-        let engine = self.engine;
+        let (engine, file_bytes) = (self.engine, bytes.len());
         let policy = tokio::task::spawn_blocking(move || Policy::from_bytes_with(&bytes, engine))
             .await
             .map_err(LibraryError::Join)??;
-        Ok(self.remember(Arc::new(policy)))
+        Ok(self.remember(Arc::new(policy), file_bytes))
     }
 
     /// Resolves an id or alias to a policy id. A loaded policy's id answers without the
     /// database (aliases can never look like ids, so none can shadow it).
     pub async fn resolve(&self, id_or_alias: &str) -> Result<String, LibraryError> {
-        if self.cache.lock().contains_key(id_or_alias) {
+        if self.registry.lock().entries.contains_key(id_or_alias) {
             return Ok(id_or_alias.to_owned());
         }
         self.store
@@ -152,7 +242,8 @@ impl Library {
             .ok_or_else(|| LibraryError::NotFound(format!("no policy or alias {id_or_alias:?}")))
     }
 
+    /// Drops a policy (deleted, here or by another process) and its batcher.
     pub fn forget(&self, id: &str) {
-        self.cache.lock().remove(id);
+        self.registry.lock().remove(id);
     }
 }

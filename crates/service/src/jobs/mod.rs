@@ -351,10 +351,11 @@ impl Queue {
     pub async fn open(
         db: &std::path::Path,
         engine: cptrl_policy::EngineKind,
+        registry_bytes: usize,
         cfg: QueueConfig,
     ) -> Result<(Arc<Self>, Vec<JoinHandle<()>>), JobError> {
         let store = cptrl_store::Store::open(db).await?;
-        let queue = Self::new(Arc::new(Library::new(store, engine)), cfg);
+        let queue = Self::new(Arc::new(Library::new(store, engine, registry_bytes)), cfg);
         let workers = queue.start().await?;
         Ok((queue, workers))
     }
