@@ -11,7 +11,9 @@ use serde_json::{Value, json};
 use cptrl::policy::build::HeadStyle;
 
 use crate::fixtures::{Naming, tiny_model};
-use crate::serve::{job, post_json, serve_process, serve_process_with, worker_process};
+use crate::serve::{
+    job, post_json, serve_process, serve_process_with, worker_process, worker_process_logged,
+};
 use crate::service::{TOKEN, request, scratch};
 
 fn policy(addr: SocketAddr) -> Value {
@@ -275,4 +277,60 @@ fn replicas_follow_jobs_run_elsewhere_and_forget_policies_deleted_elsewhere() {
         std::thread::sleep(Duration::from_millis(20));
     }
     drop((worker, a, b));
+}
+
+/// Sends `signal` (`-STOP`, `-CONT`) to a process.
+fn signal(p: &Proc, signal: &str) {
+    let ok = std::process::Command::new("kill")
+        .args([signal, &p.id().to_string()])
+        .status()
+        .unwrap()
+        .success();
+    assert!(ok, "kill {signal}");
+}
+
+#[test]
+fn a_worker_paused_past_its_lease_comes_back_to_find_every_write_refused() {
+    let dir = scratch("roles-pause");
+    let (api, addr) = serve_process_with(&dir, &["--workers", "0"]);
+    let api = Proc(api);
+    let (first, first_log) = worker_process_logged(&dir);
+    let first = Proc(first);
+    let spec = evaluation(&policy(addr), 300);
+    let id = post_json(addr, "/v1/jobs", &spec)["id"].as_i64().unwrap();
+    wait_for(addr, id, "progress", |j| {
+        j["progress"].as_f64().unwrap() >= 0.2
+    });
+
+    // Frozen mid-job (as a partitioned or swapped-out machine is): its lease runs out and a
+    // second worker takes the job over.
+    signal(&first, "-STOP");
+    let second = Proc(worker_process(&dir));
+    let taken = wait_for(addr, id, "taken over", |j| j["attempts"] == 2);
+    assert_eq!(worker_pid(&taken), second.id(), "{taken}");
+    // Back while the job still runs: the first worker's renewal and writes are refused.
+    signal(&first, "-CONT");
+    let done = wait_for(addr, id, "finished", |j| j["status"] == "succeeded");
+    assert_eq!(worker_pid(&done), second.id());
+    let t = Instant::now();
+    while !first_log
+        .lock()
+        .unwrap()
+        .iter()
+        .any(|l| l.contains("lease lost"))
+    {
+        assert!(
+            t.elapsed() < Duration::from_secs(30),
+            "the paused worker never heard it lost the job: {:?}",
+            first_log.lock().unwrap()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+
+    let again = post_json(addr, "/v1/jobs", &spec)["id"].as_i64().unwrap();
+    wait_for(addr, again, "fresh run", |j| j["status"] == "succeeded");
+    let (resumed, fresh) = (episodes(addr, id), episodes(addr, again));
+    assert_eq!(resumed.as_array().unwrap().len(), 300);
+    assert_eq!(resumed, fresh);
+    drop((first, second, api));
 }

@@ -19,7 +19,7 @@ pub fn serve_process(dir: &Path) -> (Child, SocketAddr) {
 
 /// As [`serve_process`], with `args` added (`--workers 0` for an API-only replica).
 pub fn serve_process_with(dir: &Path, args: &[&str]) -> (Child, SocketAddr) {
-    let (child, line) = cptrl_process(
+    let (child, line, _) = cptrl_process(
         dir,
         "serve",
         &[&["--addr", "127.0.0.1:0"], args].concat(),
@@ -44,18 +44,31 @@ pub fn serve_process_with(dir: &Path, args: &[&str]) -> (Child, SocketAddr) {
 
 /// Starts `cptrl worker` (one worker) on `dir`'s database, once it says it runs.
 pub fn worker_process(dir: &Path) -> Child {
-    cptrl_process(
+    worker_process_logged(dir).0
+}
+
+/// As [`worker_process`], with the lines it logs from then on.
+pub fn worker_process_logged(dir: &Path) -> (Child, Log) {
+    let (child, _, log) = cptrl_process(
         dir,
         "worker",
         &["--workers", "1"],
         "job workers on database",
-    )
-    .0
+    );
+    (child, log)
 }
 
-/// `cptrl <command>` on `dir/cptrl.db` with 2 s leases, 16-episode chunks and 50 ms polls, once its log shows
-/// a line with `ready_mark` (returned); its log is drained after that.
-fn cptrl_process(dir: &Path, command: &str, args: &[&str], ready_mark: &str) -> (Child, String) {
+/// What a process logged after it started, collected as it comes.
+pub type Log = std::sync::Arc<std::sync::Mutex<Vec<String>>>;
+
+/// `cptrl <command>` on `dir/cptrl.db` with 2 s leases, 16-episode chunks and 50 ms polls, once
+/// its log shows a line with `ready_mark` (returned); the lines after it are collected.
+fn cptrl_process(
+    dir: &Path,
+    command: &str,
+    args: &[&str],
+    ready_mark: &str,
+) -> (Child, String, Log) {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_cptrl"));
     cmd.arg(command)
         .args([
@@ -86,8 +99,10 @@ fn cptrl_process(dir: &Path, command: &str, args: &[&str], ready_mark: &str) -> 
         }
     };
     // Keep draining stderr so the process never blocks on a full pipe.
-    std::thread::spawn(move || lines.for_each(drop));
-    (child, line)
+    let log = Log::default();
+    let sink = std::sync::Arc::clone(&log);
+    std::thread::spawn(move || lines.for_each(|l| sink.lock().unwrap().extend(l.ok())));
+    (child, line, log)
 }
 
 pub fn post_json(addr: SocketAddr, path: &str, body: &serde_json::Value) -> serde_json::Value {
