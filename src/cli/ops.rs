@@ -13,10 +13,12 @@ use cptrl_policy::EngineKind;
 /// What every process that runs jobs is told: the database, its workers and their leases.
 #[derive(clap::Args, Debug)]
 pub struct QueueArgs {
-    /// The SQLite database (created, and migrated, when missing). Every `serve` and `worker`
-    /// process on one database shares its policies and its job queue.
+    /// The database: a SQLite file (`cptrl.db`, or `sqlite://cptrl.db`; created when missing)
+    /// or a PostgreSQL server (`postgres://user:password@host:5432/name`), migrated on open.
+    /// Every `serve` and `worker` process on one database shares its policies and its job
+    /// queue; processes on several machines need PostgreSQL.
     #[arg(long, env = "CPTRL_DB", default_value = "cptrl.db")]
-    db: PathBuf,
+    db: cptrl_store::Location,
     /// Job workers (default: the number of cores). For `serve`, 0 serves the API and queues
     /// jobs for the workers of other processes on the same database.
     #[arg(long, env = "CPTRL_WORKERS")]
@@ -119,15 +121,14 @@ pub(super) fn serve(a: ServeArgs) -> Result<()> {
     runtime.block_on(async move {
         let service = cptrl_service::api::Service::start(cfg)
             .await
-            .with_context(|| format!("opening {}", db.display()))?;
+            .with_context(|| format!("opening {db}"))?;
         let server =
             cptrl_service::api::Server::bind(a.addr, std::sync::Arc::clone(&service.state))
                 .await
                 .with_context(|| format!("binding {}", a.addr))?;
         tracing::info!(
-            "cptrl serving on http://{} (database {}, models from {}, {workers} job workers)",
+            "cptrl serving on http://{} (database {db}, models from {}, {workers} job workers)",
             server.local_addr,
-            db.display(),
             a.models.display()
         );
         server
@@ -165,10 +166,10 @@ pub(super) fn worker(a: QueueArgs) -> Result<()> {
             cfg,
         )
         .await
-        .with_context(|| format!("opening {}", a.db.display()))?;
+        .with_context(|| format!("opening {}", a.db))?;
         tracing::info!(
             "cptrl worker {name}: {workers} job workers on database {}",
-            a.db.display()
+            a.db
         );
         shutdown_signal().await;
         tracing::info!("stopping: running jobs checkpoint and return to the queue");

@@ -5,8 +5,10 @@ mod cdp;
 mod cli;
 mod edge;
 mod fixtures;
+mod netns;
 mod orca_rvo2;
 mod policy;
+mod postgres;
 #[cfg(feature = "stage1")]
 mod ppo;
 mod registry;

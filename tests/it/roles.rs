@@ -16,16 +16,21 @@ use crate::serve::{
 };
 use crate::service::{TOKEN, request, scratch};
 
-fn policy(addr: SocketAddr) -> Value {
+pub(crate) fn policy(addr: SocketAddr) -> Value {
     request(addr, "GET", "/v1/policies", &[], b"").json()["items"][0]["id"].clone()
 }
 
-fn evaluation(policy: &Value, episodes: u32) -> Value {
+pub(crate) fn evaluation(policy: &Value, episodes: u32) -> Value {
     json!({ "kind": "evaluate", "policy": policy,
         "evaluation": { "episodes": episodes, "seed_base": 4000, "max_envs": 8 } })
 }
 
-fn wait_for(addr: SocketAddr, id: i64, what: &str, done: impl Fn(&Value) -> bool) -> Value {
+pub(crate) fn wait_for(
+    addr: SocketAddr,
+    id: i64,
+    what: &str,
+    done: impl Fn(&Value) -> bool,
+) -> Value {
     let t = Instant::now();
     loop {
         let j = job(addr, id);
@@ -37,7 +42,7 @@ fn wait_for(addr: SocketAddr, id: i64, what: &str, done: impl Fn(&Value) -> bool
     }
 }
 
-fn episodes(addr: SocketAddr, job_id: i64) -> Value {
+pub(crate) fn episodes(addr: SocketAddr, job_id: i64) -> Value {
     let e = job(addr, job_id)["result"]["evaluation"].as_i64().unwrap();
     request(
         addr,
@@ -50,7 +55,7 @@ fn episodes(addr: SocketAddr, job_id: i64) -> Value {
 }
 
 /// The process id in a lease's worker name, `host:pid:start/slot`.
-fn worker_pid(j: &Value) -> u32 {
+pub(crate) fn worker_pid(j: &Value) -> u32 {
     j["worker"]
         .as_str()
         .unwrap()
@@ -62,10 +67,10 @@ fn worker_pid(j: &Value) -> u32 {
 }
 
 /// A child process killed (SIGKILL) when dropped, so a failing test leaves none behind.
-struct Proc(Child);
+pub(crate) struct Proc(pub(crate) Child);
 
 impl Proc {
-    fn id(&self) -> u32 {
+    pub(crate) fn id(&self) -> u32 {
         self.0.id()
     }
 }
@@ -77,7 +82,7 @@ impl Drop for Proc {
     }
 }
 
-fn kill(p: Proc) {
+pub(crate) fn kill(p: Proc) {
     drop(p)
 }
 
@@ -201,7 +206,7 @@ fn two_worker_processes_share_one_evaluation_and_store_what_one_alone_stores() {
 }
 
 /// The `data:` payloads of a Server-Sent Events body.
-fn sse_data(body: &str) -> Vec<Value> {
+pub(crate) fn sse_data(body: &str) -> Vec<Value> {
     body.lines()
         .filter_map(|l| l.strip_prefix("data:"))
         .map(|d| serde_json::from_str(d.trim()).unwrap())

@@ -19,12 +19,13 @@ pub fn serve_process(dir: &Path) -> (Child, SocketAddr) {
 
 /// As [`serve_process`], with `args` added (`--workers 0` for an API-only replica).
 pub fn serve_process_with(dir: &Path, args: &[&str]) -> (Child, SocketAddr) {
-    let (child, line, _) = cptrl_process(
-        dir,
-        "serve",
-        &[&["--addr", "127.0.0.1:0"], args].concat(),
-        "http://",
-    );
+    serve_in(None, dir, &[&["--addr", "127.0.0.1:0"], args].concat())
+}
+
+/// `cptrl serve` with `args` (an `--addr` among them), in the network namespace `netns` if
+/// given, once it is ready.
+pub fn serve_in(netns: Option<&str>, dir: &Path, args: &[&str]) -> (Child, SocketAddr) {
+    let (child, line, _) = cptrl_process_in(netns, dir, "serve", args, "http://");
     let addr = line
         .split("http://")
         .nth(1)
@@ -49,10 +50,15 @@ pub fn worker_process(dir: &Path) -> Child {
 
 /// As [`worker_process`], with the lines it logs from then on.
 pub fn worker_process_logged(dir: &Path) -> (Child, Log) {
+    worker_process_with(dir, &[])
+}
+
+/// As [`worker_process_logged`], with `args` added (`--db postgres://…`).
+pub fn worker_process_with(dir: &Path, args: &[&str]) -> (Child, Log) {
     let (child, _, log) = cptrl_process(
         dir,
         "worker",
-        &["--workers", "1"],
+        &[&["--workers", "1"], args].concat(),
         "job workers on database",
     );
     (child, log)
@@ -61,15 +67,35 @@ pub fn worker_process_logged(dir: &Path) -> (Child, Log) {
 /// What a process logged after it started, collected as it comes.
 pub type Log = std::sync::Arc<std::sync::Mutex<Vec<String>>>;
 
-/// `cptrl <command>` on `dir/cptrl.db` with 2 s leases, 16-episode chunks and 50 ms polls, once
-/// its log shows a line with `ready_mark` (returned); the lines after it are collected.
+/// `cptrl <command>` on `dir/cptrl.db` (unless `args` name another `--db`) with 2 s leases,
+/// 16-episode chunks and 50 ms polls, once its log shows a line with `ready_mark` (returned);
+/// the lines after it are collected.
 fn cptrl_process(
     dir: &Path,
     command: &str,
     args: &[&str],
     ready_mark: &str,
 ) -> (Child, String, Log) {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_cptrl"));
+    cptrl_process_in(None, dir, command, args, ready_mark)
+}
+
+/// As [`cptrl_process`], run in the network namespace `netns` (`ip netns exec`, which execs
+/// the binary: the child's pid is cptrl's) when given.
+pub fn cptrl_process_in(
+    netns: Option<&str>,
+    dir: &Path,
+    command: &str,
+    args: &[&str],
+    ready_mark: &str,
+) -> (Child, String, Log) {
+    let mut cmd = match netns {
+        Some(ns) => {
+            let mut c = Command::new("ip");
+            c.args(["netns", "exec", ns, env!("CARGO_BIN_EXE_cptrl")]);
+            c
+        }
+        None => Command::new(env!("CARGO_BIN_EXE_cptrl")),
+    };
     cmd.arg(command)
         .args([
             "--chunk-episodes",
@@ -79,9 +105,10 @@ fn cptrl_process(
             "--poll-ms",
             "50",
         ])
-        .args(args)
-        .arg("--db")
-        .arg(dir.join("cptrl.db"));
+        .args(args);
+    if !args.contains(&"--db") {
+        cmd.arg("--db").arg(dir.join("cptrl.db"));
+    }
     if command == "serve" {
         cmd.arg("--models")
             .arg(dir.join("models"))

@@ -46,7 +46,7 @@ impl App {
     /// As [`App::start`], with the config adjusted first.
     pub fn start_with(dir: &Path, adjust: impl FnOnce(&mut ServiceConfig)) -> App {
         let mut cfg = ServiceConfig {
-            db: dir.join("cptrl.db"),
+            db: cptrl::store::Location::Sqlite(dir.join("cptrl.db")),
             models_dir: dir.join("models"),
             workers: 1,
             token: Some(TOKEN.into()),

@@ -297,6 +297,94 @@ fn a_stage2_job_stores_a_child_policy_and_evaluates_it() {
     assert_eq!(stored_outcomes(&app, evaluation).len(), 8);
 }
 
+/// A Stage 2 learning curve without its wall times (the only part that differs between runs).
+pub fn without_wall_times(curve: &Value) -> Value {
+    let mut c = curve.clone();
+    for point in c.as_array_mut().unwrap() {
+        point.as_object_mut().unwrap().remove("wall_s");
+    }
+    c
+}
+
+/// A Stage 2 job that has kept `updates` checkpointed updates.
+fn stage2_spec(updates: u64) -> Value {
+    json!({
+        "kind": "stage2",
+        "policy": tiny_id(),
+        "stage2": {
+            "objective": { "measure": "cpt" },
+            "updates": updates,
+            "checkpoint_every": 1,
+            "spsa": { "perturbations": 1, "episodes": 8 },
+            "max_envs": 8
+        },
+        "evaluation": eval_cfg(8)
+    })
+}
+
+#[test]
+fn a_stopped_stage2_job_resumes_from_its_checkpoint_in_the_database() {
+    const UPDATES: u64 = 40;
+    let straight = App::start(&scratch("svc-stage2-straight"));
+    let id = submit(&straight, stage2_spec(UPDATES));
+    let reference = straight.wait_job(id, Duration::from_secs(300));
+    assert_eq!(reference["status"], "succeeded", "{reference}");
+    straight.stop();
+
+    let dir = scratch("svc-stage2-resume");
+    let app = App::start(&dir);
+    let id = submit(&app, stage2_spec(UPDATES));
+    loop {
+        let j = app.get(&format!("/v1/jobs/{id}")).json();
+        assert_ne!(j["status"], "succeeded", "finished before the stop: {j}");
+        if j["detail"]["done"].as_u64().unwrap_or(0) >= 3 {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    app.stop();
+    // The checkpoint is a row of the database, not a file beside it: another machine sharing
+    // the database resumes the job with nothing of this one's disk.
+    let work = dir.join("cptrl.db.work");
+    if work.exists() {
+        std::fs::remove_dir_all(&work).unwrap();
+    }
+    // Mark the kept checkpoint (under a lease of this test's own, as a worker would write it),
+    // so the result shows it was resumed from, not recomputed.
+    const MARK: f64 = 12345.0;
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let kept_updates = rt.block_on(async {
+        use cptrl::store::{Lease, LeaseTerms, Store, WorkerId};
+        let store = Store::open(&dir.join("cptrl.db")).await.unwrap();
+        let kept = store.artefact(id, "stage2").await.unwrap();
+        let mut kept: Value = serde_json::from_slice(&kept.expect("a checkpoint row")).unwrap();
+        kept["curve"][0]["objective"] = json!(MARK);
+        let owner = WorkerId::new("test").unwrap();
+        let claimed = store.claim(&owner, &LeaseTerms::default()).await.unwrap();
+        assert_eq!(claimed.map(|j| j.id), Some(id));
+        let lease = Lease { job_id: id, owner };
+        let bytes = serde_json::to_vec(&kept).unwrap();
+        store.put_artefact(&lease, "stage2", &bytes).await.unwrap();
+        store.release(&lease).await.unwrap();
+        kept["curve"].as_array().unwrap().len() as u64
+    });
+    assert!((3..UPDATES).contains(&kept_updates), "{kept_updates}");
+
+    let app = App::start(&dir);
+    let job = app.wait_job(id, Duration::from_secs(300));
+    assert_eq!(job["status"], "succeeded", "{job}");
+    // Resumed from the row (the mark survives), and otherwise the uninterrupted run, bit for bit
+    // (all but each update's wall time).
+    let mut curve = job["result"]["curve"].clone();
+    assert_eq!(curve[0]["objective"], json!(MARK));
+    curve[0]["objective"] = reference["result"]["curve"][0]["objective"].clone();
+    assert_eq!(
+        without_wall_times(&curve),
+        without_wall_times(&reference["result"]["curve"])
+    );
+    assert_eq!(job["result"]["policy"], reference["result"]["policy"]);
+}
+
 #[test]
 fn bad_jobs_are_refused_naming_the_field() {
     let app = App::start(&scratch("svc-badjob"));

@@ -2,20 +2,18 @@
 //! whole inserts for finished experiments, and reads in index order. Episodes go in with
 //! multi-row inserts.
 
-use serde::Serialize;
-use sqlx::{FromRow, Row};
+use sqlx::FromRow;
 
-use super::jobs::DB_NOW_MS;
+use super::db::{NOW_MS, SKIP_LOCKED_C, Tx, sql, values_placeholders};
 use super::{Lease, LeaseTerms, Result, Store, StoreError, WorkerId, now_ms};
 use cptrl_sim::{EpisodeOutcome, Termination};
 
-#[derive(Clone, Debug, PartialEq, FromRow, Serialize)]
+#[derive(Clone, Debug, PartialEq, FromRow)]
 pub struct EvaluationRow {
     pub id: i64,
     pub policy_id: String,
     pub job_id: Option<i64>,
     /// JSON `EvalConfig`.
-    #[serde(skip)]
     pub config: String,
     pub episodes_total: i64,
     pub episodes_done: i64,
@@ -34,13 +32,47 @@ fn termination_str(t: Termination) -> &'static str {
     }
 }
 
-fn termination_from(s: &str) -> sqlx::Result<Termination> {
+fn termination_from(s: &str) -> Result<Termination> {
     Ok(match s {
         "goal" => Termination::Goal,
         "collision" => Termination::Collision,
         "timeout" => Termination::Timeout,
-        _ => return Err(sqlx::Error::Decode(format!("outcome {s:?}").into())),
+        _ => {
+            return Err(StoreError::Db(sqlx::Error::Decode(
+                format!("outcome {s:?}").into(),
+            )));
+        }
     })
+}
+
+/// An `episodes` row as stored: integers are i64 in SQL, so seeds are cast bit for bit.
+#[derive(FromRow)]
+struct EpisodeRow {
+    seed: i64,
+    peds: i64,
+    steps: i64,
+    reward: f64,
+    progress_m: f64,
+    time_s: f64,
+    velocity_mps: f64,
+    outcome: String,
+    success: bool,
+}
+
+impl EpisodeRow {
+    fn outcome(self) -> Result<EpisodeOutcome> {
+        Ok(EpisodeOutcome {
+            seed: self.seed as u64,
+            peds: self.peds as u32,
+            steps: self.steps as u32,
+            reward: self.reward,
+            progress_m: self.progress_m,
+            time_s: self.time_s,
+            velocity_mps: self.velocity_mps,
+            outcome: termination_from(&self.outcome)?,
+            success: self.success,
+        })
+    }
 }
 
 /// Rows per multi-row `INSERT`: 11 parameters each, well under SQLite's 32,766 (and
@@ -49,32 +81,34 @@ const ROWS_PER_INSERT: usize = 512;
 
 /// Inserts episodes `first_idx..` with one multi-row statement per [`ROWS_PER_INSERT`].
 async fn insert_episodes(
-    tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
+    tx: &mut Tx,
     evaluation_id: i64,
     first_idx: i64,
     episodes: &[EpisodeOutcome],
 ) -> Result<()> {
     for (c, chunk) in episodes.chunks(ROWS_PER_INSERT).enumerate() {
         let base = first_idx + (c * ROWS_PER_INSERT) as i64;
-        let mut q = sqlx::QueryBuilder::<sqlx::Sqlite>::new(
+        let mut q = sql(format!(
             "INSERT INTO episodes (evaluation_id, idx, seed, peds, steps, reward, progress_m, time_s,
-                 velocity_mps, outcome, success) ",
-        );
-        q.push_values(chunk.iter().enumerate(), |mut b, (k, e)| {
-            b.push_bind(evaluation_id)
-                .push_bind(base + k as i64)
+                 velocity_mps, outcome, success) {}",
+            values_placeholders(chunk.len(), 11)
+        ));
+        for (k, e) in chunk.iter().enumerate() {
+            q = q
+                .bind(evaluation_id)
+                .bind(base + k as i64)
                 // Seeds are u64; SQL integers are i64: the cast keeps every bit both ways.
-                .push_bind(e.seed as i64)
-                .push_bind(i64::from(e.peds))
-                .push_bind(i64::from(e.steps))
-                .push_bind(e.reward)
-                .push_bind(e.progress_m)
-                .push_bind(e.time_s)
-                .push_bind(e.velocity_mps)
-                .push_bind(termination_str(e.outcome))
-                .push_bind(e.success);
-        });
-        q.build().execute(&mut **tx).await?;
+                .bind(e.seed as i64)
+                .bind(i64::from(e.peds))
+                .bind(i64::from(e.steps))
+                .bind(e.reward)
+                .bind(e.progress_m)
+                .bind(e.time_s)
+                .bind(e.velocity_mps)
+                .bind(termination_str(e.outcome))
+                .bind(e.success);
+        }
+        q.execute(&mut *tx).await?;
     }
     Ok(())
 }
@@ -88,7 +122,7 @@ impl Store {
         config: &str,
         episodes_total: i64,
     ) -> Result<EvaluationRow> {
-        sqlx::query(
+        sql(
             "INSERT INTO evaluations (policy_id, job_id, config, episodes_total, created_ms)
              VALUES (?, ?, ?, ?, ?) ON CONFLICT (job_id) DO NOTHING",
         )
@@ -97,14 +131,14 @@ impl Store {
         .bind(config)
         .bind(episodes_total)
         .bind(now_ms())
-        .execute(&self.pool)
+        .execute(&self.db)
         .await?;
-        Ok(sqlx::query_as(&format!(
+        sql(format!(
             "SELECT {EVALUATION_COLUMNS} FROM evaluations WHERE job_id = ?"
         ))
         .bind(job_id)
-        .fetch_one(&self.pool)
-        .await?)
+        .fetch_one(&self.db)
+        .await
     }
 
     /// Appends episodes `first_idx..` in one transaction fenced by the job's lease: a chunk is
@@ -118,8 +152,7 @@ impl Store {
     ) -> Result<()> {
         let mut tx = self.fenced(lease).await?;
         insert_episodes(&mut tx, evaluation_id, first_idx, episodes).await?;
-        tx.commit().await?;
-        Ok(())
+        tx.commit().await
     }
 
     /// Stores finished evaluations — `(policy id, JSON config, episodes)` — all in one
@@ -132,19 +165,19 @@ impl Store {
     ) -> Result<Vec<i64>> {
         let mut tx = match lease {
             Some(l) => self.fenced(l).await?,
-            None => self.pool.begin().await?,
+            None => self.db.begin().await?,
         };
         let mut ids = Vec::with_capacity(evaluations.len());
         for (policy_id, config, episodes) in evaluations {
-            let id: i64 = sqlx::query_scalar(
+            let id: i64 = sql(
                 "INSERT INTO evaluations (policy_id, config, episodes_total, complete, created_ms)
-                 VALUES (?, ?, ?, 1, ?) RETURNING id",
+                 VALUES (?, ?, ?, TRUE, ?) RETURNING id",
             )
-            .bind(policy_id)
-            .bind(config)
+            .bind(*policy_id)
+            .bind(*config)
             .bind(episodes.len() as i64)
             .bind(now_ms())
-            .fetch_one(&mut *tx)
+            .scalar(&mut tx)
             .await?;
             insert_episodes(&mut tx, id, 0, episodes).await?;
             ids.push(id);
@@ -156,63 +189,42 @@ impl Store {
     /// Marks a job's evaluation complete, fenced by the job's lease.
     pub async fn complete_evaluation(&self, lease: &Lease, id: i64) -> Result<()> {
         let mut tx = self.fenced(lease).await?;
-        sqlx::query("UPDATE evaluations SET complete = 1 WHERE id = ?")
+        sql("UPDATE evaluations SET complete = TRUE WHERE id = ?")
             .bind(id)
-            .execute(&mut *tx)
+            .execute(&mut tx)
             .await?;
-        tx.commit().await?;
-        Ok(())
+        tx.commit().await
     }
 
     pub async fn evaluation(&self, id: i64) -> Result<Option<EvaluationRow>> {
-        Ok(sqlx::query_as(&format!(
+        sql(format!(
             "SELECT {EVALUATION_COLUMNS} FROM evaluations WHERE id = ?"
         ))
         .bind(id)
-        .fetch_optional(&self.pool)
-        .await?)
+        .fetch_optional(&self.db)
+        .await
     }
 
     /// Evaluations, newest first, optionally of one policy.
     pub async fn list_evaluations(&self, policy_id: Option<&str>) -> Result<Vec<EvaluationRow>> {
-        Ok(sqlx::query_as(&format!(
-            "SELECT {EVALUATION_COLUMNS} FROM evaluations WHERE (? IS NULL OR policy_id = ?) ORDER BY id DESC"
+        sql(format!(
+            "SELECT {EVALUATION_COLUMNS} FROM evaluations WHERE (?1 IS NULL OR policy_id = ?1) ORDER BY id DESC"
         ))
         .bind(policy_id)
-        .bind(policy_id)
-        .fetch_all(&self.pool)
-        .await?)
+        .fetch_all(&self.db)
+        .await
     }
 
     /// An evaluation's episodes in index order.
     pub async fn episodes(&self, evaluation_id: i64) -> Result<Vec<EpisodeOutcome>> {
-        let rows = sqlx::query(
+        let rows: Vec<EpisodeRow> = sql(
             "SELECT seed, peds, steps, reward, progress_m, time_s, velocity_mps, outcome, success
              FROM episodes WHERE evaluation_id = ? ORDER BY idx",
         )
         .bind(evaluation_id)
-        .fetch_all(&self.pool)
+        .fetch_all(&self.db)
         .await?;
-        rows.iter()
-            .map(|r| {
-                let seed: i64 = r.try_get("seed")?;
-                let peds: i64 = r.try_get("peds")?;
-                let steps: i64 = r.try_get("steps")?;
-                let outcome: String = r.try_get("outcome")?;
-                Ok(EpisodeOutcome {
-                    seed: seed as u64,
-                    peds: peds as u32,
-                    steps: steps as u32,
-                    reward: r.try_get("reward")?,
-                    progress_m: r.try_get("progress_m")?,
-                    time_s: r.try_get("time_s")?,
-                    velocity_mps: r.try_get("velocity_mps")?,
-                    outcome: termination_from(&outcome)?,
-                    success: r.try_get("success")?,
-                })
-            })
-            .collect::<sqlx::Result<_>>()
-            .map_err(StoreError::from)
+        rows.into_iter().map(EpisodeRow::outcome).collect()
     }
 }
 
@@ -247,27 +259,27 @@ impl Store {
         chunk: i64,
     ) -> Result<()> {
         let mut tx = self.fenced(lease).await?;
-        let planned: i64 =
-            sqlx::query_scalar("SELECT COUNT(*) FROM evaluation_chunks WHERE evaluation_id = ?")
-                .bind(evaluation_id)
-                .fetch_one(&mut *tx)
-                .await?;
+        let planned: i64 = sql("SELECT COUNT(*) FROM evaluation_chunks WHERE evaluation_id = ?")
+            .bind(evaluation_id)
+            .scalar(&mut tx)
+            .await?;
         let starts: Vec<i64> = (from_idx..total).step_by(chunk.max(1) as usize).collect();
         if planned == 0 {
             for part in starts.chunks(ROWS_PER_INSERT) {
-                let mut q = sqlx::QueryBuilder::<sqlx::Sqlite>::new(
-                    "INSERT INTO evaluation_chunks (evaluation_id, first_idx, episodes) ",
-                );
-                q.push_values(part, |mut b, &first| {
-                    b.push_bind(evaluation_id)
-                        .push_bind(first)
-                        .push_bind(chunk.min(total - first));
-                });
-                q.build().execute(&mut *tx).await?;
+                let mut q = sql(format!(
+                    "INSERT INTO evaluation_chunks (evaluation_id, first_idx, episodes) {}",
+                    values_placeholders(part.len(), 3)
+                ));
+                for &first in part {
+                    q = q
+                        .bind(evaluation_id)
+                        .bind(first)
+                        .bind(chunk.min(total - first));
+                }
+                q.execute(&mut tx).await?;
             }
         }
-        tx.commit().await?;
-        Ok(())
+        tx.commit().await
     }
 
     /// Takes the first chunk nobody holds (or whose lease ran out) of a running job's
@@ -278,30 +290,29 @@ impl Store {
         terms: &LeaseTerms,
         evaluation_id: Option<i64>,
     ) -> Result<Option<ChunkClaim>> {
-        let claimed: Option<(i64, i64, i64)> = sqlx::query_as(&format!(
-            "UPDATE evaluation_chunks SET lease_owner = ?, lease_until_ms = {DB_NOW_MS} + ?
+        let claimed: Option<(i64, i64, i64)> = sql(format!(
+            "UPDATE evaluation_chunks SET lease_owner = ?1, lease_until_ms = {NOW_MS} + ?2
              WHERE (evaluation_id, first_idx) = (
                  SELECT c.evaluation_id, c.first_idx FROM evaluation_chunks c
                  JOIN evaluations e ON e.id = c.evaluation_id JOIN jobs j ON j.id = e.job_id
-                 WHERE c.done = 0 AND (c.lease_owner IS NULL OR c.lease_until_ms < {DB_NOW_MS})
-                   AND j.status = 'running' AND j.cancel_requested = 0
-                   AND (? IS NULL OR c.evaluation_id = ?)
-                 ORDER BY c.evaluation_id, c.first_idx LIMIT 1)
+                 WHERE NOT c.done AND (c.lease_owner IS NULL OR c.lease_until_ms < {NOW_MS})
+                   AND j.status = 'running' AND NOT j.cancel_requested
+                   AND (?3 IS NULL OR c.evaluation_id = ?3)
+                 ORDER BY c.evaluation_id, c.first_idx LIMIT 1 {SKIP_LOCKED_C})
              RETURNING evaluation_id, first_idx, episodes"
         ))
         .bind(owner.as_str())
         .bind(terms.duration_ms())
         .bind(evaluation_id)
-        .bind(evaluation_id)
-        .fetch_optional(&self.pool)
+        .fetch_optional(&self.db)
         .await?;
         let Some((evaluation_id, first_idx, episodes)) = claimed else {
             return Ok(None);
         };
         let (job_id, policy_id, config): (Option<i64>, String, String) =
-            sqlx::query_as("SELECT job_id, policy_id, config FROM evaluations WHERE id = ?")
+            sql("SELECT job_id, policy_id, config FROM evaluations WHERE id = ?")
                 .bind(evaluation_id)
-                .fetch_one(&self.pool)
+                .fetch_one(&self.db)
                 .await?;
         Ok(Some(ChunkClaim {
             lease: ChunkLease {
@@ -318,17 +329,18 @@ impl Store {
 
     /// Extends a chunk's lease; returns whether its job was asked to stop.
     pub async fn renew_chunk(&self, c: &ChunkLease, terms: &LeaseTerms) -> Result<bool> {
-        let cancel: Option<bool> = sqlx::query_scalar(&format!(
-            "UPDATE evaluation_chunks SET lease_until_ms = {DB_NOW_MS} + ?
-             WHERE evaluation_id = ? AND first_idx = ? AND lease_owner = ? AND done = 0
+        let cancel: Option<bool> = sql(format!(
+            "UPDATE evaluation_chunks SET lease_until_ms = {NOW_MS} + ?
+             WHERE evaluation_id = ? AND first_idx = ? AND lease_owner = ? AND NOT done
              RETURNING (SELECT j.cancel_requested OR j.status <> 'running' FROM jobs j
-                        JOIN evaluations e ON e.job_id = j.id WHERE e.id = evaluation_id)"
+                        JOIN evaluations e ON e.job_id = j.id
+                        WHERE e.id = evaluation_chunks.evaluation_id)"
         ))
         .bind(terms.duration_ms())
         .bind(c.evaluation_id)
         .bind(c.first_idx)
         .bind(c.owner.as_str())
-        .fetch_optional(&self.pool)
+        .scalar_optional(&self.db)
         .await?;
         cancel.ok_or(StoreError::ChunkLost {
             evaluation_id: c.evaluation_id,
@@ -339,19 +351,16 @@ impl Store {
     /// Stores a chunk's episodes and marks it done, in one transaction that the chunk's owner
     /// alone can commit: a chunk is stored once, whole, by the worker holding it.
     pub async fn commit_chunk(&self, c: &ChunkLease, episodes: &[EpisodeOutcome]) -> Result<()> {
-        let mut tx = self.pool.begin().await?;
-        let held = sqlx::query(
-            "UPDATE evaluation_chunks SET done = 1
-             WHERE evaluation_id = ? AND first_idx = ? AND lease_owner = ? AND done = 0
-               AND episodes = ?",
-        )
+        let mut tx = self.db.begin().await?;
+        let held = sql("UPDATE evaluation_chunks SET done = TRUE
+             WHERE evaluation_id = ? AND first_idx = ? AND lease_owner = ? AND NOT done
+               AND episodes = ?")
         .bind(c.evaluation_id)
         .bind(c.first_idx)
         .bind(c.owner.as_str())
         .bind(episodes.len() as i64)
-        .execute(&mut *tx)
-        .await?
-        .rows_affected();
+        .execute(&mut tx)
+        .await?;
         if held == 0 {
             tx.rollback().await?;
             return Err(StoreError::ChunkLost {
@@ -360,29 +369,26 @@ impl Store {
             });
         }
         insert_episodes(&mut tx, c.evaluation_id, c.first_idx, episodes).await?;
-        tx.commit().await?;
-        Ok(())
+        tx.commit().await
     }
 
     /// The workers that committed an evaluation's chunks, in name order.
     pub async fn evaluation_workers(&self, evaluation_id: i64) -> Result<Vec<String>> {
-        Ok(sqlx::query_scalar(
-            "SELECT DISTINCT lease_owner FROM evaluation_chunks
-             WHERE evaluation_id = ? AND done = 1 ORDER BY lease_owner",
-        )
+        sql("SELECT DISTINCT lease_owner FROM evaluation_chunks
+             WHERE evaluation_id = ? AND done ORDER BY lease_owner")
         .bind(evaluation_id)
-        .fetch_all(&self.pool)
-        .await?)
+        .scalars(&self.db)
+        .await
     }
 
     /// Chunks of an evaluation not yet done, and episodes stored.
     pub async fn chunks_left(&self, evaluation_id: i64) -> Result<(i64, i64)> {
-        Ok(sqlx::query_as(
-            "SELECT (SELECT COUNT(*) FROM evaluation_chunks WHERE evaluation_id = ?1 AND done = 0),
+        sql(
+            "SELECT (SELECT COUNT(*) FROM evaluation_chunks WHERE evaluation_id = ?1 AND NOT done),
                     (SELECT COUNT(*) FROM episodes WHERE evaluation_id = ?1)",
         )
         .bind(evaluation_id)
-        .fetch_one(&self.pool)
-        .await?)
+        .fetch_one(&self.db)
+        .await
     }
 }

@@ -7,6 +7,7 @@ use std::time::Duration;
 use serde::Serialize;
 use sqlx::{FromRow, Row};
 
+use super::db::{NOW_MS, SKIP_LOCKED, Tx, sql};
 use super::{Result, Store, StoreError, now_ms};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
@@ -77,33 +78,40 @@ pub struct JobRow {
     pub last_error: Option<String>,
 }
 
-impl<'r> FromRow<'r, sqlx::sqlite::SqliteRow> for JobRow {
-    fn from_row(r: &'r sqlx::sqlite::SqliteRow) -> sqlx::Result<Self> {
-        let status: String = r.try_get("status")?;
-        Ok(JobRow {
-            id: r.try_get("id")?,
-            kind: r.try_get("kind")?,
-            params: r.try_get("params")?,
-            policy_id: r.try_get("policy_id")?,
-            status: status
-                .parse()
-                .map_err(|e: String| sqlx::Error::Decode(e.into()))?,
-            progress: r.try_get("progress")?,
-            progress_detail: r.try_get("progress_detail")?,
-            cancel_requested: r.try_get("cancel_requested")?,
-            attempts: r.try_get("attempts")?,
-            result: r.try_get("result")?,
-            error: r.try_get("error")?,
-            created_ms: r.try_get("created_ms")?,
-            started_ms: r.try_get("started_ms")?,
-            heartbeat_ms: r.try_get("heartbeat_ms")?,
-            finished_ms: r.try_get("finished_ms")?,
-            lease_owner: r.try_get("lease_owner")?,
-            lease_until_ms: r.try_get("lease_until_ms")?,
-            last_error: r.try_get("last_error")?,
-        })
-    }
+/// Decodes a `jobs` row of either backend (the status column is text on both).
+macro_rules! job_row_from {
+    ($row:ty) => {
+        impl<'r> FromRow<'r, $row> for JobRow {
+            fn from_row(r: &'r $row) -> sqlx::Result<Self> {
+                let status: String = r.try_get("status")?;
+                Ok(JobRow {
+                    id: r.try_get("id")?,
+                    kind: r.try_get("kind")?,
+                    params: r.try_get("params")?,
+                    policy_id: r.try_get("policy_id")?,
+                    status: status
+                        .parse()
+                        .map_err(|e: String| sqlx::Error::Decode(e.into()))?,
+                    progress: r.try_get("progress")?,
+                    progress_detail: r.try_get("progress_detail")?,
+                    cancel_requested: r.try_get("cancel_requested")?,
+                    attempts: r.try_get("attempts")?,
+                    result: r.try_get("result")?,
+                    error: r.try_get("error")?,
+                    created_ms: r.try_get("created_ms")?,
+                    started_ms: r.try_get("started_ms")?,
+                    heartbeat_ms: r.try_get("heartbeat_ms")?,
+                    finished_ms: r.try_get("finished_ms")?,
+                    lease_owner: r.try_get("lease_owner")?,
+                    lease_until_ms: r.try_get("lease_until_ms")?,
+                    last_error: r.try_get("last_error")?,
+                })
+            }
+        }
+    };
 }
+job_row_from!(sqlx::sqlite::SqliteRow);
+job_row_from!(sqlx::postgres::PgRow);
 
 pub struct NewJob<'a> {
     pub kind: &'a str,
@@ -113,10 +121,6 @@ pub struct NewJob<'a> {
     /// SHA-256 (hex) of the request, compared when the key is seen again.
     pub request_sha256: &'a str,
 }
-
-/// The database's clock in Unix milliseconds, as SQL: every lease deadline is taken from it,
-/// never from a worker's clock, so workers whose clocks disagree still agree on who holds what.
-pub(crate) const DB_NOW_MS: &str = "CAST(unixepoch('subsec') * 1000 AS INTEGER)";
 
 /// A worker's name in the job table: unique per worker (process and slot), so a lease names
 /// exactly one thread of work.
@@ -189,7 +193,7 @@ impl Store {
     /// request refuses with [`StoreError::KeyReused`]. One statement decides, so concurrent
     /// submissions with one key make exactly one job.
     pub async fn enqueue(&self, j: &NewJob<'_>) -> Result<(JobRow, bool)> {
-        let inserted: Option<JobRow> = sqlx::query_as(
+        let inserted: Option<JobRow> = sql(
             "INSERT INTO jobs (kind, params, policy_id, idempotency_key, request_sha256, created_ms)
              VALUES (?, ?, ?, ?, ?, ?)
              ON CONFLICT (idempotency_key) DO NOTHING RETURNING *",
@@ -200,20 +204,21 @@ impl Store {
         .bind(j.idempotency_key)
         .bind(j.request_sha256)
         .bind(now_ms())
-        .fetch_optional(&self.pool)
+        .fetch_optional(&self.db)
         .await?;
         if let Some(row) = inserted {
             return Ok((row, true));
         }
         // Only a key can conflict (ids are generated), so the key is there and stays there.
         let key = j.idempotency_key.unwrap_or_default();
-        let (row, digest): (JobRow, Option<String>) = {
-            let r = sqlx::query("SELECT * FROM jobs WHERE idempotency_key = ?")
-                .bind(key)
-                .fetch_one(&self.pool)
-                .await?;
-            (JobRow::from_row(&r)?, r.try_get("request_sha256")?)
-        };
+        let row: JobRow = sql("SELECT * FROM jobs WHERE idempotency_key = ?")
+            .bind(key)
+            .fetch_one(&self.db)
+            .await?;
+        let digest: Option<String> = sql("SELECT request_sha256 FROM jobs WHERE id = ?")
+            .bind(row.id)
+            .scalar(&self.db)
+            .await?;
         // Jobs queued before digests were stored match on their parameters.
         let same = match digest {
             Some(d) => d == j.request_sha256,
@@ -230,51 +235,52 @@ impl Store {
     /// Ends running jobs whose lease ran out after their last allowed attempt: `failed` with
     /// the reason (or `cancelled`, if that was asked). Returns them, for their subscribers.
     pub async fn reap_expired(&self, terms: &LeaseTerms) -> Result<Vec<JobRow>> {
-        Ok(sqlx::query_as(&format!(
+        sql(format!(
             "UPDATE jobs SET
                  status = CASE WHEN cancel_requested THEN 'cancelled' ELSE 'failed' END,
                  error = CASE WHEN cancel_requested THEN 'cancelled'
                      ELSE 'gave up after ' || attempts || ' attempts: ' ||
                           COALESCE(last_error, 'each worker stopped renewing its lease') END,
-                 finished_ms = {DB_NOW_MS}
-             WHERE status = 'running' AND lease_until_ms < {DB_NOW_MS} AND attempts >= ?
+                 finished_ms = {NOW_MS}
+             WHERE status = 'running' AND lease_until_ms < {NOW_MS} AND attempts >= ?
              RETURNING *"
         ))
         .bind(i64::from(terms.max_attempts))
-        .fetch_all(&self.pool)
-        .await?)
+        .fetch_all(&self.db)
+        .await
     }
 
     /// Atomically takes the oldest job that is queued (and due), or running under a lease that
-    /// ran out, for `owner`: one statement, so two workers never both get it.
+    /// ran out, for `owner`: one statement (its row locked and skipped by other claimers on
+    /// PostgreSQL), so two workers never both get it.
     pub async fn claim(&self, owner: &WorkerId, terms: &LeaseTerms) -> Result<Option<JobRow>> {
-        Ok(sqlx::query_as(&format!(
+        sql(format!(
             "UPDATE jobs SET status = 'running', attempts = attempts + 1,
-                 started_ms = COALESCE(started_ms, {DB_NOW_MS}), heartbeat_ms = {DB_NOW_MS},
-                 lease_owner = ?, lease_until_ms = {DB_NOW_MS} + ?
+                 started_ms = COALESCE(started_ms, {NOW_MS}), heartbeat_ms = {NOW_MS},
+                 lease_owner = ?, lease_until_ms = {NOW_MS} + ?
              WHERE id = (SELECT id FROM jobs
-                         WHERE (status = 'queued' AND cancel_requested = 0 AND run_after_ms <= {DB_NOW_MS})
-                            OR (status = 'running' AND lease_until_ms < {DB_NOW_MS} AND attempts < ?)
-                         ORDER BY id LIMIT 1)
+                         WHERE (status = 'queued' AND NOT cancel_requested AND run_after_ms <= {NOW_MS})
+                            OR (status = 'running' AND lease_until_ms < {NOW_MS} AND attempts < ?)
+                         ORDER BY id LIMIT 1 {SKIP_LOCKED})
              RETURNING *"
         ))
         .bind(owner.as_str())
         .bind(terms.duration_ms())
         .bind(i64::from(terms.max_attempts))
-        .fetch_optional(&self.pool)
-        .await?)
+        .fetch_optional(&self.db)
+        .await
     }
 
     /// Extends the lease (the heartbeat); returns whether cancellation was requested.
     pub async fn renew(&self, lease: &Lease, terms: &LeaseTerms) -> Result<bool> {
-        let cancel: Option<bool> = sqlx::query_scalar(&format!(
-            "UPDATE jobs SET lease_until_ms = {DB_NOW_MS} + ?, heartbeat_ms = {DB_NOW_MS}
+        let cancel: Option<bool> = sql(format!(
+            "UPDATE jobs SET lease_until_ms = {NOW_MS} + ?, heartbeat_ms = {NOW_MS}
              WHERE id = ? AND lease_owner = ? AND status = 'running' RETURNING cancel_requested"
         ))
         .bind(terms.duration_ms())
         .bind(lease.job_id)
         .bind(lease.owner.as_str())
-        .fetch_optional(&self.pool)
+        .scalar_optional(&self.db)
         .await?;
         cancel.ok_or(StoreError::LeaseLost {
             job_id: lease.job_id,
@@ -284,14 +290,13 @@ impl Store {
     /// Gives a running job back to the queue at once, not counting this attempt (the worker is
     /// stopping and the job checkpointed).
     pub async fn release(&self, lease: &Lease) -> Result<JobRow> {
-        sqlx::query_as(
-            "UPDATE jobs SET status = 'queued', attempts = MAX(attempts - 1, 0),
+        sql("UPDATE jobs SET status = 'queued',
+                 attempts = CASE WHEN attempts > 0 THEN attempts - 1 ELSE 0 END,
                  lease_owner = NULL, lease_until_ms = NULL
-             WHERE id = ? AND lease_owner = ? AND status = 'running' RETURNING *",
-        )
+             WHERE id = ? AND lease_owner = ? AND status = 'running' RETURNING *")
         .bind(lease.job_id)
         .bind(lease.owner.as_str())
-        .fetch_optional(&self.pool)
+        .fetch_optional(&self.db)
         .await?
         .ok_or(StoreError::LeaseLost {
             job_id: lease.job_id,
@@ -307,12 +312,12 @@ impl Store {
         delay: Duration,
         error: &str,
     ) -> Result<JobRow> {
-        sqlx::query_as(&format!(
+        sql(format!(
             "UPDATE jobs SET
                  status = CASE WHEN attempts >= ?1 THEN 'failed' ELSE 'queued' END,
                  error = CASE WHEN attempts >= ?1 THEN 'gave up after ' || attempts || ' attempts: ' || ?2 END,
-                 finished_ms = CASE WHEN attempts >= ?1 THEN {DB_NOW_MS} END,
-                 last_error = ?2, run_after_ms = {DB_NOW_MS} + ?3,
+                 finished_ms = CASE WHEN attempts >= ?1 THEN {NOW_MS} END,
+                 last_error = ?2, run_after_ms = {NOW_MS} + ?3,
                  lease_owner = CASE WHEN attempts >= ?1 THEN lease_owner END, lease_until_ms = NULL
              WHERE id = ?4 AND lease_owner = ?5 AND status = 'running' RETURNING *"
         ))
@@ -321,7 +326,7 @@ impl Store {
         .bind(delay.as_millis().min(i64::MAX as u128) as i64)
         .bind(lease.job_id)
         .bind(lease.owner.as_str())
-        .fetch_optional(&self.pool)
+        .fetch_optional(&self.db)
         .await?
         .ok_or(StoreError::LeaseLost {
             job_id: lease.job_id,
@@ -330,15 +335,15 @@ impl Store {
 
     /// Records progress (and a heartbeat); returns whether cancellation was requested.
     pub async fn set_progress(&self, lease: &Lease, progress: f64, detail: &str) -> Result<bool> {
-        let cancel: Option<bool> = sqlx::query_scalar(&format!(
-            "UPDATE jobs SET progress = ?, progress_detail = ?, heartbeat_ms = {DB_NOW_MS}
+        let cancel: Option<bool> = sql(format!(
+            "UPDATE jobs SET progress = ?, progress_detail = ?, heartbeat_ms = {NOW_MS}
              WHERE id = ? AND lease_owner = ? AND status = 'running' RETURNING cancel_requested"
         ))
         .bind(progress)
         .bind(detail)
         .bind(lease.job_id)
         .bind(lease.owner.as_str())
-        .fetch_optional(&self.pool)
+        .scalar_optional(&self.db)
         .await?;
         cancel.ok_or(StoreError::LeaseLost {
             job_id: lease.job_id,
@@ -353,18 +358,17 @@ impl Store {
         result: Option<&str>,
         error: Option<&str>,
     ) -> Result<JobRow> {
-        sqlx::query_as(&format!(
-            "UPDATE jobs SET status = ?, result = ?, error = ?, finished_ms = {DB_NOW_MS},
-                 progress = CASE WHEN ? = 'succeeded' THEN 1.0 ELSE progress END
-             WHERE id = ? AND lease_owner = ? AND status = 'running' RETURNING *"
+        sql(format!(
+            "UPDATE jobs SET status = ?1, result = ?2, error = ?3, finished_ms = {NOW_MS},
+                 progress = CASE WHEN ?1 = 'succeeded' THEN 1.0 ELSE progress END
+             WHERE id = ?4 AND lease_owner = ?5 AND status = 'running' RETURNING *"
         ))
         .bind(status.as_str())
         .bind(result)
         .bind(error)
-        .bind(status.as_str())
         .bind(lease.job_id)
         .bind(lease.owner.as_str())
-        .fetch_optional(&self.pool)
+        .fetch_optional(&self.db)
         .await?
         .ok_or(StoreError::LeaseLost {
             job_id: lease.job_id,
@@ -374,20 +378,16 @@ impl Store {
     /// Opens a transaction whose first statement proves the lease is still held (and
     /// refreshes the heartbeat): the row lock it takes lasts until commit, so nobody can claim
     /// the job between the check and the writes that follow it.
-    pub(crate) async fn fenced(
-        &self,
-        lease: &Lease,
-    ) -> Result<sqlx::Transaction<'static, sqlx::Sqlite>> {
-        let mut tx = self.pool.begin().await?;
-        let held = sqlx::query(&format!(
-            "UPDATE jobs SET heartbeat_ms = {DB_NOW_MS}
+    pub(crate) async fn fenced(&self, lease: &Lease) -> Result<Tx> {
+        let mut tx = self.db.begin().await?;
+        let held = sql(format!(
+            "UPDATE jobs SET heartbeat_ms = {NOW_MS}
              WHERE id = ? AND lease_owner = ? AND status = 'running'"
         ))
         .bind(lease.job_id)
         .bind(lease.owner.as_str())
-        .execute(&mut *tx)
-        .await?
-        .rows_affected();
+        .execute(&mut tx)
+        .await?;
         if held == 0 {
             tx.rollback().await?;
             return Err(StoreError::LeaseLost {
@@ -400,34 +400,30 @@ impl Store {
     /// Asks a job to stop: a queued job is cancelled at once, a running one is flagged for its
     /// worker; a finished job is left as it is.
     pub async fn request_cancel(&self, id: i64) -> Result<JobRow> {
-        let now = now_ms();
-        sqlx::query_as(
-            "UPDATE jobs SET cancel_requested = CASE WHEN status IN ('queued', 'running') THEN 1 ELSE cancel_requested END,
+        sql("UPDATE jobs SET
+                 cancel_requested = (status IN ('queued', 'running') OR cancel_requested),
                  finished_ms = CASE WHEN status = 'queued' THEN ? ELSE finished_ms END,
                  status = CASE WHEN status = 'queued' THEN 'cancelled' ELSE status END
-             WHERE id = ? RETURNING *",
-        )
-        .bind(now)
+             WHERE id = ? RETURNING *")
+        .bind(now_ms())
         .bind(id)
-        .fetch_optional(&self.pool)
+        .fetch_optional(&self.db)
         .await?
         .ok_or_else(|| StoreError::NotFound(format!("no job {id}")))
     }
 
     pub async fn job(&self, id: i64) -> Result<Option<JobRow>> {
-        Ok(sqlx::query_as("SELECT * FROM jobs WHERE id = ?")
+        sql("SELECT * FROM jobs WHERE id = ?")
             .bind(id)
-            .fetch_optional(&self.pool)
-            .await?)
+            .fetch_optional(&self.db)
+            .await
     }
 
     pub async fn count_jobs(&self, status: JobStatus) -> Result<i64> {
-        Ok(
-            sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE status = ?")
-                .bind(status.as_str())
-                .fetch_one(&self.pool)
-                .await?,
-        )
+        sql("SELECT COUNT(*) FROM jobs WHERE status = ?")
+            .bind(status.as_str())
+            .scalar(&self.db)
+            .await
     }
 
     /// The newest jobs first, before the cursor `before` (0: from the newest).
@@ -437,16 +433,39 @@ impl Store {
         limit: i64,
         status: Option<JobStatus>,
     ) -> Result<Vec<JobRow>> {
-        Ok(sqlx::query_as(
-            "SELECT * FROM jobs WHERE (? = 0 OR id < ?) AND (? IS NULL OR status = ?)
-             ORDER BY id DESC LIMIT ?",
+        sql(
+            "SELECT * FROM jobs WHERE (?1 = 0 OR id < ?1) AND (?2 IS NULL OR status = ?2)
+             ORDER BY id DESC LIMIT ?3",
         )
         .bind(before)
-        .bind(before)
-        .bind(status.map(JobStatus::as_str))
         .bind(status.map(JobStatus::as_str))
         .bind(limit)
-        .fetch_all(&self.pool)
-        .await?)
+        .fetch_all(&self.db)
+        .await
+    }
+
+    /// Replaces the job's artefact `name` (a checkpoint), fenced by its lease.
+    pub async fn put_artefact(&self, lease: &Lease, name: &str, bytes: &[u8]) -> Result<()> {
+        let mut tx = self.fenced(lease).await?;
+        sql(format!(
+            "INSERT INTO artefacts (job_id, name, bytes, updated_ms) VALUES (?, ?, ?, {NOW_MS})
+             ON CONFLICT (job_id, name) DO UPDATE SET bytes = excluded.bytes,
+                 updated_ms = excluded.updated_ms"
+        ))
+        .bind(lease.job_id)
+        .bind(name)
+        .bind(bytes)
+        .execute(&mut tx)
+        .await?;
+        tx.commit().await
+    }
+
+    /// The job's artefact `name`, if it has one.
+    pub async fn artefact(&self, job_id: i64, name: &str) -> Result<Option<Vec<u8>>> {
+        sql("SELECT bytes FROM artefacts WHERE job_id = ? AND name = ?")
+            .bind(job_id)
+            .bind(name)
+            .scalar_optional(&self.db)
+            .await
     }
 }

@@ -1,11 +1,14 @@
-//! Durable state in SQLite (WAL, busy timeout, embedded migrations): policies with their ONNX
-//! bytes, aliases, the job queue, evaluations and their episodes. The only module that speaks SQL.
+//! Durable state in SQLite (WAL, busy timeout) or PostgreSQL, with each backend's migrations
+//! embedded: policies with their ONNX bytes, aliases, the job queue with its leases, evaluations
+//! and their episodes, job artefacts and the change feed. The only module that speaks SQL.
 //!
 //! The interface is narrow and typed — rows in, rows out, every multi-row write in one
-//! transaction — so a Postgres backend can be put behind the same methods. JSON columns hold
-//! values the caller already validated; this module stores and returns them as text.
+//! transaction — and the same on both backends: statements are written once and spelled per
+//! dialect by [`db`]. JSON columns hold values the caller already validated; this module stores
+//! and returns them as text.
 
 mod changes;
+mod db;
 mod evaluations;
 mod jobs;
 mod policies;
@@ -13,9 +16,12 @@ mod policies;
 use std::path::Path;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
-use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions};
+use sqlx::postgres::PgPoolOptions;
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions};
 
-pub use changes::{Change, ChangeKind};
+pub use changes::{Change, ChangeKind, ChangeSignal};
+use db::Db;
+pub use db::Location;
 pub use evaluations::{ChunkClaim, ChunkLease, EvaluationRow};
 pub use jobs::{JobRow, JobStatus, Lease, LeaseTerms, NewJob, WorkerId};
 pub use policies::{AliasRow, NewPolicy, PolicyQuery, PolicyRow};
@@ -63,31 +69,70 @@ pub fn now_ms() -> i64 {
         .map_or(0, |d| d.as_millis() as i64)
 }
 
+/// Connections per process: the API's handlers, the workers and the change feed share them.
+const POOL_CONNECTIONS: u32 = 8;
+
 #[derive(Clone, Debug)]
 pub struct Store {
-    pool: SqlitePool,
+    db: Db,
 }
 
 impl Store {
-    /// Opens (creating if needed) the database file and applies the embedded migrations.
+    /// Opens (creating if needed) the SQLite file and applies the embedded migrations.
     pub async fn open(path: &Path) -> Result<Self> {
-        let options = SqliteConnectOptions::new()
-            .filename(path)
-            .create_if_missing(true)
-            .journal_mode(SqliteJournalMode::Wal)
-            .busy_timeout(Duration::from_secs(10))
-            .foreign_keys(true);
-        let pool = SqlitePoolOptions::new()
-            .max_connections(8)
-            .connect_with(options)
-            .await?;
-        sqlx::migrate!("../../migrations").run(&pool).await?;
-        Ok(Self { pool })
+        Self::connect(&Location::Sqlite(path.to_owned())).await
     }
 
-    /// Waits for open connections and closes them (the WAL is checkpointed by the last one).
+    /// Opens the database `at` — a SQLite file (created if needed) or a PostgreSQL server —
+    /// and applies that backend's embedded migrations (concurrent processes apply them once:
+    /// sqlx holds the database's lock while it migrates).
+    pub async fn connect(at: &Location) -> Result<Self> {
+        let db = match at {
+            Location::Sqlite(path) => {
+                let options = SqliteConnectOptions::new()
+                    .filename(path)
+                    .create_if_missing(true)
+                    .journal_mode(SqliteJournalMode::Wal)
+                    .busy_timeout(Duration::from_secs(10))
+                    .foreign_keys(true);
+                let pool = SqlitePoolOptions::new()
+                    .max_connections(POOL_CONNECTIONS)
+                    .connect_with(options)
+                    .await?;
+                sqlx::migrate!("../../migrations/sqlite").run(&pool).await?;
+                Db::Sqlite(pool)
+            }
+            Location::Postgres(url) => {
+                let pool = PgPoolOptions::new()
+                    .max_connections(POOL_CONNECTIONS)
+                    .acquire_timeout(Duration::from_secs(10))
+                    .connect(url)
+                    .await?;
+                sqlx::migrate!("../../migrations/postgres")
+                    .run(&pool)
+                    .await?;
+                Db::Postgres(pool)
+            }
+        };
+        Ok(Self { db })
+    }
+
+    /// `sqlite` or `postgres`.
+    pub fn backend(&self) -> &'static str {
+        match self.db {
+            Db::Sqlite(_) => "sqlite",
+            Db::Postgres(_) => "postgres",
+        }
+    }
+
+    /// Whether the database answers a query.
+    pub async fn ping(&self) -> Result<()> {
+        db::sql("SELECT 1").scalar::<i32>(&self.db).await.map(drop)
+    }
+
+    /// Waits for open connections and closes them (SQLite's WAL is checkpointed by the last).
     pub async fn close(&self) {
-        self.pool.close().await;
+        self.db.close().await;
     }
 }
 

@@ -1,13 +1,12 @@
 //! Policies (with their ONNX bytes) and the aliases that name them.
 
-use serde::Serialize;
 use sqlx::FromRow;
 
+use super::db::sql;
 use super::{Result, Store, StoreError, now_ms};
 
-#[derive(Clone, Debug, PartialEq, FromRow, Serialize)]
+#[derive(Clone, Debug, PartialEq, FromRow)]
 pub struct PolicyRow {
-    #[serde(skip)]
     pub seq: i64,
     pub id: String,
     pub name: String,
@@ -17,7 +16,6 @@ pub struct PolicyRow {
     pub parent_id: Option<String>,
     pub job_id: Option<i64>,
     /// JSON describing the model (observation spec, lineage, scenario).
-    #[serde(skip)]
     pub info: String,
     pub created_ms: i64,
 }
@@ -43,7 +41,7 @@ pub struct PolicyQuery {
     pub parent_id: Option<String>,
 }
 
-#[derive(Clone, Debug, PartialEq, FromRow, Serialize)]
+#[derive(Clone, Debug, PartialEq, FromRow)]
 pub struct AliasRow {
     pub name: String,
     pub policy_id: String,
@@ -57,7 +55,7 @@ impl Store {
     /// Inserts a policy unless one with the same id exists; returns the stored row and whether
     /// it is new.
     pub async fn insert_policy(&self, p: &NewPolicy<'_>) -> Result<(PolicyRow, bool)> {
-        let done = sqlx::query(
+        let inserted = sql(
             "INSERT INTO policies (id, name, onnx, size_bytes, stage, objective, parent_id, job_id, info, created_ms)
              VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT (id) DO NOTHING",
         )
@@ -71,55 +69,53 @@ impl Store {
         .bind(p.job_id)
         .bind(p.info)
         .bind(now_ms())
-        .execute(&self.pool)
+        .execute(&self.db)
         .await?;
         let row = self
             .policy(p.id)
             .await?
             .ok_or_else(|| StoreError::NotFound(format!("policy {} vanished", p.id)))?;
-        Ok((row, done.rows_affected() == 1))
+        Ok((row, inserted == 1))
     }
 
     pub async fn policy(&self, id: &str) -> Result<Option<PolicyRow>> {
-        Ok(sqlx::query_as(&format!(
+        sql(format!(
             "SELECT {POLICY_COLUMNS} FROM policies WHERE id = ?"
         ))
         .bind(id)
-        .fetch_optional(&self.pool)
-        .await?)
+        .fetch_optional(&self.db)
+        .await
     }
 
     pub async fn policy_onnx(&self, id: &str) -> Result<Option<Vec<u8>>> {
-        Ok(sqlx::query_scalar("SELECT onnx FROM policies WHERE id = ?")
+        sql("SELECT onnx FROM policies WHERE id = ?")
             .bind(id)
-            .fetch_optional(&self.pool)
-            .await?)
+            .scalar_optional(&self.db)
+            .await
     }
 
     pub async fn list_policies(&self, q: &PolicyQuery) -> Result<Vec<PolicyRow>> {
-        Ok(sqlx::query_as(&format!(
-            "SELECT {POLICY_COLUMNS} FROM policies WHERE seq > ?
-               AND (? IS NULL OR objective = ?) AND (? IS NULL OR parent_id = ?)
-             ORDER BY seq LIMIT ?"
+        sql(format!(
+            "SELECT {POLICY_COLUMNS} FROM policies WHERE seq > ?1
+               AND (?2 IS NULL OR objective = ?2) AND (?3 IS NULL OR parent_id = ?3)
+             ORDER BY seq LIMIT ?4"
         ))
         .bind(q.after)
         .bind(&q.objective)
-        .bind(&q.objective)
-        .bind(&q.parent_id)
         .bind(&q.parent_id)
         .bind(q.limit)
-        .fetch_all(&self.pool)
-        .await?)
+        .fetch_all(&self.db)
+        .await
     }
 
     /// Deletes a policy, refusing while an unfinished job reads it or an alias names it.
     pub async fn delete_policy(&self, id: &str) -> Result<()> {
-        let mut tx = self.pool.begin().await?;
-        let jobs: i64 = sqlx::query_scalar(
+        let mut tx = self.db.begin().await?;
+        let jobs: i64 = sql(
             "SELECT COUNT(*) FROM jobs WHERE policy_id = ? AND status IN ('queued', 'running')",
         )
         .bind(id)
-        .fetch_one(&mut *tx)
+        .scalar(&mut tx)
         .await?;
         if jobs > 0 {
             return Err(StoreError::Conflict(format!(
@@ -127,9 +123,9 @@ impl Store {
             )));
         }
         let aliases: Vec<String> =
-            sqlx::query_scalar("SELECT name FROM aliases WHERE policy_id = ? ORDER BY name")
+            sql("SELECT name FROM aliases WHERE policy_id = ? ORDER BY name")
                 .bind(id)
-                .fetch_all(&mut *tx)
+                .scalars(&mut tx)
                 .await?;
         if !aliases.is_empty() {
             return Err(StoreError::Conflict(format!(
@@ -139,70 +135,57 @@ impl Store {
         }
         // A policy's evaluations and their episodes go with it (they describe a model that no
         // longer exists); jobs keep their history, their policy id cleared.
-        sqlx::query("DELETE FROM episodes WHERE evaluation_id IN (SELECT id FROM evaluations WHERE policy_id = ?)")
+        for statement in [
+            "DELETE FROM episodes WHERE evaluation_id IN (SELECT id FROM evaluations WHERE policy_id = ?)",
+            "DELETE FROM evaluations WHERE policy_id = ?",
+            "UPDATE jobs SET policy_id = NULL WHERE policy_id = ?",
+        ] {
+            sql(statement).bind(id).execute(&mut tx).await?;
+        }
+        let gone = sql("DELETE FROM policies WHERE id = ?")
             .bind(id)
-            .execute(&mut *tx)
+            .execute(&mut tx)
             .await?;
-        sqlx::query("DELETE FROM evaluations WHERE policy_id = ?")
-            .bind(id)
-            .execute(&mut *tx)
-            .await?;
-        sqlx::query("UPDATE jobs SET policy_id = NULL WHERE policy_id = ?")
-            .bind(id)
-            .execute(&mut *tx)
-            .await?;
-        let gone = sqlx::query("DELETE FROM policies WHERE id = ?")
-            .bind(id)
-            .execute(&mut *tx)
-            .await?;
-        if gone.rows_affected() == 0 {
+        if gone == 0 {
             return Err(StoreError::NotFound(format!("no policy {id:?}")));
         }
-        tx.commit().await?;
-        Ok(())
+        tx.commit().await
     }
 
     /// The policy id an id or an alias names.
     pub async fn resolve(&self, id_or_alias: &str) -> Result<Option<String>> {
-        Ok(sqlx::query_scalar(
-            "SELECT id FROM policies WHERE id = ?
-             UNION ALL SELECT policy_id FROM aliases WHERE name = ? LIMIT 1",
-        )
+        sql("SELECT id FROM policies WHERE id = ?1
+             UNION ALL SELECT policy_id FROM aliases WHERE name = ?1 LIMIT 1")
         .bind(id_or_alias)
-        .bind(id_or_alias)
-        .fetch_optional(&self.pool)
-        .await?)
+        .scalar_optional(&self.db)
+        .await
     }
 
     pub async fn set_alias(&self, name: &str, policy_id: &str) -> Result<AliasRow> {
         if self.policy(policy_id).await?.is_none() {
             return Err(StoreError::NotFound(format!("no policy {policy_id:?}")));
         }
-        Ok(sqlx::query_as(
-            "INSERT INTO aliases (name, policy_id, updated_ms) VALUES (?, ?, ?)
+        sql("INSERT INTO aliases (name, policy_id, updated_ms) VALUES (?, ?, ?)
              ON CONFLICT (name) DO UPDATE SET policy_id = excluded.policy_id, updated_ms = excluded.updated_ms
-             RETURNING name, policy_id, updated_ms",
-        )
+             RETURNING name, policy_id, updated_ms")
         .bind(name)
         .bind(policy_id)
         .bind(now_ms())
-        .fetch_one(&self.pool)
-        .await?)
+        .fetch_one(&self.db)
+        .await
     }
 
     pub async fn aliases(&self) -> Result<Vec<AliasRow>> {
-        Ok(
-            sqlx::query_as("SELECT name, policy_id, updated_ms FROM aliases ORDER BY name")
-                .fetch_all(&self.pool)
-                .await?,
-        )
+        sql("SELECT name, policy_id, updated_ms FROM aliases ORDER BY name")
+            .fetch_all(&self.db)
+            .await
     }
 
     pub async fn delete_alias(&self, name: &str) -> Result<bool> {
-        let r = sqlx::query("DELETE FROM aliases WHERE name = ?")
+        let removed = sql("DELETE FROM aliases WHERE name = ?")
             .bind(name)
-            .execute(&self.pool)
+            .execute(&self.db)
             .await?;
-        Ok(r.rows_affected() == 1)
+        Ok(removed == 1)
     }
 }

@@ -1,19 +1,83 @@
-//! The job queue's leases and the episode writes, against real database files. Two `Store`s
-//! opened on one file are two connection pools, as two processes have.
+//! The store against real databases, every test once per backend: a SQLite file, and a fresh
+//! database on the PostgreSQL server named by `CPTRL_TEST_POSTGRES` (an admin URL such as
+//! `postgres://postgres@127.0.0.1:5432/postgres`; without it the PostgreSQL cases are skipped,
+//! unless `CPTRL_REQUIRE_POSTGRES` is set, as CI sets it). Two `Store`s opened on one database
+//! are two connection pools, as two processes have.
 
-use std::path::PathBuf;
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use cptrl_sim::{EpisodeOutcome, Termination};
+use sqlx::Connection;
 
 use super::*;
 
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("cptrl-store-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir.join("cptrl.db")
+#[derive(Clone, Copy, Debug)]
+enum Backend {
+    Sqlite,
+    Postgres,
+}
+
+/// The PostgreSQL server's admin URL, or `None` (the case is skipped) when none is configured.
+fn postgres_admin() -> Option<String> {
+    match std::env::var("CPTRL_TEST_POSTGRES") {
+        Ok(url) if !url.is_empty() => Some(url),
+        _ if std::env::var_os("CPTRL_REQUIRE_POSTGRES").is_some() => {
+            panic!("CPTRL_REQUIRE_POSTGRES is set but CPTRL_TEST_POSTGRES names no server")
+        }
+        _ => None,
+    }
+}
+
+/// A new, empty database of `backend` for the test `name`.
+async fn fresh(backend: Backend, name: &str) -> Location {
+    let unique = format!("cptrl_store_{name}_{}", std::process::id());
+    match backend {
+        Backend::Sqlite => {
+            let dir = std::env::temp_dir().join(&unique);
+            let _ = std::fs::remove_dir_all(&dir);
+            std::fs::create_dir_all(&dir).unwrap();
+            Location::Sqlite(dir.join("cptrl.db"))
+        }
+        Backend::Postgres => {
+            let admin = postgres_admin().expect("checked by the caller");
+            let mut conn = sqlx::PgConnection::connect(&admin).await.unwrap();
+            for statement in [
+                format!("DROP DATABASE IF EXISTS {unique} WITH (FORCE)"),
+                format!("CREATE DATABASE {unique}"),
+            ] {
+                sqlx::query(&statement).execute(&mut conn).await.unwrap();
+            }
+            let mut url = url::Url::parse(&admin).unwrap();
+            url.set_path(&unique);
+            Location::Postgres(url.to_string())
+        }
+    }
+}
+
+/// Runs the test body once on SQLite and once on PostgreSQL (when a server is configured).
+macro_rules! on_both_backends {
+    ($(async fn $name:ident($backend:ident: Backend) $body:block)*) => {$(
+        mod $name {
+            use super::*;
+
+            async fn case($backend: Backend) $body
+
+            #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+            async fn sqlite() {
+                case(Backend::Sqlite).await
+            }
+
+            #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+            async fn postgres() {
+                if postgres_admin().is_none() {
+                    eprintln!("skipped: CPTRL_TEST_POSTGRES names no PostgreSQL server");
+                    return;
+                }
+                case(Backend::Postgres).await
+            }
+        }
+    )*};
 }
 
 fn worker(name: &str) -> WorkerId {
@@ -80,11 +144,11 @@ async fn policy(store: &Store) -> String {
     id
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn racing_workers_on_two_pools_claim_each_job_exactly_once() {
-    let db = scratch("race");
-    let a = Store::open(&db).await.unwrap();
-    let b = Store::open(&db).await.unwrap();
+on_both_backends! {
+async fn racing_workers_on_two_pools_claim_each_job_exactly_once(backend: Backend) {
+    let db = fresh(backend, "race").await;
+    let a = Store::connect(&db).await.unwrap();
+    let b = Store::connect(&db).await.unwrap();
     let jobs = enqueue(&a, 40).await;
     let long = terms(60_000, 3);
     let mut tasks = vec![];
@@ -112,10 +176,9 @@ async fn racing_workers_on_two_pools_claim_each_job_exactly_once() {
     }
 }
 
-#[tokio::test]
-async fn a_held_lease_is_not_claimed_and_an_expired_one_is_taken_over() {
-    let db = scratch("takeover");
-    let store = Store::open(&db).await.unwrap();
+async fn a_held_lease_is_not_claimed_and_an_expired_one_is_taken_over(backend: Backend) {
+    let db = fresh(backend, "takeover").await;
+    let store = Store::connect(&db).await.unwrap();
     let id = enqueue(&store, 1).await[0];
     let short = terms(150, 3);
     let first = store.claim(&worker("a"), &short).await.unwrap().unwrap();
@@ -140,10 +203,9 @@ async fn a_held_lease_is_not_claimed_and_an_expired_one_is_taken_over() {
     );
 }
 
-#[tokio::test]
-async fn a_worker_that_lost_its_lease_is_refused_every_write() {
-    let db = scratch("fence");
-    let store = Store::open(&db).await.unwrap();
+async fn a_worker_that_lost_its_lease_is_refused_every_write(backend: Backend) {
+    let db = fresh(backend, "fence").await;
+    let store = Store::connect(&db).await.unwrap();
     let policy = policy(&store).await;
     let id = enqueue(&store, 1).await[0];
     let short = terms(50, 3);
@@ -183,6 +245,7 @@ async fn a_worker_that_lost_its_lease_is_refused_every_write() {
             .map(drop)
     ));
     assert!(lost(store.release(&a).await.map(drop)));
+    assert!(lost(store.put_artefact(&a, "stage2", b"a's").await));
     assert!(lost(
         store
             .insert_evaluations(Some(&a), &[(&policy, "{}", &[episode(2)][..])])
@@ -195,6 +258,13 @@ async fn a_worker_that_lost_its_lease_is_refused_every_write() {
         vec![episode(0)]
     );
     assert_eq!(store.job(id).await.unwrap().unwrap().progress, 0.0);
+    assert_eq!(store.artefact(id, "stage2").await.unwrap(), None);
+    store.put_artefact(&b, "stage2", b"first").await.unwrap();
+    store.put_artefact(&b, "stage2", b"b's").await.unwrap();
+    assert_eq!(
+        store.artefact(id, "stage2").await.unwrap().as_deref(),
+        Some(&b"b's"[..])
+    );
     store
         .append_episodes(&b, evaluation.id, 1, &[episode(1), episode(2), episode(3)])
         .await
@@ -214,10 +284,9 @@ async fn a_worker_that_lost_its_lease_is_refused_every_write() {
     );
 }
 
-#[tokio::test]
-async fn a_job_whose_workers_keep_vanishing_fails_after_its_last_attempt() {
-    let db = scratch("attempts");
-    let store = Store::open(&db).await.unwrap();
+async fn a_job_whose_workers_keep_vanishing_fails_after_its_last_attempt(backend: Backend) {
+    let db = fresh(backend, "attempts").await;
+    let store = Store::connect(&db).await.unwrap();
     let id = enqueue(&store, 1).await[0];
     let t = terms(30, 2);
     for w in ["a", "b"] {
@@ -235,10 +304,9 @@ async fn a_job_whose_workers_keep_vanishing_fails_after_its_last_attempt() {
     assert!(store.reap_expired(&t).await.unwrap().is_empty());
 }
 
-#[tokio::test]
-async fn a_retry_waits_its_backoff_and_a_release_costs_no_attempt() {
-    let db = scratch("retry");
-    let store = Store::open(&db).await.unwrap();
+async fn a_retry_waits_its_backoff_and_a_release_costs_no_attempt(backend: Backend) {
+    let db = fresh(backend, "retry").await;
+    let store = Store::connect(&db).await.unwrap();
     let id = enqueue(&store, 1).await[0];
     let t = terms(60_000, 2);
     let a = Lease {
@@ -277,10 +345,9 @@ async fn a_retry_waits_its_backoff_and_a_release_costs_no_attempt() {
     );
 }
 
-#[tokio::test]
-async fn episodes_round_trip_through_multi_row_inserts() {
-    let db = scratch("bulk");
-    let store = Arc::new(Store::open(&db).await.unwrap());
+async fn episodes_round_trip_through_multi_row_inserts(backend: Backend) {
+    let db = fresh(backend, "bulk").await;
+    let store = Arc::new(Store::connect(&db).await.unwrap());
     let policy = policy(&store).await;
     // 1,300 crosses two statement boundaries (512 rows each); seeds near u64::MAX keep their
     // top bit through SQL's i64.
@@ -295,10 +362,9 @@ async fn episodes_round_trip_through_multi_row_inserts() {
     assert_eq!((row.episodes_done, row.complete), (1300, true));
 }
 
-#[tokio::test]
-async fn the_change_feed_records_state_and_progress_but_not_renewals() {
-    let db = scratch("changes");
-    let store = Store::open(&db).await.unwrap();
+async fn the_change_feed_records_state_and_progress_but_not_renewals(backend: Backend) {
+    let db = fresh(backend, "changes").await;
+    let store = Store::connect(&db).await.unwrap();
     let start = store.latest_change().await.unwrap();
     let policy = policy(&store).await;
     let id = enqueue(&store, 1).await[0];
@@ -346,4 +412,98 @@ async fn the_change_feed_records_state_and_progress_but_not_renewals() {
         store.prune_changes(Duration::from_millis(1)).await.unwrap(),
         all.len() as u64
     );
+}
+
+async fn policies_aliases_and_idempotency_keys_behave_alike(backend: Backend) {
+    let db = fresh(backend, "policies").await;
+    let store = Store::connect(&db).await.unwrap();
+    let id = policy(&store).await;
+    let (again, new) = store
+        .insert_policy(&NewPolicy {
+            id: &id,
+            name: "renamed",
+            onnx: b"onnx",
+            stage: "stage1",
+            objective: None,
+            parent_id: None,
+            job_id: None,
+            info: "{}",
+        })
+        .await
+        .unwrap();
+    assert_eq!((again.name.as_str(), new), ("test", false));
+    assert_eq!(store.policy_onnx(&id).await.unwrap().as_deref(), Some(&b"onnx"[..]));
+    let listed = store
+        .list_policies(&PolicyQuery {
+            after: 0,
+            limit: 10,
+            objective: None,
+            parent_id: Some("nobody".into()),
+        })
+        .await
+        .unwrap();
+    assert!(listed.is_empty());
+    // Byte order, as SQLite sorts: upper case before lower.
+    for name in ["b", "B", "a"] {
+        store.set_alias(name, &id).await.unwrap();
+    }
+    let names: Vec<String> = store.aliases().await.unwrap().into_iter().map(|a| a.name).collect();
+    assert_eq!(names, ["B", "a", "b"]);
+    assert_eq!(store.resolve("a").await.unwrap().as_deref(), Some(id.as_str()));
+    assert_eq!(store.resolve(&id).await.unwrap().as_deref(), Some(id.as_str()));
+    assert!(matches!(store.delete_policy(&id).await, Err(StoreError::Conflict(_))));
+    for name in ["a", "b", "B"] {
+        assert!(store.delete_alias(name).await.unwrap());
+    }
+    assert!(!store.delete_alias("a").await.unwrap());
+
+    let job = |params: &'static str| NewJob {
+        kind: "evaluate",
+        params,
+        policy_id: Some(&id),
+        idempotency_key: Some("k1"),
+        request_sha256: params,
+    };
+    let (first, created) = store.enqueue(&job("{\"a\":1}")).await.unwrap();
+    let (same, created_again) = store.enqueue(&job("{\"a\":1}")).await.unwrap();
+    assert_eq!((created, created_again, same.id), (true, false, first.id));
+    assert!(matches!(
+        store.enqueue(&job("{\"a\":2}")).await,
+        Err(StoreError::KeyReused { .. })
+    ));
+    let cancelled = store.request_cancel(first.id).await.unwrap();
+    assert_eq!((cancelled.status, cancelled.cancel_requested), (JobStatus::Cancelled, true));
+    assert_eq!(store.count_jobs(JobStatus::Cancelled).await.unwrap(), 1);
+    let page = store.list_jobs(0, 10, Some(JobStatus::Cancelled)).await.unwrap();
+    assert_eq!(page.iter().map(|j| j.id).collect::<Vec<_>>(), [first.id]);
+    assert!(store.list_jobs(first.id, 10, None).await.unwrap().is_empty());
+    store.delete_policy(&id).await.unwrap();
+    assert_eq!(store.policy(&id).await.unwrap(), None);
+    assert!(matches!(store.delete_policy(&id).await, Err(StoreError::NotFound(_))));
+}
+
+async fn a_change_made_by_another_pool_wakes_the_feed(backend: Backend) {
+    let db = fresh(backend, "signal").await;
+    let (follower, writer) = (
+        Store::connect(&db).await.unwrap(),
+        Store::connect(&db).await.unwrap(),
+    );
+    let mut signal = follower.change_signal().await.unwrap();
+    let start = follower.latest_change().await.unwrap();
+    let id = enqueue(&writer, 1).await[0];
+    let began = Instant::now();
+    // PostgreSQL announces the change (the wait ends long before its 30 s bound); SQLite has
+    // no announcements, and the feed finds the change on its next read after a short wait.
+    let bound = match backend {
+        Backend::Postgres => Duration::from_secs(30),
+        Backend::Sqlite => Duration::from_millis(50),
+    };
+    signal.wait(bound).await;
+    assert_eq!(signal.is_notified(), matches!(backend, Backend::Postgres));
+    if signal.is_notified() {
+        assert!(began.elapsed() < Duration::from_secs(10), "{:?}", began.elapsed());
+    }
+    let seen = follower.changes_since(start, 10).await.unwrap();
+    assert_eq!(seen.first().map(|c| c.kind.clone()), Some(ChangeKind::Job(id)));
+}
 }

@@ -1,6 +1,8 @@
 //! Training: Stage 1 PPO ([`ppo`], on the burn network of [`net`]), the Stage 2 optimiser ([`spsa`]: SPSA gradients averaged over perturbations, Adam)
-//! and Stage 2 of Algorithm 2 on a real policy ([`stage2`]).
+//! and Stage 2 of Algorithm 2 on a real policy ([`stage2`]); both keep their checkpoints in a
+//! [`checkpoint::CheckpointStore`].
 
+pub mod checkpoint;
 #[cfg(feature = "stage1")]
 pub mod net;
 pub mod ppo;
@@ -14,14 +16,15 @@ pub enum TrainError {
     Config(String),
     #[error("the objective could not be evaluated: {0}")]
     Objective(String),
-    #[error("checkpoint {}: {source}", path.display())]
+    /// The checkpoint's place (a file, a database row) could not be read or written.
+    #[error("checkpoint {at}: {source}")]
     CheckpointIo {
-        path: std::path::PathBuf,
-        source: std::io::Error,
+        at: String,
+        source: Box<dyn std::error::Error + Send + Sync>,
     },
-    #[error("checkpoint {}: {source}", path.display())]
+    #[error("checkpoint {at}: {source}")]
     CheckpointFormat {
-        path: std::path::PathBuf,
+        at: String,
         source: serde_json::Error,
     },
     #[error(

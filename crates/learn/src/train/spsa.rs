@@ -249,7 +249,12 @@ pub fn update(
 ) -> Result<UpdateRecord, TrainError> {
     let started = Instant::now();
     let delta = cfg.delta(state.iteration);
-    let (grad, f_plus, f_minus) = gradient(cfg, state, f)?;
+    // An update that fails (cancelled mid-rollout) leaves the state as it was, its random
+    // stream included, so the state checkpointed then resumes into the same run.
+    let rng_before = state.rng.clone();
+    let (grad, f_plus, f_minus) = gradient(cfg, state, f).inspect_err(|_| {
+        state.rng = rng_before;
+    })?;
     let a = &cfg.adam;
     let t = (state.iteration + 1) as i32;
     let (c1, c2) = (1.0 - a.beta1.powi(t), 1.0 - a.beta2.powi(t));
@@ -416,6 +421,29 @@ mod tests {
         let mut resumed: SpsaState = serde_json::from_str(&saved).unwrap();
         run(&cfg, &mut resumed, noisy_quadratic, 12);
         assert_eq!(resumed, straight);
+    }
+
+    /// An objective that fails (as a cancelled rollout does) on its first evaluation.
+    struct Interrupted;
+
+    impl NoisyObjective for Interrupted {
+        fn evaluate(&self, _: &[Probe]) -> Result<Vec<f64>, TrainError> {
+            Err(TrainError::Objective("cancelled".into()))
+        }
+    }
+
+    #[test]
+    fn an_interrupted_update_leaves_the_state_to_resume_into_the_same_run() {
+        let cfg = SpsaConfig::default();
+        let mut straight = SpsaState::new(vec![0.1, -0.2, 0.3, 0.0], cfg.bounds, 9);
+        run(&cfg, &mut straight, noisy_quadratic, 6);
+        let mut interrupted = SpsaState::new(vec![0.1, -0.2, 0.3, 0.0], cfg.bounds, 9);
+        run(&cfg, &mut interrupted, noisy_quadratic, 3);
+        let before = interrupted.clone();
+        assert!(update(&cfg, &mut interrupted, &Interrupted).is_err());
+        assert_eq!(interrupted, before);
+        run(&cfg, &mut interrupted, noisy_quadratic, 3);
+        assert_eq!(interrupted, straight);
     }
 
     #[test]

@@ -6,7 +6,6 @@
 //! observations form one inference batch. The result is a new ONNX file identical to the parent
 //! but for the head's initializers and the lineage metadata.
 
-use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
@@ -15,6 +14,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::TrainError;
+use super::checkpoint::{self, CheckpointStore};
 use super::spsa::{
     InitBound, NoisyObjective, Probe, SpsaConfig, SpsaState, UpdateRecord, reinitialise, update,
 };
@@ -163,42 +163,19 @@ impl NoisyObjective for HeadObjective<'_> {
     }
 }
 
-fn read_checkpoint(path: &Path) -> Result<Option<Checkpoint>, TrainError> {
-    match std::fs::read(path) {
-        Ok(bytes) => serde_json::from_slice(&bytes).map(Some).map_err(|source| {
-            TrainError::CheckpointFormat {
-                path: path.to_owned(),
-                source,
-            }
-        }),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-        Err(source) => Err(TrainError::CheckpointIo {
-            path: path.to_owned(),
-            source,
-        }),
-    }
-}
-
-fn write_checkpoint(path: &Path, c: &Checkpoint) -> Result<(), TrainError> {
-    let json = serde_json::to_vec(c).expect("checkpoints serialise");
-    crate::fsio::write_atomic(path, &json).map_err(|source| TrainError::CheckpointIo {
-        path: path.to_owned(),
-        source,
-    })
-}
-
 /// Runs (or, when `checkpoint` holds a matching run, resumes) Stage 2 on `policy`. Checkpoints
 /// every `checkpoint_every` updates, at the end, and on cancellation.
 pub fn run(
     policy: &Policy,
     cfg: &Stage2Config,
-    checkpoint: Option<&Path>,
+    checkpoint: Option<&dyn CheckpointStore>,
     cancel: &AtomicBool,
     mut on_update: impl FnMut(&Progress<'_>),
 ) -> Result<Checkpoint, TrainError> {
     cfg.validate()?;
     let (a, f) = (policy.file.actions, policy.file.features);
-    let mut run = match checkpoint.map(read_checkpoint).transpose()?.flatten() {
+    let stored: Option<Checkpoint> = checkpoint.map(checkpoint::read).transpose()?.flatten();
+    let mut run = match stored {
         Some(c) => {
             if c.parent_sha256 != policy.file.sha256 || !c.config.same_run(cfg) {
                 return Err(TrainError::CheckpointMismatch(
@@ -244,7 +221,7 @@ pub fn run(
             Err(e) => {
                 // The update in flight is lost, the state before it is kept.
                 if let Some(p) = checkpoint {
-                    write_checkpoint(p, &run)?;
+                    checkpoint::write(p, &run)?;
                 }
                 return Err(e);
             }
@@ -258,7 +235,7 @@ pub fn run(
         if let Some(p) = checkpoint
             && (i % cfg.checkpoint_every == 0 || i == cfg.updates)
         {
-            write_checkpoint(p, &run)?;
+            checkpoint::write(p, &run)?;
         }
         on_update(&Progress {
             update: i,

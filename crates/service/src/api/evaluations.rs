@@ -24,10 +24,16 @@ use cptrl_risk::stats::{
 use cptrl_sim::{EpisodeOutcome, Trajectory};
 use cptrl_store::EvaluationRow;
 
+/// An evaluation as the API shows it (the store's row, shaped for the wire here).
 #[derive(Serialize)]
 pub struct EvaluationView {
-    #[serde(flatten)]
-    row: EvaluationRow,
+    id: i64,
+    policy_id: String,
+    job_id: Option<i64>,
+    episodes_total: i64,
+    episodes_done: i64,
+    complete: bool,
+    created_ms: i64,
     config: serde_json::Value,
     policy_name: Option<String>,
     objective: Option<String>,
@@ -51,7 +57,13 @@ async fn view(s: &AppState, row: EvaluationRow) -> Result<EvaluationView, ApiErr
         config: serde_json::from_str(&row.config).unwrap_or_default(),
         policy_name: policy.as_ref().map(|p| p.name.clone()),
         objective: policy.and_then(|p| p.objective),
-        row,
+        id: row.id,
+        policy_id: row.policy_id,
+        job_id: row.job_id,
+        episodes_total: row.episodes_total,
+        episodes_done: row.episodes_done,
+        complete: row.complete,
+        created_ms: row.created_ms,
     })
 }
 

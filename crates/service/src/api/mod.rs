@@ -56,7 +56,8 @@ const CONCURRENT_ACT_DECODES: usize = 32;
 /// How the service runs.
 #[derive(Clone, Debug)]
 pub struct ServiceConfig {
-    pub db: PathBuf,
+    /// A SQLite file or a PostgreSQL server.
+    pub db: cptrl_store::Location,
     /// Shipped models imported at start-up (top-level `*.onnx`).
     pub models_dir: PathBuf,
     pub workers: usize,
@@ -133,7 +134,7 @@ impl Service {
     /// jobs), and in the background imports the shipped models and warms each up with one
     /// inference — `/readyz` says when that is done.
     pub async fn start(cfg: ServiceConfig) -> Result<Self, ServiceError> {
-        let store = Store::open(&cfg.db).await?;
+        let store = Store::connect(&cfg.db).await?;
         let library = Arc::new(Library::new(store, cfg.engine, cfg.registry_bytes));
         let queue = Queue::new(
             Arc::clone(&library),
@@ -304,11 +305,18 @@ async fn livez() -> &'static str {
     "ok"
 }
 
+/// How long readiness waits for the database to answer.
+const READY_DB_TIMEOUT: Duration = Duration::from_secs(2);
+
+/// Ready once the shipped models are imported and while the database answers: a replica cut
+/// off from a shared database leaves the load balancer's rotation.
 async fn readyz(State(s): State<Arc<AppState>>) -> Result<&'static str, ApiError> {
-    if s.ready.load(Ordering::SeqCst) {
-        Ok("ready")
-    } else {
-        Err(ApiError::Unavailable)
+    if !s.ready.load(Ordering::SeqCst) {
+        return Err(ApiError::Unavailable);
+    }
+    match tokio::time::timeout(READY_DB_TIMEOUT, s.library.store().ping()).await {
+        Ok(Ok(())) => Ok("ready"),
+        _ => Err(ApiError::Unavailable),
     }
 }
 

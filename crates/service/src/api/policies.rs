@@ -21,11 +21,20 @@ use cptrl_policy::{ActionMode, Policy};
 use cptrl_sim::{Disc, SceneState, Vec2, observe_scenes};
 use cptrl_store::{AliasRow, PolicyQuery, PolicyRow};
 
-/// A policy as the API shows it.
+/// A policy as the API shows it (the store's row, shaped for the wire here).
 #[derive(Serialize)]
 pub struct PolicyView {
-    #[serde(flatten)]
-    row: PolicyRow,
+    /// The list's cursor, not shown.
+    #[serde(skip)]
+    seq: i64,
+    id: String,
+    name: String,
+    size_bytes: i64,
+    stage: String,
+    objective: Option<String>,
+    parent_id: Option<String>,
+    job_id: Option<i64>,
+    created_ms: i64,
     aliases: Vec<String>,
     #[serde(flatten)]
     description: serde_json::Value,
@@ -46,7 +55,15 @@ fn view_with(row: PolicyRow, all_aliases: &[AliasRow]) -> Result<PolicyView, Api
     let description =
         serde_json::from_str(&row.info).map_err(|e| ApiError::Internal(e.to_string()))?;
     Ok(PolicyView {
-        row,
+        seq: row.seq,
+        id: row.id,
+        name: row.name,
+        size_bytes: row.size_bytes,
+        stage: row.stage,
+        objective: row.objective,
+        parent_id: row.parent_id,
+        job_id: row.job_id,
+        created_ms: row.created_ms,
         aliases,
         description,
     })
@@ -116,7 +133,7 @@ pub async fn list(
         .take(limit as usize)
         .map(|r| view_with(r, &aliases))
         .collect::<Result<Vec<_>, _>>()?;
-    let next = more.then(|| items.last().map(|v| v.row.seq)).flatten();
+    let next = more.then(|| items.last().map(|v| v.seq)).flatten();
     Ok(Json(Page { items, next }))
 }
 
@@ -198,8 +215,29 @@ pub async fn delete(
     Ok(StatusCode::NO_CONTENT)
 }
 
-pub async fn list_aliases(State(s): State<Arc<AppState>>) -> Result<Json<Vec<AliasRow>>, ApiError> {
-    Ok(Json(s.library.store().aliases().await?))
+/// An alias as the API shows it.
+#[derive(Serialize)]
+pub struct AliasView {
+    name: String,
+    policy_id: String,
+    updated_ms: i64,
+}
+
+impl From<AliasRow> for AliasView {
+    fn from(a: AliasRow) -> Self {
+        Self {
+            name: a.name,
+            policy_id: a.policy_id,
+            updated_ms: a.updated_ms,
+        }
+    }
+}
+
+pub async fn list_aliases(
+    State(s): State<Arc<AppState>>,
+) -> Result<Json<Vec<AliasView>>, ApiError> {
+    let rows = s.library.store().aliases().await?;
+    Ok(Json(rows.into_iter().map(AliasView::from).collect()))
 }
 
 #[derive(Deserialize)]
@@ -228,14 +266,14 @@ pub async fn put_alias(
     State(s): State<Arc<AppState>>,
     Path(name): Path<String>,
     ApiJson(body): ApiJson<AliasBody>,
-) -> Result<Json<AliasRow>, ApiError> {
+) -> Result<Json<AliasView>, ApiError> {
     check_alias(&name)?;
     let id = s
         .library
         .resolve(&body.policy)
         .await
         .map_err(|e| ApiError::invalid("policy", e.to_string()))?;
-    Ok(Json(s.library.store().set_alias(&name, &id).await?))
+    Ok(Json(s.library.store().set_alias(&name, &id).await?.into()))
 }
 
 pub async fn delete_alias(

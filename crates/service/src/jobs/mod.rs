@@ -257,8 +257,13 @@ pub struct QueueConfig {
     pub chunk_episodes: usize,
 }
 
-/// How often the change feed looks for changes made by other processes.
+/// How often the change feed looks for changes made by other processes, where they are not
+/// announced (SQLite).
 const FEED_POLL: Duration = Duration::from_millis(200);
+/// The longest a worker waits between tries while the database does not answer.
+const UNREACHABLE_BACKOFF: Duration = Duration::from_secs(5);
+/// How long a feed whose changes are announced (PostgreSQL) waits for one before it looks.
+const FEED_BACKSTOP: Duration = Duration::from_secs(1);
 /// Changes read per look.
 const FEED_BATCH: i64 = 1000;
 /// Changes are kept this long for processes that fell behind, then pruned.
@@ -267,11 +272,24 @@ const FEED_KEEP: Duration = Duration::from_secs(600);
 const SENT_REMEMBERED: usize = 10_000;
 
 impl QueueConfig {
-    /// Where the workers of the database `db` keep training checkpoints: beside it.
-    pub fn work_dir_for(db: &std::path::Path) -> PathBuf {
-        let mut dir = db.as_os_str().to_owned();
-        dir.push(".work");
-        dir.into()
+    /// Where the workers of the database `db` keep local scratch files (a reproduce job's
+    /// folder, checkpoints of versions that kept them on disk): beside a SQLite file; for a
+    /// server, in the temporary directory.
+    pub fn work_dir_for(db: &cptrl_store::Location) -> PathBuf {
+        match db {
+            cptrl_store::Location::Sqlite(path) => {
+                let mut dir = path.as_os_str().to_owned();
+                dir.push(".work");
+                dir.into()
+            }
+            // One folder per database: a job id names a job of one database only.
+            cptrl_store::Location::Postgres(url) => {
+                use std::hash::{Hash, Hasher};
+                let mut h = std::collections::hash_map::DefaultHasher::new();
+                url.hash(&mut h);
+                std::env::temp_dir().join(format!("cptrl-{:016x}.work", h.finish()))
+            }
+        }
     }
 }
 
@@ -349,12 +367,12 @@ impl Queue {
     /// Opens the database `db` and starts `cfg.workers` workers on it: a process that runs
     /// jobs and serves nothing (`cptrl worker`).
     pub async fn open(
-        db: &std::path::Path,
+        db: &cptrl_store::Location,
         engine: cptrl_policy::EngineKind,
         registry_bytes: usize,
         cfg: QueueConfig,
     ) -> Result<(Arc<Self>, Vec<JoinHandle<()>>), JobError> {
-        let store = cptrl_store::Store::open(db).await?;
+        let store = cptrl_store::Store::connect(db).await?;
         let queue = Self::new(Arc::new(Library::new(store, engine, registry_bytes)), cfg);
         let workers = queue.start().await?;
         Ok((queue, workers))
@@ -398,9 +416,23 @@ impl Queue {
                 0
             }
         };
+        let mut signal = match store.change_signal().await {
+            Ok(s) => s,
+            Err(e) => {
+                tracing::warn!(error = %e, "change feed: listening failed; polling instead");
+                cptrl_store::ChangeSignal::polling()
+            }
+        };
+        // Announced changes (PostgreSQL's NOTIFY) wake the feed at once; the poll behind them
+        // is a backstop for a listening connection being re-established.
+        let wait = if signal.is_notified() {
+            FEED_BACKSTOP
+        } else {
+            FEED_POLL
+        };
         let mut last_prune = tokio::time::Instant::now();
         while !self.stopping.load(Ordering::SeqCst) {
-            tokio::time::sleep(FEED_POLL).await;
+            signal.wait(wait).await;
             match store.changes_since(rev, FEED_BATCH).await {
                 Ok(changes) => {
                     for c in changes {
@@ -422,7 +454,14 @@ impl Queue {
     async fn apply(&self, change: ChangeKind) {
         match change {
             ChangeKind::Job(id) => match self.library.store().job(id).await {
-                Ok(Some(row)) => self.emit(&row),
+                Ok(Some(row)) => {
+                    // A job queued through another process: an idle worker here may take it
+                    // now rather than at its next poll.
+                    if row.status == JobStatus::Queued {
+                        self.wake.notify_one();
+                    }
+                    self.emit(&row)
+                }
                 Ok(None) => {}
                 Err(e) => tracing::warn!(job = id, error = %e, "change feed: reading a job"),
             },
@@ -571,29 +610,49 @@ impl Queue {
 
     async fn worker(self: Arc<Self>, id: WorkerId) {
         let terms = self.cfg.lease;
+        // While the database does not answer, a worker waits longer between tries (doubling
+        // from its poll interval to `UNREACHABLE_BACKOFF`), so an outage is not a log flood.
+        let mut backoff = self.cfg.poll;
         while !self.stopping.load(Ordering::SeqCst) {
+            // Its failure is the claim's, just below (logged there, once per outage).
             match self.library.store().reap_expired(&terms).await {
                 Ok(rows) => rows.iter().for_each(|r| self.emit(r)),
-                Err(e) => tracing::error!(error = %e, "job queue: ending abandoned jobs"),
+                Err(e) => tracing::debug!(error = %e, "job queue: ending abandoned jobs"),
             }
             match self.library.store().claim(&id, &terms).await {
-                Ok(Some(job)) => {
-                    let lease = Lease {
-                        job_id: job.id,
-                        owner: id.clone(),
-                    };
-                    self.execute(job, lease).await
+                Ok(job) if backoff > self.cfg.poll => {
+                    tracing::info!(worker = %id, "job queue: the database answers again");
+                    backoff = self.cfg.poll;
+                    self.run_or_wait(&id, job).await;
                 }
-                Ok(None) if self.help(&id).await => {}
-                Ok(None) => {
-                    tokio::select! {
-                        _ = self.wake.notified() => {}
-                        _ = tokio::time::sleep(self.cfg.poll) => {}
-                    }
-                }
+                Ok(job) => self.run_or_wait(&id, job).await,
                 Err(e) => {
-                    tracing::error!(error = %e, "job queue: claiming a job");
-                    tokio::time::sleep(self.cfg.poll).await;
+                    if backoff == self.cfg.poll {
+                        tracing::error!(worker = %id, error = %e, "job queue: claiming a job");
+                    }
+                    tokio::time::sleep(backoff).await;
+                    backoff = (backoff * 2).min(UNREACHABLE_BACKOFF.max(self.cfg.poll));
+                }
+            }
+        }
+    }
+
+    /// Runs the job a claim returned, or, with none, helps another worker's evaluation or
+    /// waits to be woken (or the poll interval).
+    async fn run_or_wait(self: &Arc<Self>, id: &WorkerId, claimed: Option<JobRow>) {
+        match claimed {
+            Some(job) => {
+                let lease = Lease {
+                    job_id: job.id,
+                    owner: id.clone(),
+                };
+                self.execute(job, lease).await
+            }
+            None if self.help(id).await => {}
+            None => {
+                tokio::select! {
+                    _ = self.wake.notified() => {}
+                    _ = tokio::time::sleep(self.cfg.poll) => {}
                 }
             }
         }
@@ -761,20 +820,23 @@ async fn keep_renewing<F, Fut>(
             _ = done.cancelled() => return,
             _ = tokio::time::sleep(terms.duration / 3) => {}
         }
-        match renew().await {
-            Ok(stop) => {
+        // A renewal that hangs (the database's host unreachable, TCP retransmitting) counts as
+        // failed after a third of the term, so a partitioned worker gives up in time.
+        let failure = match tokio::time::timeout(terms.duration / 3, renew()).await {
+            Ok(Ok(stop)) => {
                 last_held = tokio::time::Instant::now();
                 on(Renewal::Held { stop });
+                continue;
             }
-            Err(StoreError::LeaseLost { .. } | StoreError::ChunkLost { .. }) => {
+            Ok(Err(StoreError::LeaseLost { .. } | StoreError::ChunkLost { .. })) => {
                 return on(Renewal::Lost);
             }
-            Err(e) => {
-                tracing::warn!(lease = %what, error = %e, "renewing a lease");
-                if last_held.elapsed() >= terms.duration {
-                    return on(Renewal::Lost);
-                }
-            }
+            Ok(Err(e)) => e.to_string(),
+            Err(_) => "no answer from the database".to_string(),
+        };
+        tracing::warn!(lease = %what, error = %failure, "renewing a lease");
+        if last_held.elapsed() >= terms.duration {
+            return on(Renewal::Lost);
         }
     }
 }

@@ -20,7 +20,8 @@ use super::{
 };
 use cptrl_learn::eval::{EpisodeJob, EvalConfig, Rollout, rollout};
 use cptrl_learn::experiment::{self, eval_path};
-use cptrl_learn::train::{ppo, stage2};
+use cptrl_learn::train::checkpoint::CheckpointStore;
+use cptrl_learn::train::{TrainError, ppo, stage2};
 use cptrl_policy::Head;
 use cptrl_policy::Policy;
 use cptrl_sim::EpisodeOutcome;
@@ -59,11 +60,20 @@ impl Ctx {
         self.handle.block_on(f)
     }
 
-    fn checkpoint_path(&self, what: &str) -> PathBuf {
-        self.queue
-            .cfg
-            .work_dir
-            .join(format!("job-{}.{what}.json", self.job.id))
+    /// The job's checkpoint `what` (`stage2`, `ppo`), kept in the database.
+    fn checkpoint(&self, what: &'static str) -> JobCheckpoint {
+        JobCheckpoint {
+            store: self.queue.library.store().clone(),
+            lease: self.lease.clone(),
+            name: what,
+            legacy: self
+                .queue
+                .cfg
+                .work_dir
+                .join(format!("job-{}.{what}.json", self.job.id)),
+            handle: self.handle.clone(),
+            control: Arc::clone(&self.control),
+        }
     }
 
     /// Reports `fraction` of the whole job; `force` bypasses the throttle (phase ends).
@@ -99,6 +109,53 @@ impl Ctx {
 
     fn stopped(&self) -> bool {
         self.control.stop.load(Ordering::SeqCst)
+    }
+}
+
+/// A job's checkpoint as an artefact row, written under the job's lease, so the job resumes on
+/// whichever machine claims it. A checkpoint file an earlier version left in the work folder is
+/// read when the database has none.
+struct JobCheckpoint {
+    store: cptrl_store::Store,
+    lease: Lease,
+    name: &'static str,
+    legacy: PathBuf,
+    handle: Handle,
+    control: Arc<Control>,
+}
+
+impl JobCheckpoint {
+    fn failed(&self, e: StoreError) -> TrainError {
+        if matches!(e, StoreError::LeaseLost { .. }) {
+            self.control.lose();
+        }
+        TrainError::CheckpointIo {
+            at: CheckpointStore::name(self),
+            source: Box::new(e),
+        }
+    }
+}
+
+impl CheckpointStore for JobCheckpoint {
+    fn load(&self) -> Result<Option<Vec<u8>>, TrainError> {
+        match self
+            .handle
+            .block_on(self.store.artefact(self.lease.job_id, self.name))
+        {
+            Ok(Some(bytes)) => Ok(Some(bytes)),
+            Ok(None) => self.legacy.load(),
+            Err(e) => Err(self.failed(e)),
+        }
+    }
+
+    fn save(&self, bytes: &[u8]) -> Result<(), TrainError> {
+        self.handle
+            .block_on(self.store.put_artefact(&self.lease, self.name, bytes))
+            .map_err(|e| self.failed(e))
+    }
+
+    fn name(&self) -> String {
+        format!("job {} {}", self.lease.job_id, self.name)
     }
 }
 
@@ -259,9 +316,9 @@ pub(super) fn help(
 fn retrain(ctx: &mut Ctx, s: &Stage2Spec) -> Result<Value, JobError> {
     const TRAIN_SHARE: f64 = 0.8;
     let parent = load(ctx, &s.policy)?;
-    let path = ctx.checkpoint_path("stage2");
+    let checkpoint = ctx.checkpoint("stage2");
     let control = Arc::clone(&ctx.control);
-    let run = stage2::run(&parent, &s.stage2, Some(&path), &control.stop, |p| {
+    let run = stage2::run(&parent, &s.stage2, Some(&checkpoint), &control.stop, |p| {
         let detail = ProgressDetail {
             phase: "stage2".into(),
             done: p.update,
@@ -289,9 +346,9 @@ fn retrain(ctx: &mut Ctx, s: &Stage2Spec) -> Result<Value, JobError> {
 }
 
 fn train(ctx: &mut Ctx, s: &TrainSpec) -> Result<Value, JobError> {
-    let path = ctx.checkpoint_path("ppo");
+    let checkpoint = ctx.checkpoint("ppo");
     let control = Arc::clone(&ctx.control);
-    let run = ppo::train(&s.ppo, Some(&path), 5, &control.stop, |p| {
+    let run = ppo::train(&s.ppo, Some(&checkpoint), 5, &control.stop, |p| {
         let detail = ProgressDetail {
             phase: "train".into(),
             done: p.update,

@@ -29,7 +29,6 @@ pub const TRAINER_BUILT: bool = cfg!(feature = "stage1");
 /// A build without burn: the same entry points, each refusing with [`TrainError::NoTrainer`].
 #[cfg(not(feature = "stage1"))]
 mod without_trainer {
-    use std::path::Path;
     use std::sync::atomic::AtomicBool;
 
     use super::{Checkpoint, PpoConfig, Progress};
@@ -37,7 +36,7 @@ mod without_trainer {
 
     pub fn train(
         _cfg: &PpoConfig,
-        _checkpoint: Option<&Path>,
+        _checkpoint: Option<&dyn crate::train::checkpoint::CheckpointStore>,
         _checkpoint_every: u64,
         _cancel: &AtomicBool,
         _on_update: impl FnMut(&Progress<'_>),

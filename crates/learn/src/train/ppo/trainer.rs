@@ -1,6 +1,5 @@
 //! The PPO trainer on burn's network (cargo feature `stage1`).
 
-use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
@@ -18,6 +17,7 @@ use rand_chacha::ChaCha8Rng;
 use super::loss::{gae, normalise, ppo_loss};
 use crate::eval::{EvalConfig, evaluate};
 use crate::train::TrainError;
+use crate::train::checkpoint::{self, CheckpointStore};
 use crate::train::net::Net;
 use cptrl_policy::build::{CnnSpec, CnnWeights, HeadStyle, to_onnx};
 use cptrl_policy::contract::standard_metadata;
@@ -69,7 +69,7 @@ pub fn export(
 /// every update. Cancellation stops after the current update, checkpointed.
 pub fn train(
     cfg: &PpoConfig,
-    checkpoint: Option<&Path>,
+    checkpoint: Option<&dyn CheckpointStore>,
     checkpoint_every: u64,
     cancel: &AtomicBool,
     mut on_update: impl FnMut(&Progress<'_>),
@@ -185,7 +185,7 @@ pub fn train(
         if let Some(p) = checkpoint
             && (run.update % checkpoint_every.max(1) == 0 || last_update)
         {
-            save_checkpoint(p, &run)?;
+            checkpoint::write(p, &run)?;
         }
         on_update(&Progress {
             update: run.update,
@@ -201,10 +201,11 @@ pub fn train(
 /// between sessions), or a fresh one; a checkpoint of other settings is refused.
 fn open_run(
     cfg: &PpoConfig,
-    checkpoint: Option<&Path>,
+    checkpoint: Option<&dyn CheckpointStore>,
     spec: &CnnSpec,
 ) -> Result<Checkpoint, TrainError> {
-    let Some(p) = checkpoint.filter(|p| p.exists()) else {
+    let stored: Option<Checkpoint> = checkpoint.map(checkpoint::read).transpose()?.flatten();
+    let Some(c) = stored else {
         return Ok(Checkpoint {
             config: cfg.clone(),
             weights: CnnWeights::random(spec, cfg.seed),
@@ -214,15 +215,6 @@ fn open_run(
             curve: vec![],
         });
     };
-    let bytes = std::fs::read(p).map_err(|source| TrainError::CheckpointIo {
-        path: p.to_owned(),
-        source,
-    })?;
-    let c: Checkpoint =
-        serde_json::from_slice(&bytes).map_err(|source| TrainError::CheckpointFormat {
-            path: p.to_owned(),
-            source,
-        })?;
     let norm = |c: &PpoConfig| PpoConfig {
         total_steps: 0,
         stop_at_steps: None,
@@ -414,14 +406,6 @@ fn held_out_evaluation(
     point.eval_mean_reward = Some(s.rewards.mean.mean);
     point.eval_success_rate = Some(s.behaviour.success);
     Ok(())
-}
-
-fn save_checkpoint(path: &Path, run: &Checkpoint) -> Result<(), TrainError> {
-    let json = serde_json::to_vec(run).expect("checkpoint serialises");
-    crate::fsio::write_atomic(path, &json).map_err(|source| TrainError::CheckpointIo {
-        path: path.to_owned(),
-        source,
-    })
 }
 
 /// The Stage 1 policy file of a finished (or interrupted) run.

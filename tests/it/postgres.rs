@@ -1,0 +1,137 @@
+//! The service on PostgreSQL: API replicas and worker processes on one server database, as on
+//! several machines. Each test makes a fresh database on the server named by
+//! `CPTRL_TEST_POSTGRES` (an admin URL); without one the tests are skipped, unless
+//! `CPTRL_REQUIRE_POSTGRES` is set (CI sets both). The truth for every stored episode is the
+//! same job run by one server on a SQLite file.
+
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+use sqlx::Connection;
+
+use cptrl::policy::build::HeadStyle;
+
+use crate::fixtures::{Naming, tiny_model};
+use crate::roles::{Proc, episodes, evaluation, kill, policy, sse_data, wait_for, worker_pid};
+use crate::serve::{post_json, serve_process, serve_process_with, worker_process_with};
+use crate::service::{TOKEN, request, scratch};
+
+/// A new, empty database on the test server, or `None` when no server is configured.
+pub fn fresh_postgres(name: &str) -> Option<String> {
+    let admin = match std::env::var("CPTRL_TEST_POSTGRES") {
+        Ok(url) if !url.is_empty() => url,
+        _ if std::env::var_os("CPTRL_REQUIRE_POSTGRES").is_some() => {
+            panic!("CPTRL_REQUIRE_POSTGRES is set but CPTRL_TEST_POSTGRES names no server")
+        }
+        _ => {
+            eprintln!("skipped: CPTRL_TEST_POSTGRES names no PostgreSQL server");
+            return None;
+        }
+    };
+    let unique = format!("cptrl_it_{name}_{}", std::process::id());
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let mut conn = sqlx::PgConnection::connect(&admin).await.unwrap();
+        for statement in [
+            format!("DROP DATABASE IF EXISTS {unique} WITH (FORCE)"),
+            format!("CREATE DATABASE {unique}"),
+        ] {
+            sqlx::query(&statement).execute(&mut conn).await.unwrap();
+        }
+    });
+    let mut url = url::Url::parse(&admin).unwrap();
+    url.set_path(&unique);
+    Some(url.to_string())
+}
+
+/// The episodes one server on a SQLite file stores for `spec`.
+fn reference_episodes(spec: &Value) -> Value {
+    let dir = scratch("pg-reference");
+    let (server, addr) = serve_process(&dir);
+    let server = Proc(server);
+    let id = post_json(addr, "/v1/jobs", spec)["id"].as_i64().unwrap();
+    wait_for(addr, id, "the reference run", |j| {
+        j["status"] == "succeeded"
+    });
+    let e = episodes(addr, id);
+    kill(server);
+    e
+}
+
+#[test]
+fn replicas_and_workers_on_postgres_share_jobs_take_over_a_killed_worker_and_follow_changes() {
+    let Some(db) = fresh_postgres("replicas") else {
+        return;
+    };
+    let dir = scratch("pg-replicas");
+    let on_db = ["--db", db.as_str()];
+    let (a, addr_a) = serve_process_with(&dir, &[&["--workers", "0"][..], &on_db].concat());
+    let a = Proc(a);
+    let (b, addr_b) = serve_process_with(&dir, &[&["--workers", "0"][..], &on_db].concat());
+    let b = Proc(b);
+    let first = Proc(worker_process_with(&dir, &on_db).0);
+
+    // Queued through a, run by the worker, followed to its end through b's event stream.
+    let spec = evaluation(&policy(addr_a), 400);
+    let id = post_json(addr_a, "/v1/jobs", &spec)["id"].as_i64().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = tx.send(request(addr_b, "GET", &format!("/v1/jobs/{id}/events"), &[], b"").text());
+    });
+    // Killed (SIGKILL) with part of the evaluation committed: a second worker takes the job
+    // over once the lease runs out on the server's clock, and finishes it.
+    let running = wait_for(addr_b, id, "a quarter done", |j| {
+        j["progress"].as_f64().unwrap() > 0.25
+    });
+    assert_eq!(worker_pid(&running), first.id());
+    kill(first);
+    let second = Proc(worker_process_with(&dir, &on_db).0);
+    let done = wait_for(addr_b, id, "taken over", |j| j["status"] == "succeeded");
+    assert_eq!(worker_pid(&done), second.id(), "{done}");
+    assert_eq!(done["attempts"], 2, "{done}");
+    let body = rx
+        .recv_timeout(Duration::from_secs(120))
+        .expect("b's stream ends when the job does");
+    let events = sse_data(&body);
+    assert_eq!(events.last().unwrap()["status"], "succeeded", "{body}");
+    assert!(events.iter().any(|e| e["status"] == "running"), "{body}");
+    // Nothing lost, nothing twice: the episodes one SQLite server stores, bit for bit.
+    assert_eq!(episodes(addr_a, id), reference_episodes(&spec));
+
+    // A policy acted on through b and deleted through a: b stops serving it (the deletion is
+    // announced to b's feed by NOTIFY).
+    let bytes = tiny_model(99, Naming::PyTorch, HeadStyle::MatMulAdd);
+    let auth = format!("Bearer {TOKEN}");
+    let headers = [
+        ("Authorization", auth.as_str()),
+        ("Content-Type", "application/octet-stream"),
+    ];
+    let up = request(addr_a, "POST", "/v1/policies?name=other", &headers, &bytes);
+    assert_eq!(up.status, 201, "{}", up.text());
+    let other = up.json()["id"].as_str().unwrap().to_owned();
+    let act = format!("/v1/policies/{other}/act");
+    let obs = serde_json::json!({ "observations": vec![vec![vec![0.5f32; 32]; 32]; 4], "mode": "greedy" });
+    let json_headers = [("Content-Type", "application/json")];
+    let body = obs.to_string();
+    assert_eq!(
+        request(addr_b, "POST", &act, &json_headers, body.as_bytes()).status,
+        200
+    );
+    let gone = request(
+        addr_a,
+        "DELETE",
+        &format!("/v1/policies/{other}"),
+        &headers[..1],
+        b"",
+    );
+    assert_eq!(gone.status, 204, "{}", gone.text());
+    let t = Instant::now();
+    while request(addr_b, "POST", &act, &json_headers, body.as_bytes()).status != 404 {
+        assert!(
+            t.elapsed() < Duration::from_secs(10),
+            "b still serves a deleted policy"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    drop((second, a, b));
+}
