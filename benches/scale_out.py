@@ -8,6 +8,7 @@ too. Episodes/s is the job's stored `started_ms`..`finished_ms`.
 
     cargo build --release --no-default-features
     python3 benches/scale_out.py --policy models/stage1-cpu.onnx --episodes 2000 --workers 1,2
+    python3 benches/scale_out.py --db postgres://postgres@127.0.0.1:5432/scale --threads 1
 """
 
 import argparse
@@ -52,6 +53,9 @@ def main():
     ap.add_argument("--episodes", type=int, default=2000)
     ap.add_argument("--workers", default="1,2", help="comma-separated worker-process counts")
     ap.add_argument("--chunk-episodes", type=int, default=64)
+    ap.add_argument("--db", default=None,
+                    help="the database: a postgres:// URL (an empty database) or a SQLite file; "
+                         "default: a fresh SQLite file in a temporary folder")
     ap.add_argument("--threads", type=int, default=None,
                     help="stepping threads per worker process (RAYON_NUM_THREADS); default: all cores, "
                          "as in production. 1 shows how the work splits when each process has its own core, "
@@ -61,7 +65,7 @@ def main():
     work = tempfile.mkdtemp(prefix="cptrl-scale-")
     os.makedirs(f"{work}/models")
     shutil.copy(args.policy, f"{work}/models/")
-    db = f"{work}/cptrl.db"
+    db = args.db or f"{work}/cptrl.db"
     common = ["--db", db, "--chunk-episodes", str(args.chunk_episodes), "--poll-ms", "100"]
     api, line = start(args.binary, ["serve", "--addr", "127.0.0.1:0", "--workers", "0",
                                     "--models", f"{work}/models", *common], "http://")

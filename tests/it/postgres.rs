@@ -4,17 +4,17 @@
 //! `CPTRL_REQUIRE_POSTGRES` is set (CI sets both). The truth for every stored episode is the
 //! same job run by one server on a SQLite file.
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use serde_json::Value;
 use sqlx::Connection;
 
-use cptrl::policy::build::HeadStyle;
-
-use crate::fixtures::{Naming, tiny_model};
-use crate::roles::{Proc, episodes, evaluation, kill, policy, sse_data, wait_for, worker_pid};
+use crate::roles::{
+    Proc, a_policy_deleted_through_one_replica_stops_being_served_by_another, episodes, evaluation,
+    kill, policy, sse_data, wait_for, worker_pid,
+};
 use crate::serve::{post_json, serve_process, serve_process_with, worker_process_with};
-use crate::service::{TOKEN, request, scratch};
+use crate::service::{request, scratch};
 
 /// A new, empty database on the test server, or `None` when no server is configured.
 pub fn fresh_postgres(name: &str) -> Option<String> {
@@ -100,38 +100,6 @@ fn replicas_and_workers_on_postgres_share_jobs_take_over_a_killed_worker_and_fol
 
     // A policy acted on through b and deleted through a: b stops serving it (the deletion is
     // announced to b's feed by NOTIFY).
-    let bytes = tiny_model(99, Naming::PyTorch, HeadStyle::MatMulAdd);
-    let auth = format!("Bearer {TOKEN}");
-    let headers = [
-        ("Authorization", auth.as_str()),
-        ("Content-Type", "application/octet-stream"),
-    ];
-    let up = request(addr_a, "POST", "/v1/policies?name=other", &headers, &bytes);
-    assert_eq!(up.status, 201, "{}", up.text());
-    let other = up.json()["id"].as_str().unwrap().to_owned();
-    let act = format!("/v1/policies/{other}/act");
-    let obs = serde_json::json!({ "observations": vec![vec![vec![0.5f32; 32]; 32]; 4], "mode": "greedy" });
-    let json_headers = [("Content-Type", "application/json")];
-    let body = obs.to_string();
-    assert_eq!(
-        request(addr_b, "POST", &act, &json_headers, body.as_bytes()).status,
-        200
-    );
-    let gone = request(
-        addr_a,
-        "DELETE",
-        &format!("/v1/policies/{other}"),
-        &headers[..1],
-        b"",
-    );
-    assert_eq!(gone.status, 204, "{}", gone.text());
-    let t = Instant::now();
-    while request(addr_b, "POST", &act, &json_headers, body.as_bytes()).status != 404 {
-        assert!(
-            t.elapsed() < Duration::from_secs(10),
-            "b still serves a deleted policy"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    a_policy_deleted_through_one_replica_stops_being_served_by_another(addr_a, addr_b);
     drop((second, a, b));
 }

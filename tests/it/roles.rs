@@ -248,39 +248,7 @@ fn replicas_follow_jobs_run_elsewhere_and_forget_policies_deleted_elsewhere() {
     );
 
     // A policy loaded by b (acted on), then deleted through a: b stops serving it.
-    let bytes = tiny_model(99, Naming::PyTorch, HeadStyle::MatMulAdd);
-    let auth = format!("Bearer {TOKEN}");
-    let headers = [
-        ("Authorization", auth.as_str()),
-        ("Content-Type", "application/octet-stream"),
-    ];
-    let up = request(addr_a, "POST", "/v1/policies?name=other", &headers, &bytes);
-    assert_eq!(up.status, 201, "{}", up.text());
-    let other = up.json()["id"].as_str().unwrap().to_owned();
-    let act = format!("/v1/policies/{other}/act");
-    let obs = json!({ "observations": vec![vec![vec![0.5f32; 32]; 32]; 4], "mode": "greedy" });
-    let json_headers = [("Content-Type", "application/json")];
-    let body = obs.to_string();
-    assert_eq!(
-        request(addr_b, "POST", &act, &json_headers, body.as_bytes()).status,
-        200
-    );
-    let gone = request(
-        addr_a,
-        "DELETE",
-        &format!("/v1/policies/{other}"),
-        &headers[..1],
-        b"",
-    );
-    assert_eq!(gone.status, 204, "{}", gone.text());
-    let t = Instant::now();
-    while request(addr_b, "POST", &act, &json_headers, body.as_bytes()).status != 404 {
-        assert!(
-            t.elapsed() < Duration::from_secs(10),
-            "b still serves a deleted policy"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    a_policy_deleted_through_one_replica_stops_being_served_by_another(addr_a, addr_b);
     drop((worker, a, b));
 }
 
@@ -338,4 +306,45 @@ fn a_worker_paused_past_its_lease_comes_back_to_find_every_write_refused() {
     assert_eq!(resumed.as_array().unwrap().len(), 300);
     assert_eq!(resumed, fresh);
     drop((first, second, api));
+}
+
+/// Uploads a policy through `a`, acts on it through `b` (so `b` loads it), deletes it through
+/// `a`, and waits (at most 10 s) for `b` to answer 404 for it.
+pub(crate) fn a_policy_deleted_through_one_replica_stops_being_served_by_another(
+    addr_a: SocketAddr,
+    addr_b: SocketAddr,
+) {
+    let bytes = tiny_model(99, Naming::PyTorch, HeadStyle::MatMulAdd);
+    let auth = format!("Bearer {TOKEN}");
+    let headers = [
+        ("Authorization", auth.as_str()),
+        ("Content-Type", "application/octet-stream"),
+    ];
+    let up = request(addr_a, "POST", "/v1/policies?name=other", &headers, &bytes);
+    assert_eq!(up.status, 201, "{}", up.text());
+    let other = up.json()["id"].as_str().unwrap().to_owned();
+    let act = format!("/v1/policies/{other}/act");
+    let obs = json!({ "observations": vec![vec![vec![0.5f32; 32]; 32]; 4], "mode": "greedy" });
+    let json_headers = [("Content-Type", "application/json")];
+    let body = obs.to_string();
+    assert_eq!(
+        request(addr_b, "POST", &act, &json_headers, body.as_bytes()).status,
+        200
+    );
+    let gone = request(
+        addr_a,
+        "DELETE",
+        &format!("/v1/policies/{other}"),
+        &headers[..1],
+        b"",
+    );
+    assert_eq!(gone.status, 204, "{}", gone.text());
+    let t = Instant::now();
+    while request(addr_b, "POST", &act, &json_headers, body.as_bytes()).status != 404 {
+        assert!(
+            t.elapsed() < Duration::from_secs(10),
+            "b still serves a deleted policy"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }

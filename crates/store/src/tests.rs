@@ -127,11 +127,15 @@ fn episode(k: u64) -> EpisodeOutcome {
 
 /// A policy row for evaluations to point at (its bytes are never read here).
 async fn policy(store: &Store) -> String {
-    let id = "ab".repeat(32);
+    insert_policy_named(store, "test").await.0.id
+}
+
+/// Inserts the one test policy under `name`: the stored row, and whether it is new.
+async fn insert_policy_named(store: &Store, name: &str) -> (PolicyRow, bool) {
     store
         .insert_policy(&NewPolicy {
-            id: &id,
-            name: "test",
+            id: &"ab".repeat(32),
+            name,
             onnx: b"onnx",
             stage: "stage1",
             objective: None,
@@ -140,8 +144,7 @@ async fn policy(store: &Store) -> String {
             info: "{}",
         })
         .await
-        .unwrap();
-    id
+        .unwrap()
 }
 
 on_both_backends! {
@@ -418,19 +421,7 @@ async fn policies_aliases_and_idempotency_keys_behave_alike(backend: Backend) {
     let db = fresh(backend, "policies").await;
     let store = Store::connect(&db).await.unwrap();
     let id = policy(&store).await;
-    let (again, new) = store
-        .insert_policy(&NewPolicy {
-            id: &id,
-            name: "renamed",
-            onnx: b"onnx",
-            stage: "stage1",
-            objective: None,
-            parent_id: None,
-            job_id: None,
-            info: "{}",
-        })
-        .await
-        .unwrap();
+    let (again, new) = insert_policy_named(&store, "renamed").await;
     assert_eq!((again.name.as_str(), new), ("test", false));
     assert_eq!(store.policy_onnx(&id).await.unwrap().as_deref(), Some(&b"onnx"[..]));
     let listed = store
