@@ -350,7 +350,8 @@ impl Store {
         })
     }
 
-    /// Ends a running job the lease holds: succeeded (progress 1), failed or cancelled.
+    /// Ends a running job the lease holds: succeeded (progress 1), failed or cancelled. Its
+    /// artefacts (checkpoints, kept for a resume that can no longer come) go with it.
     pub async fn finish_job(
         &self,
         lease: &Lease,
@@ -358,7 +359,8 @@ impl Store {
         result: Option<&str>,
         error: Option<&str>,
     ) -> Result<JobRow> {
-        sql(format!(
+        let mut tx = self.db.begin().await?;
+        let finished = sql(format!(
             "UPDATE jobs SET status = ?1, result = ?2, error = ?3, finished_ms = {NOW_MS},
                  progress = CASE WHEN ?1 = 'succeeded' THEN 1.0 ELSE progress END
              WHERE id = ?4 AND lease_owner = ?5 AND status = 'running' RETURNING *"
@@ -368,11 +370,17 @@ impl Store {
         .bind(error)
         .bind(lease.job_id)
         .bind(lease.owner.as_str())
-        .fetch_optional(&self.db)
+        .fetch_optional(&mut tx)
         .await?
         .ok_or(StoreError::LeaseLost {
             job_id: lease.job_id,
-        })
+        })?;
+        sql("DELETE FROM artefacts WHERE job_id = ?")
+            .bind(lease.job_id)
+            .execute(&mut tx)
+            .await?;
+        tx.commit().await?;
+        Ok(finished)
     }
 
     /// Opens a transaction whose first statement proves the lease is still held (and

@@ -281,6 +281,8 @@ async fn a_worker_that_lost_its_lease_is_refused_every_write(backend: Backend) {
         (done.status, done.progress, done.lease_owner.as_deref()),
         (JobStatus::Succeeded, 1.0, Some("b"))
     );
+    // A finished job keeps no checkpoint: nothing will resume it.
+    assert_eq!(store.artefact(id, "stage2").await.unwrap(), None);
     assert_eq!(
         store.episodes(evaluation.id).await.unwrap(),
         (0..4).map(episode).collect::<Vec<_>>()
