@@ -16,7 +16,14 @@ COPY migrations ./migrations
 COPY static ./static
 RUN cargo build --release --locked --bin cptrl $FEATURES
 
+# onnxruntime's shared library from PyPI's wheel (no Python in the image): `--engine auto`
+# finds it through ORT_DYLIB_PATH and runs every model on it.
+FROM python:3.11-slim-bookworm AS onnxruntime
+RUN pip install --no-cache-dir --no-deps onnxruntime==1.32.0 \
+ && cp /usr/local/lib/python3.11/site-packages/onnxruntime/capi/libonnxruntime.so.1.32.0 /libonnxruntime.so
+
 FROM debian:bookworm-slim
+COPY --from=onnxruntime /libonnxruntime.so /usr/local/lib/cptrl/libonnxruntime.so
 RUN useradd --system --uid 10001 --home /var/lib/cptrl --create-home cptrl
 COPY --from=build /src/target/release/cptrl /usr/local/bin/cptrl
 COPY models /usr/share/cptrl/models
@@ -24,7 +31,8 @@ USER cptrl
 WORKDIR /var/lib/cptrl
 # A public address needs a token: run with `-e CPTRL_TOKEN=…` (the service refuses to start
 # without one) and keep the database on a volume: `-v cptrl:/var/lib/cptrl`.
-ENV CPTRL_ADDR=0.0.0.0:8080 CPTRL_MODELS=/usr/share/cptrl/models CPTRL_DB=/var/lib/cptrl/cptrl.db
+ENV CPTRL_ADDR=0.0.0.0:8080 CPTRL_MODELS=/usr/share/cptrl/models CPTRL_DB=/var/lib/cptrl/cptrl.db \
+    ORT_DYLIB_PATH=/usr/local/lib/cptrl/libonnxruntime.so
 VOLUME /var/lib/cptrl
 EXPOSE 8080
 HEALTHCHECK --interval=30s --timeout=5s --start-period=30s CMD ["cptrl", "healthcheck"]

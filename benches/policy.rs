@@ -56,7 +56,6 @@ fn policy(c: &mut Criterion) {
             b.iter(|| policy.engine.run(black_box(&obs), batch).unwrap())
         });
     }
-    #[cfg(feature = "ort")]
     if std::env::var_os("ORT_DYLIB_PATH").is_some() {
         let bytes = prost::Message::encode_to_vec(&policy.file.proto);
         let ort =

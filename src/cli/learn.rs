@@ -106,8 +106,9 @@ pub(super) struct Stage2Args {
     checkpoint: Option<PathBuf>,
     #[arg(long, default_value_t = 10)]
     checkpoint_every: u64,
-    /// Inference engine: tract, or ort (needs the `ort` feature and ORT_DYLIB_PATH).
-    #[arg(long, env = "CPTRL_ENGINE", default_value = "tract")]
+    /// Inference engine: auto (onnxruntime where its library loads, else direct where the
+    /// graph is its family, else tract), tract, direct or ort.
+    #[arg(long, env = "CPTRL_ENGINE", default_value = "auto")]
     engine: EngineKind,
     /// Writes the learning curve (one JSON object per update) here.
     #[arg(long)]
@@ -131,8 +132,9 @@ pub(super) struct EvaluateArgs {
     /// Writes every episode outcome as a JSON line.
     #[arg(long)]
     episodes_out: Option<PathBuf>,
-    /// Inference engine: tract, or ort (needs the `ort` feature and ORT_DYLIB_PATH).
-    #[arg(long, env = "CPTRL_ENGINE", default_value = "tract")]
+    /// Inference engine: auto (onnxruntime where its library loads, else direct where the
+    /// graph is its family, else tract), tract, direct or ort.
+    #[arg(long, env = "CPTRL_ENGINE", default_value = "auto")]
     engine: EngineKind,
 }
 
@@ -148,7 +150,20 @@ fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
 pub(super) fn policy_inspect(path: &std::path::Path) -> Result<()> {
     let bytes = cptrl_policy::read_model_file(path)?;
     // Loading validates the whole contract, one inference on a zero observation included.
-    let f = Policy::from_bytes(&bytes)?.file;
+    let policy = Policy::from_bytes(&bytes)?;
+    // What each engine says of this model: which would run it, or why not.
+    let engines: serde_json::Map<String, serde_json::Value> =
+        [EngineKind::Ort, EngineKind::Direct, EngineKind::Tract]
+            .into_iter()
+            .map(|kind| {
+                let verdict = match cptrl_policy::engine(kind, &policy.file, &bytes) {
+                    Ok(_) => "runs it".to_string(),
+                    Err(e) => e.to_string(),
+                };
+                (kind.name().to_string(), verdict.into())
+            })
+            .collect();
+    let (engine, f) = (policy.engine.name(), policy.file);
     println!(
         "{}",
         serde_json::to_string_pretty(&serde_json::json!({
@@ -161,6 +176,8 @@ pub(super) fn policy_inspect(path: &std::path::Path) -> Result<()> {
             "scenario_from_metadata": f.scenario_from_metadata,
             "scenario": f.scenario,
             "lineage": f.lineage,
+            "engine": engine,
+            "engines": engines,
         }))?
     );
     Ok(())

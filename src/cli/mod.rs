@@ -2,6 +2,7 @@
 //! The learning commands (policy, train, stage2, evaluate, reproduce) live in [`learn`].
 
 mod bench_act;
+mod bench_engine;
 mod learn;
 mod ops;
 

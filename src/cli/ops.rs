@@ -3,7 +3,7 @@
 
 use std::io::{BufRead, BufReader, Write};
 use std::net::{SocketAddr, TcpStream};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
@@ -23,7 +23,7 @@ pub struct QueueArgs {
     /// jobs for the workers of other processes on the same database.
     #[arg(long, env = "CPTRL_WORKERS")]
     workers: Option<usize>,
-    #[arg(long, env = "CPTRL_ENGINE", default_value = "tract")]
+    #[arg(long, env = "CPTRL_ENGINE", default_value = "auto")]
     engine: EngineKind,
     /// Episodes an evaluation job commits at a time: at most this much work is lost to a crash.
     #[arg(long, env = "CPTRL_CHUNK_EPISODES", default_value_t = 256, value_parser = clap::value_parser!(u64).range(1..=100_000))]
@@ -242,8 +242,28 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 10.0)]
         seconds: f64,
         /// The engine of the bare-engine reference: the one the server runs.
-        #[arg(long, env = "CPTRL_ENGINE", default_value = "tract")]
+        #[arg(long, env = "CPTRL_ENGINE", default_value = "auto")]
         engine: EngineKind,
+    },
+    /// Times each inference engine on one model at each batch size, beside PyPI onnxruntime
+    /// run from Python on the same file in the same run (`benches/onnxruntime_reference.py`),
+    /// one JSON line per engine and batch with its ratio to that reference.
+    Engine {
+        /// `paper` (the paper's network, random weights), `cpu` (the shipped Stage 1 model) or
+        /// an ONNX file.
+        #[arg(long, default_value = "paper")]
+        model: String,
+        /// Comma-separated batch sizes.
+        #[arg(long, default_value = "1,64", value_delimiter = ',')]
+        batch: Vec<usize>,
+        /// Comma-separated engines: tract, direct, ort.
+        #[arg(long, default_value = "tract,direct,ort", value_delimiter = ',')]
+        engines: Vec<EngineKind>,
+        #[arg(long, default_value_t = 3.0)]
+        seconds: f64,
+        /// The reference script (python3 with onnxruntime and numpy); `none` skips it.
+        #[arg(long, default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/benches/onnxruntime_reference.py"))]
+        reference: String,
     },
     /// Steps ENVS CrowdSim environments in lockstep (rendering included, uniform random
     /// actions, autoreset) in this process: the Rust rate the Python vector env is compared to
@@ -282,6 +302,19 @@ pub(super) fn bench(cmd: BenchCommand) -> Result<()> {
             concurrency: &concurrency,
             seconds,
             engine,
+        }),
+        BenchCommand::Engine {
+            model,
+            batch,
+            engines,
+            seconds,
+            reference,
+        } => super::bench_engine::run(super::bench_engine::EngineBench {
+            model: &model,
+            batches: &batch,
+            engines: &engines,
+            seconds,
+            reference: (reference != "none").then(|| Path::new(&reference)),
         }),
         BenchCommand::Env {
             envs,

@@ -3,7 +3,7 @@
 
 use cptrl::policy::build::HeadStyle;
 use cptrl::policy::contract::{DEFAULT_MAX_BYTES, META_SCENARIO, ModelFile, set_meta};
-use cptrl::policy::{Lineage, Policy, PolicyError};
+use cptrl::policy::{EngineKind, Lineage, Policy, PolicyError};
 use cptrl::risk::Objective;
 use proptest::prelude::*;
 use prost::Message;
@@ -25,30 +25,165 @@ fn close(a: &[f32], b: &[f32], tol: f32) -> bool {
             .all(|(x, y)| (x - y).abs() <= tol * (1.0 + y.abs()))
 }
 
+/// The engines this machine runs: tract and direct always, onnxruntime where its library
+/// loads. `CPTRL_REQUIRE_ORT` (set by `.ci/run`) makes a missing onnxruntime a failure.
+fn engines() -> Vec<EngineKind> {
+    let mut kinds = vec![EngineKind::Tract, EngineKind::Direct];
+    match cptrl::policy::ort_engine::environment() {
+        Ok(_) => kinds.push(EngineKind::Ort),
+        Err(e) if std::env::var_os("CPTRL_REQUIRE_ORT").is_some() => {
+            panic!("CPTRL_REQUIRE_ORT is set and {e}")
+        }
+        Err(e) => eprintln!("onnxruntime not tested: {e}"),
+    }
+    kinds
+}
+
 #[test]
-fn tract_agrees_with_the_reference_forward_pass_in_every_export_style() {
+fn every_engine_agrees_with_the_reference_forward_pass_in_every_export_style() {
     let weights = tiny_weights(3);
     let obs = random_obs(5, 1);
-    for naming in [Naming::Cptrl, Naming::PyTorch] {
-        for head in [HeadStyle::Gemm, HeadStyle::MatMulAdd] {
-            let policy = Policy::from_bytes(&tiny_model(3, naming, head)).unwrap();
-            let out = policy.engine.run(&obs, 5).unwrap();
-            for k in 0..5 {
-                let (logits, value, features) = weights.forward(&obs[k * 4096..(k + 1) * 4096]);
+    for kind in engines() {
+        for naming in [Naming::Cptrl, Naming::PyTorch] {
+            for head in [HeadStyle::Gemm, HeadStyle::MatMulAdd] {
+                let bytes = tiny_model(3, naming, head);
+                let policy = Policy::from_bytes_with(&bytes, kind).unwrap();
+                assert_eq!(policy.engine.name(), kind.name());
+                let out = policy.engine.run(&obs, 5).unwrap();
+                for k in 0..5 {
+                    let (logits, value, features) = weights.forward(&obs[k * 4096..(k + 1) * 4096]);
+                    let at = format!("{kind:?} {naming:?} {head:?}");
+                    assert!(
+                        close(&out.logits[k * 33..(k + 1) * 33], &logits, 1e-4),
+                        "{at}"
+                    );
+                    assert!((out.value[k] - value).abs() < 1e-4, "{at}");
+                    assert!(
+                        close(&out.features[k * 32..(k + 1) * 32], &features, 1e-4),
+                        "{at}"
+                    );
+                }
+                // The head applied outside the graph gives the graph's logits.
                 assert!(
-                    close(&out.logits[k * 33..(k + 1) * 33], &logits, 1e-4),
-                    "{naming:?} {head:?} logits"
+                    close(&policy.head.logits(&out.features), &out.logits, 1e-5),
+                    "{kind:?} {naming:?} {head:?} head"
                 );
-                assert!((out.value[k] - value).abs() < 1e-4);
-                assert!(close(&out.features[k * 32..(k + 1) * 32], &features, 1e-4));
             }
-            // The head applied outside the graph gives the graph's logits.
-            assert!(
-                close(&policy.head.logits(&out.features), &out.logits, 1e-5),
-                "{naming:?} {head:?} head"
-            );
         }
     }
+}
+
+/// The paper's network with random weights, as bytes.
+fn paper_model(seed: u64) -> Vec<u8> {
+    use cptrl::policy::build::{CnnSpec, CnnWeights, to_onnx};
+    use cptrl::policy::contract::standard_metadata;
+    to_onnx(
+        &CnnWeights::random(&CnnSpec::paper(), seed),
+        HeadStyle::Gemm,
+        &standard_metadata(&cptrl::sim::ScenarioConfig::default(), &Lineage::default()),
+    )
+    .encode_to_vec()
+}
+
+/// An observation's outputs from the direct engine are the same bits whatever batch it comes
+/// in and wherever in it: the evaluation chunks of different workers then give the same
+/// episodes. Batch 1 splits the convolutions over threads, larger batches do not, so this also
+/// holds the two paths to each other. (tract is batch-invariant too: it runs one plan per
+/// observation.)
+#[test]
+fn the_direct_engine_gives_an_observation_the_same_bits_in_any_batch() {
+    let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+    for (bytes, len) in [
+        (
+            tiny_model(5, Naming::PyTorch, HeadStyle::MatMulAdd),
+            4 * 32 * 32,
+        ),
+        (paper_model(5), 4 * 126 * 126),
+    ] {
+        let policy = Policy::from_bytes_with(&bytes, EngineKind::Direct).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        let obs: Vec<f32> = (0..19 * len).map(|_| rng.random::<f32>()).collect();
+        let one: Vec<_> = (0..19)
+            .map(|i| policy.engine.run(&obs[i * len..(i + 1) * len], 1).unwrap())
+            .collect();
+        for (start, n) in [(0, 19), (3, 2), (7, 9), (18, 1)] {
+            let out = policy
+                .engine
+                .run(&obs[start * len..(start + n) * len], n)
+                .unwrap();
+            let (a, f) = (one[0].logits.len(), one[0].features.len());
+            for (k, single) in one[start..start + n].iter().enumerate() {
+                assert_eq!(bits(&out.logits[k * a..(k + 1) * a]), bits(&single.logits));
+                assert_eq!(out.value[k].to_bits(), single.value[0].to_bits());
+                assert_eq!(
+                    bits(&out.features[k * f..(k + 1) * f]),
+                    bits(&single.features)
+                );
+            }
+        }
+    }
+}
+
+/// The paper network on every engine, against tract at batch 1 and 64 to 1e-4.
+#[test]
+fn every_engine_agrees_with_tract_on_the_paper_network() {
+    let bytes = paper_model(21);
+    let tract = Policy::from_bytes_with(&bytes, EngineKind::Tract).unwrap();
+    let len = 4 * 126 * 126;
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let obs: Vec<f32> = (0..64 * len).map(|_| rng.random::<f32>()).collect();
+    let want = tract.engine.run(&obs, 64).unwrap();
+    for kind in engines() {
+        let policy = Policy::from_bytes_with(&bytes, kind).unwrap();
+        assert!(
+            cptrl::policy::outputs_agree(&policy.engine.run(&obs, 64).unwrap(), &want),
+            "{kind:?} at batch 64"
+        );
+        let first = policy.engine.run(&obs[..len], 1).unwrap();
+        assert!(
+            close(&first.logits, &want.logits[..33], 1e-4),
+            "{kind:?} at batch 1"
+        );
+    }
+}
+
+/// A graph outside the direct engine's family (here, an input scaling before the first
+/// convolution) is refused by it with the reason, and `auto` runs it on another engine.
+#[test]
+fn a_graph_outside_the_direct_family_runs_on_another_engine() {
+    let mut proto = tiny_proto(4);
+    let g = graph(&mut proto);
+    g.initializer.push(pb::TensorProto {
+        name: "scale".into(),
+        dims: vec![1],
+        data_type: pb::tensor_proto::DataType::Float as i32,
+        float_data: vec![1.0],
+        ..Default::default()
+    });
+    g.node[0].input[0] = "scaled".into();
+    g.node.insert(
+        0,
+        pb::NodeProto {
+            name: "scale".into(),
+            op_type: "Mul".into(),
+            input: vec!["obs".into(), "scale".into()],
+            output: vec!["scaled".into()],
+            ..Default::default()
+        },
+    );
+    let bytes = proto.encode_to_vec();
+    let err = Policy::from_bytes_with(&bytes, EngineKind::Direct)
+        .err()
+        .unwrap();
+    assert!(err.to_string().contains("op Mul"), "{err}");
+    let auto = Policy::from_bytes_with(&bytes, EngineKind::Auto).unwrap();
+    assert_ne!(auto.engine.name(), "direct");
+    let obs = random_obs(2, 6);
+    let reference = Policy::from_bytes_with(&bytes, EngineKind::Tract).unwrap();
+    assert!(cptrl::policy::outputs_agree(
+        &auto.engine.run(&obs, 2).unwrap(),
+        &reference.engine.run(&obs, 2).unwrap()
+    ));
 }
 
 #[test]
@@ -207,25 +342,33 @@ proptest! {
     }
 }
 
-/// onnxruntime and tract agree on the same model and batch (built with `--features ort`, run
-/// with ORT_DYLIB_PATH pointing at the PyPI wheel's libonnxruntime.so; `.ci/run` does both).
-#[cfg(feature = "ort")]
+/// Every engine agrees with tract to 1e-4 on the shipped models, on the observations their
+/// own scenario renders and on random ones.
 #[test]
-fn onnxruntime_and_tract_agree() {
-    use cptrl::policy::EngineKind;
-    let bytes = tiny_model(11, Naming::PyTorch, HeadStyle::MatMulAdd);
-    let tract = Policy::from_bytes_with(&bytes, EngineKind::Tract).unwrap();
-    let ort = Policy::from_bytes_with(&bytes, EngineKind::Ort).unwrap();
-    let obs = random_obs(9, 3);
-    let (a, b) = (
-        tract.engine.run(&obs, 9).unwrap(),
-        ort.engine.run(&obs, 9).unwrap(),
-    );
-    assert!(
-        close(&a.logits, &b.logits, 1e-4)
-            && close(&a.features, &b.features, 1e-4)
-            && close(&a.value, &b.value, 1e-4)
-    );
+fn every_engine_agrees_with_tract_on_the_shipped_models() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+    for name in ["stage1-cpu.onnx", "stage2-cpu-CPT.onnx"] {
+        let bytes = std::fs::read(dir.join(name)).unwrap();
+        let tract = Policy::from_bytes_with(&bytes, EngineKind::Tract).unwrap();
+        let len: usize = tract.file.describe().observation.iter().product();
+        let mut obs = vec![0.0f32; 16 * len];
+        let scenario = std::sync::Arc::new(tract.file.scenario.clone());
+        let mut envs = cptrl::sim::EnvBatch::new(scenario, 8, false).unwrap();
+        let seeds: Vec<u64> = (0..8).collect();
+        let rendered = cptrl::sim::ObsBuf::F32(&mut obs[..8 * len]);
+        envs.reset(&seeds, None, rendered).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        obs[8 * len..].iter_mut().for_each(|v| *v = rng.random());
+        let want = tract.engine.run(&obs, 16).unwrap();
+        for kind in engines() {
+            let policy = Policy::from_bytes_with(&bytes, kind).unwrap();
+            let got = policy.engine.run(&obs, 16).unwrap();
+            assert!(
+                cptrl::policy::outputs_agree(&got, &want),
+                "{kind:?} on {name}"
+            );
+        }
+    }
 }
 
 /// The models shipped in `models/` load under the contract, each Stage 2 model names the

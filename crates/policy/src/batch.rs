@@ -112,11 +112,18 @@ async fn gather(
         }
         on_batch(total);
         let engine = Arc::clone(&engine);
-        let obs: Vec<f32> = batch.iter().flat_map(|r| r.obs.iter().copied()).collect();
+        // A lone request's buffer goes to the engine as it is; a batch is one concatenation.
+        let obs: Vec<f32> = match &mut batch[..] {
+            [one] => std::mem::take(&mut one.obs),
+            many => many.iter().flat_map(|r| r.obs.iter().copied()).collect(),
+        };
         let result = tokio::task::spawn_blocking(move || engine.run(&obs, total))
             .await
             .unwrap_or_else(|e| Err(PolicyError::Engine(e.to_string())));
         match result {
+            Ok(out) if batch.len() == 1 => {
+                let _ = batch.pop().expect("one request").reply.send(Ok(out));
+            }
             Ok(out) => {
                 let (a, f) = (out.logits.len() / total, out.features.len() / total);
                 let mut at = 0;

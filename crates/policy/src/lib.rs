@@ -1,13 +1,13 @@
 //! Policies: the ONNX model contract ([`contract`]), writing conforming models ([`build`]),
-//! running them ([`engine`]) and the policy head with action selection ([`head`]). The only
-//! module that knows tract.
+//! running them ([`engine`]: tract, [`direct`] and [`ort_engine`]), and the policy head with
+//! action selection ([`head`]). The only crate that knows tract and onnxruntime.
 
 pub mod batch;
 pub mod build;
 pub mod contract;
+pub mod direct;
 pub mod engine;
 pub mod head;
-#[cfg(feature = "ort")]
 pub mod ort_engine;
 
 use std::path::Path;
@@ -66,11 +66,28 @@ pub struct Policy {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum EngineKind {
-    /// tract: pure Rust, always built.
+    /// The fastest engine that runs the model: onnxruntime where its library loads, else
+    /// [`EngineKind::Direct`] where the graph is its family and agrees with tract, else tract.
     #[default]
+    Auto,
+    /// tract: pure Rust, any conforming graph.
     Tract,
-    /// onnxruntime, loaded from `ORT_DYLIB_PATH`; needs the `ort` cargo feature.
+    /// The direct engine: pure Rust, the Conv/ReLU/Gemm family only, checked against tract on
+    /// every load.
+    Direct,
+    /// onnxruntime, loaded at run time (`ORT_DYLIB_PATH` or a PyPI wheel's library).
     Ort,
+}
+
+impl EngineKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            EngineKind::Auto => "auto",
+            EngineKind::Tract => "tract",
+            EngineKind::Direct => "direct",
+            EngineKind::Ort => "onnxruntime",
+        }
+    }
 }
 
 impl std::str::FromStr for EngineKind {
@@ -78,13 +95,61 @@ impl std::str::FromStr for EngineKind {
 
     fn from_str(s: &str) -> Result<Self, PolicyError> {
         match s {
+            "auto" => Ok(EngineKind::Auto),
             "tract" => Ok(EngineKind::Tract),
+            "direct" => Ok(EngineKind::Direct),
             "ort" | "onnxruntime" => Ok(EngineKind::Ort),
             _ => Err(PolicyError::Input(format!(
-                "engine {s:?}: expected tract or ort"
+                "engine {s:?}: expected auto, tract, direct or ort"
             ))),
         }
     }
+}
+
+/// How far the direct engine's answers may stray from tract's on the load check:
+/// `|a − b| ≤ TOLERANCE · max(1, |b|)` (the two sum in different orders).
+pub const TOLERANCE: f32 = 1e-4;
+
+/// Whether two outputs agree to [`TOLERANCE`].
+pub fn outputs_agree(a: &Outputs, b: &Outputs) -> bool {
+    let close = |x: &[f32], y: &[f32]| {
+        x.len() == y.len()
+            && x.iter()
+                .zip(y)
+                .all(|(p, q)| (p - q).abs() <= TOLERANCE * q.abs().max(1.0))
+    };
+    a.n == b.n
+        && close(&a.logits, &b.logits)
+        && close(&a.value, &b.value)
+        && close(&a.features, &b.features)
+}
+
+/// The direct engine for `file`, once its answers on random observations match tract's.
+fn direct_checked(file: &ModelFile) -> Result<direct::DirectEngine, PolicyError> {
+    use rand::{Rng, SeedableRng};
+    let direct = direct::DirectEngine::plan(file).map_err(|e| PolicyError::Runtime {
+        engine: "direct",
+        cause: Box::new(e),
+    })?;
+    let tract = TractEngine::new(file)?;
+    let len = file.frames * file.height_px * file.width_px;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5eed);
+    let obs: Vec<f32> = (0..3 * len).map(|_| rng.random::<f32>()).collect();
+    let (a, b) = (direct.run(&obs, 3)?, tract.run(&obs, 3)?);
+    if !outputs_agree(&a, &b) {
+        return Err(PolicyError::Engine(format!(
+            "direct: its answers differ from tract's on this model by more than {TOLERANCE}"
+        )));
+    }
+    Ok(direct)
+}
+
+fn ort(file: &ModelFile, bytes: &[u8]) -> Result<Arc<dyn InferenceEngine>, PolicyError> {
+    Ok(Arc::new(ort_engine::OrtEngine::new(
+        file,
+        bytes,
+        rayon::current_num_threads(),
+    )?))
 }
 
 /// Builds the engine `kind` for a validated file.
@@ -95,27 +160,30 @@ pub fn engine(
 ) -> Result<Arc<dyn InferenceEngine>, PolicyError> {
     match kind {
         EngineKind::Tract => Ok(Arc::new(TractEngine::new(file)?)),
-        #[cfg(feature = "ort")]
-        EngineKind::Ort => Ok(Arc::new(ort_engine::OrtEngine::new(
-            file,
-            bytes,
-            rayon::current_num_threads(),
-        )?)),
-        #[cfg(not(feature = "ort"))]
-        EngineKind::Ort => {
-            let _ = bytes;
-            Err(PolicyError::Engine(
-                "this cptrl was built without the `ort` feature (cargo build --features ort)"
-                    .into(),
-            ))
+        EngineKind::Direct => Ok(Arc::new(direct_checked(file)?)),
+        EngineKind::Ort => ort(file, bytes),
+        EngineKind::Auto => {
+            if ort_engine::environment().is_ok() {
+                match ort(file, bytes) {
+                    Ok(e) => return Ok(e),
+                    Err(e) => tracing::info!(error = %e, "onnxruntime cannot run this model"),
+                }
+            }
+            match direct_checked(file) {
+                Ok(e) => Ok(Arc::new(e)),
+                Err(e) => {
+                    tracing::info!(reason = %e, "the direct engine does not run this model; tract does");
+                    Ok(Arc::new(TractEngine::new(file)?))
+                }
+            }
         }
     }
 }
 
 impl Policy {
-    /// Validates `bytes` and loads them into the default (tract) engine.
+    /// Validates `bytes` and loads them into the default engine ([`EngineKind::Auto`]).
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, PolicyError> {
-        Self::from_bytes_with(bytes, EngineKind::Tract)
+        Self::from_bytes_with(bytes, EngineKind::default())
     }
 
     /// Validates `bytes` and loads them into the engine `kind`. Validation ends with one

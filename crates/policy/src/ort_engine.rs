@@ -1,8 +1,11 @@
-//! The optional onnxruntime engine (`--features ort`), loaded at run time from the shared
-//! library named by `ORT_DYLIB_PATH` — for example the `libonnxruntime.so` inside the PyPI
-//! `onnxruntime` wheel (1.31 or newer). onnxruntime handles whole batches well, so a batch is
-//! one call, parallelised by onnxruntime's own intra-op threads.
+//! The onnxruntime engine, loaded at run time: from the shared library named by
+//! `ORT_DYLIB_PATH`, else from the `libonnxruntime.so` of a PyPI `onnxruntime` wheel (1.31 or
+//! newer) installed where Python installs packages (found by listing directories, not by
+//! running Python). onnxruntime handles whole batches well, so a batch is one call,
+//! parallelised by onnxruntime's own intra-op threads. Nothing is downloaded: without the
+//! library this engine is simply unavailable.
 
+use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use parking_lot::Mutex;
@@ -22,16 +25,79 @@ fn err(e: impl Into<ort::Error>) -> PolicyError {
     }
 }
 
-/// The process-wide onnxruntime environment, created on first use.
-fn environment() -> Result<&'static Environment, PolicyError> {
+/// `libonnxruntime.so*` in `dir`, if one is there.
+fn library_in(dir: &Path) -> Option<PathBuf> {
+    let mut found: Vec<PathBuf> = std::fs::read_dir(dir)
+        .ok()?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("libonnxruntime.so"))
+        })
+        .collect();
+    found.sort();
+    found.pop()
+}
+
+/// Python prefixes where pip puts packages: a virtual environment or conda's, the user's
+/// site, pyenv's versions and the system's.
+fn python_prefixes() -> Vec<PathBuf> {
+    let mut prefixes: Vec<PathBuf> = ["VIRTUAL_ENV", "CONDA_PREFIX"]
+        .iter()
+        .filter_map(std::env::var_os)
+        .map(PathBuf::from)
+        .collect();
+    if let Some(home) = std::env::var_os("HOME").map(PathBuf::from) {
+        prefixes.push(home.join(".local"));
+        if let Ok(versions) = std::fs::read_dir(home.join(".pyenv/versions")) {
+            let mut v: Vec<PathBuf> = versions.filter_map(|e| e.ok().map(|e| e.path())).collect();
+            v.sort();
+            prefixes.extend(v.into_iter().rev());
+        }
+    }
+    prefixes.extend(["/opt/venv", "/usr/local", "/usr"].map(PathBuf::from));
+    prefixes
+}
+
+/// Where the onnxruntime library is: `ORT_DYLIB_PATH`, else the first PyPI wheel's.
+pub fn find_library() -> Option<PathBuf> {
+    if let Some(path) = std::env::var_os("ORT_DYLIB_PATH") {
+        return Some(PathBuf::from(path));
+    }
+    for prefix in python_prefixes() {
+        let Ok(lib) = std::fs::read_dir(prefix.join("lib")) else {
+            continue;
+        };
+        let mut pythons: Vec<PathBuf> = lib
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                p.file_name()
+                    .and_then(|n| n.to_str())
+                    .is_some_and(|n| n.starts_with("python3"))
+            })
+            .collect();
+        pythons.sort();
+        for python in pythons.iter().rev() {
+            for packages in ["site-packages", "dist-packages"] {
+                if let Some(found) = library_in(&python.join(packages).join("onnxruntime/capi")) {
+                    return Some(found);
+                }
+            }
+        }
+    }
+    None
+}
+
+/// The process-wide onnxruntime environment, created on first use from [`find_library`].
+pub fn environment() -> Result<&'static Environment, PolicyError> {
     static ENV: OnceLock<Result<Environment, String>> = OnceLock::new();
     ENV.get_or_init(|| {
-        let path = std::env::var("ORT_DYLIB_PATH").map_err(|_| {
-            "set ORT_DYLIB_PATH to libonnxruntime.so (e.g. from the PyPI onnxruntime wheel)"
-                .to_string()
+        let path = find_library().ok_or_else(|| {
+            "no libonnxruntime found: set ORT_DYLIB_PATH, or pip install onnxruntime".to_string()
         })?;
         ort::init_from(&path)
-            .map_err(|e| format!("loading {path}: {e}"))?
+            .map_err(|e| format!("loading {}: {e}", path.display()))?
             .build()
             .map_err(|e| e.to_string())
     })
@@ -50,9 +116,17 @@ pub struct OrtEngine {
 impl OrtEngine {
     /// Loads a validated model with `threads` intra-op threads.
     pub fn new(file: &ModelFile, bytes: &[u8], threads: usize) -> Result<Self, PolicyError> {
+        // Batch sizes vary per call: a memory pattern planned for one is waste for the next,
+        // and the CPU arena keeps the largest batch's buffers for good (605 MB under 256
+        // clients on the paper net). Plain allocations keep the footprint to what runs now.
+        let cpu = ort::ep::CPU::default().with_arena_allocator(false).build();
         let session = Session::builder(environment()?)
             .map_err(err)?
             .with_intra_threads(threads)
+            .map_err(err)?
+            .with_memory_pattern(false)
+            .map_err(err)?
+            .with_execution_providers([cpu])
             .map_err(err)?
             .commit_from_memory(bytes)
             .map_err(err)?;

@@ -138,6 +138,13 @@ pub async fn render(State(s): State<Arc<AppState>>) -> Response {
     s.metrics
         .act_batch
         .write(&mut out, "cptrl_act_batch_size", "");
+    out.push_str("# TYPE cptrl_policy_engine gauge\n");
+    for (id, engine) in s.library.engines() {
+        let _ = writeln!(
+            out,
+            "cptrl_policy_engine{{policy=\"{id}\",engine=\"{engine}\"}} 1"
+        );
+    }
     let store = s.library.store();
     out.push_str("# TYPE cptrl_jobs gauge\n");
     for st in [JobStatus::Queued, JobStatus::Running] {

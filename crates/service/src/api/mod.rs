@@ -309,13 +309,20 @@ async fn livez() -> &'static str {
 const READY_DB_TIMEOUT: Duration = Duration::from_secs(2);
 
 /// Ready once the shipped models are imported and while the database answers: a replica cut
-/// off from a shared database leaves the load balancer's rotation.
-async fn readyz(State(s): State<Arc<AppState>>) -> Result<&'static str, ApiError> {
+/// off from a shared database leaves the load balancer's rotation. The body says which engine
+/// runs each loaded model (`ready`, then one `engine <name> <policy id>` line per model).
+async fn readyz(State(s): State<Arc<AppState>>) -> Result<String, ApiError> {
     if !s.ready.load(Ordering::SeqCst) {
         return Err(ApiError::Unavailable);
     }
     match tokio::time::timeout(READY_DB_TIMEOUT, s.library.store().ping()).await {
-        Ok(Ok(())) => Ok("ready"),
+        Ok(Ok(())) => {
+            let mut body = String::from("ready\n");
+            for (id, engine) in s.library.engines() {
+                body.push_str(&format!("engine {engine} {id}\n"));
+            }
+            Ok(body)
+        }
         _ => Err(ApiError::Unavailable),
     }
 }

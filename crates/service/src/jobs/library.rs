@@ -147,6 +147,16 @@ impl Library {
         (ids, registry.bytes)
     }
 
+    /// Each loaded policy's id and the engine that runs it.
+    pub fn engines(&self) -> Vec<(String, &'static str)> {
+        let registry = self.registry.lock();
+        let mut out: Vec<_> = (registry.entries.iter())
+            .map(|(id, e)| (id.clone(), e.policy.engine.name()))
+            .collect();
+        out.sort();
+        out
+    }
+
     /// Validates `onnx` and stores it (once: the same bytes again return the stored row, `false`).
     pub async fn import(
         &self,

@@ -1,0 +1,358 @@
+//! The direct engine's arithmetic: `y = x · W` over rows, with `W` packed once at load, and
+//! im2col rows for the convolutions.
+//!
+//! **Every output is one fused multiply-add chain over `k` in order**, starting from 0: the
+//! AVX-512 kernel, the AVX2 kernel and the portable loop all compute exactly that, so a row's
+//! result does not depend on the batch it came in, its position in it, the number of threads,
+//! or which of these CPUs runs it. An evaluation's episodes are then the same bit for bit on
+//! every worker of a fleet, whatever the chunking (docs/ARCHITECTURE.md, "Determinism").
+
+use super::plan::{Conv, Layout};
+
+/// Columns per packed panel (one AVX-512 register of `f32`).
+pub const LANES: usize = 16;
+
+/// A weight matrix `[k, n]` packed for the kernels: panels of [`LANES`] columns (zero-padded),
+/// two panels interleaved per `k` where two remain, so one tile reads one stream.
+#[derive(Clone, Debug)]
+pub struct Packed {
+    pub k: usize,
+    pub n: usize,
+    panels: Vec<f32>,
+}
+
+impl Packed {
+    fn panel_count(&self) -> usize {
+        self.n.div_ceil(LANES)
+    }
+
+    /// Where lane `l` of panel `p` at row `kk` is stored.
+    fn index(&self, p: usize, kk: usize, l: usize) -> usize {
+        let pair = p / 2;
+        let width = if 2 * pair + 1 < self.panel_count() {
+            2
+        } else {
+            1
+        };
+        pair * 2 * self.k * LANES + (kk * width + p % 2) * LANES + l
+    }
+
+    /// Packs row-major `w` (`[k, n]`).
+    pub fn new(w: &[f32], k: usize, n: usize) -> Self {
+        assert_eq!(w.len(), k * n, "weight is not [k, n]");
+        let mut packed = Self {
+            k,
+            n,
+            panels: vec![],
+        };
+        packed.panels = vec![0.0; packed.panel_count() * k * LANES];
+        for kk in 0..k {
+            for o in 0..n {
+                let at = packed.index(o / LANES, kk, o % LANES);
+                packed.panels[at] = w[kk * n + o];
+            }
+        }
+        packed
+    }
+}
+
+/// Which instructions run the product, chosen once from what the CPU has.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kernel {
+    Avx512,
+    Avx2,
+    /// `f32::mul_add` loops: any CPU, the same results.
+    Portable,
+}
+
+impl Kernel {
+    pub fn detect() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                return Kernel::Avx512;
+            }
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                return Kernel::Avx2;
+            }
+        }
+        Kernel::Portable
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Kernel::Avx512 => "avx512",
+            Kernel::Avx2 => "avx2",
+            Kernel::Portable => "portable",
+        }
+    }
+
+    /// `y[rows, n] = x[rows, k] · w`, row-major.
+    pub fn matmul(self, rows: usize, x: &[f32], w: &Packed, y: &mut [f32]) {
+        assert!(x.len() >= rows * w.k, "x is shorter than rows × k");
+        assert!(y.len() >= rows * w.n, "y is shorter than rows × n");
+        // SAFETY (both arms): the CPU has the instructions (asked again here, so a `Kernel`
+        // named by hand cannot run what the CPU lacks), and the bounds are checked above.
+        match self {
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Avx512 if std::arch::is_x86_feature_detected!("avx512f") => unsafe {
+                x86::matmul_avx512(rows, x, w, y)
+            },
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Avx2
+                if std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma") =>
+            unsafe { x86::matmul_avx2(rows, x, w, y) },
+            _ => portable(rows, x, w, y),
+        }
+    }
+}
+
+fn portable(rows: usize, x: &[f32], w: &Packed, y: &mut [f32]) {
+    let (k, n) = (w.k, w.n);
+    for r in 0..rows {
+        let xr = &x[r * k..(r + 1) * k];
+        for o in 0..n {
+            let (p, l) = (o / LANES, o % LANES);
+            let mut acc = 0.0f32;
+            for (kk, &xv) in xr.iter().enumerate() {
+                acc = xv.mul_add(w.panels[w.index(p, kk, l)], acc);
+            }
+            y[r * n + o] = acc;
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use std::arch::x86_64::*;
+
+    use super::{LANES, Packed};
+
+    /// Copies the first `len` lanes of `v` to `dst`.
+    #[inline(always)]
+    fn store_lanes(tmp: [f32; LANES], dst: &mut [f32], len: usize) {
+        dst[..len].copy_from_slice(&tmp[..len]);
+    }
+
+    /// Rows `R` × panels `P` (from panel `p0`) of `y`, `x` pointing at the tile's first row.
+    ///
+    /// SAFETY: the caller guarantees `R` rows of `k` values at `x` and panels `p0..p0 + P`.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn tile512<const R: usize, const P: usize>(
+        x: *const f32,
+        w: &Packed,
+        p0: usize,
+        y: &mut [f32],
+    ) {
+        let (k, n) = (w.k, w.n);
+        let mut acc = [[_mm512_setzero_ps(); P]; R];
+        let base = unsafe { w.panels.as_ptr().add(p0 * k * LANES) };
+        for kk in 0..k {
+            let mut b = [_mm512_setzero_ps(); P];
+            for (p, bp) in b.iter_mut().enumerate() {
+                *bp = unsafe { _mm512_loadu_ps(base.add((kk * P + p) * LANES)) };
+            }
+            for (r, acc_r) in acc.iter_mut().enumerate() {
+                let a = _mm512_set1_ps(unsafe { *x.add(r * k + kk) });
+                for p in 0..P {
+                    acc_r[p] = _mm512_fmadd_ps(a, b[p], acc_r[p]);
+                }
+            }
+        }
+        for (r, acc_r) in acc.iter().enumerate() {
+            for (p, v) in acc_r.iter().enumerate() {
+                let c0 = (p0 + p) * LANES;
+                let mut tmp = [0.0f32; LANES];
+                unsafe { _mm512_storeu_ps(tmp.as_mut_ptr(), *v) };
+                store_lanes(tmp, &mut y[r * n + c0..], LANES.min(n - c0));
+            }
+        }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn rows512<const R: usize>(x: *const f32, w: &Packed, y: &mut [f32]) {
+        let panels = w.panel_count();
+        let mut p0 = 0;
+        while p0 + 2 <= panels {
+            unsafe { tile512::<R, 2>(x, w, p0, y) };
+            p0 += 2;
+        }
+        if p0 < panels {
+            unsafe { tile512::<R, 1>(x, w, p0, y) };
+        }
+    }
+
+    /// SAFETY: the CPU has AVX-512F; `x` holds `rows × k` values and `y` `rows × n`.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn matmul_avx512(rows: usize, x: &[f32], w: &Packed, y: &mut [f32]) {
+        let (k, n) = (w.k, w.n);
+        let mut r0 = 0;
+        while r0 + 8 <= rows {
+            unsafe { rows512::<8>(x.as_ptr().add(r0 * k), w, &mut y[r0 * n..]) };
+            r0 += 8;
+        }
+        while r0 + 4 <= rows {
+            unsafe { rows512::<4>(x.as_ptr().add(r0 * k), w, &mut y[r0 * n..]) };
+            r0 += 4;
+        }
+        while r0 < rows {
+            unsafe { rows512::<1>(x.as_ptr().add(r0 * k), w, &mut y[r0 * n..]) };
+            r0 += 1;
+        }
+    }
+
+    /// One panel (two 8-lane halves) × `R` rows with AVX2 + FMA.
+    ///
+    /// SAFETY: as [`tile512`], for one panel `p`.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn tile256<const R: usize>(x: *const f32, w: &Packed, p: usize, y: &mut [f32]) {
+        let (k, n) = (w.k, w.n);
+        let mut acc = [[_mm256_setzero_ps(); 2]; R];
+        for kk in 0..k {
+            let at = unsafe { w.panels.as_ptr().add(w.index(p, kk, 0)) };
+            let b = unsafe { [_mm256_loadu_ps(at), _mm256_loadu_ps(at.add(8))] };
+            for (r, acc_r) in acc.iter_mut().enumerate() {
+                let a = _mm256_set1_ps(unsafe { *x.add(r * k + kk) });
+                acc_r[0] = _mm256_fmadd_ps(a, b[0], acc_r[0]);
+                acc_r[1] = _mm256_fmadd_ps(a, b[1], acc_r[1]);
+            }
+        }
+        let c0 = p * LANES;
+        for (r, acc_r) in acc.iter().enumerate() {
+            let mut tmp = [0.0f32; LANES];
+            unsafe {
+                _mm256_storeu_ps(tmp.as_mut_ptr(), acc_r[0]);
+                _mm256_storeu_ps(tmp.as_mut_ptr().add(8), acc_r[1]);
+            }
+            store_lanes(tmp, &mut y[r * n + c0..], LANES.min(n - c0));
+        }
+    }
+
+    /// SAFETY: the CPU has AVX2 and FMA; `x` holds `rows × k` values and `y` `rows × n`.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn matmul_avx2(rows: usize, x: &[f32], w: &Packed, y: &mut [f32]) {
+        let (k, n) = (w.k, w.n);
+        let mut r0 = 0;
+        while r0 + 4 <= rows {
+            for p in 0..w.panel_count() {
+                unsafe { tile256::<4>(x.as_ptr().add(r0 * k), w, p, &mut y[r0 * n..]) };
+            }
+            r0 += 4;
+        }
+        while r0 < rows {
+            for p in 0..w.panel_count() {
+                unsafe { tile256::<1>(x.as_ptr().add(r0 * k), w, p, &mut y[r0 * n..]) };
+            }
+            r0 += 1;
+        }
+    }
+}
+
+/// Adds `bias` to every row of `rows` (row length `bias.len()`), then clamps at 0 if `relu`.
+pub fn bias_relu(rows: &mut [f32], bias: Option<&[f32]>, relu: bool) {
+    match (bias, relu) {
+        (Some(b), true) => rows.chunks_exact_mut(b.len()).for_each(|r| {
+            r.iter_mut()
+                .zip(b)
+                .for_each(|(x, b)| *x = (*x + b).max(0.0))
+        }),
+        (Some(b), false) => rows
+            .chunks_exact_mut(b.len())
+            .for_each(|r| r.iter_mut().zip(b).for_each(|(x, b)| *x += b)),
+        (None, true) => rows.iter_mut().for_each(|x| *x = x.max(0.0)),
+        (None, false) => {}
+    }
+}
+
+/// Writes the im2col rows of output positions `positions` of `conv` on `input` into `col`
+/// (`positions.len() × K`, in the weight's row order).
+pub fn im2col(conv: &Conv, input: &[f32], positions: std::ops::Range<usize>, col: &mut Vec<f32>) {
+    col.clear();
+    col.reserve(positions.len() * conv.k());
+    for p in positions {
+        let (i, j) = (p / conv.out_w, p % conv.out_w);
+        let (y0, x0) = (i * conv.sh, j * conv.sw);
+        match conv.layout {
+            Layout::Chw => {
+                for ci in 0..conv.in_c {
+                    for di in 0..conv.kh {
+                        let at = (ci * conv.in_h + y0 + di) * conv.in_w + x0;
+                        col.extend_from_slice(&input[at..at + conv.kw]);
+                    }
+                }
+            }
+            Layout::Hwc => {
+                let run = conv.kw * conv.in_c;
+                for di in 0..conv.kh {
+                    let at = ((y0 + di) * conv.in_w + x0) * conv.in_c;
+                    col.extend_from_slice(&input[at..at + run]);
+                }
+            }
+        }
+    }
+}
+
+/// Output positions `positions` of `conv` on one observation's `input`, into `dst`
+/// (`positions.len() × out_c`, `[H, W, C]` order), with `col` as scratch.
+pub fn conv_rows(
+    kernel: Kernel,
+    conv: &Conv,
+    input: &[f32],
+    positions: std::ops::Range<usize>,
+    dst: &mut [f32],
+    col: &mut Vec<f32>,
+) {
+    let rows = positions.len();
+    im2col(conv, input, positions, col);
+    let out = &mut dst[..rows * conv.out_c];
+    kernel.matmul(rows, col, &conv.weight, out);
+    bias_relu(out, Some(&conv.bias), conv.relu);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every kernel this CPU has gives the portable loop's bits, for shapes that exercise
+    /// each row and panel remainder.
+    #[test]
+    fn kernels_agree_bit_for_bit_with_the_portable_loop() {
+        let kernels = [Kernel::detect(), Kernel::Avx2, Kernel::Portable];
+        for (rows, k, n) in [
+            (1, 1, 1),
+            (13, 37, 33),
+            (9, 300, 64),
+            (4, 5, 17),
+            (3, 64, 1),
+        ] {
+            let x: Vec<f32> = (0..rows * k)
+                .map(|i| ((i * 37 % 101) as f32 - 50.0) / 7.0)
+                .collect();
+            let w: Vec<f32> = (0..k * n)
+                .map(|i| ((i * 53 % 97) as f32 - 48.0) / 11.0)
+                .collect();
+            let packed = Packed::new(&w, k, n);
+            let mut want = vec![0.0; rows * n];
+            portable(rows, &x, &packed, &mut want);
+            // The portable loop is the plain sum, fused.
+            for r in 0..rows {
+                for o in 0..n {
+                    let sum = (0..k).fold(0.0f32, |acc, q| x[r * k + q].mul_add(w[q * n + o], acc));
+                    assert_eq!(want[r * n + o].to_bits(), sum.to_bits());
+                }
+            }
+            for kernel in kernels {
+                let mut got = vec![f32::NAN; rows * n];
+                kernel.matmul(rows, &x, &packed, &mut got);
+                let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&got), bits(&want), "{kernel:?} on {rows}×{k}×{n}");
+            }
+        }
+    }
+}
