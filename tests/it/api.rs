@@ -38,6 +38,17 @@ fn policies_are_listed_and_act_answers_in_every_encoding() {
     let id = list[0]["id"].as_str().unwrap().to_owned();
     assert_eq!(list[0]["observation"], serde_json::json!([4, 32, 32]));
     assert_eq!(list[0]["name"], "tiny");
+    // `auto` runs it on onnxruntime where the library loads, else on the direct engine (the
+    // tiny net is its Conv/ReLU/Gemm family); readiness and the metrics both say which.
+    let engine = match cptrl::policy::ort_engine::environment() {
+        Ok(_) => "onnxruntime",
+        Err(_) => "direct",
+    };
+    let ready = http(addr, "GET", "/readyz", None).2;
+    assert!(ready.lines().any(|l| l == format!("engine {engine} {id}")), "{ready}");
+    let metrics = http(addr, "GET", "/metrics", None).2;
+    let gauge = format!("cptrl_policy_engine{{policy=\"{id}\",engine=\"{engine}\"}} 1");
+    assert!(metrics.lines().any(|l| l == gauge), "{metrics}");
 
     // One observation as nested arrays; greedy must pick the reference forward pass's argmax.
     let obs: Vec<f32> = (0..4 * 32 * 32)

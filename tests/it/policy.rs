@@ -164,7 +164,7 @@ fn a_graph_outside_the_direct_family_runs_on_another_engine() {
     g.node.insert(
         0,
         pb::NodeProto {
-            name: "scale".into(),
+            name: "scale_obs".into(),
             op_type: "Mul".into(),
             input: vec!["obs".into(), "scale".into()],
             output: vec!["scaled".into()],

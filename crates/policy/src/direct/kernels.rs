@@ -7,7 +7,7 @@
 //! or which of these CPUs runs it. An evaluation's episodes are then the same bit for bit on
 //! every worker of a fleet, whatever the chunking (docs/ARCHITECTURE.md, "Determinism").
 
-use super::plan::{Conv, Layout};
+use super::plan::Conv;
 
 /// Columns per packed panel (one AVX-512 register of `f32`).
 pub const LANES: usize = 16;
@@ -278,22 +278,10 @@ pub fn im2col(conv: &Conv, input: &[f32], positions: std::ops::Range<usize>, col
     for p in positions {
         let (i, j) = (p / conv.out_w, p % conv.out_w);
         let (y0, x0) = (i * conv.sh, j * conv.sw);
-        match conv.layout {
-            Layout::Chw => {
-                for ci in 0..conv.in_c {
-                    for di in 0..conv.kh {
-                        let at = (ci * conv.in_h + y0 + di) * conv.in_w + x0;
-                        col.extend_from_slice(&input[at..at + conv.kw]);
-                    }
-                }
-            }
-            Layout::Hwc => {
-                let run = conv.kw * conv.in_c;
-                for di in 0..conv.kh {
-                    let at = ((y0 + di) * conv.in_w + x0) * conv.in_c;
-                    col.extend_from_slice(&input[at..at + run]);
-                }
-            }
+        let run = conv.kw * conv.in_c;
+        for di in 0..conv.kh {
+            let at = ((y0 + di) * conv.in_w + x0) * conv.in_c;
+            col.extend_from_slice(&input[at..at + run]);
         }
     }
 }
@@ -308,11 +296,30 @@ pub fn conv_rows(
     dst: &mut [f32],
     col: &mut Vec<f32>,
 ) {
-    let rows = positions.len();
-    im2col(conv, input, positions, col);
-    let out = &mut dst[..rows * conv.out_c];
-    kernel.matmul(rows, col, &conv.weight, out);
+    let out = &mut dst[..positions.len() * conv.out_c];
+    // A block's im2col rows stay in L2 between their writing and their reading (a whole
+    // 126×126 observation's are 0.9 MB); the tiling never changes a result.
+    for (b, block) in out.chunks_mut(IM2COL_ROWS * conv.out_c).enumerate() {
+        let start = positions.start + b * IM2COL_ROWS;
+        let rows = block.len() / conv.out_c;
+        im2col(conv, input, start..start + rows, col);
+        kernel.matmul(rows, col, &conv.weight, block);
+    }
     bias_relu(out, Some(&conv.bias), conv.relu);
+}
+
+/// im2col rows written and consumed at a time.
+const IM2COL_ROWS: usize = 32;
+
+/// `[C, H, W]` → `[H, W, C]` (the chain's layout), into `out`.
+pub fn to_hwc(x: &[f32], [c, h, w]: [usize; 3], out: &mut Vec<f32>) {
+    out.clear();
+    out.resize(c * h * w, 0.0);
+    for (ci, plane) in x.chunks_exact(h * w).enumerate() {
+        for (p, &v) in plane.iter().enumerate() {
+            out[p * c + ci] = v;
+        }
+    }
 }
 
 #[cfg(test)]

@@ -8,8 +8,8 @@
 //! random observations before it serves one (`direct_checked` in the crate root); anything else
 //! runs on tract.
 //!
-//! Layout: the convolutions run per observation, `[H, W, C]` between layers so one im2col row
-//! is `kh` contiguous runs; the flatten is free (the first dense layer's rows are permuted at
+//! Layout: the convolutions run per observation on `[H, W, C]` activations (the input is
+//! transposed once) so one im2col row is `kh` contiguous runs; the flatten is free (the first dense layer's rows are permuted at
 //! load to read `[H, W, C]` order); the dense layers run over the whole batch. A batch of one
 //! splits each large convolution's output positions over the threads; a larger batch spreads
 //! its observations over them.
@@ -34,8 +34,10 @@ const SPLIT_MACS: usize = 1 << 20;
 const PARALLEL_DENSE_ROWS: usize = 8;
 
 thread_local! {
-    /// Per-thread scratch: im2col rows and two activations (reused across calls and engines).
-    static SCRATCH: RefCell<[Vec<f32>; 3]> = const { RefCell::new([Vec::new(), Vec::new(), Vec::new()]) };
+    /// Per-thread scratch: im2col rows, two activations and the transposed input (reused across
+    /// calls and engines).
+    static SCRATCH: RefCell<[Vec<f32>; 4]> =
+        const { RefCell::new([Vec::new(), Vec::new(), Vec::new(), Vec::new()]) };
 }
 
 /// A model the direct engine runs.
@@ -58,15 +60,16 @@ impl DirectEngine {
     }
 
     /// The convolution chain on one observation, into `out` (the chain's flat output).
-    fn chain_one(&self, x: &[f32], out: &mut [f32], scratch: &mut [Vec<f32>; 3]) {
-        let [col, cur, next] = scratch;
+    fn chain_one(&self, x: &[f32], out: &mut [f32], scratch: &mut [Vec<f32>; 4]) {
+        let [col, cur, next, hwc] = scratch;
+        kernels::to_hwc(x, self.plan.input_chw, hwc);
         let convs = &self.plan.convs;
         if convs.is_empty() {
-            out.copy_from_slice(x);
+            out.copy_from_slice(hwc);
             return;
         }
         for (i, conv) in convs.iter().enumerate() {
-            let input: &[f32] = if i == 0 { x } else { cur };
+            let input: &[f32] = if i == 0 { hwc } else { cur };
             if i + 1 == convs.len() {
                 kernels::conv_rows(self.kernel, conv, input, 0..conv.positions(), out, col);
             } else {
@@ -80,12 +83,13 @@ impl DirectEngine {
     /// The chain on one observation, each large convolution's positions split over the
     /// threads.
     fn chain_split(&self, x: &[f32], out: &mut [f32]) {
+        let mut cur = vec![];
+        kernels::to_hwc(x, self.plan.input_chw, &mut cur);
         let convs = &self.plan.convs;
         if convs.is_empty() {
-            out.copy_from_slice(x);
+            out.copy_from_slice(&cur);
             return;
         }
-        let mut cur = vec![];
         for (i, conv) in convs.iter().enumerate() {
             let last = i + 1 == convs.len();
             let mut next = if last {
@@ -93,7 +97,7 @@ impl DirectEngine {
             } else {
                 vec![0.0; conv.out_len()]
             };
-            let input: &[f32] = if i == 0 { x } else { &cur };
+            let input: &[f32] = &cur;
             let dst: &mut [f32] = if last { &mut *out } else { &mut next };
             self.conv_split(conv, input, dst);
             cur = next;

@@ -18,22 +18,14 @@ fn unsupported(msg: impl Into<String>) -> Unsupported {
     Unsupported(msg.into())
 }
 
-/// How an activation of one observation is laid out in memory.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Layout {
-    /// `[C, H, W]`: the graph's input.
-    Chw,
-    /// `[H, W, C]`: every convolution's output, so that one im2col row is `kh` contiguous runs.
-    Hwc,
-}
-
-/// A convolution (stride, no padding, no dilation, one group) with a fused ReLU.
+/// A convolution (stride, no padding, no dilation, one group) with a fused ReLU. Its input and
+/// output are `[H, W, C]` (the engine transposes the graph's `[C, H, W]` input once), so one
+/// im2col row is `kh` contiguous runs of `kw · C` values.
 #[derive(Clone, Debug)]
 pub struct Conv {
     pub in_c: usize,
     pub in_h: usize,
     pub in_w: usize,
-    pub layout: Layout,
     pub out_c: usize,
     pub out_h: usize,
     pub out_w: usize,
@@ -41,7 +33,7 @@ pub struct Conv {
     pub kw: usize,
     pub sh: usize,
     pub sw: usize,
-    /// `[K, out_c]`, `K` in the order the im2col of `layout` writes.
+    /// `[K, out_c]`, `K` in im2col's `[kh, kw, C]` order.
     pub weight: Packed,
     pub bias: Vec<f32>,
     pub relu: bool,
@@ -96,6 +88,8 @@ pub enum Step {
 #[derive(Clone, Debug)]
 pub struct Plan {
     pub input_len: usize,
+    /// The graph's input `[C, H, W]`.
+    pub input_chw: [usize; 3],
     pub convs: Vec<Conv>,
     /// Lengths of the flat values (per row).
     pub lens: Vec<usize>,
@@ -107,8 +101,8 @@ pub struct Plan {
 /// A value while the graph is read: an activation still in the chain, or a flat one.
 #[derive(Clone, Copy, Debug)]
 enum Val {
-    /// The output of the chain so far: `(c, h, w)` in `layout`.
-    Spatial(usize, usize, usize, Layout),
+    /// The output of the chain so far: `(c, h, w)`, stored `[H, W, C]`.
+    Spatial(usize, usize, usize),
     /// The flattening of the chain's output; `Some((c, h, w))` when its order is `[H, W, C]`
     /// rather than ONNX's `[C, H, W]` (the next dense layer's rows are permuted to match).
     Flat(usize, Option<(usize, usize, usize)>),
@@ -159,6 +153,7 @@ pub fn read(graph: &pb::GraphProto, chw: [usize; 3]) -> Result<Plan, Unsupported
         vals: HashMap::new(),
         plan: Plan {
             input_len: chw.iter().product(),
+            input_chw: chw,
             convs: vec![],
             lens: vec![],
             steps: vec![],
@@ -167,7 +162,7 @@ pub fn read(graph: &pb::GraphProto, chw: [usize; 3]) -> Result<Plan, Unsupported
     };
     r.vals.insert(
         INPUT.to_string(),
-        (Val::Spatial(chw[0], chw[1], chw[2], Layout::Chw), 0),
+        (Val::Spatial(chw[0], chw[1], chw[2]), 0),
     );
     let mut i = 0;
     while i < graph.node.len() {
@@ -263,12 +258,11 @@ impl<'a> Reader<'a> {
                     return Err(unsupported("Flatten with axis other than 1"));
                 }
                 match self.get(&node.input[0])? {
-                    (Val::Spatial(c, h, w, layout), id) => {
+                    (Val::Spatial(c, h, w), id) => {
                         if !self.plan.lens.is_empty() || id != self.plan.convs.len() {
                             return Err(unsupported("a flatten off the chain"));
                         }
-                        let perm = (layout == Layout::Hwc).then_some((c, h, w));
-                        self.flat(out(0), c * h * w, perm);
+                        self.flat(out(0), c * h * w, Some((c, h, w)));
                     }
                     (v @ Val::Flat(..), id) => {
                         self.vals.insert(out(0).to_string(), (v, id));
@@ -307,7 +301,7 @@ impl<'a> Reader<'a> {
     }
 
     fn conv(&mut self, node: &pb::NodeProto, out: &str, relu: bool) -> Result<(), Unsupported> {
-        let (Val::Spatial(c, h, w, layout), id) = self.get(&node.input[0])? else {
+        let (Val::Spatial(c, h, w), id) = self.get(&node.input[0])? else {
             return Err(unsupported("a convolution after the flatten"));
         };
         // The chain runs each convolution on the one before: no branches.
@@ -345,10 +339,7 @@ impl<'a> Reader<'a> {
             for ci in 0..ic {
                 for di in 0..kh {
                     for dj in 0..kw {
-                        let row = match layout {
-                            Layout::Chw => (ci * kh + di) * kw + dj,
-                            Layout::Hwc => (di * kw + dj) * ic + ci,
-                        };
+                        let row = (di * kw + dj) * ic + ci;
                         weight[row * oc + o] = wt[((o * ic + ci) * kh + di) * kw + dj];
                     }
                 }
@@ -358,7 +349,6 @@ impl<'a> Reader<'a> {
             in_c: c,
             in_h: h,
             in_w: w,
-            layout,
             out_c: oc,
             out_h: (h - kh) / sh + 1,
             out_w: (w - kw) / sw + 1,
@@ -370,7 +360,7 @@ impl<'a> Reader<'a> {
             bias,
             relu,
         };
-        let val = Val::Spatial(oc, conv.out_h, conv.out_w, Layout::Hwc);
+        let val = Val::Spatial(oc, conv.out_h, conv.out_w);
         self.plan.convs.push(conv);
         self.vals
             .insert(out.to_string(), (val, self.plan.convs.len()));
