@@ -45,7 +45,10 @@ fn policies_are_listed_and_act_answers_in_every_encoding() {
         Err(_) => "direct",
     };
     let ready = http(addr, "GET", "/readyz", None).2;
-    assert!(ready.lines().any(|l| l == format!("engine {engine} {id}")), "{ready}");
+    assert!(
+        ready.lines().any(|l| l == format!("engine {engine} {id}")),
+        "{ready}"
+    );
     let metrics = http(addr, "GET", "/metrics", None).2;
     let gauge = format!("cptrl_policy_engine{{policy=\"{id}\",engine=\"{engine}\"}} 1");
     assert!(metrics.lines().any(|l| l == gauge), "{metrics}");

@@ -110,6 +110,34 @@ impl Kernel {
     }
 }
 
+impl Kernel {
+    /// `y = x · w` for one row `x`, its columns spread over `threads` threads in whole pairs of
+    /// panels (AVX-512; other kernels run it on one). Each output is the same chain as in
+    /// [`Kernel::matmul`], so the bits do not change.
+    pub fn matvec_parallel(self, x: &[f32], w: &Packed, y: &mut [f32], threads: usize) {
+        use rayon::prelude::*;
+        assert!(x.len() >= w.k && y.len() >= w.n, "x or y too short");
+        #[cfg(target_arch = "x86_64")]
+        if self == Kernel::Avx512 && threads > 1 && std::arch::is_x86_feature_detected!("avx512f") {
+            let pairs = w.panel_count().div_ceil(2);
+            let per = pairs.div_ceil(threads) * 2;
+            y[..w.n]
+                .par_chunks_mut(per * LANES)
+                .enumerate()
+                .for_each(|(t, cols)| {
+                    let first = t * per;
+                    let panels = first..(first + per).min(w.panel_count());
+                    // SAFETY: AVX-512F is present (asked above); `x` holds `k` values and `cols`
+                    // exactly the columns of `panels`.
+                    unsafe { x86::row_panels_avx512(x, w, panels, cols) };
+                });
+            return;
+        }
+        let _ = threads;
+        self.matmul(1, x, w, y);
+    }
+}
+
 fn portable(rows: usize, x: &[f32], w: &Packed, y: &mut [f32]) {
     let (k, n) = (w.k, w.n);
     for r in 0..rows {
@@ -147,6 +175,7 @@ mod x86 {
         w: &Packed,
         p0: usize,
         y: &mut [f32],
+        y_col0: usize,
     ) {
         let (k, n) = (w.k, w.n);
         let mut acc = [[_mm512_setzero_ps(); P]; R];
@@ -168,8 +197,30 @@ mod x86 {
                 let c0 = (p0 + p) * LANES;
                 let mut tmp = [0.0f32; LANES];
                 unsafe { _mm512_storeu_ps(tmp.as_mut_ptr(), *v) };
-                store_lanes(tmp, &mut y[r * n + c0..], LANES.min(n - c0));
+                store_lanes(tmp, &mut y[r * n + c0 - y_col0..], LANES.min(n - c0));
             }
+        }
+    }
+
+    /// One row's columns of panels `panels` (starting at an even panel) into `y`, which holds
+    /// exactly those columns.
+    ///
+    /// SAFETY: the CPU has AVX-512F; `x` holds `k` values.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn row_panels_avx512(
+        x: &[f32],
+        w: &Packed,
+        panels: std::ops::Range<usize>,
+        y: &mut [f32],
+    ) {
+        let col0 = panels.start * LANES;
+        let mut p0 = panels.start;
+        while p0 + 2 <= panels.end {
+            unsafe { tile512::<1, 2>(x.as_ptr(), w, p0, y, col0) };
+            p0 += 2;
+        }
+        if p0 < panels.end {
+            unsafe { tile512::<1, 1>(x.as_ptr(), w, p0, y, col0) };
         }
     }
 
@@ -179,11 +230,11 @@ mod x86 {
         let panels = w.panel_count();
         let mut p0 = 0;
         while p0 + 2 <= panels {
-            unsafe { tile512::<R, 2>(x, w, p0, y) };
+            unsafe { tile512::<R, 2>(x, w, p0, y, 0) };
             p0 += 2;
         }
         if p0 < panels {
-            unsafe { tile512::<R, 1>(x, w, p0, y) };
+            unsafe { tile512::<R, 1>(x, w, p0, y, 0) };
         }
     }
 
@@ -315,9 +366,18 @@ const IM2COL_ROWS: usize = 32;
 pub fn to_hwc(x: &[f32], [c, h, w]: [usize; 3], out: &mut Vec<f32>) {
     out.clear();
     out.resize(c * h * w, 0.0);
-    for (ci, plane) in x.chunks_exact(h * w).enumerate() {
-        for (p, &v) in plane.iter().enumerate() {
-            out[p * c + ci] = v;
+    let planes: Vec<&[f32]> = x.chunks_exact(h * w).collect();
+    if let [a, b, cc, d] = planes[..] {
+        // Four stacked frames (the contract's usual input): no index arithmetic per value.
+        let quads = a.iter().zip(b).zip(cc.iter().zip(d));
+        for (px, ((a, b), (cc, d))) in out.chunks_exact_mut(4).zip(quads) {
+            px.copy_from_slice(&[*a, *b, *cc, *d]);
+        }
+        return;
+    }
+    for (ci, plane) in planes.iter().enumerate() {
+        for (v, &p) in out.iter_mut().skip(ci).step_by(c).zip(*plane) {
+            *v = p;
         }
     }
 }
@@ -337,6 +397,8 @@ mod tests {
             (9, 300, 64),
             (4, 5, 17),
             (3, 64, 1),
+            (1, 300, 100),
+            (1, 64, 512),
         ] {
             let x: Vec<f32> = (0..rows * k)
                 .map(|i| ((i * 37 % 101) as f32 - 50.0) / 7.0)
@@ -359,6 +421,11 @@ mod tests {
                 kernel.matmul(rows, &x, &packed, &mut got);
                 let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
                 assert_eq!(bits(&got), bits(&want), "{kernel:?} on {rows}×{k}×{n}");
+                if rows == 1 {
+                    let mut spread = vec![f32::NAN; n];
+                    kernel.matvec_parallel(&x, &packed, &mut spread, 3);
+                    assert_eq!(bits(&spread), bits(&want), "{kernel:?} spread over threads");
+                }
             }
         }
     }

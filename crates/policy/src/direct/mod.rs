@@ -26,8 +26,8 @@ use super::PolicyError;
 use super::contract::ModelFile;
 use super::engine::{InferenceEngine, Outputs};
 
-/// Convolutions with fewer multiply-adds than this run on one thread even at batch 1: below it,
-/// waking a second thread costs more than it saves.
+/// Convolutions and dense layers with fewer multiply-adds than this run on one thread even at
+/// batch 1: below it, waking a second thread costs more than it saves.
 const SPLIT_MACS: usize = 1 << 20;
 
 /// Dense layers over at least this many rows spread their rows over the threads.
@@ -137,6 +137,9 @@ impl DirectEngine {
                     y.par_chunks_mut(per * d.n)
                         .zip(x.par_chunks(per * d.k))
                         .for_each(|(y, x)| self.kernel.matmul(x.len() / d.k, x, &d.weight, y));
+                } else if n == 1 && d.k * d.n >= SPLIT_MACS {
+                    self.kernel
+                        .matvec_parallel(x, &d.weight, &mut y, self.threads);
                 } else {
                     self.kernel.matmul(n, x, &d.weight, &mut y);
                 }

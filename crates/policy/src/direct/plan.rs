@@ -160,10 +160,8 @@ pub fn read(graph: &pb::GraphProto, chw: [usize; 3]) -> Result<Plan, Unsupported
             outputs: [0; 3],
         },
     };
-    r.vals.insert(
-        INPUT.to_string(),
-        (Val::Spatial(chw[0], chw[1], chw[2]), 0),
-    );
+    r.vals
+        .insert(INPUT.to_string(), (Val::Spatial(chw[0], chw[1], chw[2]), 0));
     let mut i = 0;
     while i < graph.node.len() {
         let node = &graph.node[i];
