@@ -106,8 +106,8 @@ pub(super) struct Stage2Args {
     checkpoint: Option<PathBuf>,
     #[arg(long, default_value_t = 10)]
     checkpoint_every: u64,
-    /// Inference engine: auto (onnxruntime where its library loads, else direct where the
-    /// graph is its family, else tract), tract, direct or ort.
+    /// Inference engine: auto (direct where the graph is its Conv/ReLU/Gemm family, else
+    /// onnxruntime where its library loads, else tract), direct, ort or tract.
     #[arg(long, env = "CPTRL_ENGINE", default_value = "auto")]
     engine: EngineKind,
     /// Writes the learning curve (one JSON object per update) here.
@@ -132,8 +132,8 @@ pub(super) struct EvaluateArgs {
     /// Writes every episode outcome as a JSON line.
     #[arg(long)]
     episodes_out: Option<PathBuf>,
-    /// Inference engine: auto (onnxruntime where its library loads, else direct where the
-    /// graph is its family, else tract), tract, direct or ort.
+    /// Inference engine: auto (direct where the graph is its Conv/ReLU/Gemm family, else
+    /// onnxruntime where its library loads, else tract), direct, ort or tract.
     #[arg(long, env = "CPTRL_ENGINE", default_value = "auto")]
     engine: EngineKind,
 }

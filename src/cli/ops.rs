@@ -23,6 +23,8 @@ pub struct QueueArgs {
     /// jobs for the workers of other processes on the same database.
     #[arg(long, env = "CPTRL_WORKERS")]
     workers: Option<usize>,
+    /// Inference engine for every model: auto (direct where the graph is its Conv/ReLU/Gemm
+    /// family, else onnxruntime where its library loads, else tract), direct, ort or tract.
     #[arg(long, env = "CPTRL_ENGINE", default_value = "auto")]
     engine: EngineKind,
     /// Episodes an evaluation job commits at a time: at most this much work is lost to a crash.

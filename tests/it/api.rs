@@ -38,12 +38,9 @@ fn policies_are_listed_and_act_answers_in_every_encoding() {
     let id = list[0]["id"].as_str().unwrap().to_owned();
     assert_eq!(list[0]["observation"], serde_json::json!([4, 32, 32]));
     assert_eq!(list[0]["name"], "tiny");
-    // `auto` runs it on onnxruntime where the library loads, else on the direct engine (the
-    // tiny net is its Conv/ReLU/Gemm family); readiness and the metrics both say which.
-    let engine = match cptrl::policy::ort_engine::environment() {
-        Ok(_) => "onnxruntime",
-        Err(_) => "direct",
-    };
+    // `auto` runs it on the direct engine (the tiny net is its Conv/ReLU/Gemm family);
+    // readiness and the metrics both say so.
+    let engine = "direct";
     let ready = http(addr, "GET", "/readyz", None).2;
     assert!(
         ready.lines().any(|l| l == format!("engine {engine} {id}")),

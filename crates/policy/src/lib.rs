@@ -66,8 +66,9 @@ pub struct Policy {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum EngineKind {
-    /// The fastest engine that runs the model: onnxruntime where its library loads, else
-    /// [`EngineKind::Direct`] where the graph is its family and agrees with tract, else tract.
+    /// The fastest engine that runs the model: [`EngineKind::Direct`] where the graph is its
+    /// family and agrees with tract (fastest on evaluation and Stage 2, and the same bits in
+    /// any batch, docs/ARCHITECTURE.md), else onnxruntime where its library loads, else tract.
     #[default]
     Auto,
     /// tract: pure Rust, any conforming graph.
@@ -163,19 +164,21 @@ pub fn engine(
         EngineKind::Direct => Ok(Arc::new(direct_checked(file)?)),
         EngineKind::Ort => ort(file, bytes),
         EngineKind::Auto => {
+            let why = match direct_checked(file) {
+                Ok(e) => return Ok(Arc::new(e)),
+                Err(e) => e,
+            };
             if ort_engine::environment().is_ok() {
                 match ort(file, bytes) {
-                    Ok(e) => return Ok(e),
+                    Ok(e) => {
+                        tracing::info!(reason = %why, "onnxruntime runs this model, not the direct engine");
+                        return Ok(e);
+                    }
                     Err(e) => tracing::info!(error = %e, "onnxruntime cannot run this model"),
                 }
             }
-            match direct_checked(file) {
-                Ok(e) => Ok(Arc::new(e)),
-                Err(e) => {
-                    tracing::info!(reason = %e, "the direct engine does not run this model; tract does");
-                    Ok(Arc::new(TractEngine::new(file)?))
-                }
-            }
+            tracing::info!(reason = %why, "tract runs this model, not the direct engine");
+            Ok(Arc::new(TractEngine::new(file)?))
         }
     }
 }
