@@ -25,23 +25,25 @@ fn err(e: impl Into<ort::Error>) -> PolicyError {
     }
 }
 
-/// `libonnxruntime.so*` in `dir`, if one is there.
-fn library_in(dir: &Path) -> Option<PathBuf> {
-    let mut found: Vec<PathBuf> = std::fs::read_dir(dir)
-        .ok()?
+/// The entries of `dir` whose names start with `prefix`, sorted (none if `dir` cannot be read).
+fn entries_starting(dir: &Path, prefix: &str) -> Vec<PathBuf> {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return vec![];
+    };
+    let mut found: Vec<PathBuf> = entries
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| {
             p.file_name()
                 .and_then(|n| n.to_str())
-                .is_some_and(|n| n.starts_with("libonnxruntime.so"))
+                .is_some_and(|n| n.starts_with(prefix))
         })
         .collect();
     found.sort();
-    found.pop()
+    found
 }
 
 /// Python prefixes where pip puts packages: a virtual environment or conda's, the user's
-/// site, pyenv's versions and the system's.
+/// site, pyenv's versions (newest first) and the system's.
 fn python_prefixes() -> Vec<PathBuf> {
     let mut prefixes: Vec<PathBuf> = ["VIRTUAL_ENV", "CONDA_PREFIX"]
         .iter()
@@ -50,11 +52,11 @@ fn python_prefixes() -> Vec<PathBuf> {
         .collect();
     if let Some(home) = std::env::var_os("HOME").map(PathBuf::from) {
         prefixes.push(home.join(".local"));
-        if let Ok(versions) = std::fs::read_dir(home.join(".pyenv/versions")) {
-            let mut v: Vec<PathBuf> = versions.filter_map(|e| e.ok().map(|e| e.path())).collect();
-            v.sort();
-            prefixes.extend(v.into_iter().rev());
-        }
+        prefixes.extend(
+            entries_starting(&home.join(".pyenv/versions"), "")
+                .into_iter()
+                .rev(),
+        );
     }
     prefixes.extend(["/opt/venv", "/usr/local", "/usr"].map(PathBuf::from));
     prefixes
@@ -65,22 +67,20 @@ pub fn find_library() -> Option<PathBuf> {
     if let Some(path) = std::env::var_os("ORT_DYLIB_PATH") {
         return Some(PathBuf::from(path));
     }
-    for prefix in python_prefixes() {
-        let Ok(lib) = std::fs::read_dir(prefix.join("lib")) else {
-            continue;
-        };
-        let mut pythons: Vec<PathBuf> = lib
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| {
-                p.file_name()
-                    .and_then(|n| n.to_str())
-                    .is_some_and(|n| n.starts_with("python3"))
-            })
-            .collect();
-        pythons.sort();
-        for python in pythons.iter().rev() {
+    wheel_library(&python_prefixes())
+}
+
+/// The onnxruntime wheel's library under the first of `prefixes` that has one (the newest
+/// Python of a prefix first).
+fn wheel_library(prefixes: &[PathBuf]) -> Option<PathBuf> {
+    for prefix in prefixes {
+        for python in entries_starting(&prefix.join("lib"), "python3")
+            .iter()
+            .rev()
+        {
             for packages in ["site-packages", "dist-packages"] {
-                if let Some(found) = library_in(&python.join(packages).join("onnxruntime/capi")) {
+                let capi = python.join(packages).join("onnxruntime/capi");
+                if let Some(found) = entries_starting(&capi, "libonnxruntime.so").pop() {
                     return Some(found);
                 }
             }
@@ -173,5 +173,37 @@ impl InferenceEngine for OrtEngine {
 
     fn name(&self) -> &'static str {
         "onnxruntime"
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A wheel laid out as pip lays it out is found under its prefix, the newest Python's first;
+    /// a prefix without one is passed over.
+    #[test]
+    fn the_wheels_library_is_found_by_path() {
+        let root = std::env::temp_dir().join(format!("cptrl-ort-find-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let capi = |python: &str, packages: &str| {
+            root.join("venv/lib")
+                .join(python)
+                .join(packages)
+                .join("onnxruntime/capi")
+        };
+        for (python, packages) in [
+            ("python3.10", "site-packages"),
+            ("python3.11", "dist-packages"),
+        ] {
+            std::fs::create_dir_all(capi(python, packages)).unwrap();
+            std::fs::write(capi(python, packages).join("libonnxruntime.so.1.32.0"), b"").unwrap();
+        }
+        std::fs::create_dir_all(root.join("empty/lib/python3.12/site-packages")).unwrap();
+        let prefixes = [root.join("empty"), root.join("venv")];
+        let want = capi("python3.11", "dist-packages").join("libonnxruntime.so.1.32.0");
+        assert_eq!(wheel_library(&prefixes), Some(want));
+        assert_eq!(wheel_library(&prefixes[..1]), None);
+        std::fs::remove_dir_all(&root).unwrap();
     }
 }
