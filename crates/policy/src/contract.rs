@@ -213,7 +213,7 @@ pub fn initializer_values(t: &pb::TensorProto) -> Result<Vec<f32>, PolicyError> 
             ))
         })?;
     let values: Vec<f32> = if !t.raw_data.is_empty() {
-        if t.raw_data.len() % 4 != 0 {
+        if !t.raw_data.len().is_multiple_of(4) {
             return Err(bad(format!(
                 "initializer {:?} has {} raw bytes, not whole floats",
                 t.name,

@@ -121,7 +121,7 @@ fn episode(k: u64) -> EpisodeOutcome {
             Termination::Collision,
             Termination::Timeout,
         ][k as usize % 3],
-        success: k % 3 == 0,
+        success: k.is_multiple_of(3),
     }
 }
 

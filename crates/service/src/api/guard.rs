@@ -89,22 +89,23 @@ fn check(hosts: &Hosts, req: &Request) -> Result<(), ApiError> {
         .and_then(|v| v.to_str().ok())
         .map(str::to_owned)
         .or_else(|| req.uri().authority().map(|a| a.to_string()));
-    if let Some(h) = &host {
-        if !hosts.allows(h) {
-            return Err(ApiError::Forbidden(format!(
-                "this service does not answer to Host {h:?}: add it with --allowed-hosts (CPTRL_ALLOWED_HOSTS)"
-            )));
-        }
+    if let Some(h) = &host
+        && !hosts.allows(h)
+    {
+        return Err(ApiError::Forbidden(format!(
+            "this service does not answer to Host {h:?}: add it with --allowed-hosts (CPTRL_ALLOWED_HOSTS)"
+        )));
     }
     if !changes_state(req.method()) {
         return Ok(());
     }
-    if let Some(site) = headers.get("sec-fetch-site").and_then(|v| v.to_str().ok()) {
-        if site != "same-origin" && site != "none" {
-            return Err(ApiError::Forbidden(format!(
-                "cross-site request refused (Sec-Fetch-Site: {site}): state changes come from this service's own pages or from non-browser clients"
-            )));
-        }
+    if let Some(site) = headers.get("sec-fetch-site").and_then(|v| v.to_str().ok())
+        && site != "same-origin"
+        && site != "none"
+    {
+        return Err(ApiError::Forbidden(format!(
+            "cross-site request refused (Sec-Fetch-Site: {site}): state changes come from this service's own pages or from non-browser clients"
+        )));
     }
     if let Some(origin) = headers.get(header::ORIGIN) {
         let origin = origin.to_str().unwrap_or_default();

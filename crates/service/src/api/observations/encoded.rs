@@ -149,7 +149,7 @@ impl<'de> Visitor<'de> for DataSeed<'_> {
         let bad = |e: base64::DecodeSliceError| {
             fail::<E>(self.slot, "observations.data", format!("not base64: {e}"))
         };
-        if s.len() % 4 != 0 {
+        if !s.len().is_multiple_of(4) {
             return Err(fail(
                 self.slot,
                 "observations.data",

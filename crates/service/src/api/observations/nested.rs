@@ -111,10 +111,10 @@ impl<'de> Visitor<'de> for Level<'_, '_> {
         {
             count += 1;
             // The first element fixed the rank: every later one is checked as it arrives.
-            if let Some((len, _)) = st.expected(depth) {
-                if count > len {
-                    return Err(fail(st.slot, FIELD, too_long(st.rank, depth, len, st.chw)));
-                }
+            if let Some((len, _)) = st.expected(depth)
+                && count > len
+            {
+                return Err(fail(st.slot, FIELD, too_long(st.rank, depth, len, st.chw)));
             }
         }
         match st.expected(depth) {
