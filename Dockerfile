@@ -16,8 +16,9 @@ COPY migrations ./migrations
 COPY static ./static
 RUN cargo build --release --locked --bin cptrl $FEATURES
 
-# onnxruntime's shared library from PyPI's wheel (no Python in the image): `--engine auto`
-# finds it through ORT_DYLIB_PATH and runs every model on it.
+# onnxruntime's shared library from PyPI's wheel (no Python in the image), found through
+# ORT_DYLIB_PATH: `--engine auto` runs on it the graphs the direct engine does not take, and
+# `--engine ort` every model.
 FROM python:3.11-slim-bookworm AS onnxruntime
 RUN pip install --no-cache-dir --no-deps onnxruntime==1.32.0 \
  && cp /usr/local/lib/python3.11/site-packages/onnxruntime/capi/libonnxruntime.so.1.32.0 /libonnxruntime.so
