@@ -1,5 +1,6 @@
 //! Inference and rollout speed on the paper's network (random weights, the same graph as a
-//! trained one): tract samples/s at batch 1 and 64, the Stage 2 head applied in nalgebra, and
+//! trained one): each engine's samples/s at batch 1 and 64 (direct, tract, and onnxruntime
+//! where its library loads), the Stage 2 head applied in nalgebra, and
 //! evaluation episodes/s with the share of their time spent in the engine.
 //!
 //! The reference for the engine numbers, measured on the same file in the same run, is
@@ -49,22 +50,18 @@ impl InferenceEngine for Timed<'_> {
 fn policy(c: &mut Criterion) {
     let policy = paper_policy();
     let mut group = c.benchmark_group("paper_net");
-    for batch in [1usize, 64] {
-        let obs = vec![0.5f32; batch * 4 * 126 * 126];
-        group.throughput(Throughput::Elements(batch as u64));
-        group.bench_function(format!("tract_batch_{batch}"), |b| {
-            b.iter(|| policy.engine.run(black_box(&obs), batch).unwrap())
-        });
-    }
-    if std::env::var_os("ORT_DYLIB_PATH").is_some() {
-        let bytes = prost::Message::encode_to_vec(&policy.file.proto);
-        let ort =
-            cptrl::policy::engine(cptrl::policy::EngineKind::Ort, &policy.file, &bytes).unwrap();
+    let bytes = prost::Message::encode_to_vec(&policy.file.proto);
+    use cptrl::policy::EngineKind;
+    for kind in [EngineKind::Direct, EngineKind::Tract, EngineKind::Ort] {
+        // onnxruntime only where its library loads (ORT_DYLIB_PATH or a pip wheel).
+        let Ok(engine) = cptrl::policy::engine(kind, &policy.file, &bytes) else {
+            continue;
+        };
         for batch in [1usize, 64] {
             let obs = vec![0.5f32; batch * 4 * 126 * 126];
             group.throughput(Throughput::Elements(batch as u64));
-            group.bench_function(format!("ort_batch_{batch}"), |b| {
-                b.iter(|| ort.run(black_box(&obs), batch).unwrap())
+            group.bench_function(format!("{}_batch_{batch}", kind.name()), |b| {
+                b.iter(|| engine.run(black_box(&obs), batch).unwrap())
             });
         }
     }
