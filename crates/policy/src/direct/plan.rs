@@ -190,6 +190,7 @@ impl<'a> Reader<'a> {
         next.op_type == "Relu"
             && node.output.len() == 1
             && next.input.len() == 1
+            && next.output.len() == 1
             && next.input[0] == node.output[0]
             && self.consumers.get(node.output[0].as_str()) == Some(&1)
             && !self.graph_outputs.contains(&node.output[0].as_str())
@@ -232,6 +233,20 @@ impl<'a> Reader<'a> {
         node: &'a pb::NodeProto,
         relu: Option<&pb::NodeProto>,
     ) -> Result<bool, Unsupported> {
+        let inputs = match node.op_type.as_str() {
+            "Conv" | "Gemm" | "MatMul" | "Add" => 2,
+            "Identity" | "Flatten" | "Relu" => 1,
+            _ => 0,
+        };
+        // The reader indexes inputs and outputs directly: arity is checked here, once.
+        if node.input.len() < inputs || node.output.is_empty() {
+            return Err(unsupported(format!(
+                "op {} with {} inputs and {} outputs",
+                node.op_type,
+                node.input.len(),
+                node.output.len()
+            )));
+        }
         let out = |k: usize| node.output.get(k).map(String::as_str).unwrap_or("");
         let relu_out = relu.map(|n| n.output[0].as_str());
         match node.op_type.as_str() {
