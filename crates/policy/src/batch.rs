@@ -122,7 +122,9 @@ async fn gather(
             .unwrap_or_else(|e| Err(PolicyError::Engine(e.to_string())));
         match result {
             Ok(out) if batch.len() == 1 => {
-                let _ = batch.pop().expect("one request").reply.send(Ok(out));
+                if let Some(one) = batch.pop() {
+                    let _ = one.reply.send(Ok(out));
+                }
             }
             Ok(out) => {
                 let (a, f) = (out.logits.len() / total, out.features.len() / total);
