@@ -10,8 +10,8 @@ use serde_json::Value;
 use sqlx::Connection;
 
 use crate::roles::{
-    Proc, a_policy_deleted_through_one_replica_stops_being_served_by_another, episodes, evaluation,
-    kill, policy, sse_data, wait_for, worker_pid,
+    LONG_JOB_EPISODES, Proc, a_policy_deleted_through_one_replica_stops_being_served_by_another,
+    episodes, evaluation, kill, policy, sse_data, wait_for, wait_mid_run, worker_pid,
 };
 use crate::serve::{post_json, serve_process, serve_process_with, worker_process_with};
 use crate::service::{request, scratch};
@@ -72,7 +72,7 @@ fn replicas_and_workers_on_postgres_share_jobs_take_over_a_killed_worker_and_fol
     let first = Proc(worker_process_with(&dir, &on_db).0);
 
     // Queued through a, run by the worker, followed to its end through b's event stream.
-    let spec = evaluation(&policy(addr_a), 400);
+    let spec = evaluation(&policy(addr_a), LONG_JOB_EPISODES);
     let id = post_json(addr_a, "/v1/jobs", &spec)["id"].as_i64().unwrap();
     let (tx, rx) = std::sync::mpsc::channel();
     std::thread::spawn(move || {
@@ -80,9 +80,7 @@ fn replicas_and_workers_on_postgres_share_jobs_take_over_a_killed_worker_and_fol
     });
     // Killed (SIGKILL) with part of the evaluation committed: a second worker takes the job
     // over once the lease runs out on the server's clock, and finishes it.
-    let running = wait_for(addr_b, id, "a quarter done", |j| {
-        j["progress"].as_f64().unwrap() > 0.25
-    });
+    let running = wait_mid_run(addr_b, id, 0.25);
     assert_eq!(worker_pid(&running), first.id());
     kill(first);
     let second = Proc(worker_process_with(&dir, &on_db).0);

@@ -42,6 +42,25 @@ pub(crate) fn wait_for(
     }
 }
 
+/// Waits until job `id` is still running with at least `fraction` of it committed. The
+/// status matters: progress is reported every half second, so a short job's first report
+/// that passes `fraction` can already be its last, with the job over.
+pub(crate) fn wait_mid_run(addr: SocketAddr, id: i64, fraction: f64) -> Value {
+    wait_for(addr, id, "running, partly committed", |j| {
+        assert_ne!(
+            j["status"], "succeeded",
+            "the job ended before it was seen mid-run: {j}"
+        );
+        j["status"] == "running"
+            && j["progress"].as_f64().unwrap() >= fraction
+            && j["worker"].is_string()
+    })
+}
+
+/// Episodes in a job that must still be running when a test acts on it mid-run: several
+/// seconds of work on a fast 2-core machine.
+pub(crate) const LONG_JOB_EPISODES: u32 = 1200;
+
 pub(crate) fn episodes(addr: SocketAddr, job_id: i64) -> Value {
     let e = job(addr, job_id)["result"]["evaluation"].as_i64().unwrap();
     request(
@@ -137,11 +156,9 @@ fn two_servers_on_one_file_run_each_job_once_and_take_over_a_killed_ones_job() {
     }
 
     // A long one: kill -9 whichever server holds it, mid-run.
-    let spec = evaluation(&policy(addr_a), 300);
+    let spec = evaluation(&policy(addr_a), LONG_JOB_EPISODES);
     let id = post_json(addr_a, "/v1/jobs", &spec)["id"].as_i64().unwrap();
-    let running = wait_for(addr_a, id, "progress", |j| {
-        j["progress"].as_f64().unwrap() >= 0.2 && j["worker"].is_string()
-    });
+    let running = wait_mid_run(addr_a, id, 0.2);
     let holder = worker_pid(&running);
     let (victim, survivor, addr) = if holder == a.id() {
         (a, b, addr_b)
@@ -158,7 +175,10 @@ fn two_servers_on_one_file_run_each_job_once_and_take_over_a_killed_ones_job() {
     let again = post_json(addr, "/v1/jobs", &spec)["id"].as_i64().unwrap();
     wait_for(addr, again, "fresh run", |j| j["status"] == "succeeded");
     let (resumed, fresh) = (episodes(addr, id), episodes(addr, again));
-    assert_eq!(resumed.as_array().unwrap().len(), 300);
+    assert_eq!(
+        resumed.as_array().unwrap().len(),
+        LONG_JOB_EPISODES as usize
+    );
     assert_eq!(resumed, fresh);
     kill(survivor);
 }
@@ -269,11 +289,9 @@ fn a_worker_paused_past_its_lease_comes_back_to_find_every_write_refused() {
     let api = Proc(api);
     let (first, first_log) = worker_process_logged(&dir);
     let first = Proc(first);
-    let spec = evaluation(&policy(addr), 300);
+    let spec = evaluation(&policy(addr), LONG_JOB_EPISODES);
     let id = post_json(addr, "/v1/jobs", &spec)["id"].as_i64().unwrap();
-    wait_for(addr, id, "progress", |j| {
-        j["progress"].as_f64().unwrap() >= 0.2
-    });
+    wait_mid_run(addr, id, 0.2);
 
     // Frozen mid-job (as a partitioned or swapped-out machine is): its lease runs out and a
     // second worker takes the job over.
@@ -303,7 +321,10 @@ fn a_worker_paused_past_its_lease_comes_back_to_find_every_write_refused() {
     let again = post_json(addr, "/v1/jobs", &spec)["id"].as_i64().unwrap();
     wait_for(addr, again, "fresh run", |j| j["status"] == "succeeded");
     let (resumed, fresh) = (episodes(addr, id), episodes(addr, again));
-    assert_eq!(resumed.as_array().unwrap().len(), 300);
+    assert_eq!(
+        resumed.as_array().unwrap().len(),
+        LONG_JOB_EPISODES as usize
+    );
     assert_eq!(resumed, fresh);
     drop((first, second, api));
 }
