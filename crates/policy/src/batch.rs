@@ -115,7 +115,12 @@ async fn gather(
         // A lone request's buffer goes to the engine as it is; a batch is one concatenation.
         let obs: Vec<f32> = match &mut batch[..] {
             [one] => std::mem::take(&mut one.obs),
-            many => many.iter().flat_map(|r| r.obs.iter().copied()).collect(),
+            many => {
+                // Copied slice by slice (a per-value `flat_map` took 6 % of a loaded server).
+                let mut all = Vec::with_capacity(many.iter().map(|r| r.obs.len()).sum());
+                many.iter().for_each(|r| all.extend_from_slice(&r.obs));
+                all
+            }
         };
         let result = tokio::task::spawn_blocking(move || engine.run(&obs, total))
             .await

@@ -12,7 +12,7 @@ use parking_lot::Mutex;
 
 use ort::environment::Environment;
 use ort::session::Session;
-use ort::value::Tensor;
+use ort::value::TensorRef;
 
 use super::PolicyError;
 use super::contract::{ModelFile, OUT_FEATURES, OUT_LOGITS, OUT_VALUE};
@@ -149,7 +149,8 @@ impl InferenceEngine for OrtEngine {
                 obs.len()
             )));
         }
-        let input = Tensor::from_array(([n, c, h, w], obs.to_vec())).map_err(err)?;
+        // A view of the caller's buffer: a paper-net batch of 64 is 16 MB not copied per call.
+        let input = TensorRef::from_array_view(([n, c, h, w], obs)).map_err(err)?;
         let mut session = self.session.lock();
         let out = session.run(ort::inputs!["obs" => input]).map_err(err)?;
         let take = |name: &str, per: usize| -> Result<Vec<f32>, PolicyError> {

@@ -2,11 +2,10 @@
 
 use std::fmt;
 
-use base64::Engine;
 use serde::Deserialize;
 use serde::de::{self, DeserializeSeed, MapAccess, Visitor};
 
-use super::{MAX_BATCH, Slot, fail};
+use super::{MAX_BATCH, Slot, fail, first_outside_unit};
 
 #[derive(Clone, Copy, Debug, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -79,7 +78,7 @@ pub(super) fn decode_encoded<'de, A: MapAccess<'de>>(
             ),
         ));
     }
-    if let Some(i) = values.iter().position(|v| !(0.0..=1.0).contains(v)) {
+    if let Some(i) = first_outside_unit(&values) {
         return Err(fail(
             slot,
             "observations.data",
@@ -145,8 +144,7 @@ impl<'de> Visitor<'de> for DataSeed<'_> {
     }
 
     fn visit_str<E: de::Error>(self, s: &str) -> Result<Data, E> {
-        let b64 = base64::engine::general_purpose::STANDARD;
-        let bad = |e: base64::DecodeSliceError| {
+        let bad = |e: base64_simd::Error| {
             fail::<E>(self.slot, "observations.data", format!("not base64: {e}"))
         };
         if !s.len().is_multiple_of(4) {
@@ -157,12 +155,23 @@ impl<'de> Visitor<'de> for DataSeed<'_> {
             ));
         }
         // Whole 4-character groups decode independently: 4,096 characters (3,072 bytes, a
-        // whole number of f32s) at a time, so no second copy of the data is made.
+        // whole number of f32s) at a time, so no second copy of the data is made. SIMD
+        // decoding: the scalar `base64` crate took half of a paper-net act's decode time.
+        let b64 = base64_simd::STANDARD;
         let mut buf = [0u8; 3072];
+        let bytes_len = s.len() / 4 * 3;
         let mut floats = Vec::new();
         let mut bytes = Vec::new();
+        match self.encoding {
+            Some(Encoding::F32Base64) => floats.reserve(bytes_len / 4),
+            Some(Encoding::U8Base64) => floats.reserve(bytes_len),
+            None => bytes.reserve(bytes_len),
+        }
         for chunk in s.as_bytes().chunks(4096) {
-            let k = b64.decode_slice(chunk, &mut buf).map_err(bad)?;
+            let k = b64
+                .decode(chunk, base64_simd::Out::from_slice(&mut buf))
+                .map_err(bad)?
+                .len();
             match self.encoding {
                 Some(enc) => push_values(enc, &buf[..k], &mut floats),
                 None => bytes.extend_from_slice(&buf[..k]),

@@ -2,10 +2,12 @@
 //! little-endian or `u8` scaled by 1/255) with an explicit shape, or plain nested JSON arrays
 //! (`[C][H][W]` for one observation, `[N][C][H][W]` for a batch).
 //!
-//! The body is parsed as it arrives (never held whole), against the model's shape: every array's
-//! length and every value's range is checked as it is read, so a request is refused at the first
-//! value past what `N ≤ MAX_BATCH` observations can hold, and memory is the decoded batch at most
-//! (plus, for base64, the encoded string). A request is complete and valid before it can join a
+//! The body is parsed against the model's shape: every array's length and every value's range
+//! is checked as it is read, so a request is refused at the first value past what
+//! `N ≤ MAX_BATCH` observations can hold. A body up to a full batch of base64 `f32`s
+//! ([`whole_limit`]) is read whole and parsed from memory; a longer one (nested arrays) is
+//! parsed as it arrives, so memory is the decoded batch at most plus, for base64, the encoded
+//! string. A request is complete and valid before it can join a
 //! dynamic batch, so one bad request cannot fail the others.
 
 use std::cell::RefCell;
@@ -15,7 +17,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use axum::body::Body;
+use axum::body::{Body, Bytes, HttpBody};
 use axum::http::{HeaderMap, header};
 use serde::de::{self, DeserializeSeed, MapAccess, SeqAccess, Visitor};
 use tokio_stream::StreamExt;
@@ -64,6 +66,17 @@ pub fn checked_limit(chw: [usize; 3], headers: &HeaderMap) -> Result<usize, ApiE
     Ok(limit)
 }
 
+/// The index of the first value outside [0, 1] (NaN included), if any. A branch-free pass over
+/// 64-value blocks first (it vectorises; `position` alone took a quarter of a base64 decode),
+/// then the exact index only in a block that has one.
+pub fn first_outside_unit(values: &[f32]) -> Option<usize> {
+    let inside = |v: &f32| (0.0..=1.0).contains(v);
+    values.chunks(64).enumerate().find_map(|(b, block)| {
+        let all = block.iter().fold(true, |ok, v| ok & inside(v));
+        (!all).then(|| b * 64 + block.iter().position(|v| !inside(v)).unwrap_or(0))
+    })
+}
+
 /// A decoded act request.
 #[derive(Debug)]
 pub struct ActBody {
@@ -75,9 +88,33 @@ pub struct ActBody {
 }
 
 /// Reads and decodes an act body of at most `limit` bytes off the async runtime (the parse is
-/// CPU work, and the bytes are pulled from the connection as the parser needs them).
+/// CPU work). A body within [`whole_limit`] is parsed from memory; a longer one (nested
+/// arrays only) as it arrives.
 pub async fn read_act(body: Body, limit: usize, chw: [usize; 3]) -> Result<ActBody, ApiError> {
-    decode_streamed(body, limit, move |reader| decode_act(reader, chw)).await
+    decode_body(
+        body,
+        limit,
+        whole_limit(chw),
+        move |received| match received {
+            Received::Whole(bytes) => decode_act_slice(&bytes, chw),
+            Received::Streamed(mut reader) => decode_act(&mut reader, chw),
+        },
+    )
+    .await
+}
+
+/// The largest body that is read whole before it is parsed: a full batch in the widest
+/// compact encoding (base64 of `f32`s). The base64 string is held whole in either path (serde
+/// hands a string's visitor all of it), so reading such a body whole costs no more memory,
+/// and serde_json parses from memory several times faster than from a reader (it scans a
+/// string in bulk instead of byte by byte: that was 60 % of a paper-net act's server CPU).
+/// Nested arrays longer than this are parsed as they arrive, holding only their floats.
+pub fn whole_limit(chw: [usize; 3]) -> usize {
+    let per = chw.iter().fold(1usize, |a, &d| a.saturating_mul(d));
+    per.saturating_mul(4)
+        .div_ceil(3)
+        .saturating_mul(4 * MAX_BATCH)
+        .saturating_add(BODY_OVERHEAD_BYTES)
 }
 
 /// The reader a streamed body is decoded from: buffered over the capped body, so a parser
@@ -85,28 +122,64 @@ pub async fn read_act(body: Body, limit: usize, chw: [usize; 3]) -> Result<ActBo
 /// made the base64 act path 2.5× slower).
 pub type BodyReader = io::BufReader<Capped<Box<dyn Read + Send>>>;
 
-/// Runs `decode` on a blocking thread over a reader of `body` that fails past `limit` bytes
-/// (answered as [`ApiError::TooLarge`]) and when the body stalls for [`BODY_IDLE`].
-pub async fn decode_streamed<T: Send + 'static>(
+/// A request body as its decoder gets it.
+pub enum Received {
+    /// The whole body: it ended within the route's `whole_max` bytes.
+    Whole(Vec<u8>),
+    /// A longer body: the bytes read so far, then the rest as it arrives.
+    Streamed(BodyReader),
+}
+
+type DataStream = std::pin::Pin<Box<dyn tokio_stream::Stream<Item = io::Result<Bytes>> + Send>>;
+
+/// Reads `body` (at most `limit` bytes, refused as [`ApiError::TooLarge`] past it; dropped
+/// when it stalls for [`BODY_IDLE`]) and runs `decode` on it on a blocking thread: whole when
+/// it ends within `whole_max` bytes, streamed otherwise.
+pub async fn decode_body<T: Send + 'static>(
     body: Body,
     limit: usize,
-    decode: impl FnOnce(&mut BodyReader) -> Result<T, ApiError> + Send + 'static,
+    whole_max: usize,
+    decode: impl FnOnce(Received) -> Result<T, ApiError> + Send + 'static,
 ) -> Result<T, ApiError> {
+    let whole_max = whole_max.min(limit);
+    let expected = usize::try_from(HttpBody::size_hint(&body).lower()).unwrap_or(usize::MAX);
+    let mut head = Vec::with_capacity(expected.min(whole_max + 1));
+    let mut stream: DataStream =
+        Box::pin(body.into_data_stream().timeout(BODY_IDLE).map(|r| match r {
+            Ok(chunk) => chunk.map_err(io::Error::other),
+            Err(_) => Err(io::Error::new(io::ErrorKind::TimedOut, "the body stalled")),
+        }));
+    let ended = loop {
+        match stream.next().await {
+            None => break true,
+            Some(Err(e)) => return Err(ApiError::Body(e.to_string())),
+            Some(Ok(chunk)) => {
+                if head.len() + chunk.len() > limit {
+                    return Err(ApiError::TooLarge);
+                }
+                head.extend_from_slice(&chunk);
+                if head.len() > whole_max {
+                    break false;
+                }
+            }
+        }
+    };
     let over = Arc::new(AtomicBool::new(false));
-    let stream = body.into_data_stream().timeout(BODY_IDLE).map(|r| match r {
-        Ok(chunk) => chunk.map_err(io::Error::other),
-        Err(_) => Err(io::Error::new(io::ErrorKind::TimedOut, "the body stalled")),
-    });
-    let reader =
-        tokio_util::io::SyncIoBridge::new(tokio_util::io::StreamReader::new(Box::pin(stream)));
     let flag = Arc::clone(&over);
     let decoded = tokio::task::spawn_blocking(move || {
+        if ended {
+            return decode(Received::Whole(head));
+        }
+        let rest = tokio_util::io::SyncIoBridge::new(tokio_util::io::StreamReader::new(stream));
         let capped = Capped {
-            inner: Box::new(reader) as Box<dyn Read + Send>,
+            inner: Box::new(io::Cursor::new(head).chain(rest)) as Box<dyn Read + Send>,
             left: limit as u64,
             over: flag,
         };
-        decode(&mut io::BufReader::with_capacity(64 << 10, capped))
+        decode(Received::Streamed(io::BufReader::with_capacity(
+            64 << 10,
+            capped,
+        )))
     })
     .await
     .map_err(|e| ApiError::Internal(format!("body decoder: {e}")))?;
@@ -137,8 +210,19 @@ impl<R: Read> Read for Capped<R> {
 
 /// Decodes an act request from `reader` for observations of shape `chw`.
 pub fn decode_act(reader: impl Read, chw: [usize; 3]) -> Result<ActBody, ApiError> {
+    decode_act_with(serde_json::Deserializer::from_reader(reader), chw)
+}
+
+/// Decodes an act request held whole in `bytes`: the same as [`decode_act`], faster.
+pub fn decode_act_slice(bytes: &[u8], chw: [usize; 3]) -> Result<ActBody, ApiError> {
+    decode_act_with(serde_json::Deserializer::from_slice(bytes), chw)
+}
+
+fn decode_act_with<'de, R: serde_json::de::Read<'de>>(
+    mut de: serde_json::Deserializer<R>,
+    chw: [usize; 3],
+) -> Result<ActBody, ApiError> {
     let slot = RefCell::new(None);
-    let mut de = serde_json::Deserializer::from_reader(reader);
     let parsed = ActSeed { chw, slot: &slot }
         .deserialize(&mut de)
         .and_then(|body| de.end().map(|()| body));

@@ -6,8 +6,25 @@ use super::*;
 
 const CHW: [usize; 3] = [2, 2, 3];
 
+/// Decodes `body` from memory, checking that the streamed decoder (a second parser over the
+/// same grammar: serde_json's reader) gives the same observations or refuses the same field.
 fn decode(body: &str) -> Result<ActBody, ApiError> {
-    decode_act(body.as_bytes(), CHW)
+    let whole = decode_act_slice(body.as_bytes(), CHW);
+    let streamed = decode_act(body.as_bytes(), CHW);
+    match (&whole, &streamed) {
+        (Ok(a), Ok(b)) => assert_eq!((&a.obs, a.n, a.seed), (&b.obs, b.n, b.seed), "{body}"),
+        // The same field refused (serde_json's two readers may place a column differently).
+        (Err(a), Err(b)) => assert_eq!(refused(a), refused(b), "{body}"),
+        _ => panic!("the paths disagree on {body}: {whole:?} against {streamed:?}"),
+    }
+    whole
+}
+
+fn refused(e: &ApiError) -> String {
+    match e {
+        ApiError::Invalid { field, .. } => field.clone(),
+        other => format!("{:?}", std::mem::discriminant(other)),
+    }
 }
 
 fn field(r: Result<ActBody, ApiError>) -> String {
@@ -171,4 +188,68 @@ fn the_body_limit_covers_a_full_batch_in_every_encoding() {
     assert!(limit >= MAX_BATCH * per * 21);
     assert!(limit >= MAX_BATCH * per * 4 * 4 / 3 + 200);
     assert_eq!(body_limit([usize::MAX, 2, 1]), None);
+}
+
+#[test]
+fn the_first_value_outside_the_unit_interval_is_found_in_any_block() {
+    let mut v = vec![0.5f32; 200];
+    v[0] = 0.0;
+    v[199] = 1.0;
+    v[100] = -0.0;
+    assert_eq!(first_outside_unit(&v), None);
+    for (at, bad) in [
+        (0, -1e-7),
+        (63, 1.0000001),
+        (64, f32::NAN),
+        (130, f32::INFINITY),
+    ] {
+        let mut w = v.clone();
+        w[at] = bad;
+        w[199] = 2.0;
+        assert_eq!(first_outside_unit(&w), Some(at), "{bad} at {at}");
+    }
+    assert_eq!(first_outside_unit(&[]), None);
+}
+
+/// A body sent in many small chunks: a read-whole route and a streaming one (a `whole_max` the
+/// body passes) decode the same batch; past `limit` both refuse it as too large.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_chunked_body_decodes_the_same_whole_or_streamed_and_is_capped_in_both() {
+    let one = "[[[0,0.25,0.5],[0.75,1,0.125]],[[0,0,0],[1,1,1]]]";
+    let text = format!(
+        r#"{{"observations": [{}], "mode": "greedy"}}"#,
+        vec![one; 40].join(", ")
+    );
+    let body = |text: &str| {
+        let chunks: Vec<Result<Bytes, std::io::Error>> = text
+            .as_bytes()
+            .chunks(97)
+            .map(|c| Ok(Bytes::copy_from_slice(c)))
+            .collect();
+        Body::from_stream(tokio_stream::iter(chunks))
+    };
+    let run = |whole_max: usize, limit: usize| {
+        let b = body(&text);
+        async move {
+            decode_body(b, limit, whole_max, move |r| {
+                let whole = matches!(r, Received::Whole(_));
+                let act = match r {
+                    Received::Whole(bytes) => decode_act_slice(&bytes, CHW),
+                    Received::Streamed(mut reader) => decode_act(&mut reader, CHW),
+                }?;
+                Ok((whole, act))
+            })
+            .await
+        }
+    };
+    let (whole, a) = run(1 << 20, 1 << 20).await.unwrap();
+    let (streamed, b) = run(100, 1 << 20).await.unwrap();
+    assert!(whole && !streamed);
+    assert_eq!((a.n, a.mode), (40, ActionMode::Greedy));
+    assert_eq!((&a.obs, a.n), (&b.obs, b.n));
+    assert_eq!(a.obs[40 * 12 - 7], 0.125);
+    for whole_max in [1 << 20, 100] {
+        let r = run(whole_max, text.len() - 1).await;
+        assert!(matches!(r, Err(ApiError::TooLarge)), "{whole_max}: {r:?}");
+    }
 }

@@ -29,7 +29,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use super::extract::{ApiPath, body_rejection, parse_json, require_content_type};
-use super::observations::{checked_limit, decode_streamed};
+use super::observations::{Received, checked_limit, decode_body, whole_limit};
 use super::{ApiError, AppState};
 use cptrl_policy::Policy;
 pub use stats::Stats;
@@ -338,9 +338,15 @@ async fn infer_on(
         .acquire()
         .await
         .map_err(|_| ApiError::Unavailable)?;
-    let mut req = decode_streamed(body, limit, move |r| {
-        request::decode_infer(r, header_len, chw)
-    })
+    let mut req = decode_body(
+        body,
+        limit,
+        whole_limit(chw),
+        move |received| match received {
+            Received::Whole(bytes) => request::decode_infer(&mut bytes.as_slice(), header_len, chw),
+            Received::Streamed(mut r) => request::decode_infer(&mut r, header_len, chw),
+        },
+    )
     .await?;
     drop(permit);
     check_named(&req, name, version)?;

@@ -16,7 +16,7 @@ use serde::de::{self, DeserializeSeed, IgnoredAny, MapAccess, SeqAccess, Visitor
 
 use super::{Datatype, OutputName};
 use crate::api::ApiError;
-use crate::api::observations::{MAX_BATCH, Slot, fail};
+use crate::api::observations::{MAX_BATCH, Slot, fail, first_outside_unit};
 
 /// Most requested outputs (the model has three; repeats are refused).
 const MAX_OUTPUTS: usize = 8;
@@ -159,7 +159,7 @@ fn input_values(
             ));
         }
     };
-    if let Some(i) = values.iter().position(|v| !(0.0..=1.0).contains(v)) {
+    if let Some(i) = first_outside_unit(&values) {
         return Err(ApiError::invalid(
             "inputs[0].data",
             format!("FP32 value {} at index {i} is outside [0, 1]", values[i]),
