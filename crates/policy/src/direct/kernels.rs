@@ -1,5 +1,6 @@
 //! The direct engine's arithmetic: `y = x · W` over rows, with `W` packed once at load, and
-//! im2col rows for the convolutions.
+//! the convolutions as the same product over im2col rows (read in place by the AVX-512
+//! kernel, copied out for the others).
 //!
 //! **Every output is one fused multiply-add chain over `k` in order**, starting from 0: the
 //! AVX-512 kernel, the AVX2 kernel and the portable loop all compute exactly that, so a row's
@@ -157,7 +158,7 @@ fn portable(rows: usize, x: &[f32], w: &Packed, y: &mut [f32]) {
 mod x86 {
     use std::arch::x86_64::*;
 
-    use super::{LANES, Packed};
+    use super::{Conv, LANES, Packed};
 
     /// Copies the first `len` lanes of `v` to `dst`.
     #[inline(always)]
@@ -165,13 +166,56 @@ mod x86 {
         dst[..len].copy_from_slice(&tmp[..len]);
     }
 
-    /// Rows `R` × panels `P` (from panel `p0`) of `y`, `x` pointing at the tile's first row.
+    /// Where a tile's rows read their `k` values.
+    pub(super) trait Rows: Copy {
+        /// Row `r`'s value `kk`.
+        ///
+        /// SAFETY: `r` is below the tile's rows and `kk` below `k`, as the source was made for.
+        unsafe fn at(self, r: usize, kk: usize) -> f32;
+    }
+
+    /// Rows of `k` values one after another from `x`.
+    #[derive(Clone, Copy)]
+    pub(super) struct Contiguous {
+        pub x: *const f32,
+        pub k: usize,
+    }
+
+    impl Rows for Contiguous {
+        #[inline(always)]
+        unsafe fn at(self, r: usize, kk: usize) -> f32 {
+            unsafe { *self.x.add(r * self.k + kk) }
+        }
+    }
+
+    /// A convolution's im2col rows read in place: row `r`'s value `kk` is at
+    /// `bases[r] + offsets[kk]` of `x`, so no im2col copy (and no transpose of the
+    /// observation) is made.
+    #[derive(Clone, Copy)]
+    pub(super) struct Windows<'a, const R: usize> {
+        pub x: *const f32,
+        pub bases: [usize; R],
+        pub offsets: &'a [u32],
+    }
+
+    impl<const R: usize> Rows for Windows<'_, R> {
+        #[inline(always)]
+        unsafe fn at(self, r: usize, kk: usize) -> f32 {
+            unsafe {
+                *self
+                    .x
+                    .add(self.bases[r] + *self.offsets.get_unchecked(kk) as usize)
+            }
+        }
+    }
+
+    /// Rows `R` × panels `P` (from panel `p0`) of `y`, reading rows from `x`.
     ///
-    /// SAFETY: the caller guarantees `R` rows of `k` values at `x` and panels `p0..p0 + P`.
+    /// SAFETY: `x` holds `R` rows of `k` values and `w` has panels `p0..p0 + P`.
     #[inline]
     #[target_feature(enable = "avx512f")]
     unsafe fn tile512<const R: usize, const P: usize>(
-        x: *const f32,
+        x: impl Rows,
         w: &Packed,
         p0: usize,
         y: &mut [f32],
@@ -186,7 +230,7 @@ mod x86 {
                 *bp = unsafe { _mm512_loadu_ps(base.add((kk * P + p) * LANES)) };
             }
             for (r, acc_r) in acc.iter_mut().enumerate() {
-                let a = _mm512_set1_ps(unsafe { *x.add(r * k + kk) });
+                let a = _mm512_set1_ps(unsafe { x.at(r, kk) });
                 for p in 0..P {
                     acc_r[p] = _mm512_fmadd_ps(a, b[p], acc_r[p]);
                 }
@@ -215,18 +259,23 @@ mod x86 {
     ) {
         let col0 = panels.start * LANES;
         let mut p0 = panels.start;
+        let x = Contiguous {
+            x: x.as_ptr(),
+            k: w.k,
+        };
         while p0 + 2 <= panels.end {
-            unsafe { tile512::<1, 2>(x.as_ptr(), w, p0, y, col0) };
+            unsafe { tile512::<1, 2>(x, w, p0, y, col0) };
             p0 += 2;
         }
         if p0 < panels.end {
-            unsafe { tile512::<1, 1>(x.as_ptr(), w, p0, y, col0) };
+            unsafe { tile512::<1, 1>(x, w, p0, y, col0) };
         }
     }
 
+    /// `R` rows from `x`, every panel.
     #[inline]
     #[target_feature(enable = "avx512f")]
-    unsafe fn rows512<const R: usize>(x: *const f32, w: &Packed, y: &mut [f32]) {
+    unsafe fn rows512<const R: usize>(x: impl Rows, w: &Packed, y: &mut [f32]) {
         let panels = w.panel_count();
         let mut p0 = 0;
         while p0 + 2 <= panels {
@@ -242,18 +291,61 @@ mod x86 {
     #[target_feature(enable = "avx512f")]
     pub unsafe fn matmul_avx512(rows: usize, x: &[f32], w: &Packed, y: &mut [f32]) {
         let (k, n) = (w.k, w.n);
+        let at = |r0: usize| Contiguous {
+            x: unsafe { x.as_ptr().add(r0 * k) },
+            k,
+        };
         let mut r0 = 0;
         while r0 + 8 <= rows {
-            unsafe { rows512::<8>(x.as_ptr().add(r0 * k), w, &mut y[r0 * n..]) };
+            unsafe { rows512::<8>(at(r0), w, &mut y[r0 * n..]) };
             r0 += 8;
         }
         while r0 + 4 <= rows {
-            unsafe { rows512::<4>(x.as_ptr().add(r0 * k), w, &mut y[r0 * n..]) };
+            unsafe { rows512::<4>(at(r0), w, &mut y[r0 * n..]) };
             r0 += 4;
         }
         while r0 < rows {
-            unsafe { rows512::<1>(x.as_ptr().add(r0 * k), w, &mut y[r0 * n..]) };
+            unsafe { rows512::<1>(at(r0), w, &mut y[r0 * n..]) };
             r0 += 1;
+        }
+    }
+
+    /// Output positions `positions` of `conv` into `y` (`positions.len() × out_c`), the
+    /// im2col rows read in place from `input`.
+    ///
+    /// SAFETY: the CPU has AVX-512F; every window of `positions` lies in `input` and `y` holds
+    /// the rows.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn conv_avx512(
+        conv: &Conv,
+        input: &[f32],
+        positions: std::ops::Range<usize>,
+        y: &mut [f32],
+    ) {
+        fn windows<const R: usize>(conv: &Conv, x: *const f32, p: usize) -> Windows<'_, R> {
+            Windows {
+                x,
+                bases: std::array::from_fn(|r| conv.base(p + r)),
+                offsets: &conv.offsets,
+            }
+        }
+        let (x, n) = (input.as_ptr(), conv.out_c);
+        let w = &conv.weight;
+        let mut p = positions.start;
+        while p + 8 <= positions.end {
+            let y = &mut y[(p - positions.start) * n..];
+            unsafe { rows512::<8>(windows::<8>(conv, x, p), w, y) };
+            p += 8;
+        }
+        while p + 4 <= positions.end {
+            let y = &mut y[(p - positions.start) * n..];
+            unsafe { rows512::<4>(windows::<4>(conv, x, p), w, y) };
+            p += 4;
+        }
+        while p < positions.end {
+            let y = &mut y[(p - positions.start) * n..];
+            unsafe { rows512::<1>(windows::<1>(conv, x, p), w, y) };
+            p += 1;
         }
     }
 
@@ -327,12 +419,16 @@ pub fn im2col(conv: &Conv, input: &[f32], positions: std::ops::Range<usize>, col
     col.clear();
     col.reserve(positions.len() * conv.k());
     for p in positions {
-        let (i, j) = (p / conv.out_w, p % conv.out_w);
-        let (y0, x0) = (i * conv.sh, j * conv.sw);
-        let run = conv.kw * conv.in_c;
-        for di in 0..conv.kh {
-            let at = ((y0 + di) * conv.in_w + x0) * conv.in_c;
-            col.extend_from_slice(&input[at..at + run]);
+        let base = conv.base(p);
+        if conv.input_hwc {
+            // A window row is one run of `kw × C` values.
+            let run = conv.kw * conv.in_c;
+            for di in 0..conv.kh {
+                let at = base + di * conv.in_w * conv.in_c;
+                col.extend_from_slice(&input[at..at + run]);
+            }
+        } else {
+            col.extend(conv.offsets.iter().map(|&o| input[base + o as usize]));
         }
     }
 }
@@ -348,6 +444,21 @@ pub fn conv_rows(
     col: &mut Vec<f32>,
 ) {
     let out = &mut dst[..positions.len() * conv.out_c];
+    #[cfg(target_arch = "x86_64")]
+    if kernel == Kernel::Avx512 && std::arch::is_x86_feature_detected!("avx512f") {
+        // The last position's window ends furthest in: every window lies in `input`.
+        let last = positions.end.saturating_sub(1);
+        let reach = conv.base(last) + conv.offsets.iter().max().map_or(0, |&o| o as usize);
+        assert!(
+            positions.is_empty() || reach < input.len(),
+            "a window past the input"
+        );
+        // SAFETY: AVX-512F is present (asked above); the windows were checked above and
+        // `out` holds the positions' rows.
+        unsafe { x86::conv_avx512(conv, input, positions, out) };
+        bias_relu(out, Some(&conv.bias), conv.relu);
+        return;
+    }
     // A block's im2col rows stay in L2 between their writing and their reading (a whole
     // 126×126 observation's are 0.9 MB); the tiling never changes a result.
     for (b, block) in out.chunks_mut(IM2COL_ROWS * conv.out_c).enumerate() {
@@ -426,6 +537,67 @@ mod tests {
                     kernel.matvec_parallel(&x, &packed, &mut spread, 3);
                     assert_eq!(bits(&spread), bits(&want), "{kernel:?} spread over threads");
                 }
+            }
+        }
+    }
+
+    /// A convolution's rows read in place (AVX-512) are the bits of its im2col rows through
+    /// the portable loop, on an `[H, W, C]` input and on a `[C, H, W]` one (each remainder of
+    /// 8 and 4 rows met), and both layouts agree on the same tensor.
+    #[test]
+    fn convolutions_read_in_place_give_the_im2col_bits_in_either_layout() {
+        let (c, h, w, oc, kh, kw, s) = (3, 11, 13, 20, 3, 4, 2);
+        let chw: Vec<f32> = (0..c * h * w)
+            .map(|i| ((i * 29 % 89) as f32 - 44.0) / 13.0)
+            .collect();
+        let mut hwc = vec![];
+        to_hwc(&chw, [c, h, w], &mut hwc);
+        let k = c * kh * kw;
+        let weight: Vec<f32> = (0..k * oc)
+            .map(|i| ((i * 41 % 83) as f32 - 41.0) / 9.0)
+            .collect();
+        let conv = |input_hwc: bool| {
+            let mut conv = Conv {
+                in_c: c,
+                in_h: h,
+                in_w: w,
+                out_c: oc,
+                out_h: (h - kh) / s + 1,
+                out_w: (w - kw) / s + 1,
+                kh,
+                kw,
+                sh: s,
+                sw: s,
+                weight: Packed::new(&weight, k, oc),
+                bias: (0..oc).map(|o| o as f32 / 10.0).collect(),
+                relu: true,
+                input_hwc,
+                offsets: vec![],
+            };
+            conv.offsets = conv.window_offsets().unwrap();
+            conv
+        };
+        let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+        let (in_hwc, in_chw) = (conv(true), conv(false));
+        let positions = in_hwc.positions();
+        let run = |kernel: Kernel, conv: &Conv, input: &[f32], range: std::ops::Range<usize>| {
+            let mut out = vec![f32::NAN; range.len() * oc];
+            conv_rows(kernel, conv, input, range, &mut out, &mut vec![]);
+            out
+        };
+        let want = run(Kernel::Portable, &in_hwc, &hwc, 0..positions);
+        for kernel in [Kernel::detect(), Kernel::Avx2, Kernel::Portable] {
+            for (conv, input) in [(&in_hwc, &hwc), (&in_chw, &chw)] {
+                let got = run(kernel, conv, input, 0..positions);
+                assert_eq!(
+                    bits(&got),
+                    bits(&want),
+                    "{kernel:?}, hwc {}",
+                    conv.input_hwc
+                );
+                // A range that starts inside (21 rows: 8 + 8 + 4 + 1): those positions' rows.
+                let part = run(kernel, conv, input, 3..positions - 1);
+                assert_eq!(bits(&part), bits(&want[3 * oc..(positions - 1) * oc]));
             }
         }
     }

@@ -62,14 +62,15 @@ impl DirectEngine {
     /// The convolution chain on one observation, into `out` (the chain's flat output).
     fn chain_one(&self, x: &[f32], out: &mut [f32], scratch: &mut [Vec<f32>; 4]) {
         let [col, cur, next, hwc] = scratch;
-        kernels::to_hwc(x, self.plan.input_chw, hwc);
         let convs = &self.plan.convs;
         if convs.is_empty() {
+            kernels::to_hwc(x, self.plan.input_chw, hwc);
             out.copy_from_slice(hwc);
             return;
         }
+        // The first convolution reads the observation in its own `[C, H, W]` layout.
         for (i, conv) in convs.iter().enumerate() {
-            let input: &[f32] = if i == 0 { hwc } else { cur };
+            let input: &[f32] = if i == 0 { x } else { cur };
             if i + 1 == convs.len() {
                 kernels::conv_rows(self.kernel, conv, input, 0..conv.positions(), out, col);
             } else {
@@ -83,13 +84,14 @@ impl DirectEngine {
     /// The chain on one observation, each large convolution's positions split over the
     /// threads.
     fn chain_split(&self, x: &[f32], out: &mut [f32]) {
-        let mut cur = vec![];
-        kernels::to_hwc(x, self.plan.input_chw, &mut cur);
         let convs = &self.plan.convs;
         if convs.is_empty() {
-            out.copy_from_slice(&cur);
+            let mut hwc = vec![];
+            kernels::to_hwc(x, self.plan.input_chw, &mut hwc);
+            out.copy_from_slice(&hwc);
             return;
         }
+        let mut cur = vec![];
         for (i, conv) in convs.iter().enumerate() {
             let last = i + 1 == convs.len();
             let mut next = if last {
@@ -97,7 +99,8 @@ impl DirectEngine {
             } else {
                 vec![0.0; conv.out_len()]
             };
-            let input: &[f32] = &cur;
+            // The first convolution reads the observation as it came, `[C, H, W]`.
+            let input: &[f32] = if i == 0 { x } else { &cur };
             let dst: &mut [f32] = if last { &mut *out } else { &mut next };
             self.conv_split(conv, input, dst);
             cur = next;

@@ -37,6 +37,12 @@ pub struct Conv {
     pub weight: Packed,
     pub bias: Vec<f32>,
     pub relu: bool,
+    /// The input's layout: `[H, W, C]` (an earlier convolution's output), or `[C, H, W]` (the
+    /// observation itself, read in place by the first convolution: no transpose).
+    pub input_hwc: bool,
+    /// Where each of the `K` values of an output position's im2col row sits in the input,
+    /// relative to [`Conv::base`].
+    pub offsets: Vec<u32>,
 }
 
 impl Conv {
@@ -51,6 +57,37 @@ impl Conv {
 
     pub fn out_len(&self) -> usize {
         self.positions() * self.out_c
+    }
+
+    /// Where output position `p`'s window starts in the input.
+    pub fn base(&self, p: usize) -> usize {
+        let (i, j) = (p / self.out_w, p % self.out_w);
+        let (row, col) = if self.input_hwc {
+            (self.in_w * self.in_c, self.in_c)
+        } else {
+            (self.in_w, 1)
+        };
+        i * self.sh * row + j * self.sw * col
+    }
+
+    /// [`Conv::offsets`] for an input in the layout `input_hwc` says, `K` in `[kh, kw, C]`
+    /// order. `None` when an offset does not fit in `u32` (a 16 GiB input).
+    pub(super) fn window_offsets(&self) -> Option<Vec<u32>> {
+        let (c, h, w) = (self.in_c, self.in_h, self.in_w);
+        let mut offsets = Vec::with_capacity(self.k());
+        for di in 0..self.kh {
+            for dj in 0..self.kw {
+                for ci in 0..c {
+                    let at = if self.input_hwc {
+                        (di * w + dj) * c + ci
+                    } else {
+                        (ci * h + di) * w + dj
+                    };
+                    offsets.push(u32::try_from(at).ok()?);
+                }
+            }
+        }
+        Some(offsets)
     }
 }
 
@@ -358,7 +395,7 @@ impl<'a> Reader<'a> {
                 }
             }
         }
-        let conv = Conv {
+        let mut conv = Conv {
             in_c: c,
             in_h: h,
             in_w: w,
@@ -372,7 +409,13 @@ impl<'a> Reader<'a> {
             weight: Packed::new(&weight, k, oc),
             bias,
             relu,
+            // The first convolution reads the observation (the chain's input) as it came.
+            input_hwc: !self.plan.convs.is_empty(),
+            offsets: vec![],
         };
+        conv.offsets = conv
+            .window_offsets()
+            .ok_or_else(|| unsupported("an input over 2³² values"))?;
         let val = Val::Spatial(oc, conv.out_h, conv.out_w);
         self.plan.convs.push(conv);
         self.vals
