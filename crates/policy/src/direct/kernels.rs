@@ -496,6 +496,7 @@ pub fn to_hwc(x: &[f32], [c, h, w]: [usize; 3], out: &mut Vec<f32>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::direct::plan::ConvShape;
 
     /// Every kernel this CPU has gives the portable loop's bits, for shapes that exercise
     /// each row and panel remainder.
@@ -557,25 +558,14 @@ mod tests {
             .map(|i| ((i * 41 % 83) as f32 - 41.0) / 9.0)
             .collect();
         let conv = |input_hwc: bool| {
-            let mut conv = Conv {
-                in_c: c,
-                in_h: h,
-                in_w: w,
+            let shape = ConvShape {
+                in_chw: [c, h, w],
                 out_c: oc,
-                out_h: (h - kh) / s + 1,
-                out_w: (w - kw) / s + 1,
-                kh,
-                kw,
-                sh: s,
-                sw: s,
-                weight: Packed::new(&weight, k, oc),
-                bias: (0..oc).map(|o| o as f32 / 10.0).collect(),
-                relu: true,
-                input_hwc,
-                offsets: vec![],
+                kernel: [kh, kw],
+                stride: [s, s],
             };
-            conv.offsets = conv.window_offsets().unwrap();
-            conv
+            let bias = (0..oc).map(|o| o as f32 / 10.0).collect();
+            Conv::new(shape, Packed::new(&weight, k, oc), bias, true, input_hwc).unwrap()
         };
         let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
         let (in_hwc, in_chw) = (conv(true), conv(false));

@@ -59,6 +59,37 @@ impl Conv {
         self.positions() * self.out_c
     }
 
+    /// A convolution of `shape` (a valid geometry: the kernel fits the input, strides ≥ 1) with
+    /// its window offsets; `None` when an offset does not fit in `u32`.
+    pub(super) fn new(
+        shape: ConvShape,
+        weight: Packed,
+        bias: Vec<f32>,
+        relu: bool,
+        input_hwc: bool,
+    ) -> Option<Self> {
+        let ([in_c, in_h, in_w], [kh, kw], [sh, sw]) = (shape.in_chw, shape.kernel, shape.stride);
+        let mut conv = Conv {
+            in_c,
+            in_h,
+            in_w,
+            out_c: shape.out_c,
+            out_h: (in_h - kh) / sh + 1,
+            out_w: (in_w - kw) / sw + 1,
+            kh,
+            kw,
+            sh,
+            sw,
+            weight,
+            bias,
+            relu,
+            input_hwc,
+            offsets: vec![],
+        };
+        conv.offsets = conv.window_offsets()?;
+        Some(conv)
+    }
+
     /// Where output position `p`'s window starts in the input.
     pub fn base(&self, p: usize) -> usize {
         let (i, j) = (p / self.out_w, p % self.out_w);
@@ -72,7 +103,7 @@ impl Conv {
 
     /// [`Conv::offsets`] for an input in the layout `input_hwc` says, `K` in `[kh, kw, C]`
     /// order. `None` when an offset does not fit in `u32` (a 16 GiB input).
-    pub(super) fn window_offsets(&self) -> Option<Vec<u32>> {
+    fn window_offsets(&self) -> Option<Vec<u32>> {
         let (c, h, w) = (self.in_c, self.in_h, self.in_w);
         let mut offsets = Vec::with_capacity(self.k());
         for di in 0..self.kh {
@@ -89,6 +120,14 @@ impl Conv {
         }
         Some(offsets)
     }
+}
+
+/// A convolution's geometry: `[C, H, W]` in, `out_c` channels out, `[kh, kw]`, `[sh, sw]`.
+pub struct ConvShape {
+    pub in_chw: [usize; 3],
+    pub out_c: usize,
+    pub kernel: [usize; 2],
+    pub stride: [usize; 2],
 }
 
 /// `y = x · W (+ b) (then ReLU)` over a batch of rows.
@@ -395,26 +434,15 @@ impl<'a> Reader<'a> {
                 }
             }
         }
-        let mut conv = Conv {
-            in_c: c,
-            in_h: h,
-            in_w: w,
+        let shape = ConvShape {
+            in_chw: [c, h, w],
             out_c: oc,
-            out_h: (h - kh) / sh + 1,
-            out_w: (w - kw) / sw + 1,
-            kh,
-            kw,
-            sh,
-            sw,
-            weight: Packed::new(&weight, k, oc),
-            bias,
-            relu,
-            // The first convolution reads the observation (the chain's input) as it came.
-            input_hwc: !self.plan.convs.is_empty(),
-            offsets: vec![],
+            kernel: [kh, kw],
+            stride: [sh, sw],
         };
-        conv.offsets = conv
-            .window_offsets()
+        // The first convolution reads the observation (the chain's input) as it came.
+        let input_hwc = !self.plan.convs.is_empty();
+        let conv = Conv::new(shape, Packed::new(&weight, k, oc), bias, relu, input_hwc)
             .ok_or_else(|| unsupported("an input over 2³² values"))?;
         let val = Val::Spatial(oc, conv.out_h, conv.out_w);
         self.plan.convs.push(conv);
