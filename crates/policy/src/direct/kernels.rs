@@ -446,9 +446,11 @@ pub fn conv_rows(
     let out = &mut dst[..positions.len() * conv.out_c];
     #[cfg(target_arch = "x86_64")]
     if kernel == Kernel::Avx512 && std::arch::is_x86_feature_detected!("avx512f") {
-        // The last position's window ends furthest in: every window lies in `input`.
+        // The last position's window ends furthest in, at its last offset (the window's
+        // bottom-right value of the last channel, the largest in either layout): every window
+        // lies in `input`. No scan of the offsets per call.
         let last = positions.end.saturating_sub(1);
-        let reach = conv.base(last) + conv.offsets.iter().max().map_or(0, |&o| o as usize);
+        let reach = conv.base(last) + conv.offsets.last().map_or(0, |&o| o as usize);
         assert!(
             positions.is_empty() || reach < input.len(),
             "a window past the input"
