@@ -126,7 +126,7 @@ enum SimCommand {
 
 #[derive(Debug, Subcommand)]
 enum OrcaCommand {
-    /// RVO2's Circle example; prints agent positions after each step as JSON lines.
+    /// RVO2's Circle example in its f32 arithmetic (bit for bit RVO2's); prints agent positions after each step as JSON lines.
     Circle {
         #[arg(short = 'n', long, default_value_t = 250)]
         agents: usize,
@@ -320,11 +320,11 @@ fn orca_circle(n: usize, radius: f64, max_steps: usize) -> Result<()> {
     while !ex.all_arrived() && step < max_steps {
         ex.step();
         step += 1;
-        let positions: Vec<Vec2> = ex.agents.iter().map(|a| a.position).collect();
+        let positions: Vec<Vec2> = ex.positions().collect();
         writeln!(
             out,
             "{}",
-            serde_json::json!({ "step": step, "time_s": step as f64 * ex.dt_s, "positions": positions })
+            serde_json::json!({ "step": step, "time_s": step as f64 * ex.dt_s(), "positions": positions })
         )?;
     }
     out.flush()?;
@@ -333,7 +333,7 @@ fn orca_circle(n: usize, radius: f64, max_steps: usize) -> Result<()> {
     }
     eprintln!(
         "all {n} agents arrived after {step} steps ({} s)",
-        step as f64 * ex.dt_s
+        step as f64 * ex.dt_s()
     );
     Ok(())
 }
@@ -352,6 +352,8 @@ fn orca_replay() -> Result<()> {
         if !(case.dt_s.is_finite() && case.dt_s > 0.0) {
             bail!("line {}: dt_s must be positive, got {}", n + 1, case.dt_s);
         }
+        // Each line is a scene of its own, as a fresh RVO2 simulator sees it.
+        orca.reset();
         orca.new_velocities(&case.agents, &case.params, case.dt_s, &mut velocities);
         writeln!(
             out,

@@ -25,6 +25,7 @@ fn one_step_velocities_match_rvo2() {
     let (mut cases, mut agents, mut worst) = (0, 0, 0.0f64);
     for (n, line) in text.lines().enumerate() {
         let case: Case = serde_json::from_str(line).unwrap();
+        orca.reset();
         orca.new_velocities(&case.agents, &case.params, case.dt_s, &mut out);
         for (i, (got, want)) in out.iter().zip(&case.expected).enumerate() {
             let err = (got - want).norm();
@@ -42,4 +43,71 @@ fn one_step_velocities_match_rvo2() {
         "fixture too small: {cases} cases, {agents} agents"
     );
     eprintln!("{cases} cases, {agents} agents, worst |diff| {worst:e} m/s");
+}
+
+#[derive(Deserialize)]
+struct CircleRun {
+    agents: usize,
+    radius_m: f64,
+    steps: usize,
+    step_hashes: Vec<String>,
+}
+
+#[derive(Deserialize)]
+struct CircleFixture {
+    runs: Vec<CircleRun>,
+}
+
+/// FNV-1a (64-bit) over the little-endian `f32` bits of every agent's x, y — the hash
+/// `tests/rvo2/reference.py circle-fixture` records after each of RVO2's steps.
+fn positions_hash(positions: impl Iterator<Item = Vec2>) -> String {
+    let mut h: u64 = 0xCBF2_9CE4_8422_2325;
+    for p in positions {
+        let (x, y) = (p.x as f32, p.y as f32);
+        assert!(
+            f64::from(x) == p.x && f64::from(y) == p.y,
+            "not an f32 position: {p:?}"
+        );
+        for byte in x.to_le_bytes().into_iter().chain(y.to_le_bytes()) {
+            h = (h ^ u64::from(byte)).wrapping_mul(0x0100_0000_01B3);
+        }
+    }
+    format!("{h:016x}")
+}
+
+/// Whole runs of RVO2's Circle example (100 agents on 60 m, 250 on 200 m: 1,980 and 3,547
+/// steps in RVO2): every step's positions equal RVO2's bit for bit, and the run ends at the
+/// same step. A symmetric circle is full of neighbours at exactly equal distances, so this
+/// holds only because the k-d tree keeps the agent order across steps as RVO2's does.
+#[test]
+fn circle_runs_equal_rvo2_at_every_step() {
+    let fixture: CircleFixture =
+        serde_json::from_str(include_str!("../fixtures/rvo2_circle.json")).unwrap();
+    assert_eq!(fixture.runs.len(), 2);
+    for run in &fixture.runs {
+        assert_eq!(run.step_hashes.len(), run.steps);
+        let mut ex = cptrl::sim::CircleExample::new(run.agents, run.radius_m);
+        for (k, want) in run.step_hashes.iter().enumerate() {
+            assert!(
+                !ex.all_arrived(),
+                "{} agents: arrived after {k} steps, RVO2 after {}",
+                run.agents,
+                run.steps
+            );
+            ex.step();
+            let got = positions_hash(ex.positions());
+            assert_eq!(
+                &got,
+                want,
+                "{} agents: step {} differs from RVO2",
+                run.agents,
+                k + 1
+            );
+        }
+        assert!(
+            ex.all_arrived(),
+            "{} agents: not arrived when RVO2 was",
+            run.agents
+        );
+    }
 }

@@ -21,7 +21,7 @@ pub use config::{ActionSet, FrameMode, Intensities, ObservationConfig, PedCount,
 pub use env::{Env, SceneState, observe_scenes};
 pub use episode::{Baseline, BaselineController, Controller, run_episode};
 pub use geom::{Arena, Vec2};
-pub use orca::{Orca, OrcaAgent, OrcaParams};
+pub use orca::{CircleExample, Orca, OrcaAgent, OrcaParams};
 pub use render::{Disc, Frame, FrameStack, RENDERER_VERSION, Renderer, Scene};
 pub use world::{EpisodeOutcome, Pedestrian, StepResult, Termination, Trajectory, World};
 

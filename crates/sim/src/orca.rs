@@ -143,8 +143,22 @@ impl Orca {
         Self::default()
     }
 
+    /// Starts a new scene: the next step orders agents `0..n` afresh, as a new RVO2 simulator
+    /// does. Without it, steps continue one scene and the agent order of the last step's k-d
+    /// tree is kept (see [`Orca::new_velocities`]).
+    pub fn reset(&mut self) {
+        self.order.clear();
+    }
+
     /// Computes every agent's new velocity for a step of `dt_s` seconds, as one call of RVO2's
     /// `doStep` would (before it moves the agents). `out` is resized to `agents.len()`.
+    ///
+    /// Consecutive calls are consecutive steps of one scene, with the same agents at the same
+    /// indices (agents may be added at the end): like RVO2's `KdTree`, the solver keeps the
+    /// order its last tree partitioned the agents into and partitions that again. The order
+    /// decides which of two neighbours at exactly the same distance comes first, and the
+    /// linear programs depend on it, so a symmetric scene (RVO2's Circle example) stays equal
+    /// to RVO2 over whole runs only this way. Call [`Orca::reset`] between scenes.
     pub fn new_velocities(
         &mut self,
         agents: &[OrcaAgent],
@@ -177,8 +191,12 @@ impl Orca {
     }
 
     fn build_tree(&mut self, agents: &[Agent32]) {
-        self.order.clear();
-        self.order.extend(0..agents.len());
+        // RVO2 appends new agents to the order it keeps; fewer agents means another scene.
+        if self.order.len() > agents.len() {
+            self.order.clear();
+        }
+        let known = self.order.len();
+        self.order.extend(known..agents.len());
         self.tree.clear();
         self.tree.resize(2 * agents.len() - 1, Node::default());
         self.build_node(agents, 0, agents.len(), 0);
@@ -499,22 +517,35 @@ fn linear_program3(
     }
 }
 
-/// RVO2's "Circle" example: `n` agents evenly spaced on a circle walk to the antipodal point,
-/// with the example's own parameters (neighbour distance 15 m, 10 neighbours, horizons 10 s,
-/// radius 1.5 m, max speed 2 m/s, step 0.25 s). Preferred velocity: toward the goal, normalised
-/// when more than 1 m away.
+/// RVO2's "Circle" example (`examples/Circle.cc`), in its own `f32` arithmetic: `n` agents
+/// evenly spaced on a circle walk to the antipodal point, with the example's parameters
+/// (neighbour distance 15 m, 10 neighbours, horizons 10 s, radius 1.5 m, max speed 2 m/s, step
+/// 0.25 s). Agent `i` starts at `r · (cos θ, sin θ)` with `θ = i · 2π · (1/n)` in `f32` (the
+/// example's `0.004F` is `1/250`); its preferred velocity points at its goal, normalised when
+/// more than 1 m away; it moves by `velocity · dt` in `f32`. Every operation is RVO2's, in its
+/// order, so a run is RVO2's example bit for bit (`tests/it/orca_rvo2.rs`).
 #[derive(Debug)]
 pub struct CircleExample {
-    pub agents: Vec<OrcaAgent>,
-    pub goals: Vec<Vec2>,
-    pub params: OrcaParams,
-    pub dt_s: f64,
+    params: OrcaParams,
+    dt_s: f32,
+    radius_m: f32,
+    max_speed_mps: f32,
+    positions: Vec<V>,
+    velocities: Vec<V>,
+    goals: Vec<V>,
     orca: Orca,
-    velocities: Vec<Vec2>,
+    agents: Vec<OrcaAgent>,
+    new_velocities: Vec<Vec2>,
+}
+
+/// RVO2's `absSq`: `v · v`.
+fn abs_sq(v: V) -> f32 {
+    v.x * v.x + v.y * v.y
 }
 
 impl CircleExample {
     pub fn new(n: usize, circle_radius_m: f64) -> Self {
+        const TWO_PI: f32 = std::f32::consts::TAU;
         let params = OrcaParams {
             neighbor_dist_m: 15.0,
             max_neighbors: 10,
@@ -522,52 +553,82 @@ impl CircleExample {
             time_horizon_obst_s: 10.0,
             radius_margin_m: 0.0,
         };
-        let agents: Vec<OrcaAgent> = (0..n)
+        let (r, step) = (circle_radius_m as f32, 1.0 / n as f32);
+        let positions: Vec<V> = (0..n)
             .map(|i| {
-                let a = i as f64 * std::f64::consts::TAU / n as f64;
-                OrcaAgent {
-                    position: circle_radius_m * Vec2::new(a.cos(), a.sin()),
-                    velocity: Vec2::zeros(),
-                    pref_velocity: Vec2::zeros(),
-                    radius_m: 1.5,
-                    max_speed_mps: 2.0,
-                }
+                let a = i as f32 * TWO_PI * step;
+                V::new(r * a.cos(), r * a.sin())
             })
             .collect();
-        let goals = agents.iter().map(|a| -a.position).collect();
+        let goals = positions.iter().map(|p| -p).collect();
         Self {
-            agents,
-            goals,
             params,
             dt_s: 0.25,
+            radius_m: 1.5,
+            max_speed_mps: 2.0,
+            velocities: vec![V::zeros(); n],
+            positions,
+            goals,
             orca: Orca::new(),
-            velocities: Vec::new(),
+            agents: Vec::with_capacity(n),
+            new_velocities: Vec::with_capacity(n),
         }
+    }
+
+    /// The step length (s).
+    pub fn dt_s(&self) -> f64 {
+        f64::from(self.dt_s)
+    }
+
+    /// Every agent's position (m), exactly (the `f32` values widened).
+    pub fn positions(&self) -> impl Iterator<Item = Vec2> + '_ {
+        self.positions
+            .iter()
+            .map(|p| Vec2::new(f64::from(p.x), f64::from(p.y)))
     }
 
     /// Whether every agent is within its radius of its goal (the example's stopping rule).
     pub fn all_arrived(&self) -> bool {
-        self.agents
+        let r_sq = self.radius_m * self.radius_m;
+        self.positions
             .iter()
             .zip(&self.goals)
-            .all(|(a, g)| (g - a.position).norm_squared() <= a.radius_m * a.radius_m)
+            .all(|(p, g)| abs_sq(p - g) <= r_sq)
     }
 
-    /// One `doStep`: preferred velocities, ORCA, then move.
+    /// One iteration of the example: preferred velocities, `doStep` (ORCA, then move).
     pub fn step(&mut self) {
-        for (a, g) in self.agents.iter_mut().zip(&self.goals) {
-            let to_goal = g - a.position;
-            a.pref_velocity = if to_goal.norm_squared() > 1.0 {
-                to_goal.normalize()
+        let widen = |v: V| Vec2::new(f64::from(v.x), f64::from(v.y));
+        self.agents.clear();
+        for ((p, v), g) in self.positions.iter().zip(&self.velocities).zip(&self.goals) {
+            let to_goal = g - p;
+            let pref = if abs_sq(to_goal) > 1.0 {
+                div(to_goal, abs_sq(to_goal).sqrt())
             } else {
                 to_goal
             };
+            self.agents.push(OrcaAgent {
+                position: widen(*p),
+                velocity: widen(*v),
+                pref_velocity: widen(pref),
+                radius_m: f64::from(self.radius_m),
+                max_speed_mps: f64::from(self.max_speed_mps),
+            });
         }
-        self.orca
-            .new_velocities(&self.agents, &self.params, self.dt_s, &mut self.velocities);
-        for (a, v) in self.agents.iter_mut().zip(&self.velocities) {
-            a.velocity = *v;
-            a.position += *v * self.dt_s;
+        self.orca.new_velocities(
+            &self.agents,
+            &self.params,
+            f64::from(self.dt_s),
+            &mut self.new_velocities,
+        );
+        for ((p, v), new) in self
+            .positions
+            .iter_mut()
+            .zip(&mut self.velocities)
+            .zip(&self.new_velocities)
+        {
+            *v = V::new(new.x as f32, new.y as f32);
+            *p += *v * self.dt_s;
         }
     }
 }
@@ -628,19 +689,20 @@ mod tests {
         assert!((angle - (0.25f64).asin()).abs() < 1e-6, "angle {angle}");
     }
 
-    /// RVO2 itself, on this scenario (100 agents, 60 m circle), takes 1,293 steps and its closest
-    /// pair comes to 2.43 m (radii sum 3 m): with 10 neighbours, a dense crossing squeezes agents.
+    /// With 10 neighbours a dense crossing squeezes agents (radii sum 3 m) but keeps them apart;
+    /// the step-by-step equality with RVO2 is `tests/it/orca_rvo2.rs`'s.
     #[test]
-    fn the_circle_example_completes_as_rvo2_does() {
+    fn the_circle_example_completes_without_collapsing() {
         let mut ex = CircleExample::new(100, 60.0);
         let (mut steps, mut closest) = (0, f64::INFINITY);
         while !ex.all_arrived() {
             ex.step();
             steps += 1;
             assert!(steps < 3_000, "agents did not all arrive");
-            for i in 0..ex.agents.len() {
-                for j in i + 1..ex.agents.len() {
-                    closest = closest.min((ex.agents[i].position - ex.agents[j].position).norm());
+            let p: Vec<Vec2> = ex.positions().collect();
+            for i in 0..p.len() {
+                for j in i + 1..p.len() {
+                    closest = closest.min((p[i] - p[j]).norm());
                 }
             }
         }

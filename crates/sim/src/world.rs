@@ -144,6 +144,8 @@ impl World {
         let cfg = Arc::clone(&self.cfg);
         self.rng = ChaCha8Rng::seed_from_u64(seed);
         self.seed = seed;
+        // A new episode is a new ORCA scene: nothing of the last one's agent order is kept.
+        self.orca.reset();
         let (min, max) = cfg.peds.bounds();
         let n = self.rng.random_range(min..=max) as usize;
         let angle = self.rng.random_range(0.0..std::f64::consts::TAU);
