@@ -9,8 +9,8 @@ use std::hint::black_box;
 use std::sync::Arc;
 
 use cptrl::sim::{
-    Baseline, BaselineController, Controller, Env, Orca, OrcaAgent, OrcaParams, ScenarioConfig,
-    Vec2, World,
+    Baseline, BaselineController, Controller, Env, Obstacles, Orca, OrcaAgent, OrcaParams,
+    ScenarioConfig, Vec2, World,
 };
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use rand::{Rng, SeedableRng};
@@ -44,7 +44,7 @@ fn orca(c: &mut Criterion) {
         group.throughput(Throughput::Elements(n as u64));
         group.bench_function(format!("agent_steps_{n}"), |b| {
             b.iter(|| {
-                solver.new_velocities(&agents, &params, 0.25, &mut vel);
+                solver.new_velocities(&agents, &Obstacles::none(), &params, 0.25, &mut vel);
                 for (a, v) in agents.iter_mut().zip(&vel) {
                     a.velocity = *v;
                     a.position += *v * 0.25;

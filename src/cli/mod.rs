@@ -23,10 +23,9 @@ use serde::{Deserialize, Serialize};
 
 use cptrl_risk::Objective;
 use cptrl_risk::report::{RiskRequest, SampleInput, report};
-use cptrl_sim::orca::CircleExample;
 use cptrl_sim::{
-    Baseline, BaselineController, Env, Orca, OrcaAgent, OrcaParams, PedCount, ScenarioConfig, Vec2,
-    picture, run_episode,
+    Baseline, BaselineController, Env, Obstacles, Orca, OrcaAgent, OrcaParams, PedCount,
+    ScenarioConfig, Vec2, picture, run_episode,
 };
 
 #[derive(Debug, Parser)]
@@ -126,7 +125,8 @@ enum SimCommand {
 
 #[derive(Debug, Subcommand)]
 enum OrcaCommand {
-    /// RVO2's Circle example in its f32 arithmetic (bit for bit RVO2's); prints agent positions after each step as JSON lines.
+    /// RVO2's Circle example in its f32 arithmetic (bit for bit RVO2's); prints agent
+    /// positions after each step as JSON lines.
     Circle {
         #[arg(short = 'n', long, default_value_t = 250)]
         agents: usize,
@@ -137,7 +137,17 @@ enum OrcaCommand {
         #[arg(long, default_value_t = 10_000)]
         steps: usize,
     },
-    /// Reads JSON lines `{"agents": [...], "params": {...}, "dt_s": 0.25}` on stdin and prints
+    /// RVO2's Blocks example (100 agents around four square obstacles), its symmetry-breaking
+    /// perturbations drawn from `--seed`; prints agent positions after each step as JSON lines.
+    Blocks {
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Stop after this many steps even if not all agents arrived.
+        #[arg(long, default_value_t = 10_000)]
+        steps: usize,
+    },
+    /// Reads JSON lines `{"agents": [...], "obstacles": [[[x, y], ...], ...], "params": {...},
+    /// "dt_s": 0.25}` (obstacles optional) on stdin and prints
     /// each line's new velocities as `{"velocities": [[vx, vy], ...]}`.
     Replay,
 }
@@ -147,6 +157,9 @@ enum OrcaCommand {
 #[serde(deny_unknown_fields)]
 struct ReplayCase {
     agents: Vec<OrcaAgent>,
+    /// Static obstacles: polygons as RVO2's `addObstacle` takes them (counterclockwise).
+    #[serde(default)]
+    obstacles: Vec<Vec<Vec2>>,
     #[serde(default)]
     params: OrcaParams,
     #[serde(default = "default_dt")]
@@ -197,6 +210,9 @@ fn run(cli: Cli) -> Result<()> {
             radius,
             steps,
         }) => orca_circle(agents, radius, steps),
+        Command::Orca(OrcaCommand::Blocks { seed, steps }) => {
+            orca_example(Rvo2Example::blocks(seed), steps)
+        }
         Command::Orca(OrcaCommand::Replay) => orca_replay(),
         Command::Risk { input, measure } => risk(input, measure),
         Command::Stage2(args) => stage2(args),
@@ -314,7 +330,11 @@ fn orca_circle(n: usize, radius: f64, max_steps: usize) -> Result<()> {
     if !(radius.is_finite() && radius > 0.0) {
         bail!("--radius must be a positive number of metres, got {radius}");
     }
-    let mut ex = CircleExample::new(n, radius);
+    orca_example(Rvo2Example::circle(n, radius), max_steps)
+}
+
+/// Runs one of RVO2's examples, printing every step's positions as a JSON line.
+fn orca_example(mut ex: Rvo2Example, max_steps: usize) -> Result<()> {
     let mut out = BufWriter::new(std::io::stdout().lock());
     let mut step = 0;
     while !ex.all_arrived() && step < max_steps {
@@ -332,7 +352,7 @@ fn orca_circle(n: usize, radius: f64, max_steps: usize) -> Result<()> {
         bail!("not every agent arrived within {max_steps} steps");
     }
     eprintln!(
-        "all {n} agents arrived after {step} steps ({} s)",
+        "every agent arrived after {step} steps ({} s)",
         step as f64 * ex.dt_s()
     );
     Ok(())
@@ -352,9 +372,17 @@ fn orca_replay() -> Result<()> {
         if !(case.dt_s.is_finite() && case.dt_s > 0.0) {
             bail!("line {}: dt_s must be positive, got {}", n + 1, case.dt_s);
         }
+        let obstacles =
+            Obstacles::new(&case.obstacles).with_context(|| format!("line {}", n + 1))?;
         // Each line is a scene of its own, as a fresh RVO2 simulator sees it.
         orca.reset();
-        orca.new_velocities(&case.agents, &case.params, case.dt_s, &mut velocities);
+        orca.new_velocities(
+            &case.agents,
+            &obstacles,
+            &case.params,
+            case.dt_s,
+            &mut velocities,
+        );
         writeln!(
             out,
             "{}",

@@ -21,7 +21,7 @@ pub use config::{ActionSet, FrameMode, Intensities, ObservationConfig, PedCount,
 pub use env::{Env, SceneState, observe_scenes};
 pub use episode::{Baseline, BaselineController, Controller, run_episode};
 pub use geom::{Arena, Vec2};
-pub use orca::{CircleExample, Orca, OrcaAgent, OrcaParams};
+pub use orca::{Obstacles, Orca, OrcaAgent, OrcaParams, Rvo2Example};
 pub use render::{Disc, Frame, FrameStack, RENDERER_VERSION, Renderer, Scene};
 pub use world::{EpisodeOutcome, Pedestrian, StepResult, Termination, Trajectory, World};
 
@@ -48,6 +48,11 @@ pub enum SimError {
     },
     #[error("environment {index}: no episode is running; call reset() first")]
     NotRunning { index: usize },
+    #[error("obstacle {polygon} {reason}")]
+    Obstacle {
+        polygon: usize,
+        reason: &'static str,
+    },
     #[error("image encoding failed: {0}")]
     Image(#[from] png::EncodingError),
 }

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 use super::SimError;
 use super::config::{FrameMode, ScenarioConfig};
 use super::geom::{Arena, Vec2, first_contact_s};
-use super::orca::{Orca, OrcaAgent};
+use super::orca::{Obstacles, Orca, OrcaAgent};
 use super::render::{Disc, Frame, Scene};
 
 /// Spawn attempts per pedestrian before the scenario is declared too crowded.
@@ -235,8 +235,13 @@ impl World {
                 max_speed_mps: cfg.ped_pref_speed_mps,
             }
         }));
-        self.orca
-            .new_velocities(&self.orca_agents, &cfg.orca, dt, &mut self.new_velocities);
+        self.orca.new_velocities(
+            &self.orca_agents,
+            &Obstacles::none(),
+            &cfg.orca,
+            dt,
+            &mut self.new_velocities,
+        );
 
         // Events during the step, from the straight-line motion of every agent.
         let reach = cfg.robot_radius_m + cfg.ped_radius_m;

@@ -1,6 +1,6 @@
 //! Optimal Reciprocal Collision Avoidance (van den Berg et al. 2011), ported from the RVO2 C++
-//! library (Apache-2.0) without its static-obstacle lines: the arena wall is handled by
-//! reflection in [`super::world`], as in the paper's closed CrowdSim.
+//! library (Apache-2.0), static obstacles included ([`obstacles`]). The paper's closed arena
+//! has none: its wall is handled by reflection in [`super::world`].
 //!
 //! The port keeps RVO2's structure on purpose — the same k-d tree for neighbours (so the same
 //! neighbours are found in the same order, which matters because the linear programs are
@@ -14,6 +14,11 @@
 use serde::{Deserialize, Serialize};
 
 use super::geom::Vec2;
+
+mod examples;
+mod obstacles;
+pub use examples::Rvo2Example;
+pub use obstacles::Obstacles;
 
 /// RVO2's tolerance for "parallel" lines in the linear programs.
 const RVO_EPSILON: f32 = 1e-5;
@@ -30,8 +35,7 @@ pub struct OrcaParams {
     pub max_neighbors: usize,
     /// How far ahead (s) collisions with other agents are avoided. CrowdNav: 5.
     pub time_horizon_s: f64,
-    /// How far ahead (s) collisions with obstacles are avoided. CrowdNav: 5. Kept for parity with
-    /// RVO2's parameter list; the closed arena has no obstacle lines, so it has no effect yet.
+    /// How far ahead (s) collisions with static obstacles are avoided. CrowdNav: 5.
     pub time_horizon_obst_s: f64,
     /// Added to the body radius to give ORCA's radius (m). CrowdNav: 0.01 (plus a safety space of 0).
     pub radius_margin_m: f64,
@@ -81,6 +85,16 @@ fn normalize(v: V) -> V {
     div(v, v.norm())
 }
 
+/// RVO2's dot product, `x·x' + y·y'` in that order.
+fn dot(a: V, b: V) -> f32 {
+    a.x * b.x + a.y * b.y
+}
+
+/// RVO2's `absSq`: `v · v`.
+fn abs_sq(v: V) -> f32 {
+    dot(v, v)
+}
+
 /// An [`OrcaAgent`] in working precision.
 #[derive(Clone, Copy, Debug)]
 struct Agent32 {
@@ -123,6 +137,7 @@ impl From<&OrcaAgent> for Agent32 {
 /// Reciprocal time constants (1/s) the half-planes are built with.
 struct Horizons {
     inv_agents: f32,
+    inv_obstacles: f32,
     inv_dt: f32,
 }
 
@@ -134,6 +149,7 @@ pub struct Orca {
     order: Vec<usize>,
     tree: Vec<Node>,
     neighbours: Vec<(f32, usize)>,
+    obstacle_neighbours: Vec<(f32, usize)>,
     lines: Vec<Line>,
     proj_lines: Vec<Line>,
 }
@@ -162,6 +178,7 @@ impl Orca {
     pub fn new_velocities(
         &mut self,
         agents: &[OrcaAgent],
+        obstacles: &Obstacles,
         params: &OrcaParams,
         dt_s: f64,
         out: &mut Vec<Vec2>,
@@ -175,16 +192,21 @@ impl Orca {
         working.extend(agents.iter().map(Agent32::from));
         let horizon = Horizons {
             inv_agents: 1.0 / params.time_horizon_s as f32,
+            inv_obstacles: 1.0 / params.time_horizon_obst_s as f32,
             inv_dt: 1.0 / dt_s as f32,
         };
+        let horizon_obst = params.time_horizon_obst_s as f32;
         self.build_tree(&working);
         for i in 0..working.len() {
+            let me = &working[i];
+            let range = horizon_obst * me.max_speed_mps + me.radius_m;
+            obstacles.neighbours(me.position, range * range, &mut self.obstacle_neighbours);
             self.neighbours.clear();
             if params.max_neighbors > 0 {
                 let mut range_sq = (params.neighbor_dist_m as f32).powi(2);
                 self.query(&working, i, params.max_neighbors, &mut range_sq, 0);
             }
-            let v = self.velocity_for(&working, i, &horizon);
+            let v = self.velocity_for(&working, i, obstacles, &horizon);
             out.push(Vec2::new(f64::from(v.x), f64::from(v.y)));
         }
         self.agents = working;
@@ -308,10 +330,23 @@ impl Orca {
         }
     }
 
-    fn velocity_for(&mut self, agents: &[Agent32], i: usize, horizon: &Horizons) -> V {
+    fn velocity_for(
+        &mut self,
+        agents: &[Agent32],
+        i: usize,
+        obstacles: &Obstacles,
+        horizon: &Horizons,
+    ) -> V {
         let me = &agents[i];
-        let inv_horizon = horizon.inv_agents;
         self.lines.clear();
+        obstacles.lines(
+            me,
+            horizon.inv_obstacles,
+            &self.obstacle_neighbours,
+            &mut self.lines,
+        );
+        let obstacle_lines = self.lines.len();
+        let inv_horizon = horizon.inv_agents;
         for &(_, j) in &self.neighbours {
             let other = &agents[j];
             let rel_pos = other.position - me.position;
@@ -378,6 +413,7 @@ impl Orca {
         if fail < self.lines.len() {
             linear_program3(
                 &self.lines,
+                obstacle_lines,
                 &mut self.proj_lines,
                 fail,
                 me.max_speed_mps,
@@ -475,9 +511,11 @@ fn linear_program2(
     lines.len()
 }
 
-/// The infeasible case: minimise the largest violation of the agent lines.
+/// The infeasible case: minimise the largest violation of the agent lines, keeping the first
+/// `obstacle_lines` (static obstacles) hard.
 fn linear_program3(
     lines: &[Line],
+    obstacle_lines: usize,
     proj_lines: &mut Vec<Line>,
     begin_line: usize,
     radius: f32,
@@ -490,7 +528,9 @@ fn linear_program3(
             continue;
         }
         proj_lines.clear();
-        for lj in &lines[..i] {
+        proj_lines.extend_from_slice(&lines[..obstacle_lines]);
+        // As RVO2: every obstacle line stays, even where line i is one of them.
+        for lj in &lines[obstacle_lines.min(i)..i] {
             let determinant = det(li.direction, lj.direction);
             let point = if determinant.abs() <= RVO_EPSILON {
                 if li.direction.dot(&lj.direction) > 0.0 {
@@ -517,122 +557,6 @@ fn linear_program3(
     }
 }
 
-/// RVO2's "Circle" example (`examples/Circle.cc`), in its own `f32` arithmetic: `n` agents
-/// evenly spaced on a circle walk to the antipodal point, with the example's parameters
-/// (neighbour distance 15 m, 10 neighbours, horizons 10 s, radius 1.5 m, max speed 2 m/s, step
-/// 0.25 s). Agent `i` starts at `r · (cos θ, sin θ)` with `θ = i · 2π · (1/n)` in `f32` (the
-/// example's `0.004F` is `1/250`); its preferred velocity points at its goal, normalised when
-/// more than 1 m away; it moves by `velocity · dt` in `f32`. Every operation is RVO2's, in its
-/// order, so a run is RVO2's example bit for bit (`tests/it/orca_rvo2.rs`).
-#[derive(Debug)]
-pub struct CircleExample {
-    params: OrcaParams,
-    dt_s: f32,
-    radius_m: f32,
-    max_speed_mps: f32,
-    positions: Vec<V>,
-    velocities: Vec<V>,
-    goals: Vec<V>,
-    orca: Orca,
-    agents: Vec<OrcaAgent>,
-    new_velocities: Vec<Vec2>,
-}
-
-/// RVO2's `absSq`: `v · v`.
-fn abs_sq(v: V) -> f32 {
-    v.x * v.x + v.y * v.y
-}
-
-impl CircleExample {
-    pub fn new(n: usize, circle_radius_m: f64) -> Self {
-        const TWO_PI: f32 = std::f32::consts::TAU;
-        let params = OrcaParams {
-            neighbor_dist_m: 15.0,
-            max_neighbors: 10,
-            time_horizon_s: 10.0,
-            time_horizon_obst_s: 10.0,
-            radius_margin_m: 0.0,
-        };
-        let (r, step) = (circle_radius_m as f32, 1.0 / n as f32);
-        let positions: Vec<V> = (0..n)
-            .map(|i| {
-                let a = i as f32 * TWO_PI * step;
-                V::new(r * a.cos(), r * a.sin())
-            })
-            .collect();
-        let goals = positions.iter().map(|p| -p).collect();
-        Self {
-            params,
-            dt_s: 0.25,
-            radius_m: 1.5,
-            max_speed_mps: 2.0,
-            velocities: vec![V::zeros(); n],
-            positions,
-            goals,
-            orca: Orca::new(),
-            agents: Vec::with_capacity(n),
-            new_velocities: Vec::with_capacity(n),
-        }
-    }
-
-    /// The step length (s).
-    pub fn dt_s(&self) -> f64 {
-        f64::from(self.dt_s)
-    }
-
-    /// Every agent's position (m), exactly (the `f32` values widened).
-    pub fn positions(&self) -> impl Iterator<Item = Vec2> + '_ {
-        self.positions
-            .iter()
-            .map(|p| Vec2::new(f64::from(p.x), f64::from(p.y)))
-    }
-
-    /// Whether every agent is within its radius of its goal (the example's stopping rule).
-    pub fn all_arrived(&self) -> bool {
-        let r_sq = self.radius_m * self.radius_m;
-        self.positions
-            .iter()
-            .zip(&self.goals)
-            .all(|(p, g)| abs_sq(p - g) <= r_sq)
-    }
-
-    /// One iteration of the example: preferred velocities, `doStep` (ORCA, then move).
-    pub fn step(&mut self) {
-        let widen = |v: V| Vec2::new(f64::from(v.x), f64::from(v.y));
-        self.agents.clear();
-        for ((p, v), g) in self.positions.iter().zip(&self.velocities).zip(&self.goals) {
-            let to_goal = g - p;
-            let pref = if abs_sq(to_goal) > 1.0 {
-                div(to_goal, abs_sq(to_goal).sqrt())
-            } else {
-                to_goal
-            };
-            self.agents.push(OrcaAgent {
-                position: widen(*p),
-                velocity: widen(*v),
-                pref_velocity: widen(pref),
-                radius_m: f64::from(self.radius_m),
-                max_speed_mps: f64::from(self.max_speed_mps),
-            });
-        }
-        self.orca.new_velocities(
-            &self.agents,
-            &self.params,
-            f64::from(self.dt_s),
-            &mut self.new_velocities,
-        );
-        for ((p, v), new) in self
-            .positions
-            .iter_mut()
-            .zip(&mut self.velocities)
-            .zip(&self.new_velocities)
-        {
-            *v = V::new(new.x as f32, new.y as f32);
-            *p += *v * self.dt_s;
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -649,7 +573,13 @@ mod tests {
 
     fn solve(agents: &[OrcaAgent]) -> Vec<Vec2> {
         let mut out = Vec::new();
-        Orca::new().new_velocities(agents, &OrcaParams::default(), 0.25, &mut out);
+        Orca::new().new_velocities(
+            agents,
+            &Obstacles::none(),
+            &OrcaParams::default(),
+            0.25,
+            &mut out,
+        );
         out
     }
 
@@ -687,28 +617,6 @@ mod tests {
         let rel = v[0] - v[1];
         let angle = rel.y.abs().atan2(rel.x);
         assert!((angle - (0.25f64).asin()).abs() < 1e-6, "angle {angle}");
-    }
-
-    /// With 10 neighbours a dense crossing squeezes agents (radii sum 3 m) but keeps them apart;
-    /// the step-by-step equality with RVO2 is `tests/it/orca_rvo2.rs`'s.
-    #[test]
-    fn the_circle_example_completes_without_collapsing() {
-        let mut ex = CircleExample::new(100, 60.0);
-        let (mut steps, mut closest) = (0, f64::INFINITY);
-        while !ex.all_arrived() {
-            ex.step();
-            steps += 1;
-            assert!(steps < 3_000, "agents did not all arrive");
-            let p: Vec<Vec2> = ex.positions().collect();
-            for i in 0..p.len() {
-                for j in i + 1..p.len() {
-                    closest = closest.min((p[i] - p[j]).norm());
-                }
-            }
-        }
-        assert!(closest > 2.2, "closest pair {closest} m");
-        // The straight walk of 120 m at 2 m/s alone takes 240 steps.
-        assert!(steps > 240, "{steps} steps");
     }
 
     /// More agents than a leaf: the k-d tree must find the same nearest neighbours as a scan.
