@@ -25,7 +25,7 @@ use cptrl_risk::Objective;
 use cptrl_risk::report::{RiskRequest, SampleInput, report};
 use cptrl_sim::{
     Baseline, BaselineController, Env, Obstacles, Orca, OrcaAgent, OrcaParams, PedCount,
-    ScenarioConfig, Vec2, picture, run_episode,
+    Rvo2Example, ScenarioConfig, Vec2, picture, run_episode,
 };
 
 #[derive(Debug, Parser)]

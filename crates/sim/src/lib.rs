@@ -14,6 +14,7 @@ pub mod geom;
 pub mod orca;
 pub mod picture;
 pub mod render;
+pub mod walls;
 pub mod world;
 
 pub use batch::{EnvBatch, ObsBuf, StepBufs};
