@@ -11,7 +11,7 @@ use tract_onnx::pb;
 use super::PolicyError;
 use super::build::transpose;
 use cptrl_risk::Objective;
-use cptrl_sim::{RENDERER_VERSION, ScenarioConfig};
+use cptrl_sim::{RENDERER_VERSION, ScenarioConfig, renders_like};
 
 pub const INPUT: &str = "obs";
 pub const OUT_LOGITS: &str = "logits";
@@ -349,7 +349,9 @@ impl ModelFile {
             )));
         }
         if let Some(v) = meta.get(META_RENDERER)
-            && v.parse::<u32>().ok() != Some(RENDERER_VERSION)
+            && !v
+                .parse::<u32>()
+                .is_ok_and(|version| renders_like(version, &scenario))
         {
             return Err(bad(format!(
                 "metadata {META_RENDERER} is {v}; this cptrl renders version {RENDERER_VERSION}"

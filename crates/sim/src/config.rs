@@ -7,8 +7,9 @@ use std::str::FromStr;
 use serde::{Deserialize, Serialize};
 
 use super::SimError;
-use super::geom::Arena;
+use super::geom::{Arena, Vec2};
 use super::orca::OrcaParams;
+use super::walls::{ObstacleSpec, Walls};
 
 /// How many pedestrians an episode has: fixed, or drawn uniformly (inclusive) from a range by the
 /// episode's seed — the paper trains with 10 and tests out of distribution with 11–15.
@@ -289,6 +290,12 @@ pub struct ScenarioConfig {
     pub c_progress_per_m: f64,
     pub actions: ActionSet,
     pub observation: ObservationConfig,
+    /// Solid polygonal obstacles inside the arena (`[[x, y], ...]` per polygon, m, any
+    /// orientation): pedestrians avoid them with RVO2's obstacle ORCA, spawn and pick goals
+    /// clear of them, and a robot that touches one has collided. None in the paper's arena
+    /// (and then left out of the JSON, so the paper's scenario reads as it always has).
+    #[serde(skip_serializing_if = "ObstacleSpec::is_empty")]
+    pub obstacles: ObstacleSpec,
 }
 
 impl Default for ScenarioConfig {
@@ -311,6 +318,7 @@ impl Default for ScenarioConfig {
             c_progress_per_m: 0.1,
             actions: ActionSet::default(),
             observation: ObservationConfig::default(),
+            obstacles: ObstacleSpec::default(),
         }
     }
 }
@@ -339,11 +347,41 @@ impl ScenarioConfig {
             super::geom::Arena::Circle { .. } => std::f64::consts::PI * reach * reach,
             super::geom::Arena::Square { .. } => 4.0 * reach * reach,
         };
+        // Obstacles take their area out of the region (an upper bound on what they cover).
+        let covered: f64 = Walls::new(&self.obstacles)
+            .map(|w| w.polygons().iter().map(|p| p.area_m2()).sum())
+            .unwrap_or(0.0);
+        let region = region - covered;
         let per_ped = std::f64::consts::PI * (d / 2.0) * (d / 2.0);
         if !(region.is_finite() && per_ped > 0.0) {
             return 0;
         }
         (0.3 * region / per_ped).floor().min(f64::from(MAX_PEDS)) as u32
+    }
+
+    /// The obstacles are valid polygons inside the arena, clear of the robot's start–goal
+    /// circle by the robot's radius (every start and goal, and the robot's first step, are
+    /// free), and none encloses that circle.
+    fn validate_obstacles(&self) -> Result<(), SimError> {
+        let walls = Walls::new(&self.obstacles)?;
+        let circle = self.start_goal_radius_m;
+        for (k, poly) in walls.polygons().iter().enumerate() {
+            let bad = |reason| Err(SimError::Obstacle { polygon: k, reason });
+            if poly
+                .vertices()
+                .iter()
+                .any(|&v| self.arena.clearance_m(v) <= 0.0)
+            {
+                return bad("has a vertex outside the arena");
+            }
+            if poly.circle_distance_m(circle) < self.robot_radius_m {
+                return bad("comes closer than robot_radius_m to the start-goal circle");
+            }
+            if poly.contains(Vec2::new(circle, 0.0)) {
+                return bad("encloses the start-goal circle");
+            }
+        }
+        Ok(())
     }
 
     /// Checks every field and the relations between them; the error names the field.
@@ -395,6 +433,7 @@ impl ScenarioConfig {
                 self.arena.inner_radius_m()
             )));
         }
+        self.validate_obstacles()?;
         let (min, max) = self.peds.bounds();
         if min > max || max > MAX_PEDS {
             return Err(SimError::Config(format!(

@@ -20,7 +20,7 @@ pub struct Env {
 impl Env {
     pub fn new(cfg: Arc<ScenarioConfig>) -> Result<Self, SimError> {
         let world = World::new(Arc::clone(&cfg))?;
-        let renderer = Renderer::new(cfg.observation, cfg.arena);
+        let renderer = Renderer::for_scenario(&cfg)?;
         let stack = FrameStack::new(cfg.observation.frames, renderer.frame_len());
         let mut env = Self {
             world,
@@ -122,7 +122,7 @@ pub fn observe_scenes(
                 SimError::Config("an arena-centred model needs the episode's `start`".into())
             }),
     };
-    let mut renderer = Renderer::new(cfg.observation, cfg.arena);
+    let mut renderer = Renderer::for_scenario(cfg)?;
     let mut stack = FrameStack::new(frames, renderer.frame_len());
     let mut newest = Frame::identity();
     for (k, s) in states.iter().enumerate() {

@@ -23,7 +23,7 @@ pub use env::{Env, SceneState, observe_scenes};
 pub use episode::{Baseline, BaselineController, Controller, run_episode};
 pub use geom::{Arena, Vec2};
 pub use orca::{Obstacles, Orca, OrcaAgent, OrcaParams, Rvo2Example};
-pub use render::{Disc, Frame, FrameStack, RENDERER_VERSION, Renderer, Scene};
+pub use render::{Disc, Frame, FrameStack, RENDERER_VERSION, Renderer, Scene, renders_like};
 pub use world::{EpisodeOutcome, Pedestrian, StepResult, Termination, Trajectory, World};
 
 /// What can go wrong in the simulator.

@@ -4,14 +4,25 @@
 //! pixels from the disc's centre is covered `clamp(r' − d + ½, 0, 1)`, with
 //! `r' = √(r² − 1/12)`. That box-filter ramp integrates to `π(r'² + 1/12)` over the plane, so the
 //! correction makes the total coverage equal the disc's true area `πr²` — the edges carry
-//! sub-pixel position without supersampling cost. The static background (floor and the area
-//! outside the walls) is cached: for the arena-centred frame of a circular arena it never changes.
+//! sub-pixel position without supersampling cost. The static background (floor, and the area
+//! outside the walls or inside an obstacle) is drawn the same way from the signed distance to
+//! the nearest wall — coverage `clamp(d·px + ½, 0, 1)` — and cached: for the arena-centred
+//! frame of an open circular arena it never changes; with obstacles, once per episode.
 
-use super::config::ObservationConfig;
+use super::SimError;
+use super::config::{ObservationConfig, ScenarioConfig};
 use super::geom::{Arena, Vec2};
+use super::walls::{StaticGeometry, Walls};
 
 /// Bumped whenever the same scene would render to different pixels; models record it.
-pub const RENDERER_VERSION: u32 = 1;
+/// Version 2 draws obstacles; an open arena renders as version 1 did (see [`renders_like`]).
+pub const RENDERER_VERSION: u32 = 2;
+
+/// Whether a model trained on renderer `version` sees what this renderer draws for `cfg`:
+/// version 1 had no obstacles and drew the open arena exactly as version 2 does.
+pub fn renders_like(version: u32, cfg: &ScenarioConfig) -> bool {
+    version == RENDERER_VERSION || (version == 1 && cfg.obstacles.is_empty())
+}
 
 /// A rigid map from world coordinates to the observation frame: `f = R·(p − origin)`.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -86,12 +97,14 @@ pub struct Scene<'a> {
 pub struct Renderer {
     cfg: ObservationConfig,
     arena: Arena,
+    walls: Walls,
     px_per_m: f64,
     background: Vec<f32>,
     background_key: Option<Frame>,
 }
 
 impl Renderer {
+    /// A renderer of an arena without obstacles.
     pub fn new(cfg: ObservationConfig, arena: Arena) -> Self {
         Self {
             px_per_m: cfg.width_px as f64 / cfg.window_m,
@@ -99,7 +112,16 @@ impl Renderer {
             background_key: None,
             cfg,
             arena,
+            walls: Walls::default(),
         }
+    }
+
+    /// The renderer of a scenario: its observation, arena and obstacles.
+    pub fn for_scenario(cfg: &ScenarioConfig) -> Result<Self, SimError> {
+        Ok(Self {
+            walls: Walls::new(&cfg.obstacles)?,
+            ..Self::new(cfg.observation, cfg.arena)
+        })
     }
 
     pub fn config(&self) -> &ObservationConfig {
@@ -135,7 +157,10 @@ impl Renderer {
     fn ensure_background(&mut self, frame: &Frame) {
         // A circle centred in the window looks the same at every rotation.
         let key = match self.arena {
-            Arena::Circle { .. } if frame.origin == Vec2::zeros() => Frame::identity(),
+            // Rotating an open disc changes nothing; obstacles turn with the frame.
+            Arena::Circle { .. } if frame.origin == Vec2::zeros() && self.walls.is_empty() => {
+                Frame::identity()
+            }
             _ => *frame,
         };
         if self.background_key == Some(key) {
@@ -150,8 +175,11 @@ impl Renderer {
                     (0.5 * h as f64 - row as f64 - 0.5) / self.px_per_m,
                 );
                 let world = key.dir_to_world(f) + key.origin;
-                let inside =
-                    (self.arena.clearance_m(world) * self.px_per_m + 0.5).clamp(0.0, 1.0) as f32;
+                let clearance = self
+                    .arena
+                    .clearance_m(world)
+                    .min(self.walls.clearance_m(world));
+                let inside = (clearance * self.px_per_m + 0.5).clamp(0.0, 1.0) as f32;
                 self.background[row * w + col] = i.outside + (i.free - i.outside) * inside;
             }
         }

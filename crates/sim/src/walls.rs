@@ -171,6 +171,34 @@ impl Polygon {
         inside
     }
 
+    /// The enclosed area (m²).
+    pub fn area_m2(&self) -> f64 {
+        0.5 * doubled_area(&self.vertices)
+    }
+
+    /// The distance between the polygon's boundary and the circle of `radius_m` about the
+    /// origin (0 where they cross): per edge, the circle against the edge's nearest and
+    /// farthest points from the origin.
+    pub fn circle_distance_m(&self, radius_m: f64) -> f64 {
+        let n = self.vertices.len();
+        (0..n)
+            .map(|i| {
+                let (a, b) = (self.vertices[i], self.vertices[(i + 1) % n]);
+                let (near, far) = (
+                    segment_distance(Vec2::zeros(), a, b),
+                    a.norm().max(b.norm()),
+                );
+                if radius_m < near {
+                    near - radius_m
+                } else if radius_m > far {
+                    radius_m - far
+                } else {
+                    0.0
+                }
+            })
+            .fold(f64::INFINITY, f64::min)
+    }
+
     /// The distance from `p` to the polygon's boundary.
     pub fn boundary_distance_m(&self, p: Vec2) -> f64 {
         let n = self.vertices.len();

@@ -13,6 +13,7 @@ use super::config::{FrameMode, ScenarioConfig};
 use super::geom::{Arena, Vec2, first_contact_s};
 use super::orca::{Obstacles, Orca, OrcaAgent};
 use super::render::{Disc, Frame, Scene};
+use super::walls::{StaticGeometry, Walls};
 
 /// Spawn attempts per pedestrian before the scenario is declared too crowded.
 const SPAWN_ATTEMPTS: usize = 10_000;
@@ -103,12 +104,17 @@ pub struct World {
     orca: Orca,
     orca_agents: Vec<OrcaAgent>,
     new_velocities: Vec<Vec2>,
+    /// The scenario's obstacles: as the robot and spawning meet them, and as ORCA does.
+    walls: Walls,
+    orca_obstacles: Obstacles,
 }
 
 impl World {
     /// A world for this scenario; call [`World::reset`] before stepping.
     pub fn new(cfg: Arc<ScenarioConfig>) -> Result<Self, SimError> {
         cfg.validate()?;
+        let walls = Walls::new(&cfg.obstacles)?;
+        let orca_obstacles = Obstacles::new(&walls.rings())?;
         let mut world = Self {
             cfg,
             rng: ChaCha8Rng::seed_from_u64(0),
@@ -128,6 +134,8 @@ impl World {
             orca: Orca::new(),
             orca_agents: Vec::new(),
             new_velocities: Vec::new(),
+            walls,
+            orca_obstacles,
         };
         world.reset(0)?;
         Ok(world)
@@ -156,18 +164,20 @@ impl World {
         self.peds.clear();
         let min_robot = cfg.robot_radius_m + cfg.ped_radius_m + cfg.spawn_gap_robot_m;
         let min_ped = 2.0 * cfg.ped_radius_m + cfg.spawn_gap_ped_m;
+        let min_wall = cfg.ped_radius_m + cfg.spawn_gap_ped_m;
         for i in 0..n {
             let position = (0..SPAWN_ATTEMPTS)
                 .map(|_| sample_inside(&cfg.arena, cfg.ped_radius_m, &mut self.rng))
                 .find(|p| {
                     (p - self.start).norm() >= min_robot
                         && self.peds.iter().all(|q| (p - q.position).norm() >= min_ped)
+                        && self.walls.clearance_m(*p) >= min_wall
                 })
                 .ok_or(SimError::Crowded {
                     placed: i,
                     wanted: n,
                 })?;
-            let goal = sample_inside(&cfg.arena, cfg.ped_radius_m, &mut self.rng);
+            let goal = self.sample_goal(position);
             self.peds.push(Pedestrian {
                 position,
                 velocity: Vec2::zeros(),
@@ -237,7 +247,7 @@ impl World {
         }));
         self.orca.new_velocities(
             &self.orca_agents,
-            &Obstacles::none(),
+            &self.orca_obstacles,
             &cfg.orca,
             dt,
             &mut self.new_velocities,
@@ -251,6 +261,10 @@ impl World {
             .iter()
             .zip(&self.new_velocities)
             .filter_map(|(p, v)| first_contact_s(self.robot - p.position, robot_vel - v, reach, dt))
+            .chain(
+                self.walls
+                    .first_contact_s(self.robot, robot_vel, cfg.robot_radius_m, dt),
+            )
             .min_by(f64::total_cmp);
 
         for (p, &v) in self.peds.iter_mut().zip(&self.new_velocities) {
@@ -258,8 +272,11 @@ impl World {
             p.position += v * dt;
             cfg.arena
                 .reflect(&mut p.position, &mut p.velocity, cfg.ped_radius_m);
+        }
+        for i in 0..self.peds.len() {
+            let p = &self.peds[i];
             if (p.goal - p.position).norm() < cfg.ped_goal_tolerance_m {
-                p.goal = sample_inside(&cfg.arena, cfg.ped_radius_m, &mut self.rng);
+                self.peds[i].goal = self.sample_goal(p.goal);
             }
         }
 
@@ -288,7 +305,8 @@ impl World {
                 let overlap = self
                     .peds
                     .iter()
-                    .any(|p| (p.position - self.robot).norm() < reach);
+                    .any(|p| (p.position - self.robot).norm() < reach)
+                    || self.walls.clearance_m(self.robot) < cfg.robot_radius_m;
                 (dt, overlap.then_some(Termination::Collision))
             }
         };
@@ -409,6 +427,23 @@ impl World {
             outcome,
             success: outcome == Termination::Goal,
         })
+    }
+}
+
+impl World {
+    /// A pedestrian goal: uniform in the arena, its disc clear of every obstacle (with no
+    /// obstacles, the first draw, as always). `fallback` stays the goal if none is found.
+    fn sample_goal(&mut self, fallback: Vec2) -> Vec2 {
+        let r = self.cfg.ped_radius_m;
+        (0..SPAWN_ATTEMPTS)
+            .map(|_| sample_inside(&self.cfg.arena, r, &mut self.rng))
+            .find(|g| self.walls.clearance_m(*g) >= r)
+            .unwrap_or(fallback)
+    }
+
+    /// The scenario's obstacles.
+    pub fn walls(&self) -> &Walls {
+        &self.walls
     }
 }
 
