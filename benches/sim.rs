@@ -52,6 +52,26 @@ fn orca(c: &mut Criterion) {
             })
         });
     }
+    // RVO2's own examples, 100 agents each: the Circle without obstacles, Blocks among four
+    // (`tests/rvo2/reference.py bench` times RVO2 on the same two).
+    for (name, make) in [
+        (
+            "circle_100",
+            (|| Rvo2Example::circle(100, 60.0)) as fn() -> Rvo2Example,
+        ),
+        ("blocks_100", || Rvo2Example::blocks(0)),
+    ] {
+        let mut ex = make();
+        group.throughput(Throughput::Elements(100));
+        group.bench_function(format!("agent_steps_{name}"), |b| {
+            b.iter(|| {
+                if ex.all_arrived() {
+                    ex = make();
+                }
+                ex.step();
+            })
+        });
+    }
     group.finish();
 }
 
@@ -77,6 +97,19 @@ fn env(c: &mut Criterion) {
             if world.step(black_box(5)).unwrap().termination.is_some() {
                 seed += 1;
                 world.reset(seed).unwrap();
+            }
+        })
+    });
+    // The hall with pillars: obstacle ORCA, wall contact and a background drawn per episode.
+    let pillars: ScenarioConfig =
+        serde_json::from_str(include_str!("../configs/scenarios/pillars.json")).unwrap();
+    let mut hall = Env::new(Arc::new(pillars)).unwrap();
+    group.bench_function("step_rendered_10_peds_pillars", |b| {
+        b.iter(|| {
+            let a = policy.act(&hall);
+            if hall.step(a).unwrap().termination.is_some() {
+                seed += 1;
+                hall.reset(seed).unwrap();
             }
         })
     });

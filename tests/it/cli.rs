@@ -114,13 +114,14 @@ fn orca_circle_completes() {
         .unwrap()
         .to_owned();
     let last: serde_json::Value = serde_json::from_str(&last).unwrap();
-    // Every agent ends within its 1.5 m radius of the antipode of where it started.
+    // Every agent ends within its 1.5 m radius of the antipode of where it started (the
+    // example computes in f32, so its start and goal differ from these f64 ones by ~1e-5 m).
     for (i, p) in last["positions"].as_array().unwrap().iter().enumerate() {
         let a = i as f64 * std::f64::consts::TAU / 100.0;
         let (gx, gy) = (-60.0 * a.cos(), -60.0 * a.sin());
         let d =
             ((p[0].as_f64().unwrap() - gx).powi(2) + (p[1].as_f64().unwrap() - gy).powi(2)).sqrt();
-        assert!(d <= 1.5, "agent {i} is {d} m from its goal");
+        assert!(d <= 1.5 + 1e-4, "agent {i} is {d} m from its goal");
     }
 }
 

@@ -164,10 +164,8 @@ def arrived(positions, goals, within_m):
     return all(f32(f32(f32(x - gx) ** 2) + f32(f32(y - gy) ** 2)) <= limit for (x, y), (gx, gy) in zip(positions, goals))
 
 
-def blocks_run(seed, max_steps=20000):
-    """RVO2's Blocks example (examples/Blocks.cc), its std::rand perturbation replaced by
-    SplitMix64 from `seed` (24-bit uniforms in [0, 1), as cptrl draws them)."""
-    libm = libm_trig()
+def blocks_sim():
+    """RVO2 set up as examples/Blocks.cc does: (simulator, goals)."""
     sim = pyrvo.RVOSimulator()
     sim.set_time_step(0.25)
     sim.set_agent_defaults(15.0, 10, 5.0, 5.0, 2.0, 2.0)
@@ -181,6 +179,14 @@ def blocks_run(seed, max_steps=20000):
     for block in BLOCKS:
         sim.add_obstacle(block)
     sim.process_obstacles()
+    return sim, goals
+
+
+def blocks_run(seed, max_steps=20000):
+    """RVO2's Blocks example (examples/Blocks.cc), its std::rand perturbation replaced by
+    SplitMix64 from `seed` (24-bit uniforms in [0, 1), as cptrl draws them)."""
+    libm = libm_trig()
+    sim, goals = blocks_sim()
     state = [seed & MASK64]
 
     def unit():
@@ -203,11 +209,8 @@ def blocks_run(seed, max_steps=20000):
     raise SystemExit(f"RVO2's Blocks did not finish in {max_steps} steps")
 
 
-def circle_run(n, radius_m, max_steps=20000):
-    """RVO2's Circle example for `n` agents on a circle of `radius_m`: the positions after each
-    step, as float32 pairs. numpy is not used: its float32 cos is not the C library's, so the
-    start is computed with libm's cosf/sinf and every other float32 operation rounds through
-    `f32` exactly as the example's C++ does (one rounding per operation, no fused multiply-add)."""
+def circle_sim(n, radius_m):
+    """RVO2 set up as examples/Circle.cc does for `n` agents on `radius_m`: (simulator, goals)."""
     libm = libm_trig()
     sim = pyrvo.RVOSimulator()
     sim.set_time_step(0.25)
@@ -219,6 +222,15 @@ def circle_run(n, radius_m, max_steps=20000):
         sim.add_agent((f32(r * libm.cosf(a)), f32(r * libm.sinf(a))))
         x, y = sim.get_agent_position(i).to_tuple()
         goals.append((-x, -y))
+    return sim, goals
+
+
+def circle_run(n, radius_m, max_steps=20000):
+    """RVO2's Circle example for `n` agents on a circle of `radius_m`: the positions after each
+    step, as float32 pairs. numpy is not used: its float32 cos is not the C library's, so the
+    start is computed with libm's cosf/sinf and every other float32 operation rounds through
+    `f32` exactly as the example's C++ does (one rounding per operation, no fused multiply-add)."""
+    sim, goals = circle_sim(n, radius_m)
     steps = []
     while len(steps) < max_steps:
         preferred(sim, goals)
@@ -276,6 +288,23 @@ def check_examples(cptrl):
     return 0
 
 
+def bench(steps=400):
+    """RVO2's doStep on the Circle (100 agents) and Blocks examples: agent-steps/s, to set beside
+    `cargo bench --bench sim -- orca/agent_steps_` (circle_100, blocks_100) on the same machine."""
+    import time
+    for name, n, setup in (("circle_100", 100, lambda: circle_sim(100, 60.0)), ("blocks_100", 100, blocks_sim)):
+        sim, goals = setup()
+        preferred(sim, goals)
+        best = 0.0
+        for _ in range(5):
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                sim.do_step()
+            best = max(best, n * steps / (time.perf_counter() - t0))
+        print(f"RVO2 {name}: {best / 1e6:.2f} M agent-steps/s (doStep only, best of 5 x {steps} steps)")
+    return 0
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -287,9 +316,12 @@ def main():
         s.add_argument("--cases", type=int, default=500)
         s.add_argument("--seed", type=int, default=20261212)
         s.add_argument("--obstacles", action="store_true", help="cases with static obstacles")
+    sub.add_parser("bench")
     sub.add_parser("examples-fixture").add_argument("out")
     sub.add_parser("check-examples").add_argument("--cptrl", required=True)
     args = ap.parse_args()
+    if args.cmd == "bench":
+        return bench()
     if args.cmd == "examples-fixture":
         return examples_fixture(args.out)
     if args.cmd == "check-examples":
