@@ -10,7 +10,7 @@ use std::sync::Arc;
 
 use cptrl::sim::{
     Baseline, BaselineController, Controller, Env, Obstacles, Orca, OrcaAgent, OrcaParams,
-    ScenarioConfig, Vec2, World,
+    Rvo2Example, ScenarioConfig, Vec2, World,
 };
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use rand::{Rng, SeedableRng};
