@@ -74,6 +74,9 @@ impl StaticGeometry for Arena {
 pub struct Polygon {
     vertices: Vec<Vec2>,
     boundary: Polyline,
+    /// Bounding box (min, max): a point or a swept disc that stays outside it, by the margin
+    /// asked, skips the exact tests.
+    bounds: (Vec2, Vec2),
 }
 
 /// Obstacle polygons at most (a scenario's), and vertices per polygon at most.
@@ -147,10 +150,21 @@ impl Polygon {
         }
         let points = ring.iter().map(|p| Point::new(p.x, p.y)).collect();
         let indices = (0..n as u32).map(|i| [i, (i + 1) % n as u32]).collect();
+        let bounds = ring
+            .iter()
+            .fold((ring[0], ring[0]), |(lo, hi), p| (lo.inf(p), hi.sup(p)));
         Ok(Self {
             boundary: Polyline::new(points, Some(indices)),
             vertices: ring,
+            bounds,
         })
+    }
+
+    /// The distance from `p` to the bounding box (0 inside): never more than the clearance.
+    fn box_distance_m(&self, p: Vec2) -> f64 {
+        let (lo, hi) = self.bounds;
+        let d = (lo - p).sup(&(p - hi)).sup(&Vec2::zeros());
+        d.norm()
     }
 
     /// The vertices, counterclockwise.
@@ -222,6 +236,11 @@ impl StaticGeometry for Polygon {
         radius_m: f64,
         horizon_s: f64,
     ) -> Option<f64> {
+        // A disc whose whole sweep stays clear of the bounding box cannot touch the polygon.
+        let reach = radius_m + velocity.norm() * horizon_s;
+        if self.box_distance_m(centre) > reach {
+            return None;
+        }
         if self.clearance_m(centre) <= radius_m {
             return Some(0.0);
         }
@@ -296,6 +315,16 @@ impl Walls {
 
     pub fn polygons(&self) -> &[Polygon] {
         &self.polygons
+    }
+
+    /// `min(clearance_m(p), cap_m)`, exactly, skipping the polygons whose bounding box is at
+    /// least `cap_m` away (the renderer needs the clearance only up to where coverage is full).
+    pub fn clearance_capped_m(&self, p: Vec2, cap_m: f64) -> f64 {
+        self.polygons
+            .iter()
+            .filter(|poly| poly.box_distance_m(p) < cap_m)
+            .map(|poly| poly.clearance_m(p))
+            .fold(cap_m, f64::min)
     }
 
     /// The polygons' vertex rings, counterclockwise, for ORCA.
@@ -459,6 +488,20 @@ mod tests {
                     "parry {g:?} vs closed form {w:?}"
                 ),
             }
+        }
+
+        /// The capped clearance the renderer uses is exactly the clearance, capped.
+        #[test]
+        fn capped_clearance_is_the_clearance_capped(
+            px in -6.0..6.0f64, py in -6.0..6.0f64, cap in 0.001..2.0f64,
+        ) {
+            let spec = ObstacleSpec(vec![
+                vec![[0.0, 0.0], [1.0, 0.2], [0.4, 1.5]],
+                vec![[-3.0, -3.0], [-1.0, -3.0], [-1.0, -2.0], [-2.0, -2.5], [-3.0, -2.0]],
+            ]);
+            let walls = Walls::new(&spec).unwrap();
+            let p = Vec2::new(px, py);
+            prop_assert_eq!(walls.clearance_capped_m(p, cap), walls.clearance_m(p).min(cap));
         }
 
         /// The square arena's closed form equals parry2d's cast against the same square (as an
