@@ -284,6 +284,41 @@ mod tests {
         )
     }
 
+    /// The cached background equals the coverage of the exact signed distance to the nearest
+    /// wall, bit for bit, in a turned off-centre frame, with and without obstacles: capping the
+    /// obstacles' distance at a pixel changes no pixel.
+    #[test]
+    fn the_background_is_the_exact_coverage_bit_for_bit() {
+        use crate::walls::ObstacleSpec;
+        for obstacles in [
+            ObstacleSpec::default(),
+            ObstacleSpec(vec![vec![[0.5, 0.5], [2.0, 0.7], [1.0, 2.5]]]),
+        ] {
+            let cfg = ScenarioConfig {
+                obstacles,
+                ..ScenarioConfig::default()
+            };
+            let mut r = Renderer::for_scenario(&cfg).unwrap();
+            let frame = Frame::looking_along(Vec2::new(1.1, -0.4), Vec2::new(0.3, 1.0));
+            r.ensure_background(&frame);
+            let walls = Walls::new(&cfg.obstacles).unwrap();
+            let (w, h, i) = (126, 126, cfg.observation.intensities);
+            for row in 0..h {
+                for col in 0..w {
+                    let f = Vec2::new(
+                        (col as f64 + 0.5 - 0.5 * w as f64) / r.px_per_m,
+                        (0.5 * h as f64 - row as f64 - 0.5) / r.px_per_m,
+                    );
+                    let world = frame.dir_to_world(f) + frame.origin;
+                    let d = cfg.arena.clearance_m(world).min(walls.clearance_m(world));
+                    let inside = (d * r.px_per_m + 0.5).clamp(0.0, 1.0) as f32;
+                    let want = i.outside + (i.free - i.outside) * inside;
+                    assert_eq!(r.background[row * w + col].to_bits(), want.to_bits());
+                }
+            }
+        }
+    }
+
     #[test]
     fn a_disc_covers_its_area_in_pixels() {
         let mut r = renderer(100.0);
