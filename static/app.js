@@ -326,7 +326,8 @@ async function replay(id, idx, canvas, view) {
   const r = await api(`/v1/evaluations/${id}/episodes/${idx}/trajectory?frames=true`);
   const t = r.trajectory;
   const ctx = canvas.getContext("2d");
-  const all = t.steps.flatMap((s) => [s.robot, ...s.peds]).concat([t.start, t.goal]);
+  const obstacles = t.obstacles || [];
+  const all = t.steps.flatMap((s) => [s.robot, ...s.peds]).concat([t.start, t.goal], ...obstacles);
   const extent = Math.max(...all.map((p) => Math.max(Math.abs(p[0]), Math.abs(p[1])))) + 1;
   const scale = canvas.width / (2 * extent);
   const px = (p) => [canvas.width / 2 + p[0] * scale, canvas.height / 2 - p[1] * scale];
@@ -341,6 +342,13 @@ async function replay(id, idx, canvas, view) {
   const frame = () => {
     const s = t.steps[k];
     ctx.clearRect(0, 0, canvas.width, canvas.height);
+    ctx.fillStyle = "#9ca3af";
+    obstacles.forEach((ring) => {
+      ctx.beginPath();
+      ring.forEach((p, i) => (i ? ctx.lineTo : ctx.moveTo).apply(ctx, px(p)));
+      ctx.closePath();
+      ctx.fill();
+    });
     disc(t.goal, t.robot_radius_m, "#10b981");
     s.peds.forEach((p) => disc(p, t.ped_radius_m, "#6b7280"));
     disc(s.robot, t.robot_radius_m, "#3b82f6");

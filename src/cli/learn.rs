@@ -132,6 +132,10 @@ pub(super) struct EvaluateArgs {
     /// Writes every episode outcome as a JSON line.
     #[arg(long)]
     episodes_out: Option<PathBuf>,
+    /// Evaluates among the obstacles of this scenario file (e.g. configs/scenarios/pillars.json)
+    /// instead of the policy's own: out of distribution for a model trained in the open arena.
+    #[arg(long)]
+    obstacles_from: Option<PathBuf>,
     /// Inference engine: auto (direct where the graph is its Conv/ReLU/Gemm family, else
     /// onnxruntime where its library loads, else tract), direct, ort or tract.
     #[arg(long, env = "CPTRL_ENGINE", default_value = "auto")]
@@ -373,13 +377,21 @@ pub(super) fn stage2(a: Stage2Args) -> Result<()> {
 
 pub(super) fn evaluate(a: EvaluateArgs) -> Result<()> {
     let policy = Policy::load(&a.policy, a.engine)?;
+    let obstacles = match &a.obstacles_from {
+        Some(p) => super::load_scenario(Some(p))?.obstacles,
+        None => Default::default(),
+    };
     let cfg = EvalConfig {
         episodes: a.episodes,
         peds: a.peds,
         seed_base: a.seed_base,
         mode: a.mode,
+        obstacles,
         ..EvalConfig::default()
     };
+    cfg.scenario(&policy.file.scenario)
+        .validate()
+        .context("--obstacles-from: the obstacles do not fit the policy's scenario")?;
     let mut sink = match &a.episodes_out {
         Some(p) => Some(BufWriter::new(
             File::create(p).with_context(|| format!("creating {}", p.display()))?,

@@ -221,3 +221,51 @@ fn train_then_stage2_then_evaluate() {
     assert_eq!(info["lineage"]["stage"], "stage2");
     assert_eq!(info["lineage"]["objective"]["alpha"], 0.25);
 }
+
+/// `cptrl evaluate --obstacles-from` runs the shipped model among a preset's obstacles, on the
+/// same seeds, and says so in its report; obstacles that do not fit are refused by name.
+#[test]
+fn evaluate_among_a_presets_obstacles() {
+    let root = env!("CARGO_MANIFEST_DIR");
+    let model = format!("{root}/models/stage1-cpu.onnx");
+    let run = |extra: &[&str]| {
+        let mut cmd = cptrl();
+        cmd.args([
+            "evaluate",
+            "--episodes",
+            "8",
+            "--seed-base",
+            "5",
+            "--policy",
+            &model,
+        ]);
+        cmd.args(extra).output().unwrap()
+    };
+    let open = run(&[]);
+    let pillars = format!("{root}/configs/scenarios/pillars.json");
+    let among = run(&["--obstacles-from", &pillars]);
+    assert!(
+        among.status.success(),
+        "{}",
+        String::from_utf8_lossy(&among.stderr)
+    );
+    let report = |o: &std::process::Output| -> serde_json::Value {
+        serde_json::from_slice(&o.stdout).unwrap()
+    };
+    let (open, among) = (report(&open), report(&among));
+    assert_eq!(among["config"]["obstacles"].as_array().unwrap().len(), 9);
+    assert!(open["config"].get("obstacles").is_none());
+    assert_ne!(open["summary"], among["summary"]);
+
+    let dir = tempdir();
+    let bad = dir.join("bad.json");
+    std::fs::write(
+        &bad,
+        r#"{"obstacles": [[[4.9, -0.2], [5.3, -0.2], [5.3, 0.2]]]}"#,
+    )
+    .unwrap();
+    let refused = run(&["--obstacles-from", bad.to_str().unwrap()]);
+    assert!(!refused.status.success());
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(err.contains("obstacle 0"), "{err}");
+}

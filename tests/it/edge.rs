@@ -485,6 +485,16 @@ fn job_settings_are_validated_when_queued() {
             json!({ "kind": "stage2", "policy": policy, "stage2": { "peds": 5000 } }),
             "stage2.peds",
         ),
+        // On the robot's start-goal circle (5 m), and a polygon of two vertices.
+        (
+            json!({ "kind": "evaluate", "policy": policy, "evaluation": { "obstacles":
+                [[[4.9, -0.2], [5.3, -0.2], [5.3, 0.2], [4.9, 0.2]]] } }),
+            "evaluation.obstacles",
+        ),
+        (
+            json!({ "kind": "stage2", "policy": policy, "evaluation": { "obstacles": [[[0, 0], [1, 0]]] } }),
+            "evaluation.obstacles",
+        ),
         (
             json!({ "kind": "train", "ppo": { "total_steps": 0 } }),
             "ppo",
@@ -727,4 +737,50 @@ fn a_comparison_over_the_bootstrap_budget_is_refused() {
         2 * n,
         t.elapsed()
     );
+}
+
+/// An evaluation among obstacles (the pillars preset) runs on the same seeds as one in the
+/// policy's open arena, stores the obstacles with its settings, and sees other episodes: the
+/// robot now meets pillars.
+#[test]
+fn an_evaluation_among_obstacles_records_them_and_sees_other_episodes() {
+    let app = App::start(&scratch("edge-obstacles"));
+    let policy = tiny_id(&app);
+    let pillars: serde_json::Value =
+        serde_json::from_str(include_str!("../../configs/scenarios/pillars.json")).unwrap();
+    let run = |evaluation: serde_json::Value| {
+        let spec = json!({ "kind": "evaluate", "policy": policy, "evaluation": evaluation });
+        let r = app.send("POST", "/v1/jobs", &spec);
+        assert_eq!(r.status, 202, "{}", r.text());
+        let done = app.wait_job(r.json()["id"].as_i64().unwrap(), Duration::from_secs(120));
+        assert_eq!(done["status"], "succeeded", "{done}");
+        let e = done["result"]["evaluation"].as_i64().unwrap();
+        let mut view = app.get(&format!("/v1/evaluations/{e}")).json();
+        let episodes = app.get(&format!("/v1/evaluations/{e}/episodes")).json();
+        let replay = app
+            .get(&format!("/v1/evaluations/{e}/episodes/0/trajectory"))
+            .json();
+        view["replayed_obstacles"].clone_from(&replay["trajectory"]["obstacles"]);
+        (view, episodes)
+    };
+    let settings = json!({ "episodes": 40, "seed_base": 77 });
+    let (open_view, open) = run(settings.clone());
+    let mut among = settings.clone();
+    among["obstacles"] = pillars["obstacles"].clone();
+    let (view, hall) = run(among);
+    assert_eq!(view["config"]["obstacles"], pillars["obstacles"], "{view}");
+    assert!(
+        open_view["config"].get("obstacles").is_none(),
+        "{open_view}"
+    );
+    let items = |v: &serde_json::Value| v.as_array().unwrap().clone();
+    let (open, hall) = (items(&open), items(&hall));
+    assert_eq!(open.len(), 40);
+    assert_eq!(hall.len(), 40);
+    let differ = open
+        .iter()
+        .zip(&hall)
+        .filter(|(a, b)| a["reward"] != b["reward"])
+        .count();
+    assert!(differ > 0, "every episode was the same among the pillars");
 }

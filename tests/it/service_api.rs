@@ -10,7 +10,7 @@ use base64::Engine;
 use cptrl::eval::{EvalConfig, evaluate};
 use cptrl::policy::build::HeadStyle;
 use cptrl::policy::{ActionMode, Policy};
-use cptrl::sim::{Env, EpisodeOutcome, PedCount};
+use cptrl::sim::{Env, EpisodeOutcome, PedCount, ScenarioConfig};
 use serde_json::{Value, json};
 use sha2::Digest;
 
@@ -36,6 +36,7 @@ fn eval_cfg(episodes: usize) -> EvalConfig {
         seed_base: 500,
         mode: ActionMode::Sample,
         max_envs: 8,
+        ..EvalConfig::default()
     }
 }
 
@@ -519,6 +520,69 @@ fn act_scene_renders_what_the_simulator_rendered() {
     assert_eq!(
         (r.status, r.json()["field"].as_str()),
         (422, Some("scenes"))
+    );
+}
+
+/// Obstacles posted with the scenes are drawn as the simulator draws its own: an episode
+/// among the pillars, posted with the pillars, gets the action the engine picks on the
+/// simulator's observation — and other probabilities than the same scenes posted without them.
+#[test]
+fn act_scene_draws_posted_obstacles_as_the_simulator_does() {
+    let app = App::start(&scratch("svc-scene-obstacles"));
+    let pillars: ScenarioConfig =
+        serde_json::from_str(include_str!("../../configs/scenarios/pillars.json")).unwrap();
+    let scenario = std::sync::Arc::new(ScenarioConfig {
+        obstacles: pillars.obstacles.clone(),
+        ..tiny_scenario()
+    });
+    let mut env = Env::new(std::sync::Arc::clone(&scenario)).unwrap();
+    env.reset(78).unwrap();
+    let start = env.world().robot();
+    let mut scenes = vec![];
+    let snapshot = |env: &Env| {
+        let w = env.world();
+        json!({
+            "robot": [w.robot().x, w.robot().y],
+            "goal": [w.goal().x, w.goal().y],
+            "pedestrians": w.pedestrians().iter().map(|p| [p.position.x, p.position.y]).collect::<Vec<_>>(),
+        })
+    };
+    scenes.push(snapshot(&env));
+    for a in [4, 12, 20] {
+        env.step(a).unwrap();
+        scenes.push(snapshot(&env));
+    }
+    let mut obs = vec![0.0f32; scenario.observation.len()];
+    env.write_observation(&mut obs);
+    let policy = Policy::from_bytes(&tiny_model(21, Naming::Cptrl, HeadStyle::Gemm)).unwrap();
+    let out = policy.engine.run(&obs, 1).unwrap();
+    let logits = policy.head.logits(&out.features);
+    let best = (0..logits.len())
+        .max_by(|&a, &b| logits[a].total_cmp(&logits[b]))
+        .unwrap();
+    let path = format!("/v1/policies/{}/act-scene", tiny_id());
+    let ask = |obstacles: Option<&cptrl::sim::walls::ObstacleSpec>| {
+        let mut body = json!({ "scenes": scenes, "start": [start.x, start.y], "mode": "greedy" });
+        if let Some(o) = obstacles {
+            body["obstacles"] = serde_json::to_value(o).unwrap();
+        }
+        let r = app.send("POST", &path, &body);
+        assert_eq!(r.status, 200, "{}", r.text());
+        r.json()["actions"][0].clone()
+    };
+    let among = ask(Some(&pillars.obstacles));
+    assert_eq!(among["action"], best);
+    assert_ne!(among["probabilities"], ask(None)["probabilities"]);
+
+    let bowtie = json!([[[0, 0], [2, 2], [2, 0], [0, 1]]]);
+    let r = app.send(
+        "POST",
+        &path,
+        &json!({ "scenes": [scenes[0]], "start": [0, 0], "obstacles": bowtie }),
+    );
+    assert_eq!(
+        (r.status, r.json()["field"].as_str()),
+        (422, Some("obstacles"))
     );
 }
 

@@ -79,9 +79,12 @@ pub struct Polygon {
     bounds: (Vec2, Vec2),
 }
 
-/// Obstacle polygons at most (a scenario's), and vertices per polygon at most.
+/// Obstacle polygons at most (a scenario's), vertices per polygon at most, and vertices in
+/// all: the self-intersection check is quadratic per polygon and every rendered pixel near a
+/// polygon visits its edges, so these bound what one scenario costs.
 pub const MAX_POLYGONS: usize = 256;
 pub const MAX_VERTICES: usize = 256;
+pub const MAX_TOTAL_VERTICES: usize = 1024;
 
 /// Twice the signed area: positive for a counterclockwise ring.
 fn doubled_area(ring: &[Vec2]) -> f64 {
@@ -298,6 +301,12 @@ impl Walls {
             return Err(SimError::Config(format!(
                 "obstacles: at most {MAX_POLYGONS} polygons, got {}",
                 spec.0.len()
+            )));
+        }
+        let total: usize = spec.0.iter().map(Vec::len).sum();
+        if total > MAX_TOTAL_VERTICES {
+            return Err(SimError::Config(format!(
+                "obstacles: at most {MAX_TOTAL_VERTICES} vertices in all, got {total}"
             )));
         }
         let polygons = spec

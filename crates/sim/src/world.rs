@@ -70,6 +70,9 @@ pub struct Trajectory {
     pub goal: Vec2,
     pub robot_radius_m: f64,
     pub ped_radius_m: f64,
+    /// The scenario's obstacles (counterclockwise polygons, m); left out when there are none.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub obstacles: Vec<Vec<Vec2>>,
     /// Entry 0 is the state at reset.
     pub steps: Vec<TrajectoryStep>,
 }
@@ -194,6 +197,11 @@ impl World {
             goal: self.goal,
             robot_radius_m: cfg.robot_radius_m,
             ped_radius_m: cfg.ped_radius_m,
+            obstacles: if self.record {
+                self.walls.rings()
+            } else {
+                Vec::new()
+            },
             steps: Vec::new(),
         };
         self.record_step(None);

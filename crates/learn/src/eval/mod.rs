@@ -17,6 +17,7 @@ use cptrl_policy::head::select;
 use cptrl_policy::{ActionMode, Head, InferenceEngine, Policy, PolicyError};
 use cptrl_risk::RiskError;
 use cptrl_risk::stats::{Bootstrap, Episode, Summary, summarize};
+use cptrl_sim::walls::ObstacleSpec;
 use cptrl_sim::{EnvBatch, EpisodeOutcome, ObsBuf, PedCount, ScenarioConfig, SimError};
 
 /// Stream of an episode's action sampler, distinct from its world's.
@@ -167,6 +168,11 @@ pub struct EvalConfig {
     pub mode: ActionMode,
     /// Environments stepped together (the inference batch).
     pub max_envs: usize,
+    /// Obstacles to evaluate among, in place of the policy's own (out of distribution for a
+    /// model trained in the open arena). Left out of the JSON when empty, so an evaluation
+    /// in the policy's own scenario records the same settings as always.
+    #[serde(skip_serializing_if = "ObstacleSpec::is_empty")]
+    pub obstacles: ObstacleSpec,
 }
 
 impl Default for EvalConfig {
@@ -178,6 +184,7 @@ impl Default for EvalConfig {
             seed_base: 1_000_000,
             mode: ActionMode::Sample,
             max_envs: 64,
+            obstacles: ObstacleSpec::default(),
         }
     }
 }
@@ -199,6 +206,17 @@ impl EvalConfig {
             )));
         }
         Ok(())
+    }
+
+    /// The scenario an evaluation of a policy trained in `base` runs: `base` with these
+    /// pedestrians, and these obstacles where any are given.
+    pub fn scenario(&self, base: &ScenarioConfig) -> ScenarioConfig {
+        let mut scenario = base.clone();
+        scenario.peds = self.peds;
+        if !self.obstacles.is_empty() {
+            scenario.obstacles = self.obstacles.clone();
+        }
+        scenario
     }
 
     /// The episode seeds, the same for every model and condition.
@@ -233,13 +251,12 @@ pub fn evaluate(
     )?)
 }
 
-/// How `cfg` rolls `policy` out: its own scenario with `cfg`'s pedestrians and action mode.
+/// How `cfg` rolls `policy` out: its own scenario with `cfg`'s pedestrians (and obstacles,
+/// where given) and action mode.
 pub fn rollout<'a>(policy: &'a Policy, cfg: &EvalConfig) -> Rollout<'a> {
-    let mut scenario = policy.file.scenario.clone();
-    scenario.peds = cfg.peds;
     Rollout {
         engine: policy.engine.as_ref(),
-        scenario: Arc::new(scenario),
+        scenario: Arc::new(cfg.scenario(&policy.file.scenario)),
         mode: cfg.mode,
         max_envs: cfg.max_envs,
     }

@@ -18,6 +18,7 @@ use super::observations::{checked_limit, read_act};
 use super::{ApiError, ApiJson, ApiPath as Path, ApiQuery as Query, AppState, Authorized};
 use cptrl_policy::head::{select, softmax};
 use cptrl_policy::{ActionMode, Policy};
+use cptrl_sim::walls::{ObstacleSpec, Walls};
 use cptrl_sim::{Disc, SceneState, Vec2, observe_scenes};
 use cptrl_store::{AliasRow, PolicyQuery, PolicyRow};
 
@@ -404,10 +405,34 @@ pub struct ActSceneRequest {
     #[serde(default)]
     mode: ActionMode,
     seed: Option<u64>,
+    /// Static obstacles around the robot (solid polygons, world frame, m), drawn in place of
+    /// the model's own scenario's.
+    obstacles: Option<ObstacleSpec>,
+}
+
+/// A posted scene's obstacles, refused (field `obstacles`) off the ±1e6 m range, past the
+/// vertex limits (`walls::MAX_TOTAL_VERTICES`: they bound the rendering work) or when a
+/// polygon is not one.
+fn checked_obstacles(spec: ObstacleSpec) -> Result<ObstacleSpec, ApiError> {
+    if spec
+        .0
+        .iter()
+        .flatten()
+        .flatten()
+        .any(|x| !(x.is_finite() && x.abs() <= 1e6))
+    {
+        return Err(ApiError::invalid(
+            "obstacles",
+            "positions must be finite metres within ±1e6",
+        ));
+    }
+    Walls::new(&spec).map_err(|e| ApiError::invalid("obstacles", e.to_string()))?;
+    Ok(spec)
 }
 
 /// Most pedestrians in one posted scene.
 pub const MAX_SCENE_PEDS: usize = 256;
+
 /// Largest pedestrian radius in a posted scene (m): a person, generously.
 pub const MAX_RADIUS_M: f64 = 2.0;
 
@@ -493,13 +518,15 @@ pub async fn act_scene(
             "positions must be finite metres within ±1e6",
         ));
     }
-    let rendering = Arc::clone(&policy);
+    let mut scenario = policy.file.scenario.clone();
+    if let Some(spec) = req.obstacles {
+        scenario.obstacles = checked_obstacles(spec)?;
+    }
     let (obs, frame) = s
         .compute
         .run(move || {
-            let scenario = &rendering.file.scenario;
             let mut obs = vec![0.0f32; scenario.observation.len()];
-            observe_scenes(scenario, start, &states, &mut obs).map(|frame| (obs, frame))
+            observe_scenes(&scenario, start, &states, &mut obs).map(|frame| (obs, frame))
         })
         .await?
         .map_err(|e| ApiError::invalid("start", e.to_string()))?;

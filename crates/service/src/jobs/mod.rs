@@ -33,6 +33,7 @@ use cptrl_learn::train::TrainError;
 use cptrl_learn::train::ppo::{self, PpoConfig};
 use cptrl_learn::train::stage2::Stage2Config;
 use cptrl_sim::ScenarioConfig;
+use cptrl_sim::walls::ObstacleSpec;
 use cptrl_store::{ChangeKind, JobRow, JobStatus, Lease, LeaseTerms, NewJob, StoreError, WorkerId};
 use tokio_util::sync::CancellationToken;
 
@@ -518,14 +519,18 @@ impl Queue {
         Ok((row, created))
     }
 
-    /// Checks each pedestrian count of `spec` against the scenario of the policy it runs, so a
-    /// count the arena cannot seat is refused now rather than failing the job later.
+    /// Checks each scenario `spec` runs (the policy's, with the job's pedestrian count and
+    /// obstacles) so a count the arena cannot seat, or an obstacle that does not fit, is
+    /// refused now rather than failing the job later.
     async fn check_pedestrians(&self, spec: &JobSpec) -> Result<(), JobError> {
-        let counts = match spec {
-            JobSpec::Evaluate(e) => vec![("evaluation.peds", e.evaluation.peds)],
+        let none = ObstacleSpec::default();
+        let parts = match spec {
+            JobSpec::Evaluate(e) => {
+                vec![("evaluation", &e.evaluation.peds, &e.evaluation.obstacles)]
+            }
             JobSpec::Stage2(s) => vec![
-                ("stage2.peds", s.stage2.peds),
-                ("evaluation.peds", s.evaluation.peds),
+                ("stage2", &s.stage2.peds, &none),
+                ("evaluation", &s.evaluation.peds, &s.evaluation.obstacles),
             ],
             JobSpec::Train(_) | JobSpec::Reproduce(_) => return Ok(()),
         };
@@ -540,15 +545,23 @@ impl Queue {
             .ok_or_else(|| LibraryError::NotFound(format!("no policy {id:?}")))?;
         let description: cptrl_policy::Description = serde_json::from_str(&row.info)
             .map_err(JobError::params(format!("policy {id}'s description")))?;
-        for (field, peds) in counts {
-            let scenario = ScenarioConfig {
+        let check = |field: String, scenario: &ScenarioConfig| {
+            scenario.validate().map_err(|e| JobError::Invalid {
+                field,
+                detail: e.to_string(),
+            })
+        };
+        for (part, &peds, obstacles) in parts {
+            // The pedestrians in the policy's own scenario, then the obstacles with them.
+            let mut scenario = ScenarioConfig {
                 peds,
                 ..description.scenario.clone()
             };
-            scenario.validate().map_err(|e| JobError::Invalid {
-                field: field.into(),
-                detail: e.to_string(),
-            })?;
+            check(format!("{part}.peds"), &scenario)?;
+            if !obstacles.is_empty() {
+                scenario.obstacles = obstacles.clone();
+                check(format!("{part}.obstacles"), &scenario)?;
+            }
         }
         Ok(())
     }

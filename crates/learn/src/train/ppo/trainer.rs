@@ -401,6 +401,7 @@ fn held_out_evaluation(
         seed_base: HELD_OUT_SEED_BASE,
         mode: ActionMode::Sample,
         max_envs: 64,
+        ..EvalConfig::default()
     };
     let s = evaluate(policy, &ecfg, cancel, |_| {})?;
     point.eval_mean_reward = Some(s.rewards.mean.mean);
