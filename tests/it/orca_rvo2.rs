@@ -137,3 +137,40 @@ fn example_runs_equal_rvo2_at_every_step() {
         assert!(ex.all_arrived(), "{name}: not arrived when RVO2 was");
     }
 }
+
+#[derive(Deserialize)]
+struct VisibilityQuery {
+    from: Vec2,
+    to: Vec2,
+    radius_m: f64,
+    visible: bool,
+}
+
+#[derive(Deserialize)]
+struct VisibilityScene {
+    obstacles: Vec<Vec<Vec2>>,
+    queries: Vec<VisibilityQuery>,
+}
+
+/// RVO2's `queryVisibility` (what the pedestrians' roadmap routes by) on random scenes of
+/// polygons and segments: the same answer for every one of 4,000 segments.
+#[test]
+fn visibility_matches_rvo2() {
+    let text = include_str!("../fixtures/rvo2_visibility.jsonl");
+    let (mut queries, mut visible) = (0, 0);
+    for (n, line) in text.lines().enumerate() {
+        let scene: VisibilityScene = serde_json::from_str(line).unwrap();
+        let obstacles = Obstacles::new(&scene.obstacles).unwrap();
+        for (k, q) in scene.queries.iter().enumerate() {
+            let got = obstacles.visible(q.from, q.to, q.radius_m);
+            assert_eq!(got, q.visible, "scene {n} query {k}");
+            queries += 1;
+            visible += usize::from(got);
+        }
+    }
+    assert_eq!(queries, 4000);
+    assert!(
+        (1000..3500).contains(&visible),
+        "{visible} visible: both answers are tested"
+    );
+}

@@ -6,6 +6,7 @@ writes them as JSON lines (`fixtures OUT`: the file tests/it/orca_rvo2.rs reads)
 through `cptrl orca replay` and compares (`check --cptrl BIN`). Inputs are rounded to float32 first,
 since RVO2 computes in float32: both sides then see exactly the same state.
 
+`visibility-fixture OUT` records RVO2's queryVisibility on random obstacle scenes.
 `--obstacles` makes the cases with static obstacles instead (random convex and star-shaped
 polygons, segments, sometimes a clockwise room around the agents).
 
@@ -101,6 +102,27 @@ def random_obstacle_case(rng):
             "max_speed_mps": max_speed,
         })
     return {"params": params, "dt_s": 0.25, "agents": agents, "obstacles": obstacles}
+
+
+def visibility_fixture(out, scenes=200, queries=20, seed=20261219):
+    """RVO2's queryVisibility on random obstacle scenes: each line holds the polygons, segments
+    q1-q2 with a radius, and whether RVO2 finds each clear (the file tests/it/orca_rvo2.rs reads)."""
+    rng = random.Random(seed)
+    with open(out, "w") as f:
+        for _ in range(scenes):
+            obstacles = [random_polygon(rng, 8.0) for _ in range(rng.randint(1, 6))]
+            sim = pyrvo.RVOSimulator()
+            for polygon in obstacles:
+                sim.add_obstacle([tuple(v) for v in polygon])
+            sim.process_obstacles()
+            qs = []
+            for _ in range(queries):
+                q1 = [f32(rng.uniform(-9, 9)), f32(rng.uniform(-9, 9))]
+                q2 = [f32(rng.uniform(-9, 9)), f32(rng.uniform(-9, 9))]
+                radius = f32(rng.choice([0.0, rng.uniform(0.0, 1.0)]))
+                qs.append({"from": q1, "to": q2, "radius_m": radius, "visible": bool(sim.query_visibility(tuple(q1), tuple(q2), radius))})
+            f.write(json.dumps({"obstacles": obstacles, "queries": qs}) + "\n")
+    return 0
 
 
 def rvo2_velocities(case):
@@ -317,11 +339,14 @@ def main():
         s.add_argument("--seed", type=int, default=20261212)
         s.add_argument("--obstacles", action="store_true", help="cases with static obstacles")
     sub.add_parser("bench")
+    sub.add_parser("visibility-fixture").add_argument("out")
     sub.add_parser("examples-fixture").add_argument("out")
     sub.add_parser("check-examples").add_argument("--cptrl", required=True)
     args = ap.parse_args()
     if args.cmd == "bench":
         return bench()
+    if args.cmd == "visibility-fixture":
+        return visibility_fixture(args.out)
     if args.cmd == "examples-fixture":
         return examples_fixture(args.out)
     if args.cmd == "check-examples":

@@ -212,6 +212,45 @@ impl Obstacles {
         self.edges[self.edges[e].next].point
     }
 
+    /// RVO2's `queryVisibility` (in its `f32`): whether a disc of `radius_m` can move from
+    /// `from` to `to` in a straight line without touching an obstacle (always, with none).
+    pub fn visible(&self, from: Vec2, to: Vec2, radius_m: f64) -> bool {
+        let narrow = |p: Vec2| V::new(p.x as f32, p.y as f32);
+        self.visible_below(narrow(from), narrow(to), radius_m as f32, self.root)
+    }
+
+    fn visible_below(&self, q1: V, q2: V, radius: f32, node: Option<usize>) -> bool {
+        let Some(node) = node.map(|n| self.nodes[n]) else {
+            return true;
+        };
+        let (o1, o2) = (self.point(node.edge), self.next_point(node.edge));
+        let (q1_left, q2_left) = (left_of(o1, o2, q1), left_of(o1, o2, q2));
+        let inv_length = 1.0 / abs_sq(o2 - o1);
+        let r_sq = radius * radius;
+        let clear_of_line =
+            q1_left * q1_left * inv_length >= r_sq && q2_left * q2_left * inv_length >= r_sq;
+        if q1_left >= 0.0 && q2_left >= 0.0 {
+            return self.visible_below(q1, q2, radius, node.left)
+                && (clear_of_line || self.visible_below(q1, q2, radius, node.right));
+        }
+        if q1_left <= 0.0 && q2_left <= 0.0 {
+            return self.visible_below(q1, q2, radius, node.right)
+                && (clear_of_line || self.visible_below(q1, q2, radius, node.left));
+        }
+        if q1_left >= 0.0 && q2_left <= 0.0 {
+            // Seen from the left to the right through the line: both sides must be clear.
+            return self.visible_below(q1, q2, radius, node.left)
+                && self.visible_below(q1, q2, radius, node.right);
+        }
+        let (p1_left, p2_left) = (left_of(q1, q2, o1), left_of(q1, q2, o2));
+        let inv_length_q = 1.0 / abs_sq(q2 - q1);
+        p1_left * p2_left >= 0.0
+            && p1_left * p1_left * inv_length_q > r_sq
+            && p2_left * p2_left * inv_length_q > r_sq
+            && self.visible_below(q1, q2, radius, node.left)
+            && self.visible_below(q1, q2, radius, node.right)
+    }
+
     /// RVO2's `computeObstacleNeighbors`: the edges within `range_sq` of `p` that face it,
     /// nearest first, into `out` as (squared distance, edge).
     pub(super) fn neighbours(&self, p: V, range_sq: f32, out: &mut Vec<(f32, usize)>) {
