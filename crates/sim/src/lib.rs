@@ -14,6 +14,7 @@ pub mod geom;
 pub mod orca;
 pub mod picture;
 pub mod render;
+pub mod roadmap;
 pub mod walls;
 pub mod world;
 

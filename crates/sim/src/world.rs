@@ -13,6 +13,7 @@ use super::config::{FrameMode, ScenarioConfig};
 use super::geom::{Arena, Vec2, first_contact_s};
 use super::orca::{Obstacles, Orca, OrcaAgent};
 use super::render::{Disc, Frame, Scene};
+use super::roadmap::{Roadmap, Route};
 use super::walls::{StaticGeometry, Walls};
 
 /// Spawn attempts per pedestrian before the scenario is declared too crowded.
@@ -110,6 +111,9 @@ pub struct World {
     /// The scenario's obstacles: as the robot and spawning meet them, and as ORCA does.
     walls: Walls,
     orca_obstacles: Obstacles,
+    /// The pedestrians' way around the obstacles, and each one's route to its goal.
+    roadmap: Roadmap,
+    routes: Vec<Route>,
 }
 
 impl World {
@@ -118,6 +122,7 @@ impl World {
         cfg.validate()?;
         let walls = Walls::new(&cfg.obstacles)?;
         let orca_obstacles = Obstacles::new(&walls.rings())?;
+        let roadmap = Roadmap::new(&walls, &orca_obstacles, &cfg.arena, cfg.ped_radius_m);
         let mut world = Self {
             cfg,
             rng: ChaCha8Rng::seed_from_u64(0),
@@ -139,6 +144,8 @@ impl World {
             new_velocities: Vec::new(),
             walls,
             orca_obstacles,
+            roadmap,
+            routes: Vec::new(),
         };
         world.reset(0)?;
         Ok(world)
@@ -187,6 +194,7 @@ impl World {
                 goal,
             });
         }
+        self.plan_routes();
         self.time_s = 0.0;
         self.steps = 0;
         self.reward = 0.0;
@@ -212,6 +220,7 @@ impl World {
     /// frame): for hand-built situations and for replaying a scene observed elsewhere.
     pub fn set_pedestrians(&mut self, peds: Vec<Pedestrian>) {
         self.peds = peds;
+        self.plan_routes();
         self.trajectory.steps.clear();
         self.record_step(None);
     }
@@ -237,22 +246,26 @@ impl World {
         let robot_vel = self.frame().dir_to_world(self.action_velocity(action)?);
 
         self.orca_agents.clear();
-        self.orca_agents.extend(self.peds.iter().map(|p| {
-            let to_goal = p.goal - p.position;
-            let d = to_goal.norm();
-            let pref = if d > cfg.ped_pref_speed_mps {
-                to_goal * (cfg.ped_pref_speed_mps / d)
-            } else {
-                to_goal
-            };
-            OrcaAgent {
-                position: p.position,
-                velocity: p.velocity,
-                pref_velocity: pref,
-                radius_m: cfg.ped_radius_m + cfg.orca.radius_margin_m,
-                max_speed_mps: cfg.ped_pref_speed_mps,
-            }
-        }));
+        let (roadmap, obstacles) = (&self.roadmap, &self.orca_obstacles);
+        self.orca_agents
+            .extend(self.peds.iter().zip(&self.routes).map(|(p, route)| {
+                let target = roadmap.heading(p.position, p.goal, route, obstacles);
+                let to_target = target - p.position;
+                let d = to_target.norm();
+                // Full speed toward a waypoint; slowing into the goal itself, as always.
+                let pref = if d > cfg.ped_pref_speed_mps || (target != p.goal && d > 0.0) {
+                    to_target * (cfg.ped_pref_speed_mps / d)
+                } else {
+                    to_target
+                };
+                OrcaAgent {
+                    position: p.position,
+                    velocity: p.velocity,
+                    pref_velocity: pref,
+                    radius_m: cfg.ped_radius_m + cfg.orca.radius_margin_m,
+                    max_speed_mps: cfg.ped_pref_speed_mps,
+                }
+            }));
         self.orca.new_velocities(
             &self.orca_agents,
             &self.orca_obstacles,
@@ -285,6 +298,11 @@ impl World {
             let p = &self.peds[i];
             if (p.goal - p.position).norm() < cfg.ped_goal_tolerance_m {
                 self.peds[i].goal = self.sample_goal(p.goal);
+                if !self.roadmap.is_empty() {
+                    self.routes[i] = self
+                        .roadmap
+                        .route_to(self.peds[i].goal, &self.orca_obstacles);
+                }
             }
         }
 
@@ -447,6 +465,19 @@ impl World {
             .map(|_| sample_inside(&self.cfg.arena, r, &mut self.rng))
             .find(|g| self.walls.clearance_m(*g) >= r)
             .unwrap_or(fallback)
+    }
+
+    /// Each pedestrian's route to its goal over the roadmap (nothing to plan in the open).
+    fn plan_routes(&mut self) {
+        let (map, obstacles) = (&self.roadmap, &self.orca_obstacles);
+        self.routes.clear();
+        self.routes.extend(self.peds.iter().map(|p| {
+            if map.is_empty() {
+                Route::default()
+            } else {
+                map.route_to(p.goal, obstacles)
+            }
+        }));
     }
 
     /// The scenario's obstacles.

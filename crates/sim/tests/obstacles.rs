@@ -6,7 +6,7 @@ use std::sync::Arc;
 use cptrl_sim::walls::{ObstacleSpec, StaticGeometry};
 use cptrl_sim::{
     Baseline, BaselineController, Disc, Env, Frame, Intensities, ObservationConfig, PedCount,
-    Renderer, ScenarioConfig, Scene, SimError, Termination, Vec2, World, run_episode,
+    Pedestrian, Renderer, ScenarioConfig, Scene, SimError, Termination, Vec2, World, run_episode,
 };
 
 /// The action "toward the goal" at 1 m/s in the default (arena-centred) frame.
@@ -177,4 +177,45 @@ fn an_obstacle_covers_its_area_in_pixels() {
     let px = |x: f64, y: f64| out[((6.0 - y) * 10.5) as usize * 126 + ((x + 6.0) * 10.5) as usize];
     assert_eq!(px(1.3, -0.7), 0.0);
     assert_eq!(px(1.3, 0.5), 1.0);
+}
+
+/// A pedestrian whose goal lies straight behind a wall: ORCA alone would press it against the
+/// wall (its preferred velocity points into it), the roadmap takes it round an end and to the
+/// goal — within the time the detour takes at its 1 m/s, plus slack for the corners.
+#[test]
+fn a_pedestrian_walks_round_a_wall_to_a_goal_behind_it() {
+    let cfg = ScenarioConfig {
+        peds: PedCount::Fixed(0),
+        obstacles: ObstacleSpec(vec![vec![
+            [-0.1, -2.0],
+            [0.1, -2.0],
+            [0.1, 2.0],
+            [-0.1, 2.0],
+        ]]),
+        ..ScenarioConfig::default()
+    };
+    let mut world = World::new(Arc::new(cfg.clone())).unwrap();
+    world.reset(3).unwrap();
+    let goal = Vec2::new(3.0, 0.0);
+    world.set_pedestrians(vec![Pedestrian {
+        position: Vec2::new(-3.0, 0.0),
+        velocity: Vec2::zeros(),
+        goal,
+    }]);
+    // The detour: to the wall's end and back down, about 2·√(3² + 2.45²) ≈ 7.8 m.
+    let mut reached = None;
+    for step in 1..=60 {
+        if world.step(0).unwrap().termination.is_some() {
+            break;
+        }
+        if world.pedestrians()[0].goal != goal {
+            reached = Some(step);
+            break;
+        }
+    }
+    let step = reached.expect("the pedestrian never reached its goal behind the wall");
+    assert!(
+        step as f64 * cfg.dt_s >= 7.5,
+        "too fast for the detour: {step} steps"
+    );
 }

@@ -1,0 +1,200 @@
+//! The pedestrians' way around obstacles, as RVO2's Roadmap example finds it: waypoints just
+//! outside every convex obstacle corner, each waypoint's shortest visible path to a goal
+//! (Dijkstra over the waypoints), and at each step the visible waypoint — or the goal itself —
+//! that minimises the distance to it plus the rest of the path. ORCA alone only slides along a
+//! wall, so a pedestrian whose goal lies straight behind a pillar would stand there.
+//!
+//! Visibility is RVO2's `queryVisibility` ([`Obstacles::visible`]). With no obstacles there are
+//! no waypoints and every goal is visible: the open arena walks straight to its goals, as before.
+
+use super::geom::{Arena, Vec2, det};
+use super::orca::Obstacles;
+use super::walls::{StaticGeometry, Walls};
+
+/// How far outside the corner's edges a waypoint sits, beyond the pedestrian's radius (m).
+const WAYPOINT_MARGIN_M: f64 = 0.15;
+
+/// The waypoints of one scenario and which of them see each other.
+#[derive(Clone, Debug, Default)]
+pub struct Roadmap {
+    nodes: Vec<Vec2>,
+    /// `links[i·n + j]`: the length from waypoint i to j where they see each other, else ∞.
+    links: Vec<f64>,
+    radius_m: f64,
+}
+
+/// Each waypoint's length of path to one goal (∞ where the goal cannot be reached).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Route {
+    to_goal_m: Vec<f64>,
+}
+
+impl Roadmap {
+    /// The waypoints for pedestrians of `radius_m` among `walls` (the same polygons as
+    /// `obstacles`, which answer visibility): one outside each convex corner, where a disc of
+    /// that radius fits inside the arena.
+    pub fn new(walls: &Walls, obstacles: &Obstacles, arena: &Arena, radius_m: f64) -> Self {
+        let mut nodes = Vec::new();
+        for poly in walls.polygons() {
+            let v = poly.vertices();
+            let n = v.len();
+            for i in 0..n {
+                let (a, p, b) = (v[(i + n - 1) % n], v[i], v[(i + 1) % n]);
+                let (e1, e2) = (p - a, b - p);
+                if det(e1, e2) <= 0.0 {
+                    continue; // A reflex corner: nothing to walk around.
+                }
+                // Outward normals of a counterclockwise ring point to the edges' right.
+                let (n1, n2) = (
+                    Vec2::new(e1.y, -e1.x).normalize(),
+                    Vec2::new(e2.y, -e2.x).normalize(),
+                );
+                let bisector = (n1 + n2).normalize();
+                let reach = (radius_m + WAYPOINT_MARGIN_M) / bisector.dot(&n1).max(0.2);
+                let node = p + bisector * reach;
+                if walls.clearance_m(node) >= radius_m + 0.5 * WAYPOINT_MARGIN_M
+                    && arena.clearance_m(node) >= radius_m
+                {
+                    nodes.push(node);
+                }
+            }
+        }
+        let count = nodes.len();
+        let mut links = vec![f64::INFINITY; count * count];
+        for i in 0..count {
+            for j in i + 1..count {
+                if obstacles.visible(nodes[i], nodes[j], radius_m) {
+                    let d = (nodes[i] - nodes[j]).norm();
+                    links[i * count + j] = d;
+                    links[j * count + i] = d;
+                }
+            }
+        }
+        Self {
+            nodes,
+            links,
+            radius_m,
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.nodes.is_empty()
+    }
+
+    /// The waypoints (m).
+    pub fn waypoints(&self) -> &[Vec2] {
+        &self.nodes
+    }
+
+    /// Every waypoint's shortest path to `goal` over the roadmap (Dijkstra from the goal).
+    pub fn route_to(&self, goal: Vec2, obstacles: &Obstacles) -> Route {
+        let n = self.nodes.len();
+        let mut to_goal_m: Vec<f64> = self
+            .nodes
+            .iter()
+            .map(|&w| {
+                if obstacles.visible(w, goal, self.radius_m) {
+                    (w - goal).norm()
+                } else {
+                    f64::INFINITY
+                }
+            })
+            .collect();
+        let mut done = vec![false; n];
+        while let Some(i) = (0..n)
+            .filter(|&i| !done[i] && to_goal_m[i].is_finite())
+            .min_by(|&a, &b| to_goal_m[a].total_cmp(&to_goal_m[b]))
+        {
+            done[i] = true;
+            for j in 0..n {
+                let via = to_goal_m[i] + self.links[i * n + j];
+                if via < to_goal_m[j] {
+                    to_goal_m[j] = via;
+                }
+            }
+        }
+        Route { to_goal_m }
+    }
+
+    /// Where a pedestrian at `p` following `route` to `goal` heads now: the goal when it can
+    /// see it, else the visible waypoint with the shortest way on (candidates are tried
+    /// shortest first, so usually one or two visibility queries decide), else the goal.
+    pub fn heading(&self, p: Vec2, goal: Vec2, route: &Route, obstacles: &Obstacles) -> Vec2 {
+        if self.nodes.is_empty() || obstacles.visible(p, goal, self.radius_m) {
+            return goal;
+        }
+        let mut candidates: Vec<(f64, usize)> = route
+            .to_goal_m
+            .iter()
+            .enumerate()
+            .filter(|(_, d)| d.is_finite())
+            .map(|(i, d)| ((self.nodes[i] - p).norm() + d, i))
+            .collect();
+        candidates.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        candidates
+            .into_iter()
+            .find(|&(_, i)| obstacles.visible(p, self.nodes[i], self.radius_m))
+            .map_or(goal, |(_, i)| self.nodes[i])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::walls::ObstacleSpec;
+
+    fn wall_between() -> (Walls, Obstacles) {
+        // A wall 4 m long across the x axis at x = 0, 0.2 m thick.
+        let spec = ObstacleSpec(vec![vec![
+            [-0.1, -2.0],
+            [0.1, -2.0],
+            [0.1, 2.0],
+            [-0.1, 2.0],
+        ]]);
+        let walls = Walls::new(&spec).unwrap();
+        let obstacles = Obstacles::new(&walls.rings()).unwrap();
+        (walls, obstacles)
+    }
+
+    /// Hand-worked: behind a wall, the way from (−3, 0) to (3, 0) goes round one of its ends;
+    /// both ends are equally long, so the tie goes to the lower index, and the path length is
+    /// what the geometry says.
+    #[test]
+    fn the_way_round_a_wall_goes_by_its_end() {
+        let (walls, obstacles) = wall_between();
+        let map = Roadmap::new(&walls, &obstacles, &Arena::default(), 0.3);
+        assert_eq!(map.waypoints().len(), 4, "{:?}", map.waypoints());
+        let (p, goal) = (Vec2::new(-3.0, 0.0), Vec2::new(3.0, 0.0));
+        let route = map.route_to(goal, &obstacles);
+        let head = map.heading(p, goal, &route, &obstacles);
+        assert!(head.x < 0.0 && head.y.abs() > 2.0, "{head:?}");
+        // From the waypoint by the near end, past the far-side waypoint of the same end, to the goal.
+        let i = map.waypoints().iter().position(|w| *w == head).unwrap();
+        let twin = map
+            .waypoints()
+            .iter()
+            .position(|w| w.x > 0.0 && (w.y - head.y).abs() < 1e-12)
+            .unwrap();
+        let want = (map.waypoints()[twin] - head).norm() + (goal - map.waypoints()[twin]).norm();
+        assert!((route.to_goal_m[i] - want).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_visible_goal_is_walked_to_directly_and_no_obstacles_make_no_waypoints() {
+        let (walls, obstacles) = wall_between();
+        let map = Roadmap::new(&walls, &obstacles, &Arena::default(), 0.3);
+        let goal = Vec2::new(-3.0, 3.0);
+        let route = map.route_to(goal, &obstacles);
+        assert_eq!(
+            map.heading(Vec2::new(-3.0, -3.0), goal, &route, &obstacles),
+            goal
+        );
+        let open = Roadmap::new(
+            &Walls::default(),
+            &Obstacles::none(),
+            &Arena::default(),
+            0.3,
+        );
+        assert!(open.is_empty());
+    }
+}
