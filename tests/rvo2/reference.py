@@ -310,20 +310,24 @@ def check_examples(cptrl):
     return 0
 
 
-def bench(steps=400):
-    """RVO2's doStep on the Circle (100 agents) and Blocks examples: agent-steps/s, to set beside
-    `cargo bench --bench sim -- orca/agent_steps_` (circle_100, blocks_100) on the same machine."""
+def bench():
+    """RVO2's doStep over whole runs of the Circle (100 agents on 60 m) and Blocks examples:
+    agent-steps/s of doStep alone (setting preferred velocities from Python is not timed), to
+    set beside `cargo bench --bench sim -- orca/agent_steps_` (circle_100, blocks_100), which
+    also steps whole runs, on the same machine."""
     import time
-    for name, n, setup in (("circle_100", 100, lambda: circle_sim(100, 60.0)), ("blocks_100", 100, blocks_sim)):
+    for name, setup, within_m in (("circle_100", lambda: circle_sim(100, 60.0), 1.5), ("blocks_100", blocks_sim, 20.0)):
         sim, goals = setup()
-        preferred(sim, goals)
-        best = 0.0
-        for _ in range(5):
+        n, steps, spent = len(goals), 0, 0.0
+        while True:
+            preferred(sim, goals)
             t0 = time.perf_counter()
-            for _ in range(steps):
-                sim.do_step()
-            best = max(best, n * steps / (time.perf_counter() - t0))
-        print(f"RVO2 {name}: {best / 1e6:.2f} M agent-steps/s (doStep only, best of 5 x {steps} steps)")
+            sim.do_step()
+            spent += time.perf_counter() - t0
+            steps += 1
+            if arrived([sim.get_agent_position(i).to_tuple() for i in range(n)], goals, within_m):
+                break
+        print(f"RVO2 {name}: {n * steps / spent / 1e6:.2f} M agent-steps/s (doStep over a whole run, {steps} steps)")
     return 0
 
 

@@ -175,10 +175,10 @@ impl Renderer {
                     (0.5 * h as f64 - row as f64 - 0.5) / self.px_per_m,
                 );
                 let world = key.dir_to_world(f) + key.origin;
-                let clearance = self
-                    .arena
-                    .clearance_m(world)
-                    .min(self.walls.clearance_m(world));
+                // Coverage is full from half a pixel in; capping at a whole pixel keeps it
+                // exactly 1 there despite rounding, so walls farther need no exact distance.
+                let walls = self.walls.clearance_capped_m(world, 1.0 / self.px_per_m);
+                let clearance = self.arena.clearance_m(world).min(walls);
                 let inside = (clearance * self.px_per_m + 0.5).clamp(0.0, 1.0) as f32;
                 self.background[row * w + col] = i.outside + (i.free - i.outside) * inside;
             }

@@ -117,8 +117,9 @@ impl Roadmap {
     }
 
     /// Where a pedestrian at `p` following `route` to `goal` heads now: the goal when it can
-    /// see it, else the visible waypoint with the shortest way on (candidates are tried
-    /// shortest first, so usually one or two visibility queries decide), else the goal.
+    /// see it, else the visible waypoint with the shortest way on (ties to the lower index;
+    /// candidates are tried shortest first, so usually one or two visibility queries decide),
+    /// else the goal.
     pub fn heading(&self, p: Vec2, goal: Vec2, route: &Route, obstacles: &Obstacles) -> Vec2 {
         if self.nodes.is_empty() || obstacles.visible(p, goal, self.radius_m) {
             return goal;
@@ -130,11 +131,18 @@ impl Roadmap {
             .filter(|(_, d)| d.is_finite())
             .map(|(i, d)| ((self.nodes[i] - p).norm() + d, i))
             .collect();
-        candidates.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        candidates
-            .into_iter()
-            .find(|&(_, i)| obstacles.visible(p, self.nodes[i], self.radius_m))
-            .map_or(goal, |(_, i)| self.nodes[i])
+        // The best remaining candidate, one at a time: the first is usually visible, so this
+        // is a scan or two rather than a sort.
+        let order = |a: &(f64, usize), b: &(f64, usize)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
+        while let Some(k) =
+            (0..candidates.len()).min_by(|&a, &b| order(&candidates[a], &candidates[b]))
+        {
+            let (_, i) = candidates.swap_remove(k);
+            if obstacles.visible(p, self.nodes[i], self.radius_m) {
+                return self.nodes[i];
+            }
+        }
+        goal
     }
 }
 

@@ -163,11 +163,13 @@ impl Polygon {
         })
     }
 
-    /// The distance from `p` to the bounding box (0 inside): never more than the clearance.
-    fn box_distance_m(&self, p: Vec2) -> f64 {
+    /// The squared distance from `p` to the bounding box (0 inside): never more than the
+    /// clearance squared.
+    fn box_distance_sq(&self, p: Vec2) -> f64 {
         let (lo, hi) = self.bounds;
-        let d = (lo - p).sup(&(p - hi)).sup(&Vec2::zeros());
-        d.norm()
+        let dx = (lo.x - p.x).max(p.x - hi.x).max(0.0);
+        let dy = (lo.y - p.y).max(p.y - hi.y).max(0.0);
+        dx * dx + dy * dy
     }
 
     /// The vertices, counterclockwise.
@@ -241,7 +243,7 @@ impl StaticGeometry for Polygon {
     ) -> Option<f64> {
         // A disc whose whole sweep stays clear of the bounding box cannot touch the polygon.
         let reach = radius_m + velocity.norm() * horizon_s;
-        if self.box_distance_m(centre) > reach {
+        if self.box_distance_sq(centre) > reach * reach {
             return None;
         }
         if self.clearance_m(centre) <= radius_m {
@@ -331,7 +333,7 @@ impl Walls {
     pub fn clearance_capped_m(&self, p: Vec2, cap_m: f64) -> f64 {
         self.polygons
             .iter()
-            .filter(|poly| poly.box_distance_m(p) < cap_m)
+            .filter(|poly| poly.box_distance_sq(p) < cap_m * cap_m)
             .map(|poly| poly.clearance_m(p))
             .fold(cap_m, f64::min)
     }
