@@ -12,7 +12,7 @@
 use super::SimError;
 use super::config::{ObservationConfig, ScenarioConfig};
 use super::geom::{Arena, Vec2};
-use super::walls::{StaticGeometry, Walls};
+use super::walls::Walls;
 
 /// Bumped whenever the same scene would render to different pixels; models record it.
 /// Version 2 draws obstacles; an open arena renders as version 1 did (see [`renders_like`]).
@@ -289,7 +289,7 @@ mod tests {
     /// obstacles' distance at a pixel changes no pixel.
     #[test]
     fn the_background_is_the_exact_coverage_bit_for_bit() {
-        use crate::walls::ObstacleSpec;
+        use crate::walls::{ObstacleSpec, StaticGeometry};
         for obstacles in [
             ObstacleSpec::default(),
             ObstacleSpec(vec![vec![[0.5, 0.5], [2.0, 0.7], [1.0, 2.5]]]),
