@@ -458,13 +458,16 @@ fn a_cancelled_job_stops_and_a_stopped_server_resumes_where_it_was() {
     assert_eq!(stored_outcomes(&app, evaluation), reference_outcomes(&cfg));
 }
 
-#[test]
-fn act_scene_renders_what_the_simulator_rendered() {
-    let app = App::start(&scratch("svc-scene"));
-    // Walk an episode a few steps, keeping each world state, then ask the server to act on them.
-    let scenario = std::sync::Arc::new(tiny_scenario());
+/// An episode of `scenario` from `seed`, walked a few steps: the env, its start, each world
+/// state as act-scene takes it, and the action the tiny served model picks greedily on the
+/// simulator's own observation of the last of them.
+fn walked_scenes(
+    scenario: ScenarioConfig,
+    seed: u64,
+) -> (Env, cptrl::sim::Vec2, Vec<Value>, usize) {
+    let scenario = std::sync::Arc::new(scenario);
     let mut env = Env::new(std::sync::Arc::clone(&scenario)).unwrap();
-    env.reset(77).unwrap();
+    env.reset(seed).unwrap();
     let start = env.world().robot();
     let mut scenes = vec![];
     let snapshot = |env: &Env| {
@@ -488,6 +491,14 @@ fn act_scene_renders_what_the_simulator_rendered() {
     let best = (0..logits.len())
         .max_by(|&a, &b| logits[a].total_cmp(&logits[b]))
         .unwrap();
+    (env, start, scenes, best)
+}
+
+#[test]
+fn act_scene_renders_what_the_simulator_rendered() {
+    let app = App::start(&scratch("svc-scene"));
+    // Walk an episode a few steps, keeping each world state, then ask the server to act on them.
+    let (env, start, scenes, best) = walked_scenes(tiny_scenario(), 77);
 
     let body = json!({ "scenes": scenes, "start": [start.x, start.y], "mode": "greedy" });
     let r = app.send(
@@ -531,35 +542,11 @@ fn act_scene_draws_posted_obstacles_as_the_simulator_does() {
     let app = App::start(&scratch("svc-scene-obstacles"));
     let pillars: ScenarioConfig =
         serde_json::from_str(include_str!("../../configs/scenarios/pillars.json")).unwrap();
-    let scenario = std::sync::Arc::new(ScenarioConfig {
+    let among = ScenarioConfig {
         obstacles: pillars.obstacles.clone(),
         ..tiny_scenario()
-    });
-    let mut env = Env::new(std::sync::Arc::clone(&scenario)).unwrap();
-    env.reset(78).unwrap();
-    let start = env.world().robot();
-    let mut scenes = vec![];
-    let snapshot = |env: &Env| {
-        let w = env.world();
-        json!({
-            "robot": [w.robot().x, w.robot().y],
-            "goal": [w.goal().x, w.goal().y],
-            "pedestrians": w.pedestrians().iter().map(|p| [p.position.x, p.position.y]).collect::<Vec<_>>(),
-        })
     };
-    scenes.push(snapshot(&env));
-    for a in [4, 12, 20] {
-        env.step(a).unwrap();
-        scenes.push(snapshot(&env));
-    }
-    let mut obs = vec![0.0f32; scenario.observation.len()];
-    env.write_observation(&mut obs);
-    let policy = Policy::from_bytes(&tiny_model(21, Naming::Cptrl, HeadStyle::Gemm)).unwrap();
-    let out = policy.engine.run(&obs, 1).unwrap();
-    let logits = policy.head.logits(&out.features);
-    let best = (0..logits.len())
-        .max_by(|&a, &b| logits[a].total_cmp(&logits[b]))
-        .unwrap();
+    let (_, start, scenes, best) = walked_scenes(among, 78);
     let path = format!("/v1/policies/{}/act-scene", tiny_id());
     let ask = |obstacles: Option<&cptrl::sim::walls::ObstacleSpec>| {
         let mut body = json!({ "scenes": scenes, "start": [start.x, start.y], "mode": "greedy" });

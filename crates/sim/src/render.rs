@@ -133,6 +133,16 @@ impl Renderer {
         self.cfg.width_px * self.cfg.height_px
     }
 
+    /// The world point (m) at the centre of pixel (`row`, `col`) of `frame`.
+    fn pixel_centre(&self, frame: &Frame, row: usize, col: usize) -> Vec2 {
+        let (w, h) = (self.cfg.width_px as f64, self.cfg.height_px as f64);
+        let f = Vec2::new(
+            (col as f64 + 0.5 - 0.5 * w) / self.px_per_m,
+            (0.5 * h - row as f64 - 0.5) / self.px_per_m,
+        );
+        frame.dir_to_world(f) + frame.origin
+    }
+
     /// Frame coordinates (m) to continuous pixel coordinates (x right, y down, pixel centres at +½).
     fn to_pixel(&self, f: Vec2) -> (f64, f64) {
         (
@@ -170,11 +180,7 @@ impl Renderer {
         let i = self.cfg.intensities;
         for row in 0..h {
             for col in 0..w {
-                let f = Vec2::new(
-                    (col as f64 + 0.5 - 0.5 * w as f64) / self.px_per_m,
-                    (0.5 * h as f64 - row as f64 - 0.5) / self.px_per_m,
-                );
-                let world = key.dir_to_world(f) + key.origin;
+                let world = self.pixel_centre(&key, row, col);
                 // Coverage is full from half a pixel in; capping at a whole pixel keeps it
                 // exactly 1 there despite rounding, so walls farther need no exact distance.
                 let walls = self.walls.clearance_capped_m(world, 1.0 / self.px_per_m);
@@ -305,11 +311,7 @@ mod tests {
             let (w, h, i) = (126, 126, cfg.observation.intensities);
             for row in 0..h {
                 for col in 0..w {
-                    let f = Vec2::new(
-                        (col as f64 + 0.5 - 0.5 * w as f64) / r.px_per_m,
-                        (0.5 * h as f64 - row as f64 - 0.5) / r.px_per_m,
-                    );
-                    let world = frame.dir_to_world(f) + frame.origin;
+                    let world = r.pixel_centre(&frame, row, col);
                     let d = cfg.arena.clearance_m(world).min(walls.clearance_m(world));
                     let inside = (d * r.px_per_m + 0.5).clamp(0.0, 1.0) as f32;
                     let want = i.outside + (i.free - i.outside) * inside;
