@@ -141,8 +141,10 @@ struct Horizons {
     inv_dt: f32,
 }
 
-/// Reusable ORCA solver. It owns only scratch space (the k-d tree and line buffers), so one
-/// instance per thread avoids allocation in the step loop; results depend on the inputs alone.
+/// Reusable ORCA solver: the k-d tree, its agent order and line buffers, so one instance per
+/// scene avoids allocation in the step loop. Its one state is the agent order the last step's
+/// tree left (RVO2's, see [`Orca::new_velocities`]); after [`Orca::reset`] results depend on
+/// the inputs alone.
 #[derive(Debug, Default)]
 pub struct Orca {
     agents: Vec<Agent32>,
