@@ -124,23 +124,21 @@ impl Roadmap {
         if self.nodes.is_empty() || obstacles.visible(p, goal, self.radius_m) {
             return goal;
         }
-        let mut candidates: Vec<(f64, usize)> = route
-            .to_goal_m
-            .iter()
-            .enumerate()
-            .filter(|(_, d)| d.is_finite())
-            .map(|(i, d)| ((self.nodes[i] - p).norm() + d, i))
-            .collect();
-        // The best remaining candidate, one at a time: the first is usually visible, so this
-        // is a scan or two rather than a sort.
-        let order = |a: &(f64, usize), b: &(f64, usize)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
-        while let Some(k) =
-            (0..candidates.len()).min_by(|&a, &b| order(&candidates[a], &candidates[b]))
+        // The best candidate not yet tried, one at a time, in (score, index) order: the first
+        // is usually visible, so this is a scan or two, with no sort and no allocation.
+        let score = |i: usize| (self.nodes[i] - p).norm() + route.to_goal_m[i];
+        let after = |a: (f64, usize), b: (f64, usize)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
+        let mut tried: Option<(f64, usize)> = None;
+        while let Some(next) = (0..self.nodes.len())
+            .filter(|&i| route.to_goal_m[i].is_finite())
+            .map(|i| (score(i), i))
+            .filter(|&c| tried.is_none_or(|t| after(c, t).is_gt()))
+            .min_by(|&a, &b| after(a, b))
         {
-            let (_, i) = candidates.swap_remove(k);
-            if obstacles.visible(p, self.nodes[i], self.radius_m) {
-                return self.nodes[i];
+            if obstacles.visible(p, self.nodes[next.1], self.radius_m) {
+                return self.nodes[next.1];
             }
+            tried = Some(next);
         }
         goal
     }

@@ -92,8 +92,8 @@ fn pedestrians_walk_around_the_pillars() {
     );
 }
 
-/// The greedy baseline (straight at the goal) meets the centre pillar of the hall on every
-/// run that does not meet a pedestrian first: obstacles are in the way, as they should be.
+/// Both presets load and validate, and their obstacles are in the way: the greedy baseline
+/// (straight at the goal) collides in some of 40 episodes of each.
 #[test]
 fn the_presets_load_and_block_the_straight_line() {
     for name in ["pillars", "random-convex"] {

@@ -553,14 +553,20 @@ impl Queue {
         };
         for (part, &peds, obstacles) in parts {
             // The pedestrians in the policy's own scenario, then the obstacles with them.
-            let mut scenario = ScenarioConfig {
+            let own = EvalConfig {
                 peds,
-                ..description.scenario.clone()
+                ..EvalConfig::default()
             };
-            check(format!("{part}.peds"), &scenario)?;
+            check(format!("{part}.peds"), &own.scenario(&description.scenario))?;
             if !obstacles.is_empty() {
-                scenario.obstacles = obstacles.clone();
-                check(format!("{part}.obstacles"), &scenario)?;
+                let among = EvalConfig {
+                    obstacles: obstacles.clone(),
+                    ..own
+                };
+                check(
+                    format!("{part}.obstacles"),
+                    &among.scenario(&description.scenario),
+                )?;
             }
         }
         Ok(())
