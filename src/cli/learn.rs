@@ -12,6 +12,7 @@ use clap::Subcommand;
 use cptrl_learn::eval::{self, EvalConfig};
 use cptrl_learn::experiment::{self, ReproduceConfig};
 use cptrl_learn::fsio;
+use cptrl_learn::train::checkpoint;
 use cptrl_learn::train::ppo::{self, PpoConfig, Preset};
 use cptrl_learn::train::spsa::{AdamConfig, SpsaConfig};
 use cptrl_learn::train::stage2::{self, Stage2Config};
@@ -61,6 +62,15 @@ pub(super) struct TrainArgs {
     checkpoint: Option<PathBuf>,
     #[arg(long, default_value_t = 5)]
     checkpoint_every: u64,
+    /// Train in the scene of this scenario file: its arena, robot route and obstacles (e.g.
+    /// configs/scenarios/pillars.json).
+    #[arg(long)]
+    scene_from: Option<PathBuf>,
+    /// Start from the network of another run's checkpoint (same preset) instead of a random
+    /// one: fine-tuning, e.g. the shipped open-arena model on an obstacle preset. Only a new
+    /// run starts from it; an existing checkpoint resumes as always.
+    #[arg(long)]
+    init_from: Option<PathBuf>,
     /// Learning curve, one JSON object per update. Default: OUT with `.curve.jsonl` appended.
     #[arg(long)]
     curve: Option<PathBuf>,
@@ -132,10 +142,11 @@ pub(super) struct EvaluateArgs {
     /// Writes every episode outcome as a JSON line.
     #[arg(long)]
     episodes_out: Option<PathBuf>,
-    /// Evaluates among the obstacles of this scenario file (e.g. configs/scenarios/pillars.json)
-    /// instead of the policy's own: out of distribution for a model trained in the open arena.
-    #[arg(long)]
-    obstacles_from: Option<PathBuf>,
+    /// Evaluates in the scene of this scenario file — its arena, robot route and obstacles
+    /// (e.g. configs/scenarios/corridor.json) — instead of the policy's own: out of
+    /// distribution for a model trained in the open arena.
+    #[arg(long, visible_alias = "obstacles-from")]
+    scene_from: Option<PathBuf>,
     /// Inference engine: auto (direct where the graph is its Conv/ReLU/Gemm family, else
     /// onnxruntime where its library loads, else tract), direct, ort or tract.
     #[arg(long, env = "CPTRL_ENGINE", default_value = "auto")]
@@ -232,10 +243,26 @@ pub(super) fn train(a: TrainArgs) -> Result<()> {
     cfg.total_steps = a.steps;
     cfg.stop_at_steps = a.stop_at_steps.or(cfg.stop_at_steps);
     cfg.seed = a.seed;
+    if let Some(p) = &a.scene_from {
+        let scene = super::load_scenario(Some(p))?;
+        let paper = ScenarioConfig::default();
+        cfg.arena = (scene.arena != paper.arena).then_some(scene.arena);
+        cfg.route = (scene.route != paper.route).then(|| scene.route.clone());
+        cfg.obstacles = scene.obstacles;
+    }
+    cfg.validate()?;
     let checkpoint = a
         .checkpoint
         .clone()
         .unwrap_or_else(|| sibling(&a.out, ".checkpoint.json"));
+    if let Some(from) = &a.init_from
+        && !checkpoint.exists()
+    {
+        let source: ppo::Checkpoint = checkpoint::read(from)?
+            .with_context(|| format!("--init-from: {} does not exist", from.display()))?;
+        checkpoint::write(&checkpoint, &ppo::Checkpoint::fresh(&cfg, source.weights)?)
+            .with_context(|| format!("writing {}", checkpoint.display()))?;
+    }
     let curve = a
         .curve
         .clone()
@@ -377,21 +404,19 @@ pub(super) fn stage2(a: Stage2Args) -> Result<()> {
 
 pub(super) fn evaluate(a: EvaluateArgs) -> Result<()> {
     let policy = Policy::load(&a.policy, a.engine)?;
-    let obstacles = match &a.obstacles_from {
-        Some(p) => super::load_scenario(Some(p))?.obstacles,
-        None => Default::default(),
-    };
-    let cfg = EvalConfig {
+    let mut cfg = EvalConfig {
         episodes: a.episodes,
         peds: a.peds,
         seed_base: a.seed_base,
         mode: a.mode,
-        obstacles,
         ..EvalConfig::default()
     };
+    if let Some(p) = &a.scene_from {
+        cfg = cfg.in_scene_of(&super::load_scenario(Some(p))?, &policy.file.scenario);
+    }
     cfg.scenario(&policy.file.scenario)
         .validate()
-        .context("--obstacles-from: the obstacles do not fit the policy's scenario")?;
+        .context("--scene-from: the scene does not fit the policy's scenario")?;
     let mut sink = match &a.episodes_out {
         Some(p) => Some(BufWriter::new(
             File::create(p).with_context(|| format!("creating {}", p.display()))?,

@@ -254,6 +254,57 @@ impl ObservationConfig {
     }
 }
 
+/// Where the robot starts each episode and where its goal is.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum RobotRoute {
+    /// The paper's: start and goal opposite each other on the circle of
+    /// `start_goal_radius_m`, at a uniform random angle.
+    #[default]
+    Circle,
+    /// The start uniform on the segment `from_m`–`to_m`, the goal at the start plus `across_m`,
+    /// so every run is `|across_m|` long: from one end of a corridor to the other, or from one
+    /// room through a doorway into the next.
+    Across {
+        from_m: [f64; 2],
+        to_m: [f64; 2],
+        across_m: [f64; 2],
+    },
+}
+
+impl RobotRoute {
+    pub fn is_circle(&self) -> bool {
+        *self == RobotRoute::Circle
+    }
+
+    /// The start–goal distance (m) of every episode.
+    fn length_m(&self, start_goal_radius_m: f64) -> f64 {
+        match self {
+            RobotRoute::Circle => 2.0 * start_goal_radius_m,
+            RobotRoute::Across { across_m, .. } => Vec2::from(*across_m).norm(),
+        }
+    }
+
+    /// The segments every start and every goal lie on (`None` for the circle).
+    pub fn segments(&self) -> Option<[(Vec2, Vec2); 2]> {
+        match self {
+            RobotRoute::Circle => None,
+            RobotRoute::Across {
+                from_m,
+                to_m,
+                across_m,
+            } => {
+                let (a, b, d) = (
+                    Vec2::from(*from_m),
+                    Vec2::from(*to_m),
+                    Vec2::from(*across_m),
+                );
+                Some([(a, b), (a + d, b + d)])
+            }
+        }
+    }
+}
+
 /// A CrowdSim scenario. Defaults are the paper's (§5.1) or, where it is silent, CrowdNav's.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -262,8 +313,12 @@ pub struct ScenarioConfig {
     /// Robot disc radius (m). CrowdNav: 0.3.
     pub robot_radius_m: f64,
     /// Start and goal lie opposite each other on this circle (m), at a uniform random angle:
-    /// 5 m gives the paper's start–goal distance of 10 m.
+    /// 5 m gives the paper's start–goal distance of 10 m (with the circle route).
     pub start_goal_radius_m: f64,
+    /// The robot's route: the paper's circle, or across the scene between two segments (then
+    /// `start_goal_radius_m` plays no part); the circle is left out of the JSON.
+    #[serde(skip_serializing_if = "RobotRoute::is_circle")]
+    pub route: RobotRoute,
     /// The goal is reached when the robot's centre comes this close (m). CrowdNav: the robot radius.
     pub goal_tolerance_m: f64,
     pub peds: PedCount,
@@ -304,6 +359,7 @@ impl Default for ScenarioConfig {
             arena: Arena::default(),
             robot_radius_m: 0.3,
             start_goal_radius_m: 5.0,
+            route: RobotRoute::Circle,
             goal_tolerance_m: 0.3,
             peds: PedCount::default(),
             ped_radius_m: 0.3,
@@ -330,9 +386,30 @@ const MAX_FRAMES: usize = 16;
 const MAX_STEPS: f64 = 100_000.0;
 
 impl ScenarioConfig {
+    /// This scenario in another scene: the arena, route and obstacles given (`None` and no
+    /// obstacles keep this one's), everything else as it is.
+    pub fn in_scene(
+        &self,
+        arena: Option<Arena>,
+        route: Option<&RobotRoute>,
+        obstacles: &ObstacleSpec,
+    ) -> ScenarioConfig {
+        let mut s = self.clone();
+        if let Some(arena) = arena {
+            s.arena = arena;
+        }
+        if let Some(route) = route {
+            s.route = route.clone();
+        }
+        if !obstacles.is_empty() {
+            s.obstacles = obstacles.clone();
+        }
+        s
+    }
+
     /// The start–goal distance (m): the progress of a finished run.
     pub fn full_progress_m(&self) -> f64 {
-        2.0 * self.start_goal_radius_m
+        self.route.length_m(self.start_goal_radius_m)
     }
 
     /// The most pedestrians random placement seats reliably: their exclusion discs (diameter
@@ -359,12 +436,13 @@ impl ScenarioConfig {
         (0.3 * region / per_ped).floor().min(f64::from(MAX_PEDS)) as u32
     }
 
-    /// The obstacles are valid polygons inside the arena, clear of the robot's start–goal
-    /// circle by the robot's radius (every start and goal, and the robot's first step, are
-    /// free), and none encloses that circle.
+    /// The obstacles are valid polygons inside the arena, clear of every robot start and goal
+    /// by the robot's radius (the start–goal circle, or the route's two segments), and none
+    /// encloses the circle.
     fn validate_obstacles(&self) -> Result<(), SimError> {
         let walls = Walls::new(&self.obstacles)?;
         let circle = self.start_goal_radius_m;
+        let segments = self.route.segments();
         for (k, poly) in walls.polygons().iter().enumerate() {
             let bad = |reason| Err(SimError::Obstacle { polygon: k, reason });
             if poly
@@ -374,11 +452,55 @@ impl ScenarioConfig {
             {
                 return bad("has a vertex outside the arena");
             }
-            if poly.circle_distance_m(circle) < self.robot_radius_m {
-                return bad("comes closer than robot_radius_m to the start-goal circle");
+            match segments {
+                None if poly.circle_distance_m(circle) < self.robot_radius_m => {
+                    return bad("comes closer than robot_radius_m to the start-goal circle");
+                }
+                None if poly.contains(Vec2::new(circle, 0.0)) => {
+                    return bad("encloses the start-goal circle");
+                }
+                Some(ends)
+                    if ends
+                        .iter()
+                        .any(|&(a, b)| poly.segment_distance_m(a, b) < self.robot_radius_m) =>
+                {
+                    return bad("comes closer than robot_radius_m to the route's starts or goals");
+                }
+                _ => {}
             }
-            if poly.contains(Vec2::new(circle, 0.0)) {
-                return bad("encloses the start-goal circle");
+        }
+        Ok(())
+    }
+
+    /// The route's starts and goals lie inside the arena by the robot's radius (the arena is
+    /// convex, so the segments' ends decide), and a run has a positive length.
+    fn validate_route(&self) -> Result<(), SimError> {
+        let Some(ends) = self.route.segments() else {
+            if self.start_goal_radius_m + self.robot_radius_m > self.arena.inner_radius_m() {
+                return Err(SimError::Config(format!(
+                    "start_goal_radius_m + robot_radius_m ({}) must fit inside the arena ({} m)",
+                    self.start_goal_radius_m + self.robot_radius_m,
+                    self.arena.inner_radius_m()
+                )));
+            }
+            return Ok(());
+        };
+        let length = self.full_progress_m();
+        if !(length.is_finite() && length > 0.0) {
+            return Err(SimError::Config(format!(
+                "route.across_m must be a finite, non-zero offset, got a length of {length} m"
+            )));
+        }
+        for (a, b) in ends {
+            for p in [a, b] {
+                if !(p.x.is_finite() && p.y.is_finite())
+                    || self.arena.clearance_m(p) < self.robot_radius_m
+                {
+                    return Err(SimError::Config(format!(
+                        "route: the start or goal ({}, {}) must lie inside the arena by robot_radius_m ({} m)",
+                        p.x, p.y, self.robot_radius_m
+                    )));
+                }
             }
         }
         Ok(())
@@ -426,13 +548,7 @@ impl ScenarioConfig {
                 "time_limit_s / dt_s must be at most {MAX_STEPS} steps"
             )));
         }
-        if self.start_goal_radius_m + self.robot_radius_m > self.arena.inner_radius_m() {
-            return Err(SimError::Config(format!(
-                "start_goal_radius_m + robot_radius_m ({}) must fit inside the arena ({} m)",
-                self.start_goal_radius_m + self.robot_radius_m,
-                self.arena.inner_radius_m()
-            )));
-        }
+        self.validate_route()?;
         self.validate_obstacles()?;
         let (min, max) = self.peds.bounds();
         if min > max || max > MAX_PEDS {

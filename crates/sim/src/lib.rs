@@ -19,7 +19,9 @@ pub mod walls;
 pub mod world;
 
 pub use batch::{EnvBatch, ObsBuf, StepBufs};
-pub use config::{ActionSet, FrameMode, Intensities, ObservationConfig, PedCount, ScenarioConfig};
+pub use config::{
+    ActionSet, FrameMode, Intensities, ObservationConfig, PedCount, RobotRoute, ScenarioConfig,
+};
 pub use env::{Env, SceneState, observe_scenes};
 pub use episode::{Baseline, BaselineController, Controller, run_episode};
 pub use geom::{Arena, Vec2};

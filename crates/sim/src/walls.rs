@@ -111,6 +111,9 @@ fn segments_meet(a0: Vec2, a1: Vec2, b0: Vec2, b1: Vec2) -> bool {
 /// Distance from `p` to the segment `a–b`.
 fn segment_distance(p: Vec2, a: Vec2, b: Vec2) -> f64 {
     let ab = b - a;
+    if ab.norm_squared() == 0.0 {
+        return (p - a).norm();
+    }
     let t = ((p - a).dot(&ab) / ab.norm_squared()).clamp(0.0, 1.0);
     (p - (a + t * ab)).norm()
 }
@@ -213,6 +216,30 @@ impl Polygon {
                     radius_m - far
                 } else {
                     0.0
+                }
+            })
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    /// The distance between the segment `a`–`b` and the polygon (0 where they touch or the
+    /// segment lies inside). Segments that do not cross are nearest at an end of one of them.
+    pub fn segment_distance_m(&self, a: Vec2, b: Vec2) -> f64 {
+        if self.contains(a) || self.contains(b) {
+            return 0.0;
+        }
+        let n = self.vertices.len();
+        (0..n)
+            .map(|i| {
+                let (p, q) = (self.vertices[i], self.vertices[(i + 1) % n]);
+                let cross = det(b - a, p - a) * det(b - a, q - a) < 0.0
+                    && det(q - p, a - p) * det(q - p, b - p) < 0.0;
+                if cross {
+                    0.0
+                } else {
+                    segment_distance(a, p, q)
+                        .min(segment_distance(b, p, q))
+                        .min(segment_distance(p, a, b))
+                        .min(segment_distance(q, a, b))
                 }
             })
             .fold(f64::INFINITY, f64::min)
@@ -396,6 +423,31 @@ pub fn segment_contact_s(
 
 #[cfg(test)]
 mod tests {
+    /// By hand, the unit square against segments: one a metre to its right (1 m), one
+    /// crossing it with both ends outside (0), one inside it (0), and one diagonal past a
+    /// corner, nearest at the corner (1, 1): its line x + y = 3 is √2/2 m away.
+    #[test]
+    fn segment_distances_to_the_unit_square() {
+        let square = Polygon::new(
+            0,
+            &[
+                Vec2::new(0.0, 0.0),
+                Vec2::new(1.0, 0.0),
+                Vec2::new(1.0, 1.0),
+                Vec2::new(0.0, 1.0),
+            ],
+        )
+        .unwrap();
+        let d = |a: (f64, f64), b: (f64, f64)| {
+            square.segment_distance_m(Vec2::new(a.0, a.1), Vec2::new(b.0, b.1))
+        };
+        assert_eq!(d((2.0, 0.5), (3.0, 0.5)), 1.0);
+        assert_eq!(d((-1.0, 0.5), (2.0, 0.5)), 0.0);
+        assert_eq!(d((0.2, 0.2), (0.8, 0.7)), 0.0);
+        assert!((d((3.0, 0.0), (0.0, 3.0)) - 0.5f64.sqrt()).abs() < 1e-12);
+        assert_eq!(d((1.5, 2.0), (1.5, 2.0)), 0.5f64.hypot(1.0));
+    }
+
     use super::*;
     use proptest::prelude::*;
 

@@ -156,8 +156,9 @@ impl World {
         self.record = on;
     }
 
-    /// Starts the episode of `seed`: pedestrian count (when a range), robot start and goal, then
-    /// each pedestrian's position and goal, drawn in that order from the seed's generator.
+    /// Starts the episode of `seed`: pedestrian count (when a range), robot start and goal (an
+    /// angle on the circle, or a point of the route's start segment), then each pedestrian's
+    /// position and goal, drawn in that order from the seed's generator.
     pub fn reset(&mut self, seed: u64) -> Result<(), SimError> {
         let cfg = Arc::clone(&self.cfg);
         self.rng = ChaCha8Rng::seed_from_u64(seed);
@@ -166,9 +167,18 @@ impl World {
         self.orca.reset();
         let (min, max) = cfg.peds.bounds();
         let n = self.rng.random_range(min..=max) as usize;
-        let angle = self.rng.random_range(0.0..std::f64::consts::TAU);
-        self.start = cfg.start_goal_radius_m * Vec2::new(angle.cos(), angle.sin());
-        self.goal = -self.start;
+        (self.start, self.goal) = match cfg.route.segments() {
+            None => {
+                let angle = self.rng.random_range(0.0..std::f64::consts::TAU);
+                let start = cfg.start_goal_radius_m * Vec2::new(angle.cos(), angle.sin());
+                (start, -start)
+            }
+            Some([(a, b), (goal_a, _)]) => {
+                let u: f64 = self.rng.random();
+                let start = a + u * (b - a);
+                (start, start + (goal_a - a))
+            }
+        };
         self.robot = self.start;
         self.arena_frame = Frame::looking_along(Vec2::zeros(), self.goal - self.start);
         self.peds.clear();

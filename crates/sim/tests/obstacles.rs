@@ -92,11 +92,11 @@ fn pedestrians_walk_around_the_pillars() {
     );
 }
 
-/// Both presets load and validate, and their obstacles are in the way: the greedy baseline
+/// Every preset loads and validates, and its obstacles or crowd are in the way: the greedy baseline
 /// (straight at the goal) collides in some of 40 episodes of each.
 #[test]
 fn the_presets_load_and_block_the_straight_line() {
-    for name in ["pillars", "random-convex"] {
+    for name in ["pillars", "random-convex", "corridor", "doorway"] {
         let cfg = Arc::new(preset(name));
         let mut env = Env::new(Arc::clone(&cfg)).unwrap();
         let mut collisions = 0;
@@ -217,5 +217,112 @@ fn a_pedestrian_walks_round_a_wall_to_a_goal_behind_it() {
     assert!(
         step as f64 * cfg.dt_s >= 7.5,
         "too fast for the detour: {step} steps"
+    );
+}
+
+/// The doorway's route with no pedestrians, driven straight at the goal (1 m/s along +x): a
+/// start within 0.3 m (the robot's radius) of the door's axis fits through the 1.2 m door and
+/// arrives after 9 − 0.3 = 8.7 s (the goal's tolerance); one more than 0.6 + 0.3 m off it meets
+/// the wall's face at x = −0.2 when its centre is at −0.5, after 4.5 − 0.5 = 4.0 s, having come
+/// 4.0 m. Every start lies on the route's segment and every goal 9 m across from it.
+#[test]
+fn the_doorway_lets_the_robot_through_only_at_the_door() {
+    let cfg = ScenarioConfig {
+        peds: PedCount::Fixed(0),
+        ..preset("doorway")
+    };
+    assert_eq!(cfg.full_progress_m(), 9.0);
+    let mut env = Env::new(Arc::new(cfg)).unwrap();
+    let (mut through, mut blocked) = (0, 0);
+    for seed in 0..200 {
+        let mut greedy = BaselineController::new(Baseline::Greedy);
+        let o = run_episode(&mut env, &mut greedy, seed, |_| {}).unwrap();
+        let (start, goal) = (env.world().start(), env.world().goal());
+        assert_eq!(start.x, -4.5);
+        assert!(start.y.abs() <= 3.0, "{start:?}");
+        assert_eq!(goal - start, Vec2::new(9.0, 0.0));
+        if start.y.abs() < 0.3 - 1e-9 {
+            through += 1;
+            assert_eq!(o.outcome, Termination::Goal, "start {start:?}");
+            assert!((o.time_s - 8.7).abs() < 1e-9, "{}", o.time_s);
+            assert!((o.progress_m - 9.0).abs() < 1e-9, "{}", o.progress_m);
+        } else if start.y.abs() > 0.9 + 1e-9 {
+            blocked += 1;
+            assert_eq!(o.outcome, Termination::Collision, "start {start:?}");
+            assert!((o.time_s - 4.0).abs() < 1e-9, "{}", o.time_s);
+            assert!((o.progress_m - 4.0).abs() < 1e-9, "{}", o.progress_m);
+        } else {
+            // Between, the robot's disc meets a corner of the door frame.
+            assert_eq!(o.outcome, Termination::Collision, "start {start:?}");
+        }
+    }
+    assert!(
+        through > 0 && blocked > 0,
+        "{through} through, {blocked} blocked"
+    );
+}
+
+/// In the corridor, pedestrians spawn and take their goals between the walls only, and ORCA
+/// keeps them there: none is ever outside the 4 m wide corridor (|y| ≤ 2 − 0.3 m).
+#[test]
+fn the_corridor_keeps_its_crowd_between_the_walls() {
+    let cfg = Arc::new(preset("corridor"));
+    let mut env = Env::new(Arc::clone(&cfg)).unwrap();
+    env.world_mut().set_recording(true);
+    let mut widest: f64 = 0.0;
+    for seed in 0..10 {
+        let mut stop = BaselineController::new(Baseline::Stop);
+        run_episode(&mut env, &mut stop, seed, |_| {}).unwrap();
+        for step in &env.world().trajectory().steps {
+            for p in &step.peds {
+                widest = widest.max(p.y.abs());
+            }
+        }
+        assert!(
+            env.world()
+                .pedestrians()
+                .iter()
+                .all(|p| p.goal.y.abs() <= 1.7)
+        );
+    }
+    assert!(
+        widest <= 2.0 - 0.3 + 1e-9,
+        "a pedestrian was at |y| = {widest}"
+    );
+}
+
+/// A route must keep its starts and goals inside the arena and clear of the obstacles.
+#[test]
+fn routes_that_leave_the_arena_or_meet_an_obstacle_are_refused() {
+    let doorway = preset("doorway");
+    let mut far = doorway.clone();
+    far.route = cptrl_sim::RobotRoute::Across {
+        from_m: [-4.5, -3.0],
+        to_m: [-4.5, 3.0],
+        across_m: [10.3, 0.0],
+    };
+    let e = far.validate().unwrap_err().to_string();
+    assert!(e.contains("route"), "{e}");
+    let mut shut = doorway.clone();
+    shut.route = cptrl_sim::RobotRoute::Across {
+        from_m: [-4.5, -3.0],
+        to_m: [-4.5, 3.0],
+        across_m: [4.4, 0.0],
+    };
+    assert!(matches!(
+        shut.validate(),
+        Err(SimError::Obstacle { polygon: 0, .. })
+    ));
+    let mut zero = doorway;
+    zero.route = cptrl_sim::RobotRoute::Across {
+        from_m: [-4.5, -3.0],
+        to_m: [-4.5, 3.0],
+        across_m: [0.0, 0.0],
+    };
+    assert!(
+        zero.validate()
+            .unwrap_err()
+            .to_string()
+            .contains("across_m")
     );
 }

@@ -18,7 +18,9 @@ use cptrl_policy::{ActionMode, Head, InferenceEngine, Policy, PolicyError};
 use cptrl_risk::RiskError;
 use cptrl_risk::stats::{Bootstrap, Episode, Summary, summarize};
 use cptrl_sim::walls::ObstacleSpec;
-use cptrl_sim::{EnvBatch, EpisodeOutcome, ObsBuf, PedCount, ScenarioConfig, SimError};
+use cptrl_sim::{
+    Arena, EnvBatch, EpisodeOutcome, ObsBuf, PedCount, RobotRoute, ScenarioConfig, SimError,
+};
 
 /// Stream of an episode's action sampler, distinct from its world's.
 const ACTION_STREAM: u64 = 0xac7_1075;
@@ -173,6 +175,12 @@ pub struct EvalConfig {
     /// in the policy's own scenario records the same settings as always.
     #[serde(skip_serializing_if = "ObstacleSpec::is_empty")]
     pub obstacles: ObstacleSpec,
+    /// The arena and the robot's route to evaluate in, in place of the policy's own (a corridor
+    /// or a doorway preset brings its own); left out of the JSON when not given.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub arena: Option<Arena>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub route: Option<RobotRoute>,
 }
 
 impl Default for EvalConfig {
@@ -185,6 +193,8 @@ impl Default for EvalConfig {
             mode: ActionMode::Sample,
             max_envs: 64,
             obstacles: ObstacleSpec::default(),
+            arena: None,
+            route: None,
         }
     }
 }
@@ -209,14 +219,23 @@ impl EvalConfig {
     }
 
     /// The scenario an evaluation of a policy trained in `base` runs: `base` with these
-    /// pedestrians, and these obstacles where any are given.
+    /// pedestrians, and this arena, route and obstacles where they are given.
     pub fn scenario(&self, base: &ScenarioConfig) -> ScenarioConfig {
-        let mut scenario = base.clone();
-        scenario.peds = self.peds;
-        if !self.obstacles.is_empty() {
-            scenario.obstacles = self.obstacles.clone();
+        ScenarioConfig {
+            peds: self.peds,
+            ..base.in_scene(self.arena, self.route.as_ref(), &self.obstacles)
         }
-        scenario
+    }
+
+    /// Evaluates in `scene`'s arena, route and obstacles, giving each only where it differs
+    /// from the policy's own scenario `base` (so the record names what was changed).
+    pub fn in_scene_of(self, scene: &ScenarioConfig, base: &ScenarioConfig) -> Self {
+        Self {
+            obstacles: scene.obstacles.clone(),
+            arena: (scene.arena != base.arena).then_some(scene.arena),
+            route: (scene.route != base.route).then(|| scene.route.clone()),
+            ..self
+        }
     }
 
     /// The episode seeds, the same for every model and condition.

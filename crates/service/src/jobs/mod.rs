@@ -520,17 +520,20 @@ impl Queue {
     }
 
     /// Checks each scenario `spec` runs (the policy's, with the job's pedestrian count and
-    /// obstacles) so a count the arena cannot seat, or an obstacle that does not fit, is
+    /// scene) so a count the arena cannot seat, or a route or obstacle that does not fit, is
     /// refused now rather than failing the job later.
     async fn check_pedestrians(&self, spec: &JobSpec) -> Result<(), JobError> {
-        let none = ObstacleSpec::default();
         let parts = match spec {
-            JobSpec::Evaluate(e) => {
-                vec![("evaluation", &e.evaluation.peds, &e.evaluation.obstacles)]
-            }
+            JobSpec::Evaluate(e) => vec![("evaluation", e.evaluation.clone())],
             JobSpec::Stage2(s) => vec![
-                ("stage2", &s.stage2.peds, &none),
-                ("evaluation", &s.evaluation.peds, &s.evaluation.obstacles),
+                (
+                    "stage2",
+                    EvalConfig {
+                        peds: s.stage2.peds,
+                        ..EvalConfig::default()
+                    },
+                ),
+                ("evaluation", s.evaluation.clone()),
             ],
             JobSpec::Train(_) | JobSpec::Reproduce(_) => return Ok(()),
         };
@@ -545,29 +548,33 @@ impl Queue {
             .ok_or_else(|| LibraryError::NotFound(format!("no policy {id:?}")))?;
         let description: cptrl_policy::Description = serde_json::from_str(&row.info)
             .map_err(JobError::params(format!("policy {id}'s description")))?;
-        let check = |field: String, scenario: &ScenarioConfig| {
+        let base = &description.scenario;
+        let check = |part: &str, field: &str, scenario: ScenarioConfig| {
             scenario.validate().map_err(|e| JobError::Invalid {
-                field,
+                field: format!("{part}.{field}"),
                 detail: e.to_string(),
             })
         };
-        for (part, &peds, obstacles) in parts {
-            // The pedestrians in the policy's own scenario, then the obstacles with them.
+        for (part, cfg) in parts {
+            // The pedestrians in the policy's own scenario, then the arena and route with them
+            // (clear of any obstacle), then the obstacles too: the first that does not fit is
+            // named.
             let own = EvalConfig {
-                peds,
+                peds: cfg.peds,
                 ..EvalConfig::default()
             };
-            check(format!("{part}.peds"), &own.scenario(&description.scenario))?;
-            if !obstacles.is_empty() {
-                let among = EvalConfig {
-                    obstacles: obstacles.clone(),
-                    ..own
-                };
-                check(
-                    format!("{part}.obstacles"),
-                    &among.scenario(&description.scenario),
-                )?;
-            }
+            check(part, "peds", own.scenario(base))?;
+            let open = ScenarioConfig {
+                obstacles: ObstacleSpec::default(),
+                ..cfg.scenario(base)
+            };
+            let field = if cfg.route.is_some() {
+                "route"
+            } else {
+                "arena"
+            };
+            check(part, field, open)?;
+            check(part, "obstacles", cfg.scenario(base))?;
         }
         Ok(())
     }

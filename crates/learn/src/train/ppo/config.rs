@@ -1,12 +1,14 @@
 //! Stage 1's settings, presets, learning curve and checkpoint: plain data, built without
 //! the trainer (the service validates `train` jobs with them whatever the build).
 
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::train::TrainError;
 use cptrl_policy::build::{CnnSpec, CnnWeights, ConvSpec};
-use cptrl_sim::{FrameMode, PedCount, ScenarioConfig};
+use cptrl_sim::walls::ObstacleSpec;
+use cptrl_sim::{Arena, FrameMode, PedCount, RobotRoute, ScenarioConfig};
 
 /// Network and observation size.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -105,6 +107,14 @@ pub struct PpoConfig {
     /// Evaluate on held-out seeds every this many updates (0: never).
     pub eval_every: u64,
     pub eval_episodes: usize,
+    /// The training scene where it is not the paper's: its arena, robot route and obstacles
+    /// (as in `ScenarioConfig`), each left out of the JSON when not given.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub arena: Option<Arena>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub route: Option<RobotRoute>,
+    #[serde(skip_serializing_if = "ObstacleSpec::is_empty")]
+    pub obstacles: ObstacleSpec,
 }
 
 impl Default for PpoConfig {
@@ -130,6 +140,9 @@ impl Default for PpoConfig {
             seed: 0,
             eval_every: 25,
             eval_episodes: 200,
+            arena: None,
+            route: None,
+            obstacles: ObstacleSpec::default(),
         }
     }
 }
@@ -186,12 +199,13 @@ impl PpoConfig {
         (self.envs * self.window) as u64
     }
 
-    /// The scenario trained on: the paper's, with the preset's observation size.
+    /// The scenario trained on: the paper's, with the preset's observation size (in the
+    /// configured scene, when one is given).
     pub fn scenario(&self) -> ScenarioConfig {
         let spec = self.preset.spec();
         let mut s = ScenarioConfig {
             peds: self.peds,
-            ..ScenarioConfig::default()
+            ..ScenarioConfig::default().in_scene(self.arena, self.route.as_ref(), &self.obstacles)
         };
         s.observation.height_px = spec.height_px;
         s.observation.width_px = spec.width_px;
@@ -238,6 +252,27 @@ pub struct Checkpoint {
     pub next_seed: u64,
     pub rng: ChaCha8Rng,
     pub curve: Vec<CurvePoint>,
+}
+
+impl Checkpoint {
+    /// A run of `cfg` that has not made an update yet, starting from `weights` (a fresh
+    /// network's, or another run's to fine-tune); refused when they are not of `cfg`'s network.
+    pub fn fresh(cfg: &PpoConfig, weights: CnnWeights) -> Result<Self, TrainError> {
+        if weights.spec != cfg.preset.spec() {
+            return Err(TrainError::Config(format!(
+                "the initial weights are of another network than the {:?} preset's",
+                cfg.preset
+            )));
+        }
+        Ok(Self {
+            config: cfg.clone(),
+            weights,
+            update: 0,
+            next_seed: 0,
+            rng: ChaCha8Rng::seed_from_u64(cfg.seed),
+            curve: vec![],
+        })
+    }
 }
 
 /// Progress after each update.

@@ -206,14 +206,7 @@ fn open_run(
 ) -> Result<Checkpoint, TrainError> {
     let stored: Option<Checkpoint> = checkpoint.map(checkpoint::read).transpose()?.flatten();
     let Some(c) = stored else {
-        return Ok(Checkpoint {
-            config: cfg.clone(),
-            weights: CnnWeights::random(spec, cfg.seed),
-            update: 0,
-            next_seed: 0,
-            rng: ChaCha8Rng::seed_from_u64(cfg.seed),
-            curve: vec![],
-        });
+        return Checkpoint::fresh(cfg, CnnWeights::random(spec, cfg.seed));
     };
     let norm = |c: &PpoConfig| PpoConfig {
         total_steps: 0,
