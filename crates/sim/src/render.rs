@@ -12,7 +12,7 @@
 use super::SimError;
 use super::config::{ObservationConfig, ScenarioConfig};
 use super::geom::{Arena, Vec2};
-use super::walls::Walls;
+use super::walls::{StaticGeometry, Walls};
 
 /// Bumped whenever the same scene would render to different pixels; models record it.
 /// Version 2 draws obstacles; an open arena renders as version 1 did (see [`renders_like`]).
@@ -177,19 +177,72 @@ impl Renderer {
             return;
         }
         let (w, h) = (self.cfg.width_px, self.cfg.height_px);
-        let i = self.cfg.intensities;
+        let px_per_m = self.px_per_m;
+        // A pixel's coverage of free floor, from the signed distance to the nearest wall. It is
+        // monotone, so the coverage of the nearest wall is the least coverage of each wall:
+        // the arena fills every pixel, then each obstacle lowers the pixels of its own box.
+        let coverage = |d: f64| (d * px_per_m + 0.5).clamp(0.0, 1.0) as f32;
+        let mut cover = std::mem::take(&mut self.background);
         for row in 0..h {
             for col in 0..w {
                 let world = self.pixel_centre(&key, row, col);
-                // Coverage is full from half a pixel in; capping at a whole pixel keeps it
-                // exactly 1 there despite rounding, so walls farther need no exact distance.
-                let walls = self.walls.clearance_capped_m(world, 1.0 / self.px_per_m);
-                let clearance = self.arena.clearance_m(world).min(walls);
-                let inside = (clearance * self.px_per_m + 0.5).clamp(0.0, 1.0) as f32;
-                self.background[row * w + col] = i.outside + (i.free - i.outside) * inside;
+                cover[row * w + col] = coverage(self.arena.clearance_m(world));
             }
         }
+        // Coverage is full from half a pixel in; capping at a whole pixel keeps it exactly 1
+        // there despite rounding, so pixels farther than that from a polygon's box skip it.
+        let cap_m = 1.0 / px_per_m;
+        for poly in self.walls.polygons() {
+            let (rows, cols) = self.pixel_box(&key, poly.vertices(), cap_m);
+            for row in rows {
+                for col in cols.clone() {
+                    let world = self.pixel_centre(&key, row, col);
+                    let c = coverage(poly.clearance_m(world).min(cap_m));
+                    let k = row * w + col;
+                    cover[k] = cover[k].min(c);
+                }
+            }
+        }
+        let i = self.cfg.intensities;
+        for v in &mut cover {
+            *v = i.outside + (i.free - i.outside) * *v;
+        }
+        self.background = cover;
         self.background_key = Some(key);
+    }
+
+    /// The rows and columns of the pixels whose centres lie within `margin_m` of the
+    /// bounding box of `vertices` in `frame` (a pixel more on every side, against rounding).
+    fn pixel_box(
+        &self,
+        frame: &Frame,
+        vertices: &[Vec2],
+        margin_m: f64,
+    ) -> (std::ops::Range<usize>, std::ops::Range<usize>) {
+        let (mut lo, mut hi) = (
+            (f64::INFINITY, f64::INFINITY),
+            (f64::NEG_INFINITY, f64::NEG_INFINITY),
+        );
+        for &v in vertices {
+            let (x, y) = self.to_pixel(frame.to_frame(v));
+            lo = (lo.0.min(x), lo.1.min(y));
+            hi = (hi.0.max(x), hi.1.max(y));
+        }
+        let pad = margin_m * self.px_per_m + 1.0;
+        // Pixel k's centre is at k + ½: it is in [a, b] for k in ⌈a − ½⌉..=⌊b − ½⌋.
+        let span = |a: f64, b: f64, n: usize| {
+            let first = (a - pad - 0.5).ceil().max(0.0);
+            let last = (b + pad - 0.5).floor().min(n as f64 - 1.0);
+            if first > last {
+                0..0
+            } else {
+                first as usize..last as usize + 1
+            }
+        };
+        (
+            span(lo.1, hi.1, self.cfg.height_px),
+            span(lo.0, hi.0, self.cfg.width_px),
+        )
     }
 
     fn draw_disc(&self, out: &mut [f32], frame: &Frame, disc: &Disc, intensity: f32) {
@@ -291,31 +344,40 @@ mod tests {
     }
 
     /// The cached background equals the coverage of the exact signed distance to the nearest
-    /// wall, bit for bit, in a turned off-centre frame, with and without obstacles: capping the
-    /// obstacles' distance at a pixel changes no pixel.
+    /// wall, bit for bit, in turned off-centre frames, with and without obstacles (the
+    /// window cutting through pillars): capping the obstacles' distance at a pixel, and
+    /// skipping the pixels beyond a polygon's box, changes no pixel.
     #[test]
     fn the_background_is_the_exact_coverage_bit_for_bit() {
         use crate::walls::{ObstacleSpec, StaticGeometry};
+        let pillars: ScenarioConfig =
+            serde_json::from_str(include_str!("../../../configs/scenarios/pillars.json")).unwrap();
         for obstacles in [
             ObstacleSpec::default(),
             ObstacleSpec(vec![vec![[0.5, 0.5], [2.0, 0.7], [1.0, 2.5]]]),
+            pillars.obstacles,
         ] {
             let cfg = ScenarioConfig {
                 obstacles,
                 ..ScenarioConfig::default()
             };
             let mut r = Renderer::for_scenario(&cfg).unwrap();
-            let frame = Frame::looking_along(Vec2::new(1.1, -0.4), Vec2::new(0.3, 1.0));
-            r.ensure_background(&frame);
             let walls = Walls::new(&cfg.obstacles).unwrap();
             let (w, h, i) = (126, 126, cfg.observation.intensities);
-            for row in 0..h {
-                for col in 0..w {
-                    let world = r.pixel_centre(&frame, row, col);
-                    let d = cfg.arena.clearance_m(world).min(walls.clearance_m(world));
-                    let inside = (d * r.px_per_m + 0.5).clamp(0.0, 1.0) as f32;
-                    let want = i.outside + (i.free - i.outside) * inside;
-                    assert_eq!(r.background[row * w + col].to_bits(), want.to_bits());
+            // Near the centre, and far enough off it that the window cuts through pillars.
+            for frame in [
+                Frame::looking_along(Vec2::new(1.1, -0.4), Vec2::new(0.3, 1.0)),
+                Frame::looking_along(Vec2::new(4.6, 3.9), Vec2::new(-1.0, 0.2)),
+            ] {
+                r.ensure_background(&frame);
+                for row in 0..h {
+                    for col in 0..w {
+                        let world = r.pixel_centre(&frame, row, col);
+                        let d = cfg.arena.clearance_m(world).min(walls.clearance_m(world));
+                        let inside = (d * r.px_per_m + 0.5).clamp(0.0, 1.0) as f32;
+                        let want = i.outside + (i.free - i.outside) * inside;
+                        assert_eq!(r.background[row * w + col].to_bits(), want.to_bits());
+                    }
                 }
             }
         }

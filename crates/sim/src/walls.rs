@@ -355,16 +355,6 @@ impl Walls {
         &self.polygons
     }
 
-    /// `min(clearance_m(p), cap_m)`, exactly, skipping the polygons whose bounding box is at
-    /// least `cap_m` away (the renderer needs the clearance only up to where coverage is full).
-    pub fn clearance_capped_m(&self, p: Vec2, cap_m: f64) -> f64 {
-        self.polygons
-            .iter()
-            .filter(|poly| poly.box_distance_sq(p) < cap_m * cap_m)
-            .map(|poly| poly.clearance_m(p))
-            .fold(cap_m, f64::min)
-    }
-
     /// The polygons' vertex rings, counterclockwise, for ORCA.
     pub fn rings(&self) -> Vec<Vec<Vec2>> {
         self.polygons.iter().map(|p| p.vertices.clone()).collect()
@@ -551,20 +541,6 @@ mod tests {
                     "parry {g:?} vs closed form {w:?}"
                 ),
             }
-        }
-
-        /// The capped clearance the renderer uses is exactly the clearance, capped.
-        #[test]
-        fn capped_clearance_is_the_clearance_capped(
-            px in -6.0..6.0f64, py in -6.0..6.0f64, cap in 0.001..2.0f64,
-        ) {
-            let spec = ObstacleSpec(vec![
-                vec![[0.0, 0.0], [1.0, 0.2], [0.4, 1.5]],
-                vec![[-3.0, -3.0], [-1.0, -3.0], [-1.0, -2.0], [-2.0, -2.5], [-3.0, -2.0]],
-            ]);
-            let walls = Walls::new(&spec).unwrap();
-            let p = Vec2::new(px, py);
-            prop_assert_eq!(walls.clearance_capped_m(p, cap), walls.clearance_m(p).min(cap));
         }
 
         /// The square arena's closed form equals parry2d's cast against the same square (as an
