@@ -113,6 +113,30 @@ fn env(c: &mut Criterion) {
             }
         })
     });
+    // What Stage 1 trains on (the cpu preset): a robot-centred 64×64 frame, so the background
+    // is drawn every step, in the open arena and in each obstacle preset.
+    let scenes = [
+        ("open", ScenarioConfig::default()),
+        ("pillars", scene("pillars")),
+        ("random_convex", scene("random-convex")),
+        ("corridor", scene("corridor")),
+        ("doorway", scene("doorway")),
+    ];
+    for (name, mut scenario) in scenes {
+        scenario.observation.width_px = 64;
+        scenario.observation.height_px = 64;
+        scenario.observation.frame = cptrl::sim::FrameMode::RobotCentred;
+        let mut env = Env::new(Arc::new(scenario)).unwrap();
+        group.bench_function(format!("step_robot_centred_64_{name}"), |b| {
+            b.iter(|| {
+                let a = policy.act(&env);
+                if env.step(a).unwrap().termination.is_some() {
+                    seed += 1;
+                    env.reset(seed).unwrap();
+                }
+            })
+        });
+    }
     let mut renderer = cptrl::sim::Renderer::new(cfg.observation, cfg.arena);
     let mut discs = Vec::new();
     let mut frame = vec![0.0; renderer.frame_len()];
@@ -125,6 +149,15 @@ fn env(c: &mut Criterion) {
         })
     });
     group.finish();
+}
+
+/// A preset of `configs/scenarios/`.
+fn scene(name: &str) -> ScenarioConfig {
+    let path = format!(
+        "{}/configs/scenarios/{name}.json",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
 
 criterion_group!(benches, orca, env);

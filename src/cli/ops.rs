@@ -283,6 +283,14 @@ pub enum BenchCommand {
         uint8: bool,
         #[arg(long, default_value_t = 5.0)]
         seconds: f64,
+        /// Robot-centred frames (as Stage 1 trains), drawn afresh every step, instead of the
+        /// paper's arena-centred ones.
+        #[arg(long)]
+        robot_centred: bool,
+        /// Comma-separated scenario files whose scenes (arena, route, obstacles) are timed
+        /// after the open arena in the same run, each with its rate relative to it.
+        #[arg(long, value_delimiter = ',')]
+        scenes: Vec<PathBuf>,
     },
 }
 
@@ -324,26 +332,51 @@ pub(super) fn bench(cmd: BenchCommand) -> Result<()> {
             peds,
             uint8,
             seconds,
-        } => bench_env(envs, size, peds, uint8, seconds),
+            robot_centred,
+            scenes,
+        } => {
+            let mut open = cptrl_sim::ScenarioConfig {
+                peds,
+                ..Default::default()
+            };
+            open.observation.width_px = size;
+            open.observation.height_px = size;
+            if robot_centred {
+                open.observation.frame = cptrl_sim::FrameMode::RobotCentred;
+            }
+            let reference = bench_env(&open, envs, uint8, seconds)?;
+            let line = |name: &str, rate: f64| {
+                println!(
+                    "{}",
+                    serde_json::json!({"scene": name, "envs": envs, "size": size, "uint8": uint8,
+                        "robot_centred": robot_centred, "env_steps_per_s": rate,
+                        "vs_open": rate / reference})
+                );
+            };
+            line("open", reference);
+            for path in &scenes {
+                let scene = super::load_scenario(Some(path))?;
+                let cfg = open.in_scene(Some(scene.arena), Some(&scene.route), &scene.obstacles);
+                line(
+                    &path.display().to_string(),
+                    bench_env(&cfg, envs, uint8, seconds)?,
+                );
+            }
+            Ok(())
+        }
     }
 }
 
+/// Env-steps/s of `envs` environments of `cfg` stepped in lockstep for `seconds`.
 fn bench_env(
+    cfg: &cptrl_sim::ScenarioConfig,
     envs: usize,
-    size: usize,
-    peds: cptrl_sim::PedCount,
     uint8: bool,
     seconds: f64,
-) -> Result<()> {
-    use cptrl_sim::{EnvBatch, ObsBuf, ScenarioConfig, StepBufs};
+) -> Result<f64> {
+    use cptrl_sim::{EnvBatch, ObsBuf, StepBufs};
     use rand::{Rng, SeedableRng};
-    let mut cfg = ScenarioConfig {
-        peds,
-        ..ScenarioConfig::default()
-    };
-    cfg.observation.width_px = size;
-    cfg.observation.height_px = size;
-    let mut batch = EnvBatch::new(std::sync::Arc::new(cfg), envs, true)?;
+    let mut batch = EnvBatch::new(std::sync::Arc::new(cfg.clone()), envs, true)?;
     let len = envs * batch.config().observation.len();
     let (mut f32s, mut u8s) = (vec![0f32; len], vec![0u8; len]);
     let mut obs = |step: &mut dyn FnMut(ObsBuf<'_>) -> Result<(), cptrl_sim::SimError>| {
@@ -373,11 +406,5 @@ fn bench_env(
         })?;
         steps += envs as u64;
     }
-    let wall_s = start.elapsed().as_secs_f64();
-    println!(
-        "{}",
-        serde_json::json!({"envs": envs, "size": size, "uint8": uint8, "env_steps": steps,
-            "wall_s": wall_s, "env_steps_per_s": steps as f64 / wall_s})
-    );
-    Ok(())
+    Ok(steps as f64 / start.elapsed().as_secs_f64())
 }

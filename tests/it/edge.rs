@@ -495,6 +495,23 @@ fn job_settings_are_validated_when_queued() {
             json!({ "kind": "stage2", "policy": policy, "evaluation": { "obstacles": [[[0, 0], [1, 0]]] } }),
             "evaluation.obstacles",
         ),
+        // An arena too small for the policy's 5 m start-goal circle, a route whose goals
+        // leave the arena, and a corridor wall over the route's starts.
+        (
+            json!({ "kind": "evaluate", "policy": policy, "evaluation": { "arena": { "shape": "circle", "radius_m": 3 } } }),
+            "evaluation.arena",
+        ),
+        (
+            json!({ "kind": "evaluate", "policy": policy, "evaluation": { "route":
+                { "kind": "across", "from_m": [-5, -1], "to_m": [-5, 1], "across_m": [20, 0] } } }),
+            "evaluation.route",
+        ),
+        (
+            json!({ "kind": "evaluate", "policy": policy, "evaluation": {
+                "route": { "kind": "across", "from_m": [-5, -1], "to_m": [-5, 1], "across_m": [10, 0] },
+                "obstacles": [[[-5.5, 0.5], [-4.5, 0.5], [-4.5, 2.5], [-5.5, 2.5]]] } }),
+            "evaluation.obstacles",
+        ),
         (
             json!({ "kind": "train", "ppo": { "total_steps": 0 } }),
             "ppo",
@@ -783,4 +800,28 @@ fn an_evaluation_among_obstacles_records_them_and_sees_other_episodes() {
         .filter(|(a, b)| a["reward"] != b["reward"])
         .count();
     assert!(differ > 0, "every episode was the same among the pillars");
+
+    // The corridor brings its arena and route: both are stored, and the replay starts on the
+    // route's segment with the goal 10 m along the corridor.
+    let corridor: serde_json::Value =
+        serde_json::from_str(include_str!("../../configs/scenarios/corridor.json")).unwrap();
+    let mut along = settings;
+    for key in ["arena", "route", "obstacles"] {
+        along[key] = corridor[key].clone();
+    }
+    let (view, _) = run(along);
+    assert_eq!(view["config"]["route"], corridor["route"], "{view}");
+    assert_eq!(view["config"]["arena"], corridor["arena"], "{view}");
+    let e = view["id"].as_i64().unwrap();
+    let replay = app
+        .get(&format!("/v1/evaluations/{e}/episodes/3/trajectory"))
+        .json();
+    let (start, goal) = (
+        &replay["trajectory"]["start"],
+        &replay["trajectory"]["goal"],
+    );
+    assert_eq!(start[0], -5.0, "{replay}");
+    assert!(start[1].as_f64().unwrap().abs() <= 1.2, "{replay}");
+    assert_eq!(goal[0], 5.0, "{replay}");
+    assert_eq!(goal[1], start[1], "{replay}");
 }

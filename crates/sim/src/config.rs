@@ -384,6 +384,9 @@ const MAX_PEDS: u32 = 1_000;
 const MAX_OBS_SIDE_PX: usize = 1024;
 const MAX_FRAMES: usize = 16;
 const MAX_STEPS: f64 = 100_000.0;
+/// The largest arena radius or half side (m): every coordinate of a valid scenario lies within
+/// ±1e6 m, as the API's schema says.
+const MAX_ARENA_M: f64 = 1e6;
 
 impl ScenarioConfig {
     /// This scenario in another scene: the arena, route and obstacles given (`None` and no
@@ -527,6 +530,11 @@ impl ScenarioConfig {
             }
         }
         positive("arena size", self.arena.inner_radius_m())?;
+        if self.arena.inner_radius_m() > MAX_ARENA_M {
+            return Err(SimError::Config(format!(
+                "arena size (radius_m or half_side_m) must be at most {MAX_ARENA_M} m"
+            )));
+        }
         positive("robot_radius_m", self.robot_radius_m)?;
         positive("start_goal_radius_m", self.start_goal_radius_m)?;
         positive("goal_tolerance_m", self.goal_tolerance_m)?;

@@ -12,7 +12,7 @@
 use super::SimError;
 use super::config::{ObservationConfig, ScenarioConfig};
 use super::geom::{Arena, Vec2};
-use super::walls::{StaticGeometry, Walls};
+use super::walls::{Polygon, StaticGeometry, Walls};
 
 /// Bumped whenever the same scene would render to different pixels; models record it.
 /// Version 2 draws obstacles; an open arena renders as version 1 did (see [`renders_like`]).
@@ -92,6 +92,10 @@ pub struct Scene<'a> {
     pub peds: &'a [Disc],
 }
 
+/// The side of the smallest pixel blocks an obstacle's coverage is decided for at once; near
+/// its boundary, their pixels are computed one by one.
+const TILE_PX: usize = 4;
+
 /// Draws scenes for one observation config and arena; holds the background cache.
 #[derive(Debug, Clone)]
 pub struct Renderer {
@@ -135,10 +139,16 @@ impl Renderer {
 
     /// The world point (m) at the centre of pixel (`row`, `col`) of `frame`.
     fn pixel_centre(&self, frame: &Frame, row: usize, col: usize) -> Vec2 {
+        self.pixel_point(frame, row as f64, col as f64)
+    }
+
+    /// The world point (m) where pixel (`row`, `col`)'s centre would be, for fractional
+    /// indices too (the middle of a block of pixels).
+    fn pixel_point(&self, frame: &Frame, row: f64, col: f64) -> Vec2 {
         let (w, h) = (self.cfg.width_px as f64, self.cfg.height_px as f64);
         let f = Vec2::new(
-            (col as f64 + 0.5 - 0.5 * w) / self.px_per_m,
-            (0.5 * h - row as f64 - 0.5) / self.px_per_m,
+            (col + 0.5 - 0.5 * w) / self.px_per_m,
+            (0.5 * h - row - 0.5) / self.px_per_m,
         );
         frame.dir_to_world(f) + frame.origin
     }
@@ -193,15 +203,8 @@ impl Renderer {
         // there despite rounding, so pixels farther than that from a polygon's box skip it.
         let cap_m = 1.0 / px_per_m;
         for poly in self.walls.polygons() {
-            let (rows, cols) = self.pixel_box(&key, poly.vertices(), cap_m);
-            for row in rows {
-                for col in cols.clone() {
-                    let world = self.pixel_centre(&key, row, col);
-                    let c = coverage(poly.clearance_m(world).min(cap_m));
-                    let k = row * w + col;
-                    cover[k] = cover[k].min(c);
-                }
-            }
+            let block = self.pixel_box(&key, poly.vertices(), cap_m);
+            self.cover_block(&key, poly, block, &mut cover);
         }
         let i = self.cfg.intensities;
         for v in &mut cover {
@@ -209,6 +212,61 @@ impl Renderer {
         }
         self.background = cover;
         self.background_key = Some(key);
+    }
+
+    /// Lowers the coverage of the pixels of one block (rows, columns) to `poly`'s. A block
+    /// whose middle is more than its half diagonal plus two pixels from the polygon's boundary
+    /// lies wholly on one side of it, every pixel's coverage saturated: 0 inside (as the
+    /// per-pixel ramp gives at a clearance below −1 px), unchanged outside (1 there). Other
+    /// blocks are split in four down to tiles, and the tiles the boundary passes near are
+    /// computed pixel by pixel: the work follows the boundary's length, not the area.
+    fn cover_block(
+        &self,
+        frame: &Frame,
+        poly: &Polygon,
+        (rows, cols): (std::ops::Range<usize>, std::ops::Range<usize>),
+        cover: &mut [f32],
+    ) {
+        let w = self.cfg.width_px;
+        let (n_rows, n_cols) = (rows.len() as f64, cols.len() as f64);
+        let middle = self.pixel_point(
+            frame,
+            rows.start as f64 + 0.5 * (n_rows - 1.0),
+            cols.start as f64 + 0.5 * (n_cols - 1.0),
+        );
+        let half_diagonal_m = 0.5 * n_rows.hypot(n_cols) / self.px_per_m;
+        if poly.boundary_distance_m(middle) > half_diagonal_m + 2.0 / self.px_per_m {
+            if poly.contains(middle) {
+                for row in rows {
+                    cover[row * w + cols.start..row * w + cols.end].fill(0.0);
+                }
+            }
+            return;
+        }
+        if rows.len() > TILE_PX || cols.len() > TILE_PX {
+            let (mid_row, mid_col) = (
+                rows.start + rows.len().div_ceil(2),
+                cols.start + cols.len().div_ceil(2),
+            );
+            for r in [rows.start..mid_row, mid_row..rows.end] {
+                for c in [cols.start..mid_col, mid_col..cols.end] {
+                    if !r.is_empty() && !c.is_empty() {
+                        self.cover_block(frame, poly, (r.clone(), c), cover);
+                    }
+                }
+            }
+            return;
+        }
+        let cap_m = 1.0 / self.px_per_m;
+        for row in rows {
+            for col in cols.clone() {
+                let world = self.pixel_centre(frame, row, col);
+                let c = (poly.clearance_m(world).min(cap_m) * self.px_per_m + 0.5).clamp(0.0, 1.0)
+                    as f32;
+                let k = row * w + col;
+                cover[k] = cover[k].min(c);
+            }
+        }
     }
 
     /// The rows and columns of the pixels whose centres lie within `margin_m` of the
@@ -345,22 +403,26 @@ mod tests {
 
     /// The cached background equals the coverage of the exact signed distance to the nearest
     /// wall, bit for bit, in turned off-centre frames, with and without obstacles (the
-    /// window cutting through pillars): capping the obstacles' distance at a pixel, and
-    /// skipping the pixels beyond a polygon's box, changes no pixel.
+    /// window cutting through pillars; the corridor's walls filling most of it): capping the
+    /// obstacles' distance at a pixel, skipping the pixels beyond a polygon's box, and
+    /// deciding the blocks far from its boundary whole, changes no pixel.
     #[test]
     fn the_background_is_the_exact_coverage_bit_for_bit() {
         use crate::walls::{ObstacleSpec, StaticGeometry};
         let pillars: ScenarioConfig =
             serde_json::from_str(include_str!("../../../configs/scenarios/pillars.json")).unwrap();
-        for obstacles in [
-            ObstacleSpec::default(),
-            ObstacleSpec(vec![vec![[0.5, 0.5], [2.0, 0.7], [1.0, 2.5]]]),
-            pillars.obstacles,
+        let corridor: ScenarioConfig =
+            serde_json::from_str(include_str!("../../../configs/scenarios/corridor.json")).unwrap();
+        let open = ScenarioConfig::default();
+        for cfg in [
+            open.clone(),
+            ScenarioConfig {
+                obstacles: ObstacleSpec(vec![vec![[0.5, 0.5], [2.0, 0.7], [1.0, 2.5]]]),
+                ..open.clone()
+            },
+            pillars,
+            corridor,
         ] {
-            let cfg = ScenarioConfig {
-                obstacles,
-                ..ScenarioConfig::default()
-            };
             let mut r = Renderer::for_scenario(&cfg).unwrap();
             let walls = Walls::new(&cfg.obstacles).unwrap();
             let (w, h, i) = (126, 126, cfg.observation.intensities);
