@@ -257,6 +257,12 @@ fn evaluate_among_a_presets_obstacles() {
     assert!(open["config"].get("obstacles").is_none());
     assert_ne!(open["summary"], among["summary"]);
 
+    // The corridor brings its arena and route along with its walls.
+    let corridor = format!("{root}/configs/scenarios/corridor.json");
+    let along = report(&run(&["--scene-from", &corridor]));
+    assert_eq!(along["config"]["route"]["kind"], "across", "{along}");
+    assert_eq!(along["config"]["arena"]["shape"], "square", "{along}");
+
     let dir = tempdir();
     let bad = dir.join("bad.json");
     std::fs::write(
@@ -268,4 +274,32 @@ fn evaluate_among_a_presets_obstacles() {
     assert!(!refused.status.success());
     let err = String::from_utf8_lossy(&refused.stderr);
     assert!(err.contains("obstacle 0"), "{err}");
+}
+
+/// `train --init-from` starts from the given run's network: with a learning rate too small to
+/// move any f32 weight, the run ends with the source's weights bit for bit, where the same run
+/// without it ends with its own random initialisation's.
+#[test]
+fn train_init_from_starts_from_the_given_network() {
+    let dir = tempdir();
+    let train = |out: &str, extra: &[&str]| {
+        let out = dir.join(out);
+        succeed(
+            cptrl()
+                .args(["train", "--preset", "tiny", "--steps", "512", "--out"])
+                .arg(&out)
+                .args(extra),
+        );
+        let text = std::fs::read_to_string(format!("{}.checkpoint.json", out.display())).unwrap();
+        serde_json::from_str::<serde_json::Value>(&text).unwrap()["weights"].clone()
+    };
+    let source = train("a.onnx", &[]);
+    let still = dir.join("still.json");
+    std::fs::write(&still, r#"{"lr": 1e-30, "eval_every": 0}"#).unwrap();
+    let still = still.to_str().unwrap();
+    let from = format!("{}/a.onnx.checkpoint.json", dir.display());
+    let tuned = train("b.onnx", &["--config", still, "--init-from", &from]);
+    assert_eq!(tuned, source);
+    let fresh = train("c.onnx", &["--config", still]);
+    assert_ne!(fresh, source);
 }
