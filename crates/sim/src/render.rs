@@ -12,7 +12,7 @@
 use super::SimError;
 use super::config::{ObservationConfig, ScenarioConfig};
 use super::geom::{Arena, Vec2};
-use super::walls::{Polygon, StaticGeometry, Walls};
+use super::walls::{Polygon, Walls};
 
 /// Bumped whenever the same scene would render to different pixels; models record it.
 /// Version 2 draws obstacles; an open arena renders as version 1 did (see [`renders_like`]).
@@ -215,9 +215,9 @@ impl Renderer {
     }
 
     /// Lowers the coverage of the pixels of one block (rows, columns) to `poly`'s. A block
-    /// whose middle is more than its half diagonal plus two pixels from the polygon's boundary
+    /// whose middle is more than its half diagonal plus a pixel from the polygon's boundary
     /// lies wholly on one side of it, every pixel's coverage saturated: 0 inside (as the
-    /// per-pixel ramp gives at a clearance below −1 px), unchanged outside (1 there). Other
+    /// per-pixel ramp gives at a clearance below −½ px), unchanged outside (1 there). Other
     /// blocks are split in four down to tiles, and the tiles the boundary passes near are
     /// computed pixel by pixel: the work follows the boundary's length, not the area.
     fn cover_block(
@@ -234,8 +234,12 @@ impl Renderer {
             rows.start as f64 + 0.5 * (n_rows - 1.0),
             cols.start as f64 + 0.5 * (n_cols - 1.0),
         );
-        let half_diagonal_m = 0.5 * n_rows.hypot(n_cols) / self.px_per_m;
-        if poly.boundary_distance_m(middle) > half_diagonal_m + 2.0 / self.px_per_m {
+        // Every pixel centre of the block lies within this of its middle (the margin covers
+        // rounding).
+        let half_diagonal_m = 0.5 * (n_rows * n_rows + n_cols * n_cols).sqrt() / self.px_per_m;
+        let cap_m = 1.0 / self.px_per_m;
+        let reach_m = half_diagonal_m + cap_m + 1e-9;
+        if poly.boundary_distance_m(middle) > reach_m {
             if poly.contains(middle) {
                 for row in rows {
                     cover[row * w + cols.start..row * w + cols.end].fill(0.0);
@@ -257,12 +261,57 @@ impl Renderer {
             }
             return;
         }
+        self.cover_tile(frame, poly, (rows, cols), (middle, reach_m), cover);
+    }
+
+    /// One tile near `poly`'s boundary, pixel by pixel. A pixel less than a pixel from the
+    /// boundary has its nearest edge within `reach_m` of the tile's middle, so the minimum over
+    /// those edges alone is its boundary distance, bit for bit; a pixel whose minimum over
+    /// them is a pixel or more is a pixel or more from every edge, where the coverage is
+    /// saturated whatever the exact distance.
+    fn cover_tile(
+        &self,
+        frame: &Frame,
+        poly: &Polygon,
+        (rows, cols): (std::ops::Range<usize>, std::ops::Range<usize>),
+        (middle, reach_m): (Vec2, f64),
+        cover: &mut [f32],
+    ) {
+        const MAX_NEAR: usize = 16;
+        let edges = poly.vertices().len();
+        let mut near = [0usize; MAX_NEAR];
+        let mut count = 0;
+        for e in 0..edges {
+            if poly.edge_distance_m(e, middle) <= reach_m {
+                if count == MAX_NEAR {
+                    count = usize::MAX;
+                    break;
+                }
+                near[count] = e;
+                count += 1;
+            }
+        }
+        let w = self.cfg.width_px;
         let cap_m = 1.0 / self.px_per_m;
         for row in rows {
             for col in cols.clone() {
                 let world = self.pixel_centre(frame, row, col);
-                let c = (poly.clearance_m(world).min(cap_m) * self.px_per_m + 0.5).clamp(0.0, 1.0)
-                    as f32;
+                let distance_m = if count == usize::MAX {
+                    poly.boundary_distance_m(world)
+                } else {
+                    near[..count]
+                        .iter()
+                        .map(|&e| poly.edge_distance_m(e, world))
+                        .fold(f64::INFINITY, f64::min)
+                };
+                let clearance_m = if poly.contains(world) {
+                    -distance_m
+                } else if distance_m >= cap_m {
+                    continue; // Coverage 1: nothing to lower.
+                } else {
+                    distance_m
+                };
+                let c = (clearance_m.min(cap_m) * self.px_per_m + 0.5).clamp(0.0, 1.0) as f32;
                 let k = row * w + col;
                 cover[k] = cover[k].min(c);
             }
@@ -403,9 +452,10 @@ mod tests {
 
     /// The cached background equals the coverage of the exact signed distance to the nearest
     /// wall, bit for bit, in turned off-centre frames, with and without obstacles (the
-    /// window cutting through pillars; the corridor's walls filling most of it): capping the
-    /// obstacles' distance at a pixel, skipping the pixels beyond a polygon's box, and
-    /// deciding the blocks far from its boundary whole, changes no pixel.
+    /// window cutting through pillars; the corridor's walls filling most of it; every preset):
+    /// capping the obstacles' distance at a pixel, skipping the pixels beyond a polygon's box,
+    /// deciding the blocks far from its boundary whole, and taking each pixel's distance from
+    /// the edges near its tile alone, changes no pixel.
     #[test]
     fn the_background_is_the_exact_coverage_bit_for_bit() {
         use crate::walls::{ObstacleSpec, StaticGeometry};
@@ -413,6 +463,12 @@ mod tests {
             serde_json::from_str(include_str!("../../../configs/scenarios/pillars.json")).unwrap();
         let corridor: ScenarioConfig =
             serde_json::from_str(include_str!("../../../configs/scenarios/corridor.json")).unwrap();
+        let doorway: ScenarioConfig =
+            serde_json::from_str(include_str!("../../../configs/scenarios/doorway.json")).unwrap();
+        let convex: ScenarioConfig = serde_json::from_str(include_str!(
+            "../../../configs/scenarios/random-convex.json"
+        ))
+        .unwrap();
         let open = ScenarioConfig::default();
         for cfg in [
             open.clone(),
@@ -422,6 +478,8 @@ mod tests {
             },
             pillars,
             corridor,
+            doorway,
+            convex,
         ] {
             let mut r = Renderer::for_scenario(&cfg).unwrap();
             let walls = Walls::new(&cfg.obstacles).unwrap();

@@ -119,26 +119,35 @@ impl Roadmap {
     /// Where a pedestrian at `p` following `route` to `goal` heads now: the goal when it can
     /// see it, else the visible waypoint with the shortest way on (ties to the lower index;
     /// candidates are tried shortest first, so usually one or two visibility queries decide),
-    /// else the goal.
-    pub fn heading(&self, p: Vec2, goal: Vec2, route: &Route, obstacles: &Obstacles) -> Vec2 {
+    /// else the goal. `scratch` holds the candidates between calls, so none allocates.
+    pub fn heading(
+        &self,
+        (p, goal): (Vec2, Vec2),
+        route: &Route,
+        obstacles: &Obstacles,
+        scratch: &mut Vec<(f64, usize)>,
+    ) -> Vec2 {
         if self.nodes.is_empty() || obstacles.visible(p, goal, self.radius_m) {
             return goal;
         }
-        // The best candidate not yet tried, one at a time, in (score, index) order: the first
-        // is usually visible, so this is a scan or two, with no sort and no allocation.
-        let score = |i: usize| (self.nodes[i] - p).norm() + route.to_goal_m[i];
-        let after = |a: (f64, usize), b: (f64, usize)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
-        let mut tried: Option<(f64, usize)> = None;
-        while let Some(next) = (0..self.nodes.len())
-            .filter(|&i| route.to_goal_m[i].is_finite())
-            .map(|i| (score(i), i))
-            .filter(|&c| tried.is_none_or(|t| after(c, t).is_gt()))
-            .min_by(|&a, &b| after(a, b))
+        // Each candidate's score once; then the best one not yet tried, one at a time, in
+        // (score, index) order: the first is usually visible, so there is no sort.
+        scratch.clear();
+        scratch.extend(
+            self.nodes
+                .iter()
+                .zip(&route.to_goal_m)
+                .enumerate()
+                .filter(|(_, (_, rest))| rest.is_finite())
+                .map(|(i, (&node, &rest))| ((node - p).norm() + rest, i)),
+        );
+        let after = |a: &(f64, usize), b: &(f64, usize)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
+        while let Some((k, &(_, best))) = scratch.iter().enumerate().min_by(|a, b| after(a.1, b.1))
         {
-            if obstacles.visible(p, self.nodes[next.1], self.radius_m) {
-                return self.nodes[next.1];
+            if obstacles.visible(p, self.nodes[best], self.radius_m) {
+                return self.nodes[best];
             }
-            tried = Some(next);
+            scratch.swap_remove(k);
         }
         goal
     }
@@ -172,7 +181,7 @@ mod tests {
         assert_eq!(map.waypoints().len(), 4, "{:?}", map.waypoints());
         let (p, goal) = (Vec2::new(-3.0, 0.0), Vec2::new(3.0, 0.0));
         let route = map.route_to(goal, &obstacles);
-        let head = map.heading(p, goal, &route, &obstacles);
+        let head = map.heading((p, goal), &route, &obstacles, &mut Vec::new());
         assert!(head.x < 0.0 && head.y.abs() > 2.0, "{head:?}");
         // From the waypoint by the near end, past the far-side waypoint of the same end, to the goal.
         let i = map.waypoints().iter().position(|w| *w == head).unwrap();
@@ -192,7 +201,12 @@ mod tests {
         let goal = Vec2::new(-3.0, 3.0);
         let route = map.route_to(goal, &obstacles);
         assert_eq!(
-            map.heading(Vec2::new(-3.0, -3.0), goal, &route, &obstacles),
+            map.heading(
+                (Vec2::new(-3.0, -3.0), goal),
+                &route,
+                &obstacles,
+                &mut Vec::new()
+            ),
             goal
         );
         let open = Roadmap::new(

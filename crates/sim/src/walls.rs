@@ -247,10 +247,17 @@ impl Polygon {
 
     /// The distance from `p` to the polygon's boundary.
     pub fn boundary_distance_m(&self, p: Vec2) -> f64 {
-        let n = self.vertices.len();
-        (0..n)
-            .map(|i| segment_distance(p, self.vertices[i], self.vertices[(i + 1) % n]))
+        (0..self.vertices.len())
+            .map(|i| self.edge_distance_m(i, p))
             .fold(f64::INFINITY, f64::min)
+    }
+
+    /// The distance from `p` to edge `i` (from vertex `i` to the next). The boundary distance
+    /// is the least of these, so a minimum over any set of edges that holds the nearest one is
+    /// the boundary distance bit for bit.
+    pub fn edge_distance_m(&self, i: usize, p: Vec2) -> f64 {
+        let n = self.vertices.len();
+        segment_distance(p, self.vertices[i], self.vertices[(i + 1) % n])
     }
 }
 

@@ -114,6 +114,8 @@ pub struct World {
     /// The pedestrians' way around the obstacles, and each one's route to its goal.
     roadmap: Roadmap,
     routes: Vec<Route>,
+    /// Reused by every pedestrian's [`Roadmap::heading`].
+    heading_scratch: Vec<(f64, usize)>,
 }
 
 impl World {
@@ -146,6 +148,7 @@ impl World {
             orca_obstacles,
             roadmap,
             routes: Vec::new(),
+            heading_scratch: Vec::new(),
         };
         world.reset(0)?;
         Ok(world)
@@ -257,9 +260,10 @@ impl World {
 
         self.orca_agents.clear();
         let (roadmap, obstacles) = (&self.roadmap, &self.orca_obstacles);
+        let scratch = &mut self.heading_scratch;
         self.orca_agents
             .extend(self.peds.iter().zip(&self.routes).map(|(p, route)| {
-                let target = roadmap.heading(p.position, p.goal, route, obstacles);
+                let target = roadmap.heading((p.position, p.goal), route, obstacles, scratch);
                 let to_target = target - p.position;
                 let d = to_target.norm();
                 // Full speed toward a waypoint; slowing into the goal itself, as always.

@@ -30,6 +30,20 @@ struct Node {
     right: Option<usize>,
 }
 
+/// A node as the queries read it: its edge's end points and length, copied out of the edges
+/// once the partition is built (the same `f32` values RVO2 computes at each visit).
+#[derive(Clone, Copy, Debug)]
+struct Split {
+    o1: V,
+    o2: V,
+    /// `absSq(o2 − o1)` and its reciprocal.
+    length_sq: f32,
+    inv_length_sq: f32,
+    edge: usize,
+    left: Option<usize>,
+    right: Option<usize>,
+}
+
 /// Static obstacles, processed as RVO2's `processObstacles` leaves them. RVO2's convention
 /// holds: a polygon's vertices go counterclockwise (agents stay outside); a clockwise ring
 /// keeps agents inside it (a room's walls); two vertices make a two-sided segment.
@@ -37,6 +51,8 @@ struct Node {
 pub struct Obstacles {
     edges: Vec<Edge>,
     nodes: Vec<Node>,
+    /// `nodes` with their edges' points (the same indices).
+    splits: Vec<Split>,
     root: Option<usize>,
     /// Edges as given, before the partition split any (for drawing and contact).
     polygons: Vec<Vec<Vec2>>,
@@ -87,6 +103,23 @@ impl Obstacles {
         }
         let all: Vec<usize> = (0..obstacles.edges.len()).collect();
         obstacles.root = obstacles.build(&all);
+        obstacles.splits = obstacles
+            .nodes
+            .iter()
+            .map(|n| {
+                let (o1, o2) = (obstacles.point(n.edge), obstacles.next_point(n.edge));
+                let length_sq = abs_sq(o2 - o1);
+                Split {
+                    o1,
+                    o2,
+                    length_sq,
+                    inv_length_sq: 1.0 / length_sq,
+                    edge: n.edge,
+                    left: n.left,
+                    right: n.right,
+                }
+            })
+            .collect();
         Ok(obstacles)
     }
 
@@ -220,12 +253,12 @@ impl Obstacles {
     }
 
     fn visible_below(&self, q1: V, q2: V, radius: f32, node: Option<usize>) -> bool {
-        let Some(node) = node.map(|n| self.nodes[n]) else {
+        let Some(node) = node.map(|n| &self.splits[n]) else {
             return true;
         };
-        let (o1, o2) = (self.point(node.edge), self.next_point(node.edge));
+        let (o1, o2) = (node.o1, node.o2);
         let (q1_left, q2_left) = (left_of(o1, o2, q1), left_of(o1, o2, q2));
-        let inv_length = 1.0 / abs_sq(o2 - o1);
+        let inv_length = node.inv_length_sq;
         let r_sq = radius * radius;
         let clear_of_line =
             q1_left * q1_left * inv_length >= r_sq && q2_left * q2_left * inv_length >= r_sq;
@@ -259,10 +292,10 @@ impl Obstacles {
     }
 
     fn query(&self, p: V, range_sq: f32, node: Option<usize>, out: &mut Vec<(f32, usize)>) {
-        let Some(node) = node.map(|n| self.nodes[n]) else {
+        let Some(node) = node.map(|n| &self.splits[n]) else {
             return;
         };
-        let (o1, o2) = (self.point(node.edge), self.next_point(node.edge));
+        let (o1, o2) = (node.o1, node.o2);
         let agent_left = left_of(o1, o2, p);
         let (near, far) = if agent_left >= 0.0 {
             (node.left, node.right)
@@ -270,19 +303,18 @@ impl Obstacles {
             (node.right, node.left)
         };
         self.query(p, range_sq, near, out);
-        let dist_sq_line = agent_left * agent_left / abs_sq(o2 - o1);
+        let dist_sq_line = agent_left * agent_left / node.length_sq;
         if dist_sq_line < range_sq {
             if agent_left < 0.0 {
                 // The agent is on the edge's right (outer) side: it sees the edge.
-                self.insert(p, node.edge, range_sq, out);
+                self.insert(p, (node.edge, o1, o2), range_sq, out);
             }
             self.query(p, range_sq, far, out);
         }
     }
 
     /// RVO2's `insertObstacleNeighbor`: distance to the segment, then insertion in order.
-    fn insert(&self, p: V, e: usize, range_sq: f32, out: &mut Vec<(f32, usize)>) {
-        let (a, b) = (self.point(e), self.next_point(e));
+    fn insert(&self, p: V, (e, a, b): (usize, V, V), range_sq: f32, out: &mut Vec<(f32, usize)>) {
         let r = dot(p - a, b - a) / abs_sq(b - a);
         let dist_sq = if r < 0.0 {
             abs_sq(p - a)
