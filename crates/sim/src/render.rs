@@ -14,6 +14,9 @@ use super::config::{ObservationConfig, ScenarioConfig};
 use super::geom::{Arena, Vec2};
 use super::walls::{Polygon, Walls};
 
+mod spans;
+use spans::{Run, capsule_span, columns, edge_bit, merge};
+
 /// Bumped whenever the same scene would render to different pixels; models record it.
 /// Version 2 draws obstacles; an open arena renders as version 1 did (see [`renders_like`]).
 pub const RENDERER_VERSION: u32 = 2;
@@ -92,9 +95,10 @@ pub struct Scene<'a> {
     pub peds: &'a [Disc],
 }
 
-/// The side of the smallest pixel blocks an obstacle's coverage is decided for at once; near
-/// its boundary, their pixels are computed one by one.
-const TILE_PX: usize = 4;
+/// How near an obstacle's boundary (pixels) a pixel's coverage can be other than saturated:
+/// `clamp(d·px + ½, 0, 1)` is 0 or 1 from half a pixel on. The margin guards the spans'
+/// rounding, and only ever adds pixels that are then computed exactly.
+const NEAR_PX: f64 = 0.5 + 1e-6;
 
 /// Draws scenes for one observation config and arena; holds the background cache.
 #[derive(Debug, Clone)]
@@ -202,9 +206,10 @@ impl Renderer {
         // Coverage is full from half a pixel in; capping at a whole pixel keeps it exactly 1
         // there despite rounding, so pixels farther than that from a polygon's box skip it.
         let cap_m = 1.0 / px_per_m;
+        let mut runs = Vec::new();
         for poly in self.walls.polygons() {
             let block = self.pixel_box(&key, poly.vertices(), cap_m);
-            self.cover_block(&key, poly, block, &mut cover);
+            self.cover_polygon(&key, poly, block, &mut cover, &mut runs);
         }
         let i = self.cfg.intensities;
         for v in &mut cover {
@@ -214,107 +219,87 @@ impl Renderer {
         self.background_key = Some(key);
     }
 
-    /// Lowers the coverage of the pixels of one block (rows, columns) to `poly`'s. A block
-    /// whose middle is more than its half diagonal plus a pixel from the polygon's boundary
-    /// lies wholly on one side of it, every pixel's coverage saturated: 0 inside (as the
-    /// per-pixel ramp gives at a clearance below −½ px), unchanged outside (1 there). Other
-    /// blocks are split in four down to tiles, and the tiles the boundary passes near are
-    /// computed pixel by pixel: the work follows the boundary's length, not the area.
-    fn cover_block(
+    /// Lowers the coverage of the pixels of `block` (rows, columns) to `poly`'s, row by row.
+    /// Only pixels within [`NEAR_PX`] of the boundary have a coverage between the saturated
+    /// ones (0 inside, 1 outside), and on one row they form a few runs of columns ([`spans`]).
+    /// The runs are computed pixel by pixel, each pixel's distance taken from the edges of its
+    /// run alone: its nearest edge is among them wherever that distance is under `NEAR_PX`, so
+    /// the minimum is the boundary distance bit for bit where it matters. Between runs the
+    /// boundary comes no nearer and never crosses the row (a crossing makes a run at least a
+    /// pixel wide, so it holds a pixel centre), so one pixel decides a whole gap inside (0) or
+    /// outside (unchanged): the work follows the boundary's length, not the area.
+    fn cover_polygon(
         &self,
         frame: &Frame,
         poly: &Polygon,
         (rows, cols): (std::ops::Range<usize>, std::ops::Range<usize>),
         cover: &mut [f32],
+        runs: &mut Vec<Run>,
     ) {
         let w = self.cfg.width_px;
-        let (n_rows, n_cols) = (rows.len() as f64, cols.len() as f64);
-        let middle = self.pixel_point(
-            frame,
-            rows.start as f64 + 0.5 * (n_rows - 1.0),
-            cols.start as f64 + 0.5 * (n_cols - 1.0),
-        );
-        // Every pixel centre of the block lies within this of its middle (the margin covers
-        // rounding).
-        let half_diagonal_m = 0.5 * (n_rows * n_rows + n_cols * n_cols).sqrt() / self.px_per_m;
-        let cap_m = 1.0 / self.px_per_m;
-        let reach_m = half_diagonal_m + cap_m + 1e-9;
-        if poly.boundary_distance_m(middle) > reach_m {
-            if poly.contains(middle) {
-                for row in rows {
-                    cover[row * w + cols.start..row * w + cols.end].fill(0.0);
+        let corners: Vec<(f64, f64)> = poly
+            .vertices()
+            .iter()
+            .map(|&v| self.to_pixel(frame.to_frame(v)))
+            .collect();
+        let n = corners.len();
+        for row in rows {
+            let y = row as f64 + 0.5;
+            runs.clear();
+            runs.extend((0..n).filter_map(|e| {
+                let span = capsule_span(corners[e], corners[(e + 1) % n], y, NEAR_PX)?;
+                let (first, last) = columns(span, &cols)?;
+                Some(Run {
+                    first,
+                    last,
+                    edges: edge_bit(e),
+                })
+            }));
+            merge(runs);
+            let mut col = cols.start;
+            for run in runs.iter().copied().chain(std::iter::once(Run {
+                first: cols.end,
+                last: cols.end,
+                edges: 0,
+            })) {
+                if col < run.first && poly.contains(self.pixel_centre(frame, row, col)) {
+                    cover[row * w + col..row * w + run.first].fill(0.0);
                 }
-            }
-            return;
-        }
-        if rows.len() > TILE_PX || cols.len() > TILE_PX {
-            let (mid_row, mid_col) = (
-                rows.start + rows.len().div_ceil(2),
-                cols.start + cols.len().div_ceil(2),
-            );
-            for r in [rows.start..mid_row, mid_row..rows.end] {
-                for c in [cols.start..mid_col, mid_col..cols.end] {
-                    if !r.is_empty() && !c.is_empty() {
-                        self.cover_block(frame, poly, (r.clone(), c), cover);
-                    }
+                if run.first < cols.end {
+                    self.cover_run(frame, poly, (row, run), cover);
                 }
+                col = run.last + 1;
             }
-            return;
         }
-        self.cover_tile(frame, poly, (rows, cols), (middle, reach_m), cover);
     }
 
-    /// One tile near `poly`'s boundary, pixel by pixel. A pixel less than a pixel from the
-    /// boundary has its nearest edge within `reach_m` of the tile's middle, so the minimum over
-    /// those edges alone is its boundary distance, bit for bit; a pixel whose minimum over
-    /// them is a pixel or more is a pixel or more from every edge, where the coverage is
-    /// saturated whatever the exact distance.
-    fn cover_tile(
+    /// The pixels of one run near `poly`'s boundary, each from the run's edges.
+    fn cover_run(
         &self,
         frame: &Frame,
         poly: &Polygon,
-        (rows, cols): (std::ops::Range<usize>, std::ops::Range<usize>),
-        (middle, reach_m): (Vec2, f64),
+        (row, run): (usize, Run),
         cover: &mut [f32],
     ) {
-        const MAX_NEAR: usize = 16;
-        let edges = poly.vertices().len();
-        let mut near = [0usize; MAX_NEAR];
-        let mut count = 0;
-        for e in 0..edges {
-            if poly.edge_distance_m(e, middle) <= reach_m {
-                if count == MAX_NEAR {
-                    count = usize::MAX;
-                    break;
-                }
-                near[count] = e;
-                count += 1;
-            }
-        }
         let w = self.cfg.width_px;
         let cap_m = 1.0 / self.px_per_m;
-        for row in rows {
-            for col in cols.clone() {
-                let world = self.pixel_centre(frame, row, col);
-                let distance_m = if count == usize::MAX {
-                    poly.boundary_distance_m(world)
-                } else {
-                    near[..count]
-                        .iter()
-                        .map(|&e| poly.edge_distance_m(e, world))
-                        .fold(f64::INFINITY, f64::min)
-                };
-                let clearance_m = if poly.contains(world) {
-                    -distance_m
-                } else if distance_m >= cap_m {
-                    continue; // Coverage 1: nothing to lower.
-                } else {
-                    distance_m
-                };
-                let c = (clearance_m.min(cap_m) * self.px_per_m + 0.5).clamp(0.0, 1.0) as f32;
-                let k = row * w + col;
-                cover[k] = cover[k].min(c);
-            }
+        let edges = poly.vertices().len();
+        for col in run.first..=run.last {
+            let world = self.pixel_centre(frame, row, col);
+            let distance_m = (0..edges)
+                .filter(|&e| run.edges & edge_bit(e) != 0)
+                .map(|e| poly.edge_distance_m(e, world))
+                .fold(f64::INFINITY, f64::min);
+            let clearance_m = if poly.contains(world) {
+                -distance_m
+            } else if distance_m >= cap_m {
+                continue; // Coverage 1: nothing to lower.
+            } else {
+                distance_m
+            };
+            let c = (clearance_m.min(cap_m) * self.px_per_m + 0.5).clamp(0.0, 1.0) as f32;
+            let k = row * w + col;
+            cover[k] = cover[k].min(c);
         }
     }
 
@@ -474,6 +459,18 @@ mod tests {
             open.clone(),
             ScenarioConfig {
                 obstacles: ObstacleSpec(vec![vec![[0.5, 0.5], [2.0, 0.7], [1.0, 2.5]]]),
+                ..open.clone()
+            },
+            // More edges than a run's mask has bits: the runs fall back to every edge.
+            ScenarioConfig {
+                obstacles: ObstacleSpec(vec![
+                    (0..100)
+                        .map(|k| {
+                            let a = k as f64 * std::f64::consts::TAU / 100.0;
+                            [2.0 + 1.5 * a.cos(), 1.0 + 0.8 * a.sin()]
+                        })
+                        .collect(),
+                ]),
                 ..open.clone()
             },
             pillars,
