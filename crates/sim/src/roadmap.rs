@@ -7,6 +7,9 @@
 //! Visibility is RVO2's `queryVisibility` ([`Obstacles::visible`]). With no obstacles there are
 //! no waypoints and every goal is visible: the open arena walks straight to its goals, as before.
 
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
+
 use super::geom::{Arena, Vec2, det};
 use super::orca::Obstacles;
 use super::walls::{StaticGeometry, Walls};
@@ -21,6 +24,24 @@ pub struct Roadmap {
     /// `links[i·n + j]`: the length from waypoint i to j where they see each other, else ∞.
     links: Vec<f64>,
     radius_m: f64,
+}
+
+/// A waypoint's length of path so far, ordered by length (`total_cmp`), then index.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Settle(f64, usize);
+
+impl Eq for Settle {}
+
+impl PartialOrd for Settle {
+    fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(other))
+    }
+}
+
+impl Ord for Settle {
+    fn cmp(&self, other: &Self) -> std::cmp::Ordering {
+        self.0.total_cmp(&other.0).then(self.1.cmp(&other.1))
+    }
 }
 
 /// Each waypoint's length of path to one goal (∞ where the goal cannot be reached).
@@ -100,16 +121,25 @@ impl Roadmap {
                 }
             })
             .collect();
+        // Waypoints settle nearest first, ties to the lower index; an entry whose length is no
+        // longer the waypoint's is stale (lengths only fall) and skipped.
+        let mut queue: BinaryHeap<Reverse<Settle>> = to_goal_m
+            .iter()
+            .enumerate()
+            .filter(|(_, d)| d.is_finite())
+            .map(|(i, &d)| Reverse(Settle(d, i)))
+            .collect();
         let mut done = vec![false; n];
-        while let Some(i) = (0..n)
-            .filter(|&i| !done[i] && to_goal_m[i].is_finite())
-            .min_by(|&a, &b| to_goal_m[a].total_cmp(&to_goal_m[b]))
-        {
+        while let Some(Reverse(Settle(d, i))) = queue.pop() {
+            if done[i] || d != to_goal_m[i] {
+                continue;
+            }
             done[i] = true;
             for j in 0..n {
                 let via = to_goal_m[i] + self.links[i * n + j];
                 if via < to_goal_m[j] {
                     to_goal_m[j] = via;
+                    queue.push(Reverse(Settle(via, j)));
                 }
             }
         }

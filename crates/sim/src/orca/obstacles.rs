@@ -42,6 +42,31 @@ struct Split {
     edge: usize,
     left: Option<usize>,
     right: Option<usize>,
+    /// The bounding box of every edge at or below this node (m).
+    lo: [f64; 2],
+    hi: [f64; 2],
+}
+
+/// How much farther than the radius from a query's line a subtree's box must lie for the
+/// visibility query to skip it: far more than the rounding of RVO2's `f32` distances (m).
+const VISIBILITY_MARGIN_M: f64 = 1e-3;
+
+/// A visibility query's line in `f64`: a point on it, its direction scaled to unit length,
+/// and the radius plus margin; `None` for a query too short to have a direction.
+struct Probe {
+    line: Option<([f64; 2], [f64; 2], f64)>,
+}
+
+impl Probe {
+    fn new(q1: V, q2: V, radius: f32) -> Self {
+        let a = [f64::from(q1.x), f64::from(q1.y)];
+        let d = [f64::from(q2.x) - a[0], f64::from(q2.y) - a[1]];
+        let len = (d[0] * d[0] + d[1] * d[1]).sqrt();
+        let reach = f64::from(radius) + VISIBILITY_MARGIN_M;
+        Self {
+            line: (len >= 1e-6).then(|| (a, [d[0] / len, d[1] / len], reach)),
+        }
+    }
 }
 
 /// Static obstacles, processed as RVO2's `processObstacles` leaves them. RVO2's convention
@@ -117,9 +142,14 @@ impl Obstacles {
                     edge: n.edge,
                     left: n.left,
                     right: n.right,
+                    lo: [f64::INFINITY; 2],
+                    hi: [f64::NEG_INFINITY; 2],
                 }
             })
             .collect();
+        if let Some(root) = obstacles.root {
+            obstacles.bound(root);
+        }
         Ok(obstacles)
     }
 
@@ -131,6 +161,46 @@ impl Obstacles {
     /// The polygons as given.
     pub fn polygons(&self) -> &[Vec<Vec2>] {
         &self.polygons
+    }
+
+    /// Sets the bounding box of `node`'s subtree (its edge's end points and its children's
+    /// boxes) and returns it.
+    fn bound(&mut self, node: usize) -> ([f64; 2], [f64; 2]) {
+        let split = self.splits[node];
+        let (mut lo, mut hi) = (split.lo, split.hi);
+        let mut join = |(l, h): ([f64; 2], [f64; 2])| {
+            for k in 0..2 {
+                lo[k] = lo[k].min(l[k]);
+                hi[k] = hi[k].max(h[k]);
+            }
+        };
+        for p in [split.o1, split.o2] {
+            let p = [f64::from(p.x), f64::from(p.y)];
+            join((p, p));
+        }
+        for child in [split.left, split.right].into_iter().flatten() {
+            join(self.bound(child));
+        }
+        (self.splits[node].lo, self.splits[node].hi) = (lo, hi);
+        (lo, hi)
+    }
+
+    /// Whether every edge below `node` lies on one side of the probe's line, farther than its
+    /// reach from it. RVO2's visibility recursion can only answer "hidden" at an edge whose end
+    /// points straddle that line or come within the radius of it, so such a subtree answers
+    /// "visible" whatever its structure, and is not walked.
+    fn clear_of_line(split: &Split, probe: &Probe) -> bool {
+        let Some((a, d, reach)) = probe.line else {
+            return false;
+        };
+        let side = |x: f64, y: f64| d[0] * (y - a[1]) - d[1] * (x - a[0]);
+        let corners = [
+            side(split.lo[0], split.lo[1]),
+            side(split.lo[0], split.hi[1]),
+            side(split.hi[0], split.lo[1]),
+            side(split.hi[0], split.hi[1]),
+        ];
+        corners.iter().all(|&c| c > reach) || corners.iter().all(|&c| c < -reach)
     }
 
     /// RVO2's `addObstacle`.
@@ -249,13 +319,17 @@ impl Obstacles {
     /// `from` to `to` in a straight line without touching an obstacle (always, with none).
     pub fn visible(&self, from: Vec2, to: Vec2, radius_m: f64) -> bool {
         let narrow = |p: Vec2| V::new(p.x as f32, p.y as f32);
-        self.visible_below(narrow(from), narrow(to), radius_m as f32, self.root)
+        let (q1, q2, radius) = (narrow(from), narrow(to), radius_m as f32);
+        self.visible_below(q1, q2, radius, &Probe::new(q1, q2, radius), self.root)
     }
 
-    fn visible_below(&self, q1: V, q2: V, radius: f32, node: Option<usize>) -> bool {
+    fn visible_below(&self, q1: V, q2: V, radius: f32, probe: &Probe, node: Option<usize>) -> bool {
         let Some(node) = node.map(|n| &self.splits[n]) else {
             return true;
         };
+        if Self::clear_of_line(node, probe) {
+            return true;
+        }
         let (o1, o2) = (node.o1, node.o2);
         let (q1_left, q2_left) = (left_of(o1, o2, q1), left_of(o1, o2, q2));
         let inv_length = node.inv_length_sq;
@@ -263,25 +337,25 @@ impl Obstacles {
         let clear_of_line =
             q1_left * q1_left * inv_length >= r_sq && q2_left * q2_left * inv_length >= r_sq;
         if q1_left >= 0.0 && q2_left >= 0.0 {
-            return self.visible_below(q1, q2, radius, node.left)
-                && (clear_of_line || self.visible_below(q1, q2, radius, node.right));
+            return self.visible_below(q1, q2, radius, probe, node.left)
+                && (clear_of_line || self.visible_below(q1, q2, radius, probe, node.right));
         }
         if q1_left <= 0.0 && q2_left <= 0.0 {
-            return self.visible_below(q1, q2, radius, node.right)
-                && (clear_of_line || self.visible_below(q1, q2, radius, node.left));
+            return self.visible_below(q1, q2, radius, probe, node.right)
+                && (clear_of_line || self.visible_below(q1, q2, radius, probe, node.left));
         }
         if q1_left >= 0.0 && q2_left <= 0.0 {
             // Seen from the left to the right through the line: both sides must be clear.
-            return self.visible_below(q1, q2, radius, node.left)
-                && self.visible_below(q1, q2, radius, node.right);
+            return self.visible_below(q1, q2, radius, probe, node.left)
+                && self.visible_below(q1, q2, radius, probe, node.right);
         }
         let (p1_left, p2_left) = (left_of(q1, q2, o1), left_of(q1, q2, o2));
         let inv_length_q = 1.0 / abs_sq(q2 - q1);
         p1_left * p2_left >= 0.0
             && p1_left * p1_left * inv_length_q > r_sq
             && p2_left * p2_left * inv_length_q > r_sq
-            && self.visible_below(q1, q2, radius, node.left)
-            && self.visible_below(q1, q2, radius, node.right)
+            && self.visible_below(q1, q2, radius, probe, node.left)
+            && self.visible_below(q1, q2, radius, probe, node.right)
     }
 
     /// RVO2's `computeObstacleNeighbors`: the edges within `range_sq` of `p` that face it,
