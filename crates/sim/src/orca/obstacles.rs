@@ -75,8 +75,9 @@ impl Probe {
 #[derive(Clone, Debug, Default)]
 pub struct Obstacles {
     edges: Vec<Edge>,
+    /// The partition while [`Obstacles::build`] makes it; emptied into `splits` once built.
     nodes: Vec<Node>,
-    /// `nodes` with their edges' points (the same indices).
+    /// The partition's nodes with their edges' points (the same indices).
     splits: Vec<Split>,
     root: Option<usize>,
     /// Edges as given, before the partition split any (for drawing and contact).
@@ -128,8 +129,8 @@ impl Obstacles {
         }
         let all: Vec<usize> = (0..obstacles.edges.len()).collect();
         obstacles.root = obstacles.build(&all);
-        obstacles.splits = obstacles
-            .nodes
+        let nodes = std::mem::take(&mut obstacles.nodes);
+        obstacles.splits = nodes
             .iter()
             .map(|n| {
                 let (o1, o2) = (obstacles.point(n.edge), obstacles.next_point(n.edge));
