@@ -26,9 +26,10 @@ pub struct Roadmap {
     radius_m: f64,
 }
 
-/// A waypoint's length of path so far, ordered by length (`total_cmp`), then index.
+/// A waypoint's length of path (or score), ordered by length (`total_cmp`), then index: the
+/// order in which routes settle waypoints and headings try them.
 #[derive(Clone, Copy, Debug, PartialEq)]
-struct Settle(f64, usize);
+pub struct Settle(f64, usize);
 
 impl Eq for Settle {}
 
@@ -155,7 +156,7 @@ impl Roadmap {
         (p, goal): (Vec2, Vec2),
         route: &Route,
         obstacles: &Obstacles,
-        scratch: &mut Vec<(f64, usize)>,
+        scratch: &mut Vec<Settle>,
     ) -> Vec2 {
         if self.nodes.is_empty() || obstacles.visible(p, goal, self.radius_m) {
             return goal;
@@ -169,11 +170,9 @@ impl Roadmap {
                 .zip(&route.to_goal_m)
                 .enumerate()
                 .filter(|(_, (_, rest))| rest.is_finite())
-                .map(|(i, (&node, &rest))| ((node - p).norm() + rest, i)),
+                .map(|(i, (&node, &rest))| Settle((node - p).norm() + rest, i)),
         );
-        let after = |a: &(f64, usize), b: &(f64, usize)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
-        while let Some((k, &(_, best))) = scratch.iter().enumerate().min_by(|a, b| after(a.1, b.1))
-        {
+        while let Some((k, &Settle(_, best))) = scratch.iter().enumerate().min_by_key(|c| c.1) {
             if obstacles.visible(p, self.nodes[best], self.radius_m) {
                 return self.nodes[best];
             }

@@ -13,7 +13,7 @@ use super::config::{FrameMode, ScenarioConfig};
 use super::geom::{Arena, Vec2, first_contact_s};
 use super::orca::{Obstacles, Orca, OrcaAgent};
 use super::render::{Disc, Frame, Scene};
-use super::roadmap::{Roadmap, Route};
+use super::roadmap::{Roadmap, Route, Settle};
 use super::walls::{StaticGeometry, Walls};
 
 /// Spawn attempts per pedestrian before the scenario is declared too crowded.
@@ -115,7 +115,7 @@ pub struct World {
     roadmap: Roadmap,
     routes: Vec<Route>,
     /// Reused by every pedestrian's [`Roadmap::heading`].
-    heading_scratch: Vec<(f64, usize)>,
+    heading_scratch: Vec<Settle>,
 }
 
 impl World {
