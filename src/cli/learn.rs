@@ -14,7 +14,7 @@ use cptrl_learn::experiment::{self, ReproduceConfig};
 use cptrl_learn::fsio;
 use cptrl_learn::train::checkpoint;
 use cptrl_learn::train::ppo::{self, PpoConfig, Preset};
-use cptrl_learn::train::spsa::{AdamConfig, SpsaConfig};
+use cptrl_learn::train::spsa::{AdamConfig, HeadInit, SpsaConfig};
 use cptrl_learn::train::stage2::{self, Stage2Config};
 use cptrl_policy::build::{self, CnnSpec, CnnWeights, HeadStyle};
 use cptrl_policy::contract::standard_metadata;
@@ -107,6 +107,10 @@ pub(super) struct Stage2Args {
     peds: PedCount,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Where the head starts: fan_in (re-initialised, the paper), param_count (the paper's bound
+    /// read literally) or stage1 (a warm start from the policy's own head).
+    #[arg(long, default_value = "fan_in")]
+    init: HeadInit,
     /// sample (the stochastic policy, as optimised) or greedy.
     #[arg(long, default_value = "sample")]
     mode: ActionMode,
@@ -365,6 +369,7 @@ pub(super) fn stage2(a: Stage2Args) -> Result<()> {
         },
         peds: a.peds,
         seed: a.seed,
+        init: a.init,
         mode: a.mode,
         checkpoint_every: a.checkpoint_every,
         ..Stage2Config::default()

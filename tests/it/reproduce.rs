@@ -159,3 +159,109 @@ fn a_tiny_reproduction_produces_consistent_tables_figures_and_json() {
     assert!(training(&r.wall_s).iter().all(|(_, s)| *s > 0.0));
     assert_eq!(training(&again.wall_s), training(&r.wall_s));
 }
+
+/// Stage 2 over two seeds and two starting points from a given Stage 1 model: one model per
+/// objective, init and seed; the across-seed rows are the per-seed table rows summarised, and
+/// each contrast's per-seed mean is the difference of the two models' table means.
+#[test]
+fn several_stage2_seeds_and_a_warm_start_give_spreads_and_contrasts_per_seed() {
+    use cptrl::policy::build::HeadStyle;
+    use cptrl::risk::Objective;
+    use cptrl::train::spsa::HeadInit;
+
+    use crate::fixtures::{Naming, tiny_model};
+
+    let out = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("reproduce-seeds-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    std::fs::create_dir_all(&out).unwrap();
+    let given = out.join("given.onnx");
+    std::fs::write(&given, tiny_model(3, Naming::Cptrl, HeadStyle::Gemm)).unwrap();
+    let cfg = ReproduceConfig {
+        stage2: Stage2Config {
+            updates: 1,
+            spsa: SpsaConfig {
+                perturbations: 1,
+                episodes: 3,
+                ..SpsaConfig::default()
+            },
+            max_envs: 16,
+            ..Stage2Config::default()
+        },
+        objectives: vec![Objective::MEAN, Objective::paper_cpt()],
+        seeds: vec![4, 9],
+        inits: vec![HeadInit::FanIn, HeadInit::Stage1],
+        test_episodes: 10,
+        conditions: vec![PedCount::Fixed(3)],
+        ..ReproduceConfig::default()
+    };
+    let r = reproduce(&cfg, &out, Some(&given), &AtomicBool::new(false), |_| {}).unwrap();
+    let labels: Vec<&str> = r.rows.iter().map(|x| x.model.as_str()).collect();
+    assert_eq!(
+        labels,
+        [
+            "Stage1",
+            "AVG-s4",
+            "AVG-s9",
+            "CPT-s4",
+            "CPT-s9",
+            "AVG-warm-s4",
+            "AVG-warm-s9",
+            "CPT-warm-s4",
+            "CPT-warm-s9"
+        ]
+    );
+    assert!(out.join("stage2-CPT-warm-s9.onnx").exists());
+    let mean_of = |m: &str| {
+        r.rows
+            .iter()
+            .find(|x| x.model == m)
+            .unwrap()
+            .summary
+            .rewards
+            .mean
+            .mean
+    };
+    assert_eq!(r.across_seeds.len(), 4);
+    for arm in &r.across_seeds {
+        assert_eq!(arm.seeds, [4, 9]);
+        let values: Vec<f64> = arm
+            .seeds
+            .iter()
+            .map(|s| mean_of(&format!("{}-s{s}", arm.arm)))
+            .collect();
+        assert_eq!(arm.mean.values, values);
+        assert!((arm.mean.mean - (values[0] + values[1]) / 2.0).abs() < 1e-12);
+        assert!(arm.mean.ci.is_some());
+    }
+    // CPT − AVG per init, and each warm arm − Stage 1.
+    let names: Vec<(String, String)> = r
+        .contrasts
+        .iter()
+        .map(|c| (c.a.clone(), c.b.clone()))
+        .collect();
+    let pair = |a: &str, b: &str| (a.to_string(), b.to_string());
+    assert_eq!(
+        names,
+        [
+            pair("CPT", "AVG"),
+            pair("CPT-warm", "AVG-warm"),
+            pair("AVG-warm", "Stage1"),
+            pair("CPT-warm", "Stage1")
+        ]
+    );
+    for c in &r.contrasts {
+        for (seed, d) in c.seeds.iter().zip(&c.per_seed) {
+            let b = if c.b == "Stage1" {
+                mean_of("Stage1")
+            } else {
+                mean_of(&format!("{}-s{seed}", c.b))
+            };
+            let want = mean_of(&format!("{}-s{seed}", c.a)) - b;
+            assert!((d.mean.mean - want).abs() < 1e-12, "{} − {}", c.a, c.b);
+        }
+    }
+    let tables = std::fs::read_to_string(out.join("tables.md")).unwrap();
+    assert!(tables.contains("| CPT-warm − Stage1 | 2 |"), "{tables}");
+    assert!(tables.contains("| AVG-warm | 2 |"), "{tables}");
+}

@@ -648,3 +648,116 @@ fn a_reproduce_job_stores_its_models_and_evaluations_for_comparison() {
         .json();
     assert_eq!(cmp["same_seeds"], true);
 }
+
+/// A sweep queues one Stage 2 job per grid point (and an evaluation of its Stage 1) on the same
+/// seeds; its frontier's statistics are those of the stored episodes, and the marked points are
+/// exactly the ones no other point beats on both criteria (checked by brute force here).
+#[test]
+fn a_sweep_queues_a_stage2_per_point_and_its_frontier_marks_the_non_dominated() {
+    let app = App::start(&scratch("svc-sweep"));
+    let spec = json!({
+        "kind": "sweep",
+        "stage1": tiny_id(),
+        "grid": { "lambda": [1, 4], "cvar_alpha": [0.25] },
+        "stage2": { "updates": 1, "spsa": { "perturbations": 1, "episodes": 2 }, "max_envs": 8 },
+        "evaluation": eval_cfg(8)
+    });
+    let id = submit(&app, spec);
+    let job = app.wait_job(id, Duration::from_secs(120));
+    assert_eq!(job["status"], "succeeded", "{job}");
+    let children = job["result"]["children"].as_array().unwrap().clone();
+    let labels: Vec<&str> = children
+        .iter()
+        .map(|c| c["label"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        labels,
+        ["CPT λ=1 p_ref=0.5 tk", "CPT λ=4 p_ref=0.5 tk", "CVaR_0.25"]
+    );
+    let mut jobs = vec![job["result"]["stage1_job"].as_i64().unwrap()];
+    jobs.extend(children.iter().map(|c| c["job"].as_i64().unwrap()));
+    for &child in &jobs {
+        let j = app.wait_job(child, Duration::from_secs(300));
+        assert_eq!(j["status"], "succeeded", "{j}");
+    }
+    let second = app.get(&format!("/v1/jobs/{}", jobs[2])).json();
+    let policy = app
+        .get(&format!(
+            "/v1/policies/{}",
+            second["result"]["policy"].as_str().unwrap()
+        ))
+        .json();
+    assert!(
+        policy["name"]
+            .as_str()
+            .unwrap()
+            .ends_with("CPT λ=4 p_ref=0.5 tk"),
+        "{policy}"
+    );
+    assert_eq!(
+        second["params"]["stage2"]["objective"]["params"]["utility"]["lambda"],
+        4.0
+    );
+
+    let f = app.get(&format!("/v1/jobs/{id}/frontier")).json();
+    assert_eq!(f["same_seeds"], true, "{f}");
+    assert_eq!(f["pending"].as_array().unwrap().len(), 0);
+    assert_eq!(f["progress"], 1.0);
+    let points = f["points"].as_array().unwrap();
+    assert_eq!(points.len(), 4);
+    assert_eq!(points[0]["label"], "Stage 1");
+    for p in points {
+        let rewards: Vec<f64> = stored_outcomes(&app, p["evaluation"].as_i64().unwrap())
+            .iter()
+            .map(|o| o.reward)
+            .collect();
+        let mean = rewards.iter().sum::<f64>() / rewards.len() as f64;
+        assert!((p["mean"].as_f64().unwrap() - mean).abs() < 1e-12, "{p}");
+        let min = rewards.iter().copied().fold(f64::INFINITY, f64::min);
+        assert!(p["q01"].as_f64().unwrap() >= min && p["cvar_25"].as_f64().unwrap() >= min);
+    }
+    let get = |p: &Value, k: &str| p[k].as_f64().unwrap();
+    for (x, y, mark) in [
+        ("mean", "q01", "mean_q01"),
+        ("mean", "cvar_25", "mean_cvar_25"),
+    ] {
+        for p in points {
+            let beaten = points.iter().any(|o| {
+                get(o, x) >= get(p, x)
+                    && get(o, y) >= get(p, y)
+                    && (get(o, x) > get(p, x) || get(o, y) > get(p, y))
+            });
+            assert_eq!(p["frontier"][mark], !beaten, "{mark}: {p}");
+        }
+    }
+    // Any evaluations on the same seeds have a frontier; other seeds, or a job that is not a
+    // sweep, are refused by name.
+    let ids: Vec<String> = points.iter().map(|p| p["evaluation"].to_string()).collect();
+    let again = app
+        .get(&format!("/v1/frontier?evaluations={}", ids.join(",")))
+        .json();
+    assert_eq!(again["points"].as_array().unwrap().len(), 4);
+    assert_eq!(again["points"][1]["mean"], points[1]["mean"]);
+    let other = submit(
+        &app,
+        json!({ "kind": "evaluate", "policy": tiny_id(), "evaluation": EvalConfig { seed_base: 9_000, ..eval_cfg(8) } }),
+    );
+    let other = app.wait_job(other, Duration::from_secs(120))["result"]["evaluation"].clone();
+    let r = app.get(&format!("/v1/frontier?evaluations={},{other}", ids[0]));
+    assert_eq!(r.status, 422, "{}", r.text());
+    assert!(r.text().contains("same seeds"), "{}", r.text());
+    let r = app.get(&format!("/v1/jobs/{}/frontier", jobs[1]));
+    assert_eq!(r.status, 404);
+    assert!(r.text().contains("only sweeps"), "{}", r.text());
+    let r = app.send(
+        "POST",
+        "/v1/jobs",
+        &json!({ "kind": "sweep", "stage1": tiny_id(), "grid": { "lambda": (0..65).collect::<Vec<_>>() } }),
+    );
+    assert_eq!(r.status, 422);
+    assert!(
+        r.text().contains("grid") && r.text().contains("65"),
+        "{}",
+        r.text()
+    );
+}

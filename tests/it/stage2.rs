@@ -217,3 +217,37 @@ fn stage2_resumes_bit_identically_and_exports_a_conforming_child() {
         .contains("checkpoint")
     );
 }
+
+/// A warm start begins at the Stage 1 head: after one update the head has moved from the
+/// parent's by exactly the step SPSA reports, while the paper's re-initialisation starts far
+/// from it.
+#[test]
+fn a_warm_start_refines_the_stage1_head() {
+    use cptrl::train::spsa::HeadInit;
+    let policy = tiny_policy();
+    let parent = policy.head.theta();
+    let distance = |init: HeadInit| {
+        let cfg = Stage2Config {
+            init,
+            ..quick(Objective::paper_cpt(), 1)
+        };
+        let run = stage2::run(&policy, &cfg, None, &AtomicBool::new(false), |_| {}).unwrap();
+        let moved = run
+            .state
+            .theta
+            .iter()
+            .zip(&parent)
+            .map(|(a, b)| (a - b) * (a - b))
+            .sum::<f64>()
+            .sqrt();
+        (moved, run.curve[0].update.step_norm)
+    };
+    let (warm, step) = distance(HeadInit::Stage1);
+    assert!(step > 0.0);
+    assert!(
+        (warm - step).abs() <= 1e-9 * step.max(1.0),
+        "{warm} vs {step}"
+    );
+    let (cold, step) = distance(HeadInit::FanIn);
+    assert!(cold > 2.0 * step, "re-initialised: {cold}, step {step}");
+}

@@ -7,9 +7,12 @@
 //! - [`stats`]: Tables 1–2, histograms, bootstrap intervals, paired comparisons.
 
 pub mod cpt;
+pub mod frontier;
+pub mod grid;
 pub mod measures;
 pub mod objective;
 pub mod report;
+pub mod spread;
 pub mod stats;
 
 pub use cpt::{CptParams, Utility, Weighting};

@@ -155,6 +155,27 @@ fn resampled_quantile(values: &[f64], idx: &[usize], p: f64, scratch: &mut Vec<f
     }
 }
 
+/// CVaR_α of `values[idx]` as [`cvar_sorted`] defines it, in linear time: the lowest `⌊α·m⌋`
+/// values are found by selection and summed (in ascending order, as the sorted sum is), and the
+/// next one counts fractionally.
+fn resampled_cvar(values: &[f64], idx: &[usize], alpha: f64, scratch: &mut Vec<f64>) -> f64 {
+    scratch.clear();
+    scratch.extend(idx.iter().map(|&i| values[i]));
+    let k = alpha * scratch.len() as f64;
+    let whole = (k.floor() as usize).min(scratch.len());
+    if whole < scratch.len() {
+        scratch.select_nth_unstable_by(whole, f64::total_cmp);
+    }
+    let (lower, upper) = scratch.split_at_mut(whole);
+    lower.sort_unstable_by(f64::total_cmp);
+    let mut sum: f64 = lower.iter().sum();
+    let frac = k - whole as f64;
+    if frac > 0.0 && !upper.is_empty() {
+        sum += frac * upper[0];
+    }
+    sum / k
+}
+
 /// Bootstrap interval of the `p`-quantile of `values`.
 pub fn quantile_ci(values: &[f64], p: f64, bootstrap: &Bootstrap) -> Result<Ci, RiskError> {
     check_samples(values)?;
@@ -329,6 +350,10 @@ pub struct PairedDifference {
     pub median_ci: Ci,
     pub q01: f64,
     pub q01_ci: Ci,
+    /// Difference of CVaR_0.25 (the mean of the worst quarter), with its paired-bootstrap
+    /// interval.
+    pub cvar_25: f64,
+    pub cvar_25_ci: Ci,
 }
 
 /// Compares `a` and `b`, which must be the same seeds in the same order.
@@ -356,6 +381,11 @@ pub fn paired_difference(
     let q01 = quantile_diff(&all, 0.01);
     let median_ci = bootstrap.interval(a.len(), |idx| quantile_diff(idx, 0.5))?;
     let q01_ci = bootstrap.interval(a.len(), |idx| quantile_diff(idx, 0.01))?;
+    let mut cvar_diff = |idx: &[usize]| {
+        resampled_cvar(a, idx, 0.25, &mut sa) - resampled_cvar(b, idx, 0.25, &mut sb)
+    };
+    let cvar_25 = cvar_diff(&all);
+    let cvar_25_ci = bootstrap.interval(a.len(), &mut cvar_diff)?;
     let mean_ci = bootstrap.interval(a.len(), |idx| {
         idx.iter().map(|&i| d[i]).sum::<f64>() / idx.len() as f64
     })?;
@@ -367,6 +397,8 @@ pub fn paired_difference(
         median_ci,
         q01,
         q01_ci,
+        cvar_25,
+        cvar_25_ci,
     })
 }
 
@@ -460,6 +492,36 @@ mod tests {
             "a shift of 0.1 with SE ~0.008 is detected"
         );
         assert!(paired_difference(&a, &b[1..], &Bootstrap::default()).is_err());
+    }
+
+    /// The paired CVaR difference is the difference of the two samples' CVaRs as the sorting
+    /// definition computes them, and a shift of the worst quarter alone moves it by the shift.
+    #[test]
+    fn paired_cvar_difference_is_the_difference_of_sorted_cvars() {
+        let b: Vec<f64> = (0..203).map(|i| ((i * 37) % 101) as f64 / 7.0).collect();
+        let cut = crate::measures::quantile(&b, 0.25).unwrap();
+        let a: Vec<f64> = b
+            .iter()
+            .map(|&x| if x < cut { x + 1.5 } else { x })
+            .collect();
+        let p = paired_difference(&a, &b, &Bootstrap::default()).unwrap();
+        let want =
+            crate::measures::cvar(&a, 0.25).unwrap() - crate::measures::cvar(&b, 0.25).unwrap();
+        assert_eq!(p.cvar_25, want);
+        assert!(p.cvar_25 > 1.0 && p.cvar_25 <= 1.5, "{p:?}");
+        assert!(
+            p.cvar_25_ci.lo <= p.cvar_25 && p.cvar_25 <= p.cvar_25_ci.hi,
+            "{p:?}"
+        );
+        let mut scratch = vec![];
+        for alpha in [0.001, 0.1, 0.25, 0.5, 0.999, 1.0] {
+            let idx: Vec<usize> = (0..b.len()).rev().collect();
+            assert_eq!(
+                resampled_cvar(&b, &idx, alpha, &mut scratch),
+                crate::measures::cvar(&b, alpha).unwrap(),
+                "alpha {alpha}"
+            );
+        }
     }
 
     #[test]

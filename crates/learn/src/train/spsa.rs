@@ -285,22 +285,57 @@ pub fn update(
     })
 }
 
-/// How Algorithm 2's step 4 bounds the re-initialised head: `Uniform(−b, b)`.
+/// Where Stage 2 starts: Algorithm 2's step 4 re-initialises the head as `Uniform(−b, b)` (the
+/// first two rules bound `b`), or a warm start keeps the Stage 1 head.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
-pub enum InitBound {
+pub enum HeadInit {
     /// `b = fan_in^{−1/2}`: the conventional reading (PyTorch's default for linear layers).
     #[default]
     FanIn,
     /// `b = |θ₋₁|^{−1/2}`, the paper's formula read literally (the number of head parameters).
     ParamCount,
+    /// The Stage 1 head itself: SPSA refines what PPO learnt instead of starting over.
+    Stage1,
 }
 
-/// Fresh head parameters for a layer of `len` parameters with `fan_in` inputs.
-pub fn reinitialise(len: usize, fan_in: usize, rule: InitBound, rng: &mut ChaCha8Rng) -> Vec<f64> {
+impl HeadInit {
+    pub const NAMES: &'static str = "fan_in, param_count or stage1";
+
+    /// The name used in configs and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::FanIn => "fan_in",
+            Self::ParamCount => "param_count",
+            Self::Stage1 => "stage1",
+        }
+    }
+}
+
+impl std::str::FromStr for HeadInit {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        [Self::FanIn, Self::ParamCount, Self::Stage1]
+            .into_iter()
+            .find(|i| i.name() == s)
+            .ok_or_else(|| format!("unknown init {s:?}: expected {}", Self::NAMES))
+    }
+}
+
+/// The head parameters Stage 2 starts from, for a layer of `stage1.len()` parameters with
+/// `fan_in` inputs; the random rules draw from `rng`, the warm start draws nothing.
+pub fn initial_head(
+    stage1: Vec<f64>,
+    fan_in: usize,
+    rule: HeadInit,
+    rng: &mut ChaCha8Rng,
+) -> Vec<f64> {
+    let len = stage1.len();
     let b = match rule {
-        InitBound::FanIn => 1.0 / (fan_in.max(1) as f64).sqrt(),
-        InitBound::ParamCount => 1.0 / (len.max(1) as f64).sqrt(),
+        HeadInit::FanIn => 1.0 / (fan_in.max(1) as f64).sqrt(),
+        HeadInit::ParamCount => 1.0 / (len.max(1) as f64).sqrt(),
+        HeadInit::Stage1 => return stage1,
     };
     (0..len).map(|_| rng.random_range(-b..=b)).collect()
 }
@@ -511,12 +546,19 @@ mod tests {
     #[test]
     fn reinitialisation_is_bounded_by_the_rule() {
         let mut rng = ChaCha8Rng::seed_from_u64(0);
-        let w = reinitialise(33 * 512, 512, InitBound::FanIn, &mut rng);
+        let stage1 = |len: usize| (0..len).map(|i| i as f64 + 20.0).collect::<Vec<f64>>();
+        let w = initial_head(stage1(33 * 512), 512, HeadInit::FanIn, &mut rng);
         let b = 1.0 / 512f64.sqrt();
         assert!(w.iter().all(|x| x.abs() <= b));
         assert!(w.iter().any(|x| x.abs() > 0.9 * b), "fills the range");
-        let w = reinitialise(100, 10, InitBound::ParamCount, &mut rng);
+        let w = initial_head(stage1(100), 10, HeadInit::ParamCount, &mut rng);
         assert!(w.iter().all(|x| x.abs() <= 0.1));
+        let before = rng.clone();
+        assert_eq!(
+            initial_head(stage1(7), 3, HeadInit::Stage1, &mut rng),
+            stage1(7)
+        );
+        assert_eq!(rng, before, "a warm start draws nothing");
     }
 
     #[test]

@@ -1,5 +1,5 @@
-//! Stage 2 of Algorithm 2 on a loaded policy: freeze the trunk, re-initialise the policy head,
-//! and maximise a risk measure of full-episode reward (CPT, CVaR or the mean) with SPSA + Adam.
+//! Stage 2 of Algorithm 2 on a loaded policy: freeze the trunk, re-initialise the policy head
+//! (or keep Stage 1's: a warm start), and maximise a risk measure of full-episode reward (CPT, CVaR or the mean) with SPSA + Adam.
 //!
 //! The trunk runs in the inference engine once per environment step; the perturbed heads are
 //! applied in nalgebra. All 2·M·m episodes of an update are rolled out together, so every step's
@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 use super::TrainError;
 use super::checkpoint::{self, CheckpointStore};
 use super::spsa::{
-    InitBound, NoisyObjective, Probe, SpsaConfig, SpsaState, UpdateRecord, reinitialise, update,
+    HeadInit, NoisyObjective, Probe, SpsaConfig, SpsaState, UpdateRecord, initial_head, update,
 };
 use crate::eval::{EpisodeJob, Rollout};
 use cptrl_policy::{ActionMode, Head, Lineage, Policy};
@@ -31,7 +31,8 @@ pub struct Stage2Config {
     /// Updates N (the paper: 1,500).
     pub updates: u64,
     pub spsa: SpsaConfig,
-    pub init: InitBound,
+    /// Where the head starts: re-initialised (the paper) or the Stage 1 head (a warm start).
+    pub init: HeadInit,
     pub mode: ActionMode,
     /// Pedestrians in training episodes (the paper: 10).
     pub peds: PedCount,
@@ -51,7 +52,7 @@ impl Default for Stage2Config {
             objective: Objective::paper_cpt(),
             updates: 1500,
             spsa: SpsaConfig::default(),
-            init: InitBound::FanIn,
+            init: HeadInit::FanIn,
             mode: ActionMode::Sample,
             peds: PedCount::Fixed(10),
             seed: 0,
@@ -190,7 +191,7 @@ pub fn run(
         None => {
             let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
             rng.set_stream(1);
-            let theta = reinitialise(a * f + a, f, cfg.init, &mut rng);
+            let theta = initial_head(policy.head.theta(), f, cfg.init, &mut rng);
             Checkpoint {
                 parent_sha256: policy.file.sha256.clone(),
                 config: cfg.clone(),

@@ -117,9 +117,11 @@ const CACHE_CAP: usize = 1024;
 pub struct SummaryCache {
     summaries: Mutex<HashMap<i64, Summary>>,
     paired: Mutex<HashMap<(i64, i64), PairedDifference>>,
+    /// The risk frontier's statistics per evaluation.
+    pub(super) frontier: Mutex<HashMap<i64, super::frontier::PointStats>>,
 }
 
-fn remember<K: std::hash::Hash + Eq, V>(map: &Mutex<HashMap<K, V>>, k: K, v: V) {
+pub(super) fn remember<K: std::hash::Hash + Eq, V>(map: &Mutex<HashMap<K, V>>, k: K, v: V) {
     let mut m = map.lock();
     if m.len() >= CACHE_CAP {
         m.clear();

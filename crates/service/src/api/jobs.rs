@@ -103,7 +103,7 @@ pub async fn submit(
 /// A job spec, read variant by variant so an error names its field's whole path (serde loses
 /// the path inside an internally tagged enum).
 fn parse_spec(mut body: serde_json::Value) -> Result<JobSpec, ApiError> {
-    let kinds = "kind is one of evaluate, stage2, train, reproduce";
+    let kinds = "kind is one of evaluate, stage2, train, reproduce, sweep";
     let kind = match body.as_object_mut().map(|o| o.remove("kind")) {
         Some(Some(serde_json::Value::String(k))) => k,
         Some(_) => return Err(ApiError::invalid("kind", kinds)),
@@ -114,6 +114,7 @@ fn parse_spec(mut body: serde_json::Value) -> Result<JobSpec, ApiError> {
         "stage2" => JobSpec::Stage2(from_value(body)?),
         "train" => JobSpec::Train(from_value(body)?),
         "reproduce" => JobSpec::Reproduce(from_value(body)?),
+        "sweep" => JobSpec::Sweep(from_value(body)?),
         _ => return Err(ApiError::invalid("kind", kinds)),
     })
 }

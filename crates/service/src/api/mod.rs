@@ -6,6 +6,7 @@ mod compute;
 mod error;
 mod evaluations;
 mod extract;
+mod frontier;
 mod guard;
 mod jobs;
 mod metrics;
@@ -420,6 +421,8 @@ fn routes() -> Routes {
         get(evaluations::trajectory),
     )
     .add("/v1/compare", &["get"], get(evaluations::compare))
+    .add("/v1/frontier", &["get"], get(frontier::of_evaluations))
+    .add("/v1/jobs/{id}/frontier", &["get"], get(frontier::of_sweep))
     .add("/v1/risk", &["post"], post(risk))
     .add("/v2", &["get"], get(v2::server_metadata))
     .add("/v2/health/live", &["get"], get(v2::live))

@@ -32,6 +32,7 @@ use cptrl_learn::experiment::ReproduceConfig;
 use cptrl_learn::train::TrainError;
 use cptrl_learn::train::ppo::{self, PpoConfig};
 use cptrl_learn::train::stage2::Stage2Config;
+use cptrl_risk::grid::ObjectiveGrid;
 use cptrl_sim::ScenarioConfig;
 use cptrl_sim::walls::ObstacleSpec;
 use cptrl_store::{ChangeKind, JobRow, JobStatus, Lease, LeaseTerms, NewJob, StoreError, WorkerId};
@@ -49,6 +50,9 @@ pub enum JobSpec {
     Train(TrainSpec),
     /// The paper's experiment end to end; its models and evaluations are stored.
     Reproduce(ReproduceSpec),
+    /// A Stage 2 job per point of a grid of objective parameters (and an evaluation of the
+    /// Stage 1 model), all evaluated on the same seeds: the risk frontier's models.
+    Sweep(SweepSpec),
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -64,9 +68,26 @@ pub struct EvaluateSpec {
 #[serde(deny_unknown_fields)]
 pub struct Stage2Spec {
     pub policy: String,
+    /// The retrained policy's name; by default the parent's and the objective's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub name: Option<String>,
     #[serde(default)]
     pub stage2: Stage2Config,
     /// The evaluation of the retrained policy that follows.
+    #[serde(default)]
+    pub evaluation: EvalConfig,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SweepSpec {
+    /// The Stage 1 policy every point retrains (id or alias).
+    pub stage1: String,
+    pub grid: ObjectiveGrid,
+    /// Stage 2 settings shared by every point (its `objective` is the point's).
+    #[serde(default)]
+    pub stage2: Stage2Config,
+    /// The evaluation of every child and of the Stage 1 model: the same seeds for all.
     #[serde(default)]
     pub evaluation: EvalConfig,
 }
@@ -95,6 +116,7 @@ impl JobSpec {
             JobSpec::Stage2(_) => "stage2",
             JobSpec::Train(_) => "train",
             JobSpec::Reproduce(_) => "reproduce",
+            JobSpec::Sweep(_) => "sweep",
         }
     }
 
@@ -105,6 +127,7 @@ impl JobSpec {
             JobSpec::Stage2(s) => Some(&s.policy),
             JobSpec::Train(_) => None,
             JobSpec::Reproduce(r) => r.stage1.as_deref(),
+            JobSpec::Sweep(s) => Some(&s.stage1),
         }
     }
 
@@ -114,6 +137,7 @@ impl JobSpec {
             JobSpec::Stage2(s) => Some(&mut s.policy),
             JobSpec::Train(_) => None,
             JobSpec::Reproduce(r) => r.stage1.as_mut(),
+            JobSpec::Sweep(s) => Some(&mut s.stage1),
         }
     }
 
@@ -129,6 +153,12 @@ impl JobSpec {
                 .validate()
                 .map_err(|x| invalid("evaluation", &x)),
             JobSpec::Stage2(s) => {
+                if s.name
+                    .as_ref()
+                    .is_some_and(|n| n.is_empty() || n.len() > 200)
+                {
+                    return Err(invalid("name", &"a policy name is 1 to 200 bytes"));
+                }
                 s.stage2.validate().map_err(|x| invalid("stage2", &x))?;
                 s.evaluation
                     .validate()
@@ -141,6 +171,13 @@ impl JobSpec {
             }
             JobSpec::Train(t) => t.ppo.validate().map_err(|x| invalid("ppo", &x)),
             JobSpec::Reproduce(r) => r.config.validate().map_err(|x| invalid("config", &x)),
+            JobSpec::Sweep(s) => {
+                s.grid.points().map_err(|x| invalid("grid", &x))?;
+                s.stage2.validate().map_err(|x| invalid("stage2", &x))?;
+                s.evaluation
+                    .validate()
+                    .map_err(|x| invalid("evaluation", &x))
+            }
         }
     }
 }
@@ -479,7 +516,7 @@ impl Queue {
         idempotency_key: Option<&str>,
     ) -> Result<(JobRow, bool), JobError> {
         spec.validate()?;
-        let field = if matches!(spec, JobSpec::Reproduce(_)) {
+        let field = if matches!(spec, JobSpec::Reproduce(_) | JobSpec::Sweep(_)) {
             "stage1"
         } else {
             "policy"
@@ -525,15 +562,20 @@ impl Queue {
     async fn check_pedestrians(&self, spec: &JobSpec) -> Result<(), JobError> {
         let parts = match spec {
             JobSpec::Evaluate(e) => vec![("evaluation", e.evaluation.clone())],
-            JobSpec::Stage2(s) => vec![
+            JobSpec::Stage2(Stage2Spec {
+                stage2, evaluation, ..
+            })
+            | JobSpec::Sweep(SweepSpec {
+                stage2, evaluation, ..
+            }) => vec![
                 (
                     "stage2",
                     EvalConfig {
-                        peds: s.stage2.peds,
+                        peds: stage2.peds,
                         ..EvalConfig::default()
                     },
                 ),
-                ("evaluation", s.evaluation.clone()),
+                ("evaluation", evaluation.clone()),
             ],
             JobSpec::Train(_) | JobSpec::Reproduce(_) => return Ok(()),
         };

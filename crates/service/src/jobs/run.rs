@@ -16,11 +16,12 @@ use tokio_util::sync::CancellationToken;
 
 use super::{
     Control, EvaluateSpec, JobError, JobSpec, LibraryError, ProgressDetail, Queue, Renewal,
-    ReproduceSpec, Stage2Spec, TrainSpec, keep_renewing,
+    ReproduceSpec, Stage2Spec, SweepSpec, TrainSpec, keep_renewing,
 };
 use cptrl_learn::eval::{EpisodeJob, EvalConfig, Rollout, rollout};
 use cptrl_learn::experiment::{self, eval_path};
 use cptrl_learn::train::checkpoint::CheckpointStore;
+use cptrl_learn::train::stage2::Stage2Config;
 use cptrl_learn::train::{TrainError, ppo, stage2};
 use cptrl_policy::Head;
 use cptrl_policy::Policy;
@@ -167,6 +168,7 @@ pub(super) fn execute(mut ctx: Ctx) -> Result<Value, JobError> {
         JobSpec::Stage2(s) => retrain(&mut ctx, &s),
         JobSpec::Train(s) => train(&mut ctx, &s),
         JobSpec::Reproduce(s) => reproduce(&mut ctx, &s),
+        JobSpec::Sweep(s) => sweep(&mut ctx, &s),
     }
 }
 
@@ -333,12 +335,14 @@ fn retrain(ctx: &mut Ctx, s: &Stage2Spec) -> Result<Value, JobError> {
         );
     })?;
     let bytes = stage2::export(&parent, &run)?;
-    let parent_row = ctx.block(ctx.queue.library.store().policy(&parent.file.sha256))?;
-    let name = format!(
-        "{} · {}",
-        parent_row.map_or_else(|| parent.file.sha256[..12].to_string(), |r| r.name),
-        s.stage2.objective.label()
-    );
+    let name = match &s.name {
+        Some(name) => name.clone(),
+        None => format!(
+            "{} · {}",
+            policy_name(ctx, &parent.file.sha256)?,
+            s.stage2.objective.label()
+        ),
+    };
     let (row, _) = ctx.block(ctx.queue.library.import(bytes, &name, Some(ctx.job.id)))?;
     let child = load(ctx, &row.id)?;
     let evaluation = evaluate_into(ctx, &child, &s.evaluation, TRAIN_SHARE..1.0)?;
@@ -366,6 +370,61 @@ fn train(ctx: &mut Ctx, s: &TrainSpec) -> Result<Value, JobError> {
     let name = format!("stage1-{:?}-job{}", s.ppo.preset, ctx.job.id).to_lowercase();
     let (row, _) = ctx.block(ctx.queue.library.import(bytes, &name, Some(ctx.job.id)))?;
     Ok(json!({ "policy": row.id, "curve": run.curve }))
+}
+
+/// A stored policy's name (its hash's first 12 digits when the row is gone).
+fn policy_name(ctx: &Ctx, id: &str) -> Result<String, JobError> {
+    let row = ctx.block(ctx.queue.library.store().policy(id))?;
+    Ok(row.map_or_else(|| id[..12.min(id.len())].to_string(), |r| r.name))
+}
+
+/// Queues a Stage 2 job per grid point and an evaluation of the Stage 1 model on the same
+/// seeds, each under an idempotency key of this job's (`cptrl-sweep/{job}/{point}`): a sweep
+/// retried after a crash finds the children it made instead of making them twice. The children
+/// run on whichever workers take them; the frontier is read from them as they finish
+/// (`GET /v1/jobs/{id}/frontier`).
+fn sweep(ctx: &mut Ctx, s: &SweepSpec) -> Result<Value, JobError> {
+    let points = s.grid.points().map_err(|e| JobError::Invalid {
+        field: "grid".into(),
+        detail: e.to_string(),
+    })?;
+    let parent = policy_name(ctx, &s.stage1)?;
+    let job = ctx.job.id;
+    let key = |what: &str| format!("cptrl-sweep/{job}/{what}");
+    let baseline = JobSpec::Evaluate(EvaluateSpec {
+        policy: s.stage1.clone(),
+        evaluation: s.evaluation.clone(),
+    });
+    let (stage1, _) = ctx.block(ctx.queue.submit(baseline, Some(&key("stage1"))))?;
+    let mut children = Vec::with_capacity(points.len());
+    for (i, point) in points.iter().enumerate() {
+        let child = JobSpec::Stage2(Stage2Spec {
+            policy: s.stage1.clone(),
+            name: Some(format!("{parent} · {}", point.label())),
+            stage2: Stage2Config {
+                objective: point.objective,
+                ..s.stage2.clone()
+            },
+            evaluation: s.evaluation.clone(),
+        });
+        let (row, _) = ctx.block(ctx.queue.submit(child, Some(&key(&i.to_string()))))?;
+        children.push(json!({
+            "point": i,
+            "label": point.label(),
+            "params": point.params,
+            "objective": point.objective,
+            "job": row.id,
+        }));
+        let detail = ProgressDetail {
+            phase: "queue".into(),
+            done: i as u64 + 1,
+            total: points.len() as u64,
+            eta_s: None,
+            metric: None,
+        };
+        ctx.progress((i + 1) as f64 / points.len() as f64, detail, false);
+    }
+    Ok(json!({ "stage1_job": stage1.id, "children": children }))
 }
 
 /// The experiment in the job's folder (resumable per artefact), then its models and test

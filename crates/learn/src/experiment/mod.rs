@@ -3,27 +3,36 @@
 //! of each model (and Stage 1 itself) on the same test seeds with 10 and with 11–15 pedestrians,
 //! then Tables 1–2, paired CPT − AVG differences with bootstrap intervals, figures and one JSON.
 //!
+//! With several Stage 2 `seeds` (and `inits`: the paper's re-initialisation, a warm start from
+//! the Stage 1 head) every objective runs once per seed and init, and the tables add each arm's
+//! statistics across seeds and the paired contrasts seed by seed ([`seeds`]).
+//!
 //! Every stage writes its artefact into the output folder and is skipped when the artefact is
 //! already there (Stage 1 and 2 resume from their checkpoints), so the same command continues
 //! after a kill.
 
-use std::fmt::Write as _;
+mod report;
+pub mod seeds;
+
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 
 use serde::{Deserialize, Serialize};
 
 use crate::eval::{EvalConfig, EvalError, evaluate};
+use crate::fsio;
 use crate::train::TrainError;
 use crate::train::ppo::{self, PpoConfig};
+use crate::train::spsa::HeadInit;
 use crate::train::stage2::{self, Stage2Config};
-use crate::{fsio, plot};
 use cptrl_policy::Policy;
 use cptrl_risk::stats::{
     Bins, Bootstrap, Histogram, PairedDifference, Summary, histogram, paired_difference,
 };
 use cptrl_risk::{Objective, RiskError};
 use cptrl_sim::{EpisodeOutcome, PedCount};
+pub use report::tables;
+use seeds::{ArmRow, Contrast, Model};
 
 /// The whole experiment's settings (the presets live in `configs/`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -37,6 +46,11 @@ pub struct ReproduceConfig {
     pub test_episodes: usize,
     pub test_seed_base: u64,
     pub conditions: Vec<PedCount>,
+    /// Stage 2 seeds (the perturbations and the episode seeds both): every arm trains once per
+    /// seed. Empty: `stage2.seed` alone.
+    pub seeds: Vec<u64>,
+    /// Where Stage 2 starts: every objective runs once per init. Empty: `stage2.init` alone.
+    pub inits: Vec<HeadInit>,
 }
 
 impl Default for ReproduceConfig {
@@ -52,6 +66,8 @@ impl Default for ReproduceConfig {
             test_episodes: 5000,
             test_seed_base: 1_000_000,
             conditions: vec![PedCount::Fixed(10), PedCount::Range { min: 11, max: 15 }],
+            seeds: vec![],
+            inits: vec![],
         }
     }
 }
@@ -75,9 +91,10 @@ impl ReproduceConfig {
             as f64
             * EPISODE_STEPS;
         let evaluation = self.test_episodes as f64 * EPISODE_STEPS;
+        let runs = self.arms().len() * self.stage2_seeds().len();
         std::iter::once(stage1)
-            .chain(self.objectives.iter().map(|_| stage2))
-            .chain((0..self.conditions.len() * (1 + self.objectives.len())).map(|_| evaluation))
+            .chain((0..runs).map(|_| stage2))
+            .chain((0..self.conditions.len() * (1 + runs)).map(|_| evaluation))
             .collect()
     }
 
@@ -92,14 +109,11 @@ impl ReproduceConfig {
     }
 
     /// The models the experiment writes into `out`, by table label: Stage 1, then one per
-    /// objective.
+    /// arm and seed ([`ReproduceConfig::experiment_models`]).
     pub fn models(&self, out: &Path) -> Vec<(String, PathBuf)> {
-        std::iter::once(("Stage1".to_string(), out.join("stage1.onnx")))
-            .chain(self.objectives.iter().map(|o| {
-                let label = o.label();
-                let path = out.join(format!("stage2-{label}.onnx"));
-                (label, path)
-            }))
+        self.experiment_models(out)
+            .into_iter()
+            .map(|m| (m.label, m.path))
             .collect()
     }
 
@@ -111,6 +125,24 @@ impl ReproduceConfig {
             return Err(TrainError::Config(
                 "objectives and conditions must not be empty".into(),
             ));
+        }
+        let mut seeds = self.seeds.clone();
+        seeds.sort_unstable();
+        seeds.dedup();
+        let mut labels: Vec<String> = self.arms().iter().map(|a| a.label()).collect();
+        labels.sort();
+        labels.dedup();
+        if seeds.len() != self.seeds.len() || labels.len() != self.arms().len() {
+            return Err(TrainError::Config(
+                "seeds, and objectives × inits, must not repeat".into(),
+            ));
+        }
+        if self.seeds.len() > 64 || self.arms().len() > 64 {
+            return Err(TrainError::Config(format!(
+                "at most 64 seeds and 64 arms (objectives × inits), got {} and {}",
+                self.seeds.len(),
+                self.arms().len()
+            )));
         }
         self.test(self.conditions[0])
             .validate()
@@ -158,8 +190,15 @@ pub struct Figure {
 pub struct Results {
     pub config: ReproduceConfig,
     pub rows: Vec<Row>,
-    /// CPT − AVG, episode by episode on the same seeds, per condition.
+    /// CPT − AVG, episode by episode on the same seeds, per condition (single-seed runs of the
+    /// paper's re-initialisation; see `contrasts` for every seed and init).
     pub cpt_minus_avg: Vec<(String, PairedDifference)>,
+    /// Each arm's statistics across its Stage 2 seeds, per condition.
+    #[serde(default)]
+    pub across_seeds: Vec<ArmRow>,
+    /// Paired contrasts per Stage 2 seed and across seeds, per condition.
+    #[serde(default)]
+    pub contrasts: Vec<Contrast>,
     /// Reward and velocity histograms per condition, on bins shared by all models.
     pub histograms: Vec<Figure>,
     /// Time per stage. Training stages report the sum of their updates' times as recorded in
@@ -173,7 +212,7 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> ExperimentError + '_ {
     move |e| ExperimentError::Io(path.to_path_buf(), e)
 }
 
-fn write(path: &Path, bytes: &[u8]) -> Result<(), ExperimentError> {
+pub(crate) fn write(path: &Path, bytes: &[u8]) -> Result<(), ExperimentError> {
     fsio::write_atomic(path, bytes).map_err(io(path))
 }
 
@@ -270,12 +309,14 @@ pub fn reproduce(
     let stage1_curve = stage_one(cfg, out, stage1, cancel, &mut tracker, &mut wall)?;
     tracker.next_stage();
     let parent = Policy::load(&out.join("stage1.onnx"), Default::default())?;
-    let models = cfg.models(out);
-    let curves = stage_two(cfg, out, &parent, &models, cancel, &mut tracker, &mut wall)?;
+    let models = cfg.experiment_models(out);
+    let curves = stage_two(&parent, &models, cfg, cancel, &mut tracker, &mut wall)?;
     let (rows, outcomes) = evaluate_all(cfg, out, &models, cancel, &mut tracker, &mut wall)?;
-    let (cpt_minus_avg, histograms) = compare(cfg, &outcomes)?;
+    let (cpt_minus_avg, histograms) = compare(cfg, &models, &outcomes)?;
     let results = Results {
         config: cfg.clone(),
+        across_seeds: seeds::across_seeds(&models, &rows)?,
+        contrasts: seeds::contrasts(cfg, &models, &outcomes)?,
         rows,
         cpt_minus_avg,
         histograms,
@@ -286,7 +327,13 @@ pub fn reproduce(
         &serde_json::to_vec_pretty(&results).expect("serialises"),
     )?;
     write(&out.join("tables.md"), tables(&results).as_bytes())?;
-    figures(&results, out, &stage1_curve, &curves)?;
+    report::figures(
+        &results,
+        out,
+        &models,
+        &stage1_curve,
+        &seeds::mean_curves(&models, &curves),
+    )?;
     Ok(results)
 }
 
@@ -342,24 +389,29 @@ fn stage_one<F: FnMut(&StageProgress<'_>)>(
 /// Each Stage 2 run's objective curve: `(label, [(update, value)])`.
 type Curves = Vec<(String, Vec<(f64, f64)>)>;
 
-/// A Stage 2 head per objective (trained, resumed, or already there); returns each one's
+/// A Stage 2 head per arm and seed (trained, resumed, or already there); returns each one's
 /// objective curve `(update, value)`.
 fn stage_two<F: FnMut(&StageProgress<'_>)>(
-    cfg: &ReproduceConfig,
-    out: &Path,
     parent: &Policy,
-    models: &[(String, PathBuf)],
+    models: &[Model],
+    cfg: &ReproduceConfig,
     cancel: &AtomicBool,
     tracker: &mut Tracker<F>,
     wall: &mut Wall,
 ) -> Result<Curves, ExperimentError> {
     let mut curves = vec![];
-    for (objective, (label, path)) in cfg.objectives.iter().zip(&models[1..]) {
+    for model in models {
+        let (Some(arm), Some(seed)) = (model.arm, model.seed) else {
+            continue;
+        };
+        let (label, path) = (&model.label, &model.path);
         let s2 = Stage2Config {
-            objective: *objective,
+            objective: arm.objective,
+            init: arm.init,
+            seed,
             ..cfg.stage2.clone()
         };
-        let ckpt = out.join(format!("stage2-{label}.checkpoint.json"));
+        let ckpt = path.with_file_name(format!("stage2-{label}.checkpoint.json"));
         if !path.exists() {
             let stage = format!("stage 2: {label}");
             let run = stage2::run(parent, &s2, Some(&ckpt), cancel, |p| {
@@ -385,14 +437,14 @@ fn stage_two<F: FnMut(&StageProgress<'_>)>(
 }
 
 /// `(model, condition, episodes)` of every evaluation.
-type Outcomes = Vec<(String, String, Vec<EpisodeOutcome>)>;
+pub(crate) type Outcomes = Vec<(String, String, Vec<EpisodeOutcome>)>;
 
 /// Every model's episodes under every test condition (each evaluation resumable from its
 /// file), and their Table 1/2 rows.
 fn evaluate_all<F: FnMut(&StageProgress<'_>)>(
     cfg: &ReproduceConfig,
     out: &Path,
-    models: &[(String, PathBuf)],
+    models: &[Model],
     cancel: &AtomicBool,
     tracker: &mut Tracker<F>,
     wall: &mut Wall,
@@ -402,7 +454,10 @@ fn evaluate_all<F: FnMut(&StageProgress<'_>)>(
     for condition in &cfg.conditions {
         let cond = condition.to_string();
         let t = std::time::Instant::now();
-        for (name, path) in models {
+        for Model {
+            label: name, path, ..
+        } in models
+        {
             let policy = Policy::load(path, Default::default())?;
             let eps = evaluated(
                 &policy,
@@ -431,13 +486,24 @@ fn evaluate_all<F: FnMut(&StageProgress<'_>)>(
     Ok((rows, outcomes))
 }
 
-/// CPT − AVG paired on the shared seeds, and the reward and velocity histograms of every model
-/// on common bins, per condition.
+/// CPT − AVG paired on the shared seeds, and the reward and velocity histograms on common bins,
+/// per condition: of every model, or with several Stage 2 seeds of Stage 1 and the first seed's
+/// models (a figure of every seed's histogram could not be read).
 #[allow(clippy::type_complexity)] // the two result tables, as `Results` stores them
 fn compare(
     cfg: &ReproduceConfig,
+    models: &[Model],
     outcomes: &Outcomes,
 ) -> Result<(Vec<(String, PairedDifference)>, Vec<Figure>), ExperimentError> {
+    let first = cfg.stage2_seeds()[0];
+    let outcomes: Vec<_> = outcomes
+        .iter()
+        .filter(|(m, _, _)| {
+            models
+                .iter()
+                .any(|x| &x.label == m && x.seed.is_none_or(|s| s == first))
+        })
+        .collect();
     let find = |model: &str, cond: &str| {
         outcomes
             .iter()
@@ -489,142 +555,4 @@ fn compare(
         }
     }
     Ok((cpt_minus_avg, histograms))
-}
-
-/// Tables 1 and 2 in the paper's layout, one pair per condition.
-pub fn tables(r: &Results) -> String {
-    let mut s = String::new();
-    for cond in r.config.conditions.iter().map(|c| c.to_string()) {
-        let _ = writeln!(
-            s,
-            "### Rewards, {cond} pedestrians (Table 1)\n\n| Method | Mean | Median | 0.01-quantile | CVaR_0.25 | CPT |\n| --- | --- | --- | --- | --- | --- |"
-        );
-        for row in r.rows.iter().filter(|x| x.condition == cond) {
-            let (t, sc) = (&row.summary.rewards, &row.summary.scores);
-            let _ = writeln!(
-                s,
-                "| {} | {:.3} ± {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |",
-                row.model, t.mean.mean, t.mean.se, t.median, t.q01, sc.cvar_25, sc.cpt
-            );
-        }
-        let _ = writeln!(
-            s,
-            "\n### Behaviour, {cond} pedestrians (Table 2)\n\n| Method | Progress (m) | Time (s) | Velocity (m/s) | Success |\n| --- | --- | --- | --- | --- |"
-        );
-        for row in r.rows.iter().filter(|x| x.condition == cond) {
-            let b = &row.summary.behaviour;
-            let _ = writeln!(
-                s,
-                "| {} | {:.2} ± {:.2} | {:.2} ± {:.2} | {:.3} ± {:.3} | {:.3} |",
-                row.model,
-                b.progress_m.mean,
-                b.progress_m.se,
-                b.time_s.mean,
-                b.time_s.se,
-                b.velocity_mps.mean,
-                b.velocity_mps.se,
-                b.success
-            );
-        }
-        if let Some((_, d)) = r.cpt_minus_avg.iter().find(|(c, _)| *c == cond) {
-            let _ = writeln!(
-                s,
-                "\nCPT − AVG on the same seeds: mean {:+.4} (95 % CI {:+.4} … {:+.4}), median {:+.4} ({:+.4} … {:+.4}), 0.01-quantile {:+.4} ({:+.4} … {:+.4})\n",
-                d.mean.mean,
-                d.mean_ci.lo,
-                d.mean_ci.hi,
-                d.median,
-                d.median_ci.lo,
-                d.median_ci.hi,
-                d.q01,
-                d.q01_ci.lo,
-                d.q01_ci.hi
-            );
-        }
-        s.push('\n');
-    }
-    s
-}
-
-fn figures(
-    r: &Results,
-    out: &Path,
-    stage1_curve: &[ppo::CurvePoint],
-    stage2_curves: &[(String, Vec<(f64, f64)>)],
-) -> Result<(), ExperimentError> {
-    // Each model keeps one colour across the figures: its place in the tables.
-    let labels: Vec<String> = r.config.models(out).into_iter().map(|(l, _)| l).collect();
-    let colour = |name: &str| labels.iter().position(|l| l == name).unwrap_or(0);
-    if !stage1_curve.is_empty() {
-        let points: Vec<(f64, f64)> = stage1_curve
-            .iter()
-            .filter_map(|p| p.mean_reward.map(|m| (p.env_steps as f64, m)))
-            .collect();
-        let svg = plot::lines(
-            "Stage 1 (PPO)",
-            "environment steps",
-            "mean episode reward",
-            &[plot::Series {
-                name: "PPO",
-                points,
-                colour: colour("Stage1"),
-            }],
-        );
-        write(&out.join("fig2-stage1.svg"), svg.as_bytes())?;
-    }
-    let series: Vec<plot::Series<'_>> = stage2_curves
-        .iter()
-        .map(|(n, p)| plot::Series {
-            name: n,
-            points: p.clone(),
-            colour: colour(n),
-        })
-        .collect();
-    write(
-        &out.join("fig3-stage2.svg"),
-        plot::lines(
-            "Stage 2 (SPSA + Adam)",
-            "update",
-            "objective estimate",
-            &series,
-        )
-        .as_bytes(),
-    )?;
-    for Figure {
-        condition: cond,
-        metric,
-        models,
-    } in &r.histograms
-    {
-        let series: Vec<plot::Series<'_>> = models
-            .iter()
-            .map(|(m, h)| {
-                let total = h.counts.iter().sum::<u64>().max(1) as f64;
-                let mut points: Vec<(f64, f64)> = h
-                    .edges
-                    .iter()
-                    .zip(&h.counts)
-                    .map(|(e, c)| (*e, *c as f64 / total))
-                    .collect();
-                points.push((*h.edges.last().expect("edges"), 0.0));
-                plot::Series {
-                    name: m,
-                    points,
-                    colour: colour(m),
-                }
-            })
-            .collect();
-        let fig = if metric == "reward" { 4 } else { 5 };
-        let svg = plot::steps(
-            &format!("{metric}, {cond} pedestrians"),
-            metric,
-            "fraction of episodes",
-            &series,
-        );
-        write(
-            &out.join(format!("fig{fig}-{metric}-{cond}.svg")),
-            svg.as_bytes(),
-        )?;
-    }
-    Ok(())
 }

@@ -1,0 +1,235 @@
+//! What `reproduce` writes for people: Tables 1–2 (and, over several seeds, the tables across
+//! seeds and the paired contrasts) as Markdown, and the figures as SVG.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use super::seeds::{ArmRow, Contrast, Model, STAGE1, arm_label_of};
+use super::{ExperimentError, Figure, Results, write};
+use crate::plot;
+use crate::train::ppo;
+use cptrl_risk::spread::Spread;
+
+/// Tables 1 and 2 in the paper's layout, one pair per condition.
+pub fn tables(r: &Results) -> String {
+    let mut s = String::new();
+    for cond in r.config.conditions.iter().map(|c| c.to_string()) {
+        let _ = writeln!(
+            s,
+            "### Rewards, {cond} pedestrians (Table 1)\n\n| Method | Mean | Median | 0.01-quantile | CVaR_0.25 | CPT |\n| --- | --- | --- | --- | --- | --- |"
+        );
+        for row in r.rows.iter().filter(|x| x.condition == cond) {
+            let (t, sc) = (&row.summary.rewards, &row.summary.scores);
+            let _ = writeln!(
+                s,
+                "| {} | {:.3} ± {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |",
+                row.model, t.mean.mean, t.mean.se, t.median, t.q01, sc.cvar_25, sc.cpt
+            );
+        }
+        let _ = writeln!(
+            s,
+            "\n### Behaviour, {cond} pedestrians (Table 2)\n\n| Method | Progress (m) | Time (s) | Velocity (m/s) | Success |\n| --- | --- | --- | --- | --- |"
+        );
+        for row in r.rows.iter().filter(|x| x.condition == cond) {
+            let b = &row.summary.behaviour;
+            let _ = writeln!(
+                s,
+                "| {} | {:.2} ± {:.2} | {:.2} ± {:.2} | {:.3} ± {:.3} | {:.3} |",
+                row.model,
+                b.progress_m.mean,
+                b.progress_m.se,
+                b.time_s.mean,
+                b.time_s.se,
+                b.velocity_mps.mean,
+                b.velocity_mps.se,
+                b.success
+            );
+        }
+        across_seeds(&mut s, &cond, &r.across_seeds);
+        contrasts(&mut s, &cond, &r.contrasts);
+        if let Some((_, d)) = r.cpt_minus_avg.iter().find(|(c, _)| *c == cond) {
+            let _ = writeln!(
+                s,
+                "\nCPT − AVG on the same seeds: mean {:+.4} (95 % CI {:+.4} … {:+.4}), median {:+.4} ({:+.4} … {:+.4}), 0.01-quantile {:+.4} ({:+.4} … {:+.4})\n",
+                d.mean.mean,
+                d.mean_ci.lo,
+                d.mean_ci.hi,
+                d.median,
+                d.median_ci.lo,
+                d.median_ci.hi,
+                d.q01,
+                d.q01_ci.lo,
+                d.q01_ci.hi
+            );
+        }
+        s.push('\n');
+    }
+    s
+}
+
+/// `0.486 (0.470 … 0.501)`: the mean across seeds and its t interval (the value alone for one
+/// seed).
+fn spread_cell(x: &Spread, signed: bool) -> String {
+    let f = |v: f64| {
+        if signed {
+            format!("{v:+.3}")
+        } else {
+            format!("{v:.3}")
+        }
+    };
+    match x.ci {
+        Some(ci) => format!("{} ({} … {})", f(x.mean), f(ci.lo), f(ci.hi)),
+        None => f(x.mean),
+    }
+}
+
+/// Each arm's statistics across seeds, when some arm has more than one.
+fn across_seeds(s: &mut String, cond: &str, rows: &[ArmRow]) {
+    let rows: Vec<&ArmRow> = rows.iter().filter(|r| r.condition == cond).collect();
+    if rows.iter().all(|r| r.seeds.len() < 2) {
+        return;
+    }
+    let _ = writeln!(
+        s,
+        "
+### Across Stage 2 seeds, {cond} pedestrians (mean and 95 % t interval over seeds)
+
+| Method | Seeds | Mean | Median | 0.01-quantile | CVaR_0.25 | CPT | Success |
+| --- | --- | --- | --- | --- | --- | --- | --- |"
+    );
+    for r in rows {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {} | {} | {} |",
+            r.arm,
+            r.seeds.len(),
+            spread_cell(&r.mean, false),
+            spread_cell(&r.median, false),
+            spread_cell(&r.q01, false),
+            spread_cell(&r.cvar_25, false),
+            spread_cell(&r.cpt, false),
+            spread_cell(&r.success, false)
+        );
+    }
+}
+
+/// The paired contrasts across seeds, when some contrast has more than one seed.
+fn contrasts(s: &mut String, cond: &str, rows: &[Contrast]) {
+    let rows: Vec<&Contrast> = rows.iter().filter(|r| r.condition == cond).collect();
+    if rows.iter().all(|r| r.seeds.len() < 2) {
+        return;
+    }
+    let _ = writeln!(
+        s,
+        "
+### Paired contrasts per Stage 2 seed, {cond} pedestrians (mean over seed pairs and its 95 % t interval)
+
+| Contrast | Seeds | Mean | Median | 0.01-quantile | CVaR_0.25 | Seeds with the 0.01-quantile CI above 0 / below 0 |
+| --- | --- | --- | --- | --- | --- | --- |"
+    );
+    for r in rows {
+        let _ = writeln!(
+            s,
+            "| {} − {} | {} | {} | {} | {} | {} | {} / {} |",
+            r.a,
+            r.b,
+            r.seeds.len(),
+            spread_cell(&r.mean, true),
+            spread_cell(&r.median, true),
+            spread_cell(&r.q01, true),
+            spread_cell(&r.cvar_25, true),
+            r.q01_above,
+            r.q01_below
+        );
+    }
+}
+
+pub(super) fn figures(
+    r: &Results,
+    out: &Path,
+    models: &[Model],
+    stage1_curve: &[ppo::CurvePoint],
+    stage2_curves: &[(String, Vec<(f64, f64)>)],
+) -> Result<(), ExperimentError> {
+    // Each arm keeps one colour across the figures: its place in the tables (a model of one
+    // seed takes its arm's).
+    let labels: Vec<String> = std::iter::once(STAGE1.to_string())
+        .chain(r.config.arms().iter().map(|a| a.label()))
+        .collect();
+    let colour = |name: &str| {
+        let arm = arm_label_of(models, name);
+        labels.iter().position(|l| *l == arm).unwrap_or(0)
+    };
+    if !stage1_curve.is_empty() {
+        let points: Vec<(f64, f64)> = stage1_curve
+            .iter()
+            .filter_map(|p| p.mean_reward.map(|m| (p.env_steps as f64, m)))
+            .collect();
+        let svg = plot::lines(
+            "Stage 1 (PPO)",
+            "environment steps",
+            "mean episode reward",
+            &[plot::Series {
+                name: "PPO",
+                points,
+                colour: colour(STAGE1),
+            }],
+        );
+        write(&out.join("fig2-stage1.svg"), svg.as_bytes())?;
+    }
+    let series: Vec<plot::Series<'_>> = stage2_curves
+        .iter()
+        .map(|(n, p)| plot::Series {
+            name: n,
+            points: p.clone(),
+            colour: colour(n),
+        })
+        .collect();
+    write(
+        &out.join("fig3-stage2.svg"),
+        plot::lines(
+            "Stage 2 (SPSA + Adam)",
+            "update",
+            "objective estimate",
+            &series,
+        )
+        .as_bytes(),
+    )?;
+    for Figure {
+        condition: cond,
+        metric,
+        models,
+    } in &r.histograms
+    {
+        let series: Vec<plot::Series<'_>> = models
+            .iter()
+            .map(|(m, h)| {
+                let total = h.counts.iter().sum::<u64>().max(1) as f64;
+                let mut points: Vec<(f64, f64)> = h
+                    .edges
+                    .iter()
+                    .zip(&h.counts)
+                    .map(|(e, c)| (*e, *c as f64 / total))
+                    .collect();
+                points.push((*h.edges.last().expect("edges"), 0.0));
+                plot::Series {
+                    name: m,
+                    points,
+                    colour: colour(m),
+                }
+            })
+            .collect();
+        let fig = if metric == "reward" { 4 } else { 5 };
+        let svg = plot::steps(
+            &format!("{metric}, {cond} pedestrians"),
+            metric,
+            "fraction of episodes",
+            &series,
+        );
+        write(
+            &out.join(format!("fig{fig}-{metric}-{cond}.svg")),
+            svg.as_bytes(),
+        )?;
+    }
+    Ok(())
+}
