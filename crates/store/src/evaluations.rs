@@ -298,7 +298,7 @@ impl Store {
                  WHERE NOT c.done AND (c.lease_owner IS NULL OR c.lease_until_ms < {NOW_MS})
                    AND j.status = 'running' AND NOT j.cancel_requested
                    AND (?3 IS NULL OR c.evaluation_id = ?3)
-                 ORDER BY c.evaluation_id, c.first_idx LIMIT 1 {SKIP_LOCKED_C})
+                 ORDER BY j.priority DESC, c.evaluation_id, c.first_idx LIMIT 1 {SKIP_LOCKED_C})
              RETURNING evaluation_id, first_idx, episodes"
         ))
         .bind(owner.as_str())

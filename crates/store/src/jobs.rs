@@ -76,6 +76,8 @@ pub struct JobRow {
     pub lease_until_ms: Option<i64>,
     /// Why the last attempt ended in a retry, if one did.
     pub last_error: Option<String>,
+    /// Higher runs first ([`Priority::value`]).
+    pub priority: i64,
 }
 
 /// Decodes a `jobs` row of either backend (the status column is text on both).
@@ -105,6 +107,7 @@ macro_rules! job_row_from {
                     lease_owner: r.try_get("lease_owner")?,
                     lease_until_ms: r.try_get("lease_until_ms")?,
                     last_error: r.try_get("last_error")?,
+                    priority: r.try_get("priority")?,
                 })
             }
         }
@@ -120,6 +123,29 @@ pub struct NewJob<'a> {
     pub idempotency_key: Option<&'a str>,
     /// SHA-256 (hex) of the request, compared when the key is seen again.
     pub request_sha256: &'a str,
+    /// Workers take higher priorities first, then older jobs ([`Priority`]).
+    pub priority: Priority,
+}
+
+/// Where a job stands in the queue: a worker takes the highest priority first, and the oldest
+/// job within it.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Priority {
+    /// Work the service queues for itself (the shipped models' evaluations).
+    Background,
+    /// What users submit.
+    #[default]
+    Normal,
+}
+
+impl Priority {
+    /// The value stored in the `priority` column.
+    pub fn value(self) -> i64 {
+        match self {
+            Self::Background => -1,
+            Self::Normal => 0,
+        }
+    }
 }
 
 /// A worker's name in the job table: unique per worker (process and slot), so a lease names
@@ -194,8 +220,8 @@ impl Store {
     /// submissions with one key make exactly one job.
     pub async fn enqueue(&self, j: &NewJob<'_>) -> Result<(JobRow, bool)> {
         let inserted: Option<JobRow> = sql(
-            "INSERT INTO jobs (kind, params, policy_id, idempotency_key, request_sha256, created_ms)
-             VALUES (?, ?, ?, ?, ?, ?)
+            "INSERT INTO jobs (kind, params, policy_id, idempotency_key, request_sha256, created_ms, priority)
+             VALUES (?, ?, ?, ?, ?, ?, ?)
              ON CONFLICT (idempotency_key) DO NOTHING RETURNING *",
         )
         .bind(j.kind)
@@ -204,6 +230,7 @@ impl Store {
         .bind(j.idempotency_key)
         .bind(j.request_sha256)
         .bind(now_ms())
+        .bind(j.priority.value())
         .fetch_optional(&self.db)
         .await?;
         if let Some(row) = inserted {
@@ -250,8 +277,8 @@ impl Store {
         .await
     }
 
-    /// Atomically takes the oldest job that is queued (and due), or running under a lease that
-    /// ran out, for `owner`: one statement (its row locked and skipped by other claimers on
+    /// Atomically takes the oldest job of the highest priority that is queued (and due), or
+    /// running under a lease that ran out, for `owner`: one statement (its row locked and skipped by other claimers on
     /// PostgreSQL), so two workers never both get it.
     pub async fn claim(&self, owner: &WorkerId, terms: &LeaseTerms) -> Result<Option<JobRow>> {
         sql(format!(
@@ -261,7 +288,7 @@ impl Store {
              WHERE id = (SELECT id FROM jobs
                          WHERE (status = 'queued' AND NOT cancel_requested AND run_after_ms <= {NOW_MS})
                             OR (status = 'running' AND lease_until_ms < {NOW_MS} AND attempts < ?)
-                         ORDER BY id LIMIT 1 {SKIP_LOCKED})
+                         ORDER BY priority DESC, id LIMIT 1 {SKIP_LOCKED})
              RETURNING *"
         ))
         .bind(owner.as_str())

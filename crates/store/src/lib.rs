@@ -23,7 +23,7 @@ pub use changes::{Change, ChangeKind, ChangeSignal};
 use db::Db;
 pub use db::Location;
 pub use evaluations::{ChunkClaim, ChunkLease, EvaluationRow};
-pub use jobs::{JobRow, JobStatus, Lease, LeaseTerms, NewJob, WorkerId};
+pub use jobs::{JobRow, JobStatus, Lease, LeaseTerms, NewJob, Priority, WorkerId};
 pub use policies::{AliasRow, NewPolicy, PolicyQuery, PolicyRow};
 
 #[derive(Debug, thiserror::Error)]

@@ -101,6 +101,7 @@ async fn enqueue(store: &Store, n: usize) -> Vec<i64> {
             policy_id: None,
             idempotency_key: None,
             request_sha256: &params,
+            priority: Priority::Normal,
         };
         ids.push(store.enqueue(&job).await.unwrap().0.id);
     }
@@ -177,6 +178,35 @@ async fn racing_workers_on_two_pools_claim_each_job_exactly_once(backend: Backen
         let row = a.job(id).await.unwrap().unwrap();
         assert_eq!((row.status, row.attempts), (JobStatus::Running, 1));
     }
+}
+
+async fn workers_take_normal_jobs_before_background_ones_then_the_oldest(backend: Backend) {
+    let db = fresh(backend, "priority").await;
+    let store = Store::connect(&db).await.unwrap();
+    let mut queued = vec![];
+    for (k, priority) in [Priority::Background, Priority::Normal, Priority::Background, Priority::Normal]
+        .into_iter()
+        .enumerate()
+    {
+        let params = format!("{{\"k\":{k}}}");
+        let job = NewJob {
+            kind: "evaluate",
+            params: &params,
+            policy_id: None,
+            idempotency_key: None,
+            request_sha256: &params,
+            priority,
+        };
+        let (row, _) = store.enqueue(&job).await.unwrap();
+        assert_eq!(row.priority, priority.value());
+        queued.push(row.id);
+    }
+    let long = terms(60_000, 3);
+    let mut order = vec![];
+    while let Some(job) = store.claim(&worker("w"), &long).await.unwrap() {
+        order.push(job.id);
+    }
+    assert_eq!(order, [queued[1], queued[3], queued[0], queued[2]]);
 }
 
 async fn a_held_lease_is_not_claimed_and_an_expired_one_is_taken_over(backend: Backend) {
@@ -456,6 +486,7 @@ async fn policies_aliases_and_idempotency_keys_behave_alike(backend: Backend) {
         policy_id: Some(&id),
         idempotency_key: Some("k1"),
         request_sha256: params,
+        priority: Priority::Normal,
     };
     let (first, created) = store.enqueue(&job("{\"a\":1}")).await.unwrap();
     let (same, created_again) = store.enqueue(&job("{\"a\":1}")).await.unwrap();

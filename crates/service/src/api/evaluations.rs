@@ -17,6 +17,7 @@ use parking_lot::Mutex;
 use super::{ApiError, ApiPath as Path, ApiQuery as Query, AppState};
 use cptrl_learn::eval::{EvalConfig, replay, stats_row};
 use cptrl_policy::Description;
+use cptrl_risk::measures::quantile_sorted;
 use cptrl_risk::stats::{
     Bins, Bootstrap, Histogram, PairedDifference, Summary, histogram as bin, paired_difference,
     summarize,
@@ -423,6 +424,8 @@ pub struct Compared {
     paired_vs_first: Option<PairedDifference>,
     reward_histogram: Histogram,
     velocity_histogram: Histogram,
+    #[serde(flatten)]
+    quantiles: RewardQuantiles,
 }
 
 #[derive(Serialize)]
@@ -470,12 +473,40 @@ fn check_bootstrap_budget(
     Ok(())
 }
 
+/// Probabilities of the quantile curves a comparison returns: the whole distribution, and its
+/// lowest tenth (where a risk measure looks).
+const QUANTILE_POINTS: usize = 101;
+const TAIL_P: f64 = 0.1;
+
+/// An evaluation's reward quantile function, for CDF plots: `reward_quantiles[k]` is the
+/// `k/100`-quantile and `tail_quantiles[k]` the `0.1·k/100`-quantile (type 7, as everywhere).
+#[derive(Serialize)]
+struct RewardQuantiles {
+    reward_quantiles: Vec<f64>,
+    tail_quantiles: Vec<f64>,
+}
+
+fn reward_quantiles(rewards: &[f64]) -> Result<RewardQuantiles, cptrl_risk::RiskError> {
+    let mut sorted = rewards.to_vec();
+    sorted.sort_unstable_by(f64::total_cmp);
+    let curve = |top: f64| {
+        (0..QUANTILE_POINTS)
+            .map(|k| quantile_sorted(&sorted, top * k as f64 / (QUANTILE_POINTS - 1) as f64))
+            .collect::<Result<Vec<f64>, _>>()
+    };
+    Ok(RewardQuantiles {
+        reward_quantiles: curve(1.0)?,
+        tail_quantiles: curve(TAIL_P)?,
+    })
+}
+
 /// What the compute pool works out for one compared evaluation.
 struct ComparedStats {
     summary: Summary,
     paired_vs_first: Option<PairedDifference>,
     reward_histogram: Histogram,
     velocity_histogram: Histogram,
+    quantiles: RewardQuantiles,
 }
 
 /// One compared evaluation's data, with what the cache already knew.
@@ -534,6 +565,7 @@ fn compare_stats(
             paired_vs_first,
             reward_histogram: bin(&rewards, &reward_bins)?,
             velocity_histogram: bin(&values(Metric::Velocity), &velocity_bins)?,
+            quantiles: reward_quantiles(&rewards)?,
         });
     }
     Ok((same_seeds, out))
@@ -610,6 +642,7 @@ pub async fn compare(
             paired_vs_first: st.paired_vs_first,
             reward_histogram: st.reward_histogram,
             velocity_histogram: st.velocity_histogram,
+            quantiles: st.quantiles,
         });
     }
     Ok(Json(Comparison { same_seeds, items }))

@@ -38,6 +38,8 @@ pub struct JobView {
     worker: Option<String>,
     lease_until_ms: Option<i64>,
     last_error: Option<String>,
+    /// Higher runs first: 0 for submitted jobs, −1 for the shipped models' evaluations.
+    priority: i64,
 }
 
 fn view(j: JobRow) -> JobView {
@@ -66,6 +68,7 @@ fn view(j: JobRow) -> JobView {
         worker: j.lease_owner,
         lease_until_ms: j.lease_until_ms,
         last_error: j.last_error,
+        priority: j.priority,
     }
 }
 

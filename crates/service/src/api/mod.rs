@@ -236,7 +236,10 @@ async fn warm_up(s: &AppState, models_dir: &std::path::Path) -> Result<(), ApiEr
                 policy: row.id.clone(),
                 evaluation: cfg.clone(),
             });
-            s.queue.submit(spec, Some(&key)).await?;
+            // Below what users submit: a user's first job does not wait for 40,000 episodes.
+            s.queue
+                .submit_at(spec, Some(&key), cptrl_store::Priority::Background)
+                .await?;
         }
     }
     for row in rows {

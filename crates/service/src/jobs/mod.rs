@@ -35,7 +35,9 @@ use cptrl_learn::train::stage2::Stage2Config;
 use cptrl_risk::grid::ObjectiveGrid;
 use cptrl_sim::ScenarioConfig;
 use cptrl_sim::walls::ObstacleSpec;
-use cptrl_store::{ChangeKind, JobRow, JobStatus, Lease, LeaseTerms, NewJob, StoreError, WorkerId};
+use cptrl_store::{
+    ChangeKind, JobRow, JobStatus, Lease, LeaseTerms, NewJob, Priority, StoreError, WorkerId,
+};
 use tokio_util::sync::CancellationToken;
 
 /// What a job does, as submitted (`kind` tags it).
@@ -509,11 +511,22 @@ impl Queue {
         }
     }
 
-    /// Validates and queues a job (the policy alias resolved to its id).
+    /// Validates and queues a job (the policy alias resolved to its id) at normal priority.
     pub async fn submit(
+        &self,
+        spec: JobSpec,
+        idempotency_key: Option<&str>,
+    ) -> Result<(JobRow, bool), JobError> {
+        self.submit_at(spec, idempotency_key, Priority::Normal)
+            .await
+    }
+
+    /// Validates and queues a job at `priority`.
+    pub async fn submit_at(
         &self,
         mut spec: JobSpec,
         idempotency_key: Option<&str>,
+        priority: Priority,
     ) -> Result<(JobRow, bool), JobError> {
         spec.validate()?;
         let field = if matches!(spec, JobSpec::Reproduce(_) | JobSpec::Sweep(_)) {
@@ -547,6 +560,7 @@ impl Queue {
                 policy_id: spec.policy(),
                 idempotency_key,
                 request_sha256: &request_sha256,
+                priority,
             })
             .await?;
         if created {
