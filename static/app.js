@@ -14,6 +14,19 @@ const el = (tag, attrs = {}, ...children) => {
 const fmt = (x, d = 3) => (x === null || x === undefined ? "–" : Number(x).toFixed(d));
 const pm = (m, d = 3) => `${fmt(m.mean, d)} ± ${fmt(m.se, d)}`;
 const short = (id) => (id ? id.slice(0, 12) : "–");
+const ci = (c, d = 3) => (c ? `[${fmt(c.lo, d)}, ${fmt(c.hi, d)}]` : "");
+// A pedestrian count as people read it: 10, or 11–15 for a range.
+const pedsText = (p) => (p && typeof p === "object" ? `${p.min}–${p.max}` : String(p ?? 10));
+// An objective as its table label: AVG, CPT, CVaR_0.25, EXP_-1.
+const objectiveLabel = (o) => {
+  if (!o) return "CPT";
+  if (o.measure === "mean") return "AVG";
+  if (o.measure === "cvar") return `CVaR_${o.alpha}`;
+  if (o.measure === "exp_utility") return `EXP_${o.beta}`;
+  const u = o.params && o.params.utility;
+  return u && u.lambda !== undefined && u.lambda !== 2.25 ? `CPT λ=${u.lambda}` : "CPT";
+};
+const seconds = (ms) => (ms < 60000 ? `${(ms / 1000).toFixed(1)} s` : `${Math.floor(ms / 60000)} min ${Math.round((ms % 60000) / 1000)} s`);
 const COLOURS = ["#3b82f6", "#ef4444", "#10b981", "#f59e0b", "#8b5cf6", "#6b7280", "#ec4899", "#14b8a6"];
 
 const tokenInput = $("#token");
@@ -46,18 +59,25 @@ async function api(path, opts = {}) {
 }
 
 // ---- tabs ----
-// Routes: #policies, #jobs, #evaluations, #evaluations/ID (opens one), #compare, #compare/ID,ID,…
+// Routes: #policies, #jobs, #evaluations, #evaluations/ID (opens one), #compare (the latest
+// experiment), #compare/ID,ID,…, #frontier, #frontier/job/ID (a sweep), #frontier/ID,ID,…
 async function showTab(route) {
-  const [name, arg] = route.split("/");
-  const tab = ["policies", "jobs", "evaluations", "compare"].includes(name) ? name : "policies";
+  const [name, arg, more] = route.split("/");
+  const tab = ["policies", "jobs", "evaluations", "compare", "frontier"].includes(name) ? name : "policies";
   document.querySelectorAll(".tab").forEach((t) => (t.hidden = t.id !== tab));
   document.querySelectorAll("nav a").forEach((a) => a.classList.toggle("active", a.dataset.tab === tab));
-  await ({ policies: loadPolicies, jobs: loadJobs, evaluations: loadEvaluations, compare: loadCompare })[tab]();
-  if (arg && tab === "evaluations") await openEvaluation(Number(arg));
-  if (arg && tab === "compare") {
-    const ids = arg.split(",");
-    document.querySelectorAll("#compare-picks input").forEach((c) => (c.checked = ids.includes(c.value)));
-    await runCompare(ids);
+  try {
+    await ({ policies: loadPolicies, jobs: loadJobs, evaluations: loadEvaluations, compare: loadCompare, frontier: loadFrontier })[tab]();
+    if (arg && tab === "evaluations") await openEvaluation(Number(arg));
+    if (tab === "compare") {
+      const ids = arg ? arg.split(",") : latestExperiment();
+      document.querySelectorAll("#compare-picks input").forEach((c) => (c.checked = ids.includes(c.value)));
+      if (ids.length) await runCompare(ids, !arg);
+    }
+    if (tab === "frontier" && arg === "job") await showFrontier(`/v1/jobs/${Number(more)}/frontier`, `sweep job ${more}`);
+    else if (tab === "frontier" && arg) await showFrontier(`/v1/frontier?evaluations=${arg}`, `evaluations ${arg}`);
+  } catch (e) {
+    showError(e.message);
   }
   document.body.dataset.ready = route;
 }
@@ -97,41 +117,87 @@ async function loadPolicies() {
 
 $("#upload-form").addEventListener("submit", async (ev) => {
   ev.preventDefault();
-  const file = $("#upload-file").files[0];
-  const name = encodeURIComponent($("#upload-name").value);
-  await api(`/v1/policies?name=${name}`, { method: "POST", body: file, headers: { "Content-Type": "application/octet-stream" } });
-  loadPolicies();
+  try {
+    const file = $("#upload-file").files[0];
+    const name = encodeURIComponent($("#upload-name").value);
+    await api(`/v1/policies?name=${name}`, { method: "POST", body: file, headers: { "Content-Type": "application/octet-stream" } });
+    loadPolicies();
+  } catch (e) {
+    showError(e.message);
+  }
 });
 
 $("#alias-form").addEventListener("submit", async (ev) => {
   ev.preventDefault();
-  await api(`/v1/aliases/${$("#alias-name").value}`, { method: "PUT", json: { policy: $("#alias-policy").value } });
-  loadPolicies();
+  try {
+    await api(`/v1/aliases/${$("#alias-name").value}`, { method: "PUT", json: { policy: $("#alias-policy").value } });
+    loadPolicies();
+  } catch (e) {
+    showError(e.message);
+  }
 });
 
 // ---- jobs ----
 const jobRows = new Map();
 
+const policyName = (id) => {
+  const p = policies.find((x) => x.id === id);
+  return p ? p.name : short(id);
+};
+
+// What a job does, in words: its kind, policy, objective, pedestrians and episodes.
+function describe(j) {
+  const p = j.params || {};
+  const ev = p.evaluation || {};
+  const episodes = `${ev.episodes ?? 1000} episodes, ${pedsText(ev.peds)} pedestrians`;
+  const low = j.priority < 0 ? " · low priority (shipped model)" : "";
+  switch (j.kind) {
+    case "evaluate": return `evaluate ${policyName(p.policy)} · ${episodes}${low}`;
+    case "stage2": {
+      const s2 = p.stage2 || {};
+      return `Stage 2 ${objectiveLabel(s2.objective)} of ${policyName(p.policy)} · ${s2.updates ?? 1500} updates${s2.init === "stage1" ? " from the Stage 1 head" : ""}, then ${episodes}${low}`;
+    }
+    case "sweep": {
+      const axes = Object.entries(p.grid || {}).filter(([, v]) => v.length).map(([k, v]) => `${k} ${v.join("/")}`);
+      return `sweep of ${policyName(p.stage1)} over ${axes.join(", ")} · ${episodes} each`;
+    }
+    case "train": return `Stage 1 (PPO, ${(p.ppo && p.ppo.preset) || "cpu"} preset)`;
+    default: return j.kind;
+  }
+}
+
+// Links to what a job made: its policy, evaluation, or a sweep's frontier.
+function made(j) {
+  if (!j.result) return j.error || "";
+  const links = [];
+  if (j.result.policy) links.push(el("a", { href: "#policies", "data-made-policy": j.result.policy }, `policy ${policyName(j.result.policy)}`));
+  if (j.result.evaluation != null) links.push(el("a", { href: `#evaluations/${j.result.evaluation}` }, `evaluation ${j.result.evaluation}`));
+  if (j.kind === "sweep") links.push(el("a", { href: `#frontier/job/${j.id}` }, `frontier of ${j.result.children.length} models`));
+  return el("span", {}, ...links.flatMap((l, i) => (i ? [" · ", l] : [l])));
+}
+
 function jobRow(j) {
   const pct = Math.round(100 * j.progress);
   const d = j.detail;
-  const detail = d ? `${d.phase} ${d.done}/${d.total}${d.eta_s != null ? ` · ETA ${Math.round(d.eta_s)} s` : ""}${d.metric != null ? ` · ${fmt(d.metric)}` : ""}` : "";
-  const result = j.result ? (j.result.evaluation != null ? el("a", { href: "#evaluations", onclick: () => setTimeout(() => openEvaluation(j.result.evaluation), 0) }, `evaluation ${j.result.evaluation}`) : "") : (j.error || "");
+  const finished = ["succeeded", "failed", "cancelled"].includes(j.status);
+  const took = finished && j.started_ms && j.finished_ms ? `took ${seconds(j.finished_ms - j.started_ms)}` : "";
+  const detail = finished ? took : d ? `${d.phase} ${d.done}/${d.total}${d.eta_s != null ? ` · ETA ${Math.round(d.eta_s)} s` : ""}${d.metric != null ? ` · ${fmt(d.metric)}` : ""}` : "";
+  const result = made(j);
   const live = j.status === "queued" || j.status === "running";
   return el("tr", { "data-job": j.id, "data-status": j.status },
-    el("td", {}, j.id), el("td", {}, j.kind), el("td", { class: "status" }, j.status),
+    el("td", {}, j.id), el("td", { class: "what" }, describe(j)), el("td", { class: "status" }, j.status),
     el("td", {}, el("span", { class: "bar" }, el("span", { style: `width:${pct}%` })), ` ${pct}%`),
     el("td", {}, detail), el("td", {}, result),
-    el("td", {}, live ? el("button", { onclick: () => api(`/v1/jobs/${j.id}/cancel`, { method: "POST" }) }, "cancel") : ""));
+    el("td", {}, live ? el("button", { onclick: () => api(`/v1/jobs/${j.id}/cancel`, { method: "POST" }).catch(() => {}) }, "cancel") : ""));
 }
 
 async function loadJobs() {
   const jobs = (await api("/v1/jobs?limit=100")).items;
+  if (!policies.length) await loadPolicies();
   jobRows.clear();
   jobs.forEach((j) => jobRows.set(j.id, j));
   renderJobs();
   subscribeJobs();
-  if (!policies.length) await loadPolicies();
 }
 
 function renderJobs() {
@@ -167,21 +233,48 @@ function pedCount(text) {
 }
 
 $("#job-kind").addEventListener("change", () => {
-  document.querySelectorAll(".stage2-only").forEach((e) => (e.hidden = $("#job-kind").value !== "stage2"));
+  const kind = $("#job-kind").value;
+  document.querySelectorAll(".stage2-only").forEach((e) => (e.hidden = kind === "evaluate"));
+  document.querySelectorAll(".sweep-only").forEach((e) => (e.hidden = kind !== "sweep"));
+  document.querySelectorAll(".single-only").forEach((e) => (e.hidden = kind === "sweep"));
 });
 $("#job-kind").dispatchEvent(new Event("change"));
 
+// A comma-separated list of numbers, or an error naming the field.
+function numbers(field, text) {
+  const parts = text.split(",").map((t) => t.trim()).filter((t) => t);
+  if (parts.some((t) => !Number.isFinite(Number(t)))) throw new Error(`${field}: comma-separated numbers`);
+  return parts.map(Number);
+}
+
+function jobSpec() {
+  const evaluation = { episodes: Number($("#job-episodes").value), peds: pedCount($("#job-peds").value) };
+  const kind = $("#job-kind").value;
+  const o = $("#job-objective").value;
+  const stage2 = {
+    objective: o === "cvar" ? { measure: "cvar", alpha: 0.25 } : o === "mean" ? { measure: "mean" } : { measure: "cpt" },
+    updates: Number($("#job-updates").value),
+    init: $("#job-init").value,
+  };
+  if (kind === "evaluate") return { kind, policy: $("#job-policy").value, evaluation };
+  if (kind === "stage2") return { kind, policy: $("#job-policy").value, stage2, evaluation };
+  delete stage2.objective;
+  const grid = { lambda: numbers("λ", $("#sweep-lambda").value), p_ref: numbers("p_ref", $("#sweep-pref").value),
+    cvar_alpha: numbers("CVaR α", $("#sweep-alpha").value) };
+  const w = $("#sweep-weighting").value;
+  if (w) grid.weighting = w.split(",");
+  return { kind, stage1: $("#job-policy").value, grid, stage2, evaluation };
+}
+
 $("#job-form").addEventListener("submit", async (ev) => {
   ev.preventDefault();
-  const evaluation = { episodes: Number($("#job-episodes").value), peds: pedCount($("#job-peds").value) };
-  const spec = { kind: $("#job-kind").value, policy: $("#job-policy").value, evaluation };
-  if (spec.kind === "stage2") {
-    const o = $("#job-objective").value;
-    spec.stage2 = { objective: o === "cvar" ? { measure: "cvar", alpha: 0.25 } : o === "mean" ? { measure: "mean" } : { measure: "cpt" }, updates: Number($("#job-updates").value) };
+  try {
+    const j = await api("/v1/jobs", { method: "POST", json: jobSpec() });
+    jobRows.set(j.id, j);
+    renderJobs();
+  } catch (e) {
+    showError(e.message);
   }
-  const j = await api("/v1/jobs", { method: "POST", json: spec });
-  jobRows.set(j.id, j);
-  renderJobs();
 });
 
 // ---- charts (SVG) ----
@@ -192,27 +285,54 @@ function svg(tag, attrs) {
   return e;
 }
 
-// Step outlines of histograms sharing edges (one per series), like the paper's Figures 4–5.
-function histogramChart(title, series, w = 420, h = 220) {
-  const pad = 36;
+// Axes with five ticks each and a label, for every chart: `x` and `y` map data to pixels.
+function frame(title, w, h, [x0, x1], [y0, y1], xlabel, ylabel) {
+  const pad = { l: 52, r: 14, t: 22, b: 38 };
   const root = svg("svg", { width: w, height: h, class: "chart", role: "img", "aria-label": title });
+  const x = (v) => pad.l + ((v - x0) / (x1 - x0 || 1)) * (w - pad.l - pad.r);
+  const y = (v) => h - pad.b - ((v - y0) / (y1 - y0 || 1)) * (h - pad.t - pad.b);
+  const text = (attrs, content) => {
+    const t = svg("text", Object.assign({ "font-size": 10 }, attrs));
+    t.textContent = content;
+    root.append(t);
+  };
+  // Enough decimals that neighbouring ticks differ.
+  const places = (span) => Math.min(4, Math.max(2, Math.ceil(-Math.log10(Math.abs(span) / 4 || 1)) + 1));
+  const [dx, dy] = [places(x1 - x0), places(y1 - y0)];
+  root.append(svg("line", { x1: pad.l, y1: h - pad.b, x2: w - pad.r, y2: h - pad.b, stroke: "#555" }));
+  root.append(svg("line", { x1: pad.l, y1: pad.t, x2: pad.l, y2: h - pad.b, stroke: "#555" }));
+  for (let k = 0; k <= 4; k++) {
+    const vx = x0 + ((x1 - x0) * k) / 4;
+    const vy = y0 + ((y1 - y0) * k) / 4;
+    root.append(svg("line", { x1: x(vx), y1: h - pad.b, x2: x(vx), y2: h - pad.b + 4, stroke: "#555" }));
+    root.append(svg("line", { x1: pad.l - 4, y1: y(vy), x2: pad.l, y2: y(vy), stroke: "#555" }));
+    text({ x: x(vx), y: h - pad.b + 15, "text-anchor": "middle", class: "tick" }, fmt(vx, dx));
+    text({ x: pad.l - 6, y: y(vy) + 3, "text-anchor": "end", class: "tick" }, fmt(vy, dy));
+  }
+  text({ x: (pad.l + w - pad.r) / 2, y: h - 6, "text-anchor": "middle", class: "axis-label" }, xlabel);
+  text({ x: 12, y: (pad.t + h - pad.b) / 2, "text-anchor": "middle", transform: `rotate(-90 12 ${(pad.t + h - pad.b) / 2})`, class: "axis-label" }, ylabel);
+  text({ x: w / 2, y: 14, "font-size": 12, "text-anchor": "middle" }, title);
+  return { root, x, y };
+}
+
+const extent = (vs) => {
+  const lo = Math.min(...vs), hi = Math.max(...vs);
+  return hi > lo ? [lo, hi] : [lo - 0.5, hi + 0.5];
+};
+// An extent with a margin, so points on its edge and their labels stay inside the plot.
+const padded = (vs) => {
+  const [lo, hi] = extent(vs);
+  const m = 0.08 * (hi - lo);
+  return [lo - m, hi + m];
+};
+
+// Step outlines of histograms sharing edges (one per series), like the paper's Figures 4–5.
+function histogramChart(title, series, xlabel, w = 420, h = 240) {
   const edges = series[0].histogram.edges;
   const lo = edges[0], hi = edges[edges.length - 1];
   const total = (s) => s.histogram.counts.reduce((a, b) => a + b, 0) || 1;
   const ymax = Math.max(...series.flatMap((s) => s.histogram.counts.map((c) => c / total(s)))) || 1;
-  const x = (v) => pad + ((v - lo) / (hi - lo || 1)) * (w - 2 * pad);
-  const y = (f) => h - pad - (f / ymax) * (h - 2 * pad);
-  root.append(svg("line", { x1: pad, y1: h - pad, x2: w - pad, y2: h - pad, stroke: "#555" }));
-  root.append(svg("line", { x1: pad, y1: pad, x2: pad, y2: h - pad, stroke: "#555" }));
-  for (let k = 0; k <= 4; k++) {
-    const v = lo + ((hi - lo) * k) / 4;
-    const t = svg("text", { x: x(v), y: h - pad + 14, "font-size": 10, "text-anchor": "middle" });
-    t.textContent = fmt(v, 2);
-    root.append(t);
-  }
-  const t = svg("text", { x: w / 2, y: 14, "font-size": 12, "text-anchor": "middle" });
-  t.textContent = title;
-  root.append(t);
+  const { root, x, y } = frame(title, w, h, [lo, hi], [0, ymax], xlabel, "fraction of episodes");
   series.forEach((s, i) => {
     const n = total(s);
     let d = `M ${x(lo)} ${y(0)}`;
@@ -225,43 +345,75 @@ function histogramChart(title, series, w = 420, h = 220) {
   return root;
 }
 
-function lineChart(title, xs, ys, w = 420, h = 220) {
-  const pad = 36;
-  const root = svg("svg", { width: w, height: h, class: "chart", role: "img", "aria-label": title });
-  const [x0, x1] = [Math.min(...xs), Math.max(...xs)];
-  const [y0, y1] = [Math.min(...ys), Math.max(...ys)];
-  const x = (v) => pad + ((v - x0) / (x1 - x0 || 1)) * (w - 2 * pad);
-  const y = (v) => h - pad - ((v - y0) / (y1 - y0 || 1)) * (h - 2 * pad);
-  root.append(svg("path", { d: xs.map((v, i) => `${i ? "L" : "M"} ${x(v)} ${y(ys[i])}`).join(" "), fill: "none", stroke: COLOURS[0] }));
-  const t = svg("text", { x: w / 2, y: 14, "font-size": 12, "text-anchor": "middle" });
-  t.textContent = `${title} (${fmt(y0)} … ${fmt(y1)})`;
-  root.append(t);
+// Empirical CDFs from quantile curves (`q[k]` is the `top·k/(n−1)`-quantile): where two curves
+// cross is where one model's advantage turns into the other's. `top` = 0.1 zooms on the tail.
+function cdfChart(title, series, top, w = 420, h = 240) {
+  const xs = extent(series.flatMap((s) => s.quantiles));
+  const { root, x, y } = frame(title, w, h, xs, [0, top], "full-episode reward", "fraction of episodes at or below");
+  series.forEach((s, i) => {
+    const n = s.quantiles.length - 1;
+    const d = s.quantiles.map((q, k) => `${k ? "L" : "M"} ${x(q)} ${y((top * k) / n)}`).join(" ");
+    root.append(svg("path", { d, fill: "none", stroke: COLOURS[i % COLOURS.length], "stroke-width": 1.5, "data-cdf": s.label }));
+  });
   return root;
 }
 
-// Marks the best (highest) cell of each numeric column; time is not marked — a short episode is
-// as often a collision as a quick arrival.
+function lineChart(title, xs, ys, xlabel, ylabel, w = 420, h = 240) {
+  const { root, x, y } = frame(title, w, h, extent(xs), extent(ys), xlabel, ylabel);
+  root.append(svg("path", { d: xs.map((v, i) => `${i ? "L" : "M"} ${x(v)} ${y(ys[i])}`).join(" "), fill: "none", stroke: COLOURS[0] }));
+  return root;
+}
+
+// Each point at (fx(p), fy(p)); the non-dominated ones (`on(p)`) filled, joined and labelled.
+function scatterChart(title, points, fx, fy, on, xlabel, ylabel, w = 460, h = 300) {
+  const { root, x, y } = frame(title, w, h, padded(points.map(fx)), padded(points.map(fy)), xlabel, ylabel);
+  const front = points.filter(on).sort((a, b) => fx(a) - fx(b));
+  if (front.length > 1) {
+    root.append(svg("path", { d: front.map((p, i) => `${i ? "L" : "M"} ${x(fx(p))} ${y(fy(p))}`).join(" "), fill: "none", stroke: COLOURS[1], "stroke-dasharray": "4 3" }));
+  }
+  points.forEach((p) => {
+    const c = svg("circle", { cx: x(fx(p)), cy: y(fy(p)), r: 4.5, stroke: on(p) ? COLOURS[1] : "#6b7280", fill: on(p) ? COLOURS[1] : "#fff", "data-point": p.label, "data-frontier": on(p) });
+    const t = svg("title", {});
+    t.textContent = `${p.label}: ${xlabel} ${fmt(fx(p))}, ${ylabel} ${fmt(fy(p))}`;
+    c.append(t);
+    root.append(c);
+    if (on(p)) {
+      const right = x(fx(p)) > w / 2;
+      const label = svg("text", { x: x(fx(p)) + (right ? -6 : 6), y: y(fy(p)) - 6, "font-size": 9, "text-anchor": right ? "end" : "start" });
+      label.textContent = p.label;
+      root.append(label);
+    }
+  });
+  return root;
+}
+
+// Marks the best cell of each column whose header says which way is better (`data-better`):
+// time and velocity are not marked — neither is better in itself.
 function markBest(table) {
   const rows = [...table.querySelectorAll("tbody tr")];
   if (rows.length < 2) return table;
-  const heads = [...table.querySelectorAll("thead th")].map((h) => h.textContent);
-  heads.forEach((h, c) => {
-    if (c === 0 || h.startsWith("Time")) return;
+  [...table.querySelectorAll("thead th")].forEach((h, c) => {
+    const better = h.dataset.better;
+    if (!better) return;
     const vals = rows.map((r) => parseFloat(r.children[c].textContent));
-    const best = Math.max(...vals);
+    const best = better === "low" ? Math.min(...vals) : Math.max(...vals);
     rows.forEach((r, i) => { if (vals[i] === best) r.children[c].classList.add("best"); });
   });
   return table;
 }
 
+const head = (names) => el("thead", {}, el("tr", {}, ...names.map((n) => (Array.isArray(n) ? el("th", { "data-better": n[1] }, n[0]) : el("th", {}, n)))));
+
 function tables(rows) {
   const t1 = el("table", { class: "table1" },
-    el("thead", {}, el("tr", {}, ...["Model", "Mean", "Median", "0.01-quantile", "CPT", "CVaR 0.25"].map((h) => el("th", {}, h)))),
+    head(["Model", ["Mean", "high"], ["Median [95 % CI]", "high"], ["0.01-quantile [95 % CI]", "high"], ["CPT", "high"], ["CVaR 0.25", "high"]]),
     el("tbody", {}, ...rows.map(([label, s]) => el("tr", {},
-      el("td", {}, label), el("td", { class: "num" }, pm(s.rewards.mean)), el("td", { class: "num" }, fmt(s.rewards.median)),
-      el("td", { class: "num" }, fmt(s.rewards.q01)), el("td", { class: "num" }, fmt(s.scores.cpt)), el("td", { class: "num" }, fmt(s.scores.cvar_25))))));
+      el("td", {}, label), el("td", { class: "num" }, pm(s.rewards.mean)),
+      el("td", { class: "num" }, `${fmt(s.rewards.median)} ${ci(s.rewards.median_ci)}`),
+      el("td", { class: "num" }, `${fmt(s.rewards.q01)} ${ci(s.rewards.q01_ci)}`),
+      el("td", { class: "num" }, fmt(s.scores.cpt)), el("td", { class: "num" }, fmt(s.scores.cvar_25))))));
   const t2 = el("table", { class: "table2" },
-    el("thead", {}, el("tr", {}, ...["Model", "Progress (m)", "Time (s)", "Velocity (m/s)", "Success"].map((h) => el("th", {}, h)))),
+    head(["Model", ["Progress (m)", "high"], "Time (s)", "Velocity (m/s)", ["Success", "high"]]),
     el("tbody", {}, ...rows.map(([label, s]) => el("tr", {},
       el("td", {}, label), el("td", { class: "num" }, pm(s.behaviour.progress_m, 2)), el("td", { class: "num" }, pm(s.behaviour.time_s, 2)),
       el("td", { class: "num" }, pm(s.behaviour.velocity_mps)), el("td", { class: "num" }, fmt(s.behaviour.success))))));
@@ -275,7 +427,7 @@ async function loadEvaluations() {
   evaluations = await api("/v1/evaluations");
   $("#evaluation-table tbody").replaceChildren(...evaluations.map((e) => el("tr", { "data-evaluation": e.id },
     el("td", {}, e.id), el("td", {}, e.policy_name || short(e.policy_id)), el("td", {}, e.objective || "–"),
-    el("td", {}, JSON.stringify(e.config.peds)), el("td", { class: "num" }, `${e.episodes_done}/${e.episodes_total}`),
+    el("td", {}, pedsText(e.config.peds)), el("td", { class: "num" }, `${e.episodes_done}/${e.episodes_total}`),
     el("td", {}, e.complete ? "yes" : "no"), el("td", {}, el("button", { onclick: () => openEvaluation(e.id) }, "open")))));
 }
 
@@ -286,23 +438,30 @@ async function openEvaluation(id) {
   const parts = [el("h3", {}, `Evaluation ${id}: ${label}`)];
   if (d.summary) parts.push(...tables([[label, d.summary]]));
   const charts = el("div", { class: "charts" });
-  for (const [metric, title] of [["reward", "Full-episode reward (Figure 4)"], ["velocity", "Average velocity, m/s (Figure 5)"]]) {
+  for (const [metric, title, xlabel] of [["reward", "Full-episode reward (Figure 4)", "full-episode reward"], ["velocity", "Average velocity (Figure 5)", "velocity toward the goal (m/s)"]]) {
     const h = await api(`/v1/evaluations/${id}/histogram?metric=${metric}&bins=30`);
-    charts.append(histogramChart(title, [{ label, histogram: h }]));
+    charts.append(histogramChart(title, [{ label, histogram: h }], xlabel));
   }
   if (d.job_id) {
     const job = await api(`/v1/jobs/${d.job_id}`);
     if (job.kind === "stage2" && job.result && job.result.curve) {
       const c = job.result.curve;
-      charts.append(lineChart("Stage 2 objective per update (Figure 3)", c.map((p) => p.iteration), c.map((p) => p.objective)));
+      charts.append(lineChart("Stage 2 objective per update (Figure 3)", c.map((p) => p.iteration), c.map((p) => p.objective), "update", "objective estimate"));
     }
   }
   parts.push(charts);
   const idx = el("input", { type: "number", min: 0, value: 0, id: "replay-idx" });
   const canvas = el("canvas", { width: 360, height: 360, id: "replay" });
   const view = el("canvas", { width: 256, height: 256, id: "replay-observation", title: "the robot's newest observation frame" });
-  parts.push(el("h3", {}, "Episode replay"), el("div", {}, "Episode ", idx, " ", el("button", { onclick: () => replay(id, Number(idx.value), canvas, view) }, "play")),
-    el("div", { class: "charts" }, canvas, view));
+  const play = async () => {
+    try {
+      await replay(id, Number(idx.value), canvas, view);
+    } catch (e) {
+      showError(e.message);
+    }
+  };
+  parts.push(el("h3", {}, "Episode replay"), el("div", {}, "Episode ", idx, " ", el("button", { onclick: play }, "play")),
+    el("div", { class: "charts replay" }, canvas, view));
   out.replaceChildren(...parts);
   if (d.episodes_done > 0) await replay(id, 0, canvas, view);
 }
@@ -327,9 +486,11 @@ async function replay(id, idx, canvas, view) {
   const t = r.trajectory;
   const ctx = canvas.getContext("2d");
   const obstacles = t.obstacles || [];
+  const arena = r.arena || {};
+  const wall = arena.radius_m || arena.half_side_m || 0;
   const all = t.steps.flatMap((s) => [s.robot, ...s.peds]).concat([t.start, t.goal], ...obstacles);
-  const extent = Math.max(...all.map((p) => Math.max(Math.abs(p[0]), Math.abs(p[1])))) + 1;
-  const scale = canvas.width / (2 * extent);
+  const reach = Math.max(wall, ...all.map((p) => Math.max(Math.abs(p[0]), Math.abs(p[1])))) + 0.5;
+  const scale = canvas.width / (2 * reach);
   const px = (p) => [canvas.width / 2 + p[0] * scale, canvas.height / 2 - p[1] * scale];
   const disc = (p, r, colour) => {
     const [x, y] = px(p);
@@ -342,6 +503,18 @@ async function replay(id, idx, canvas, view) {
   const frame = () => {
     const s = t.steps[k];
     ctx.clearRect(0, 0, canvas.width, canvas.height);
+    // The arena's wall, the robot's path so far, its start and goal.
+    ctx.strokeStyle = "#1d2330";
+    ctx.lineWidth = 2;
+    ctx.beginPath();
+    if (arena.shape === "circle") ctx.arc(canvas.width / 2, canvas.height / 2, wall * scale, 0, 2 * Math.PI);
+    else if (arena.shape === "square") ctx.rect(canvas.width / 2 - wall * scale, canvas.height / 2 - wall * scale, 2 * wall * scale, 2 * wall * scale);
+    ctx.stroke();
+    ctx.strokeStyle = "#3b82f6";
+    ctx.lineWidth = 1.5;
+    ctx.beginPath();
+    t.steps.slice(0, k + 1).forEach((st, i) => (i ? ctx.lineTo : ctx.moveTo).apply(ctx, px(st.robot)));
+    ctx.stroke();
     ctx.fillStyle = "#9ca3af";
     obstacles.forEach((ring) => {
       ctx.beginPath();
@@ -349,6 +522,7 @@ async function replay(id, idx, canvas, view) {
       ctx.closePath();
       ctx.fill();
     });
+    disc(t.start, 0.08, "#1d2330");
     disc(t.goal, t.robot_radius_m, "#10b981");
     s.peds.forEach((p) => disc(p, t.ped_radius_m, "#6b7280"));
     disc(s.robot, t.robot_radius_m, "#3b82f6");
@@ -365,36 +539,100 @@ async function loadCompare() {
   evaluations = await api("/v1/evaluations");
   $("#compare-picks").replaceChildren(...evaluations.filter((e) => e.episodes_done > 0).map((e) =>
     el("label", { style: "display:block" }, el("input", { type: "checkbox", value: e.id }),
-      ` ${e.id}: ${e.policy_name || short(e.policy_id)} ${e.objective ? `(${e.objective})` : ""} · peds ${JSON.stringify(e.config.peds)} · ${e.episodes_done} episodes`)));
+      ` ${e.id}: ${e.policy_name || short(e.policy_id)} ${e.objective ? `(${e.objective})` : ""} · ${pedsText(e.config.peds)} pedestrians · ${e.episodes_done} episodes`)));
 }
 
-$("#compare-go").addEventListener("click", () => runCompare());
+// The newest experiment: the complete evaluations that share the newest one's settings (so the
+// same seeds), AVG first as the baseline, then Stage 1, then the rest; at most 8.
+function latestExperiment() {
+  const done = evaluations.filter((e) => e.complete);
+  if (!done.length) return [];
+  const newest = done.reduce((a, b) => (b.id > a.id ? b : a));
+  const same = done.filter((e) => JSON.stringify(e.config) === JSON.stringify(newest.config));
+  const rank = (e) => (e.objective === "AVG" ? 0 : e.objective ? 2 : 1);
+  return same.sort((a, b) => rank(a) - rank(b) || a.id - b.id).slice(0, 8).map((e) => String(e.id));
+}
+
+$("#compare-go").addEventListener("click", () => runCompare().catch((e) => showError(e.message)));
 
 // Compares `order` (the route's order) or the checked evaluations in list order.
-async function runCompare(order) {
+async function runCompare(order, latest = false) {
   const ids = order || [...document.querySelectorAll("#compare-picks input:checked")].map((c) => c.value);
   if (!ids.length) return showError("pick at least one evaluation");
   const c = await api(`/v1/compare?evaluations=${ids.join(",")}&bins=30`);
-  const label = (it) => `${it.evaluation.objective || it.evaluation.policy_name || short(it.evaluation.policy_id)} #${it.evaluation.id}`;
-  const parts = tables(c.items.map((it) => [label(it), it.summary]));
+  // By objective where that names one model, else by policy name (a sweep's children share one).
+  const byObjective = {};
+  c.items.forEach((it) => (byObjective[it.evaluation.objective] = (byObjective[it.evaluation.objective] || 0) + 1));
+  const label = (it) => {
+    const o = it.evaluation.objective;
+    const name = o && byObjective[o] === 1 ? o : it.evaluation.policy_name || short(it.evaluation.policy_id);
+    return `${name} #${it.evaluation.id}`;
+  };
+  const parts = [];
+  if (latest) parts.push(el("p", { class: "note" }, `The latest experiment: ${c.items.length} evaluations on the same seeds, ${label(c.items[0])} as the baseline. Pick others above.`));
+  parts.push(...tables(c.items.map((it) => [label(it), it.summary])));
   const paired = c.items.filter((it) => it.paired_vs_first);
   if (paired.length) {
+    const cell = (v, range) => [el("td", { class: "num" }, fmt(v)), el("td", {}, ci(range))];
     parts.push(el("h3", {}, `Paired reward differences vs ${label(c.items[0])} (95 % bootstrap CI)`),
-      el("table", {}, el("thead", {}, el("tr", {}, ...["Model", "Mean diff", "CI", "Median diff", "CI"].map((h) => el("th", {}, h)))),
+      el("table", { class: "paired" }, head(["Model", "Mean diff", "CI", "Median diff", "CI", "0.01-quantile diff", "CI", "CVaR 0.25 diff", "CI"]),
         el("tbody", {}, ...paired.map((it) => {
           const p = it.paired_vs_first;
-          return el("tr", {}, el("td", {}, label(it)), el("td", { class: "num" }, pm(p.mean)), el("td", {}, `[${fmt(p.mean_ci.lo)}, ${fmt(p.mean_ci.hi)}]`),
-            el("td", { class: "num" }, fmt(p.median)), el("td", {}, `[${fmt(p.median_ci.lo)}, ${fmt(p.median_ci.hi)}]`));
+          return el("tr", {}, el("td", {}, label(it)), el("td", { class: "num" }, pm(p.mean)), el("td", {}, ci(p.mean_ci)),
+            ...cell(p.median, p.median_ci), ...cell(p.q01, p.q01_ci), ...cell(p.cvar_25, p.cvar_25_ci));
         }))));
   } else if (!c.same_seeds) {
     parts.push(el("p", {}, "These evaluations ran different seeds: no paired differences."));
   }
   const legend = el("div", { class: "legend" }, ...c.items.map((it, i) =>
     el("span", {}, el("span", { class: "swatch", style: `background:${COLOURS[i % COLOURS.length]}` }), label(it))));
+  const cdf = (key) => c.items.map((it) => ({ label: label(it), quantiles: it[key] }));
   parts.push(legend, el("div", { class: "charts" },
-    histogramChart("Full-episode reward (Figure 4)", c.items.map((it) => ({ label: label(it), histogram: it.reward_histogram }))),
-    histogramChart("Average velocity, m/s (Figure 5)", c.items.map((it) => ({ label: label(it), histogram: it.velocity_histogram })))));
+    cdfChart("Reward CDF", cdf("reward_quantiles"), 1),
+    cdfChart("Reward CDF, the lowest 10 % (tail zoom)", cdf("tail_quantiles"), 0.1),
+    histogramChart("Full-episode reward (Figure 4)", c.items.map((it) => ({ label: label(it), histogram: it.reward_histogram })), "full-episode reward"),
+    histogramChart("Average velocity (Figure 5)", c.items.map((it) => ({ label: label(it), histogram: it.velocity_histogram })), "velocity toward the goal (m/s)")));
+  if (c.same_seeds) parts.push(el("p", {}, el("a", { href: `#frontier/${ids.join(",")}` }, "The risk frontier of these evaluations")));
   $("#compare-result").replaceChildren(...parts);
+}
+
+// ---- frontier ----
+async function loadFrontier() {
+  const sweeps = (await api("/v1/jobs?limit=100")).items.filter((j) => j.kind === "sweep");
+  if (!policies.length) await loadPolicies();
+  $("#frontier-sweeps").replaceChildren(...(sweeps.length
+    ? sweeps.map((j) => el("li", {}, el("a", { href: `#frontier/job/${j.id}` }, `sweep ${j.id}`), ` · ${describe(j)} · ${j.status}`))
+    : [el("li", {}, "No sweeps yet: queue one on the Jobs page, or open the frontier of compared evaluations.")]));
+  $("#frontier-result").replaceChildren();
+}
+
+async function showFrontier(path, what) {
+  const f = await api(path);
+  const pts = f.points;
+  const parts = [el("h3", {}, `Risk frontier of ${what}`)];
+  if (f.pending.length) {
+    parts.push(el("p", {}, `${pts.length} of ${pts.length + f.pending.length} models evaluated (${Math.round(100 * f.progress)} %); waiting for ${f.pending.map((p) => `${p.label} (job ${p.job}, ${p.status} ${Math.round(100 * p.progress)} %)`).join(", ")}.`));
+  }
+  if (!pts.length) {
+    parts.push(el("p", {}, "No model has finished yet."));
+    $("#frontier-result").replaceChildren(...parts);
+    return;
+  }
+  parts.push(el("p", {}, "Filled points are non-dominated: no other model has both a higher mean and a better tail (or a higher success rate and fewer collisions)."),
+    el("div", { class: "charts" },
+      scatterChart("Mean against the 0.01-quantile", pts, (p) => p.mean, (p) => p.q01, (p) => p.frontier.mean_q01, "mean reward", "0.01-quantile"),
+      scatterChart("Mean against CVaR 0.25", pts, (p) => p.mean, (p) => p.cvar_25, (p) => p.frontier.mean_cvar_25, "mean reward", "CVaR 0.25"),
+      scatterChart("Success against collisions", pts, (p) => p.collision_rate, (p) => p.success, (p) => p.frontier.success_collision, "collision rate", "success rate")));
+  const mark = (b) => (b ? "✓" : "");
+  parts.push(el("table", { class: "frontier" },
+    head(["Model", ["Mean", "high"], ["0.01-quantile", "high"], ["CVaR 0.25", "high"], ["Success", "high"], ["Collisions", "low"], "Episodes", "Frontier: mean/q01", "mean/CVaR", "success/collisions"]),
+    el("tbody", {}, ...pts.map((p) => el("tr", { "data-frontier-row": p.label },
+      el("td", {}, el("a", { href: `#evaluations/${p.evaluation}` }, p.label)), el("td", { class: "num" }, fmt(p.mean)), el("td", { class: "num" }, fmt(p.q01)),
+      el("td", { class: "num" }, fmt(p.cvar_25)), el("td", { class: "num" }, fmt(p.success)), el("td", { class: "num" }, fmt(p.collision_rate)),
+      el("td", { class: "num" }, p.episodes), el("td", {}, mark(p.frontier.mean_q01)), el("td", {}, mark(p.frontier.mean_cvar_25)),
+      el("td", {}, mark(p.frontier.success_collision)))))));
+  markBest(parts[parts.length - 1]);
+  $("#frontier-result").replaceChildren(...parts);
 }
 
 showTab(location.hash.slice(1));

@@ -337,6 +337,69 @@ fn the_ui_shows_policies_evaluations_and_comparisons_in_a_real_browser() {
         dom.contains("class=\"num best\""),
         "the best value per column is marked"
     );
+    assert_eq!(
+        dom.matches("data-cdf=").count(),
+        4,
+        "two curves in the CDF and in its tail zoom"
+    );
+    assert!(
+        dom.contains("0.01-quantile diff") && dom.contains("CVaR 0.25 diff"),
+        "the paired table has the tail's differences: {dom}"
+    );
+    assert!(
+        dom.contains("Median [95 % CI]"),
+        "Table 1 shows its intervals"
+    );
+    assert!(
+        !dom.contains("<th data-better=\"high\">Velocity"),
+        "velocity is not marked best"
+    );
+    // The compare page opens on the latest experiment without being told which.
+    let dom = rendered(&browser, &format!("{base}/#compare"), "compare-latest");
+    assert!(dom.contains("The latest experiment"), "{dom}");
+    assert_eq!(dom.matches("data-cdf=").count(), 4);
+
+    // A sweep's frontier: Stage 1 and two CPT points in each of three charts, the
+    // non-dominated ones marked; its jobs say what they do and how long they took.
+    let sweep = json!({ "kind": "sweep", "stage1": policy, "grid": { "lambda": [1, 4] },
+        "stage2": { "updates": 1, "init": "stage1", "spsa": { "perturbations": 1, "episodes": 2 }, "max_envs": 8 },
+        "evaluation": { "episodes": 24, "seed_base": 77, "max_envs": 8, "peds": { "min": 11, "max": 15 } } });
+    let sweep_id = app.send("POST", "/v1/jobs", &sweep).json()["id"]
+        .as_i64()
+        .unwrap();
+    let made = app.wait_job(sweep_id, Duration::from_secs(120));
+    let mut children = vec![made["result"]["stage1_job"].as_i64().unwrap()];
+    children.extend(
+        made["result"]["children"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| c["job"].as_i64().unwrap()),
+    );
+    for child in children {
+        assert_eq!(
+            app.wait_job(child, Duration::from_secs(300))["status"],
+            "succeeded"
+        );
+    }
+    let dom = rendered(
+        &browser,
+        &format!("{base}/#frontier/job/{sweep_id}"),
+        "frontier",
+    );
+    assert_eq!(dom.matches("data-point=").count(), 9, "{dom}");
+    assert!(dom.contains("data-frontier=\"true\""), "{dom}");
+    assert!(dom.contains("CPT λ=4 p_ref=0.5 tk"), "{dom}");
+    let dom = rendered(&browser, &format!("{base}/?live=0#jobs"), "jobs");
+    assert!(
+        dom.contains("from the Stage 1 head") && dom.contains("11–15 pedestrians"),
+        "{dom}"
+    );
+    assert!(dom.contains("took ") && !dom.contains("ETA 0 s"), "{dom}");
+    assert!(
+        dom.contains(&format!("href=\"#frontier/job/{sweep_id}\"")),
+        "{dom}"
+    );
 
     // Live updates on: the jobs page subscribes to /v1/events, and a job queued after the page
     // showed its list reaches it through the stream alone. A page with an open stream never

@@ -342,6 +342,8 @@ pub struct ReplayView {
     /// Whether the re-simulated outcome equals the stored one (it must, bit for bit).
     matches_stored: bool,
     trajectory: Trajectory,
+    /// The arena's walls (`{"shape": "circle", "radius_m": 6}`), for drawing the replay.
+    arena: cptrl_sim::Arena,
     /// With `frames=true`: `[height, width]` and each step's newest observation frame as
     /// base64 bytes (grey level × 255), reset frame first.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -381,6 +383,7 @@ pub async fn trajectory(
         serde_json::from_str(&r.config).map_err(|e| ApiError::Internal(e.to_string()))?;
     let policy = s.library.get(&r.policy_id).await?;
     let shape = [policy.file.height_px, policy.file.width_px];
+    let arena = policy.file.scenario.arena;
     let replayed = s
         .compute
         .run(move || replay(&policy, &cfg, stored.seed, q.frames))
@@ -389,6 +392,7 @@ pub async fn trajectory(
     let b64 = base64::engine::general_purpose::STANDARD;
     Ok(Json(ReplayView {
         matches_stored: replayed.outcome == stored,
+        arena,
         outcome: replayed.outcome,
         trajectory: replayed.trajectory,
         frame_shape: q.frames.then_some(shape),
