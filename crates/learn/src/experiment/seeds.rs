@@ -265,13 +265,13 @@ pub fn contrasts(
     Ok(out)
 }
 
+/// A learning curve: `(update, objective estimate)` per update.
+type Curve = Vec<(f64, f64)>;
+
 /// Each arm's objective estimate per update, averaged over its seeds' curves (as long as the
 /// shortest of them), for Figure 3.
-pub fn mean_curves(
-    models: &[Model],
-    curves: &[(String, Vec<(f64, f64)>)],
-) -> Vec<(String, Vec<(f64, f64)>)> {
-    let mut arms: Vec<(String, Vec<&Vec<(f64, f64)>>)> = vec![];
+pub fn mean_curves(models: &[Model], curves: &[(String, Curve)]) -> Vec<(String, Curve)> {
+    let mut arms: Vec<(String, Vec<&Curve>)> = vec![];
     for (label, curve) in curves {
         let Some(model) = models.iter().find(|m| &m.label == label) else {
             continue;
