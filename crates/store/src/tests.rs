@@ -92,8 +92,13 @@ fn terms(lease_ms: u64, max_attempts: u32) -> LeaseTerms {
 }
 
 async fn enqueue(store: &Store, n: usize) -> Vec<i64> {
+    enqueue_at(store, &vec![Priority::Normal; n]).await
+}
+
+/// One job per entry of `priorities`, in order.
+async fn enqueue_at(store: &Store, priorities: &[Priority]) -> Vec<i64> {
     let mut ids = vec![];
-    for k in 0..n {
+    for (k, &priority) in priorities.iter().enumerate() {
         let params = format!("{{\"k\":{k}}}");
         let job = NewJob {
             kind: "evaluate",
@@ -101,7 +106,7 @@ async fn enqueue(store: &Store, n: usize) -> Vec<i64> {
             policy_id: None,
             idempotency_key: None,
             request_sha256: &params,
-            priority: Priority::Normal,
+            priority,
         };
         ids.push(store.enqueue(&job).await.unwrap().0.id);
     }
@@ -183,24 +188,10 @@ async fn racing_workers_on_two_pools_claim_each_job_exactly_once(backend: Backen
 async fn workers_take_normal_jobs_before_background_ones_then_the_oldest(backend: Backend) {
     let db = fresh(backend, "priority").await;
     let store = Store::connect(&db).await.unwrap();
-    let mut queued = vec![];
-    for (k, priority) in [Priority::Background, Priority::Normal, Priority::Background, Priority::Normal]
-        .into_iter()
-        .enumerate()
-    {
-        let params = format!("{{\"k\":{k}}}");
-        let job = NewJob {
-            kind: "evaluate",
-            params: &params,
-            policy_id: None,
-            idempotency_key: None,
-            request_sha256: &params,
-            priority,
-        };
-        let (row, _) = store.enqueue(&job).await.unwrap();
-        assert_eq!(row.priority, priority.value());
-        queued.push(row.id);
-    }
+    let (low, normal) = (Priority::Background, Priority::Normal);
+    let queued = enqueue_at(&store, &[low, normal, low, normal]).await;
+    let row = store.job(queued[0]).await.unwrap().unwrap();
+    assert_eq!(row.priority, low.value());
     let long = terms(60_000, 3);
     let mut order = vec![];
     while let Some(job) = store.claim(&worker("w"), &long).await.unwrap() {

@@ -42,7 +42,7 @@ pub struct EvaluationView {
     workers: Vec<String>,
 }
 
-async fn row(s: &AppState, id: i64) -> Result<EvaluationRow, ApiError> {
+pub(super) async fn row(s: &AppState, id: i64) -> Result<EvaluationRow, ApiError> {
     s.library
         .store()
         .evaluation(id)

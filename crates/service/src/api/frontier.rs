@@ -106,12 +106,7 @@ async fn frontier_of(
     let mut same_seeds = true;
     let mut points = Vec::with_capacity(wanted.len());
     for w in wanted {
-        let row = s
-            .library
-            .store()
-            .evaluation(w.evaluation)
-            .await?
-            .ok_or_else(|| ApiError::NotFound(format!("no evaluation {}", w.evaluation)))?;
+        let row = super::evaluations::row(s, w.evaluation).await?;
         let episodes = s.library.store().episodes(w.evaluation).await?;
         if episodes.is_empty() {
             return Err(ApiError::invalid(
@@ -281,12 +276,7 @@ pub async fn of_evaluations(
     }
     let mut wanted = Vec::with_capacity(ids.len());
     for id in ids {
-        let row = s
-            .library
-            .store()
-            .evaluation(id)
-            .await?
-            .ok_or_else(|| ApiError::NotFound(format!("no evaluation {id}")))?;
+        let row = super::evaluations::row(&s, id).await?;
         let policy = s.library.store().policy(&row.policy_id).await?;
         wanted.push(Wanted {
             label: policy.map_or_else(|| row.policy_id.clone(), |p| p.name),
