@@ -135,8 +135,8 @@ fn a_tiny_reproduction_produces_consistent_tables_figures_and_json() {
             .lines()
             .filter(|l| l.starts_with("| CVaR_0.25 |"))
             .count(),
-        4,
-        "one CVaR row per table and condition"
+        6,
+        "one CVaR row per table (1, 2 and the frontier) and condition"
     );
     // Run again: every stage is found done, nothing is recomputed, the numbers are the same.
     let again = reproduce(&cfg, &out, None, &AtomicBool::new(false), |p| {
@@ -264,4 +264,8 @@ fn several_stage2_seeds_and_a_warm_start_give_spreads_and_contrasts_per_seed() {
     let tables = std::fs::read_to_string(out.join("tables.md")).unwrap();
     assert!(tables.contains("| CPT-warm − Stage1 | 2 |"), "{tables}");
     assert!(tables.contains("| AVG-warm | 2 |"), "{tables}");
+    assert!(
+        tables.contains("### Risk frontier, 3 pedestrians"),
+        "{tables}"
+    );
 }

@@ -8,6 +8,7 @@ use super::seeds::{ArmRow, Contrast, Model, STAGE1, arm_label_of};
 use super::{ExperimentError, Figure, Results, write};
 use crate::plot;
 use crate::train::ppo;
+use cptrl_risk::frontier::non_dominated;
 use cptrl_risk::spread::Spread;
 
 /// Tables 1 and 2 in the paper's layout, one pair per condition.
@@ -45,6 +46,7 @@ pub fn tables(r: &Results) -> String {
                 b.success
             );
         }
+        frontier(&mut s, &cond, r);
         across_seeds(&mut s, &cond, &r.across_seeds);
         contrasts(&mut s, &cond, &r.contrasts);
         if let Some((_, d)) = r.cpt_minus_avg.iter().find(|(c, _)| *c == cond) {
@@ -80,6 +82,41 @@ fn spread_cell(x: &Spread, signed: bool) -> String {
     match x.ci {
         Some(ci) => format!("{} ({} … {})", f(x.mean), f(ci.lo), f(ci.hi)),
         None => f(x.mean),
+    }
+}
+
+/// Every model's mean against its tail, the non-dominated ones marked (the risk frontier).
+fn frontier(s: &mut String, cond: &str, r: &Results) {
+    let rows: Vec<_> = r.rows.iter().filter(|x| x.condition == cond).collect();
+    let marks = |tail: fn(&super::Row) -> f64| {
+        non_dominated(
+            &rows
+                .iter()
+                .map(|x| (x.summary.rewards.mean.mean, tail(x)))
+                .collect::<Vec<_>>(),
+        )
+    };
+    let (q01, cvar) = (
+        marks(|x| x.summary.rewards.q01),
+        marks(|x| x.summary.scores.cvar_25),
+    );
+    let _ = writeln!(
+        s,
+        "\n### Risk frontier, {cond} pedestrians (✓: no other model has both a higher mean and a higher tail statistic)\n\n| Method | Mean | 0.01-quantile | CVaR_0.25 | Success | Frontier: mean/0.01-quantile | mean/CVaR_0.25 |\n| --- | --- | --- | --- | --- | --- | --- |"
+    );
+    let tick = |b: bool| if b { "✓" } else { "" };
+    for (i, x) in rows.iter().enumerate() {
+        let _ = writeln!(
+            s,
+            "| {} | {:.3} | {:.3} | {:.3} | {:.3} | {} | {} |",
+            x.model,
+            x.summary.rewards.mean.mean,
+            x.summary.rewards.q01,
+            x.summary.scores.cvar_25,
+            x.summary.behaviour.success,
+            tick(q01[i]),
+            tick(cvar[i])
+        );
     }
 }
 
