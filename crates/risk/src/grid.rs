@@ -85,9 +85,8 @@ impl ObjectiveGrid {
             |params: serde_json::Value, m: Measure, axis: &str| -> Result<GridPoint, RiskError> {
                 let objective = Objective::try_from(m)
                     .map_err(|e| RiskError::Param(format!("grid.{axis}: {e}")))?;
-                let serde_json::Value::Object(params) = params else {
-                    unreachable!("an object")
-                };
+                // Built by `json!({…})` above: always an object.
+                let params = params.as_object().cloned().unwrap_or_default();
                 Ok(GridPoint { params, objective })
             };
         for &lambda in if cpt_axes { &lambdas[..] } else { &[] } {
