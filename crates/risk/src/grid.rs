@@ -85,7 +85,7 @@ impl ObjectiveGrid {
             |params: serde_json::Value, m: Measure, axis: &str| -> Result<GridPoint, RiskError> {
                 let objective = Objective::try_from(m)
                     .map_err(|e| RiskError::Param(format!("grid.{axis}: {e}")))?;
-                // Built by `json!({…})` above: always an object.
+                // Every caller passes a `json!({…})` object.
                 let params = params.as_object().cloned().unwrap_or_default();
                 Ok(GridPoint { params, objective })
             };
