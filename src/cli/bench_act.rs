@@ -19,6 +19,8 @@ pub struct ActBench<'a> {
     pub concurrency: &'a str,
     pub seconds: f64,
     pub engine: EngineKind,
+    /// The server's process, whose resident memory is sampled during each load (Linux).
+    pub server_pid: Option<u32>,
 }
 
 /// One request, ready to send again and again.
@@ -98,7 +100,7 @@ pub fn run(b: ActBench<'_>) -> Result<()> {
         }
         for c in b.concurrency.split(',') {
             let clients: usize = c.trim().parse().context("--concurrency: numbers")?;
-            let mut row = load(b.addr, &req, clients, window)?;
+            let mut row = load(b.addr, &req, clients, window, b.server_pid)?;
             row["protocol"] = protocol.into();
             row["body_bytes"] = req.body.len().into();
             rows.push(row);
@@ -176,14 +178,44 @@ fn post(conn: &mut BufReader<TcpStream>, req: &Request) -> Result<u16> {
     Ok(status)
 }
 
+/// A process's resident set (MiB), from `/proc/PID/status`; `None` where it cannot be read.
+fn rss_mb(pid: u32) -> Option<f64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let kb: f64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))?
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()?;
+    Some(kb / 1024.0)
+}
+
 fn load(
     addr: SocketAddr,
     req: &Request,
     clients: usize,
     window: Duration,
+    server_pid: Option<u32>,
 ) -> Result<serde_json::Value> {
     let start = Instant::now();
+    let mut peak_rss_mb: Option<f64> = None;
     let results: Vec<Result<(Vec<f64>, usize)>> = std::thread::scope(|s| {
+        // Every 50 ms while the clients run: the peak is what a memory limit must allow.
+        let sampler = server_pid.map(|pid| {
+            s.spawn(move || {
+                let mut peak = None::<f64>;
+                while start.elapsed() < window {
+                    peak = match (peak, rss_mb(pid)) {
+                        (Some(a), Some(b)) => Some(a.max(b)),
+                        (a, b) => a.or(b),
+                    };
+                    std::thread::sleep(Duration::from_millis(50));
+                }
+                peak
+            })
+        });
         let handles: Vec<_> = (0..clients)
             .map(|_| {
                 s.spawn(move || -> Result<(Vec<f64>, usize)> {
@@ -202,10 +234,12 @@ fn load(
                 })
             })
             .collect();
-        handles
+        let results = handles
             .into_iter()
             .map(|h| h.join().expect("client thread"))
-            .collect()
+            .collect();
+        peak_rss_mb = sampler.and_then(|h| h.join().expect("sampler thread"));
+        results
     });
     let wall = start.elapsed().as_secs_f64();
     let mut lat = vec![];
@@ -227,5 +261,6 @@ fn load(
         "requests_per_s": lat.len() as f64 / wall,
         "p50_ms": q(0.5),
         "p99_ms": q(0.99),
+        "server_peak_rss_mb": peak_rss_mb,
     }))
 }

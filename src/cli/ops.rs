@@ -45,6 +45,11 @@ pub struct QueueArgs {
     /// Claims a job gets (workers lost, or retryable failures) before it fails for good.
     #[arg(long, env = "CPTRL_MAX_ATTEMPTS", default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..=100))]
     max_attempts: u32,
+    /// glibc malloc arenas the process may use (0: glibc's default, 8 per core). One keeps the
+    /// peak memory of many concurrent act bodies at about two thirds of the default's at the
+    /// same throughput (docs/ARCHITECTURE.md).
+    #[arg(long, env = "CPTRL_MALLOC_ARENAS", default_value_t = 1, value_parser = clap::value_parser!(u32).range(0..=1024))]
+    malloc_arenas: u32,
 }
 
 impl QueueArgs {
@@ -52,6 +57,17 @@ impl QueueArgs {
         self.workers.unwrap_or_else(|| {
             std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
         })
+    }
+
+    /// Caps glibc's malloc arenas; called before the runtime starts any thread.
+    fn limit_malloc_arenas(&self) {
+        #[cfg(all(target_os = "linux", target_env = "gnu"))]
+        if let Ok(arenas @ 1..) = libc::c_int::try_from(self.malloc_arenas) {
+            // SAFETY: mallopt only sets an allocator parameter, and no other thread exists yet.
+            if unsafe { libc::mallopt(libc::M_ARENA_MAX, arenas) } != 1 {
+                tracing::warn!("glibc refused M_ARENA_MAX={arenas}; keeping its default");
+            }
+        }
     }
 
     fn lease(&self) -> cptrl_store::LeaseTerms {
@@ -119,6 +135,7 @@ pub(super) fn serve(a: ServeArgs) -> Result<()> {
         },
         allowed_hosts: a.allowed_hosts.clone(),
     };
+    a.queue.limit_malloc_arenas();
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async move {
         let service = cptrl_service::api::Service::start(cfg)
@@ -158,6 +175,7 @@ pub(super) fn worker(a: QueueArgs) -> Result<()> {
         work_dir: cptrl_service::jobs::QueueConfig::work_dir_for(&a.db),
         chunk_episodes: a.chunk_episodes as usize,
     };
+    a.limit_malloc_arenas();
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async move {
         let name = cfg.name.clone();
@@ -246,6 +264,10 @@ pub enum BenchCommand {
         /// The engine of the bare-engine reference: the one the server runs.
         #[arg(long, env = "CPTRL_ENGINE", default_value = "auto")]
         engine: EngineKind,
+        /// The server's process id: its peak resident memory during each load is reported
+        /// (`server_peak_rss_mb`, sampled every 50 ms from `/proc`).
+        #[arg(long)]
+        server_pid: Option<u32>,
     },
     /// Times each inference engine on one model at each batch size, beside PyPI onnxruntime
     /// run from Python on the same file in the same run (`benches/onnxruntime_reference.py`),
@@ -304,6 +326,7 @@ pub(super) fn bench(cmd: BenchCommand) -> Result<()> {
             concurrency,
             seconds,
             engine,
+            server_pid,
         } => super::bench_act::run(super::bench_act::ActBench {
             addr,
             protocols: &protocols,
@@ -312,6 +335,7 @@ pub(super) fn bench(cmd: BenchCommand) -> Result<()> {
             concurrency: &concurrency,
             seconds,
             engine,
+            server_pid,
         }),
         BenchCommand::Engine {
             model,
