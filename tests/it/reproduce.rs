@@ -212,16 +212,8 @@ fn several_stage2_seeds_and_a_warm_start_give_spreads_and_contrasts_per_seed() {
         ]
     );
     assert!(out.join("stage2-CPT-warm-s9.onnx").exists());
-    let mean_of = |m: &str| {
-        r.rows
-            .iter()
-            .find(|x| x.model == m)
-            .unwrap()
-            .summary
-            .rewards
-            .mean
-            .mean
-    };
+    let row_of = |m: &str| r.rows.iter().find(|x| x.model == m).unwrap();
+    let mean_of = |m: &str| row_of(m).summary.rewards.mean.mean;
     assert_eq!(r.across_seeds.len(), 4);
     for arm in &r.across_seeds {
         assert_eq!(arm.seeds, [4, 9]);
@@ -233,6 +225,13 @@ fn several_stage2_seeds_and_a_warm_start_give_spreads_and_contrasts_per_seed() {
         assert_eq!(arm.mean.values, values);
         assert!((arm.mean.mean - (values[0] + values[1]) / 2.0).abs() < 1e-12);
         assert!(arm.mean.ci.is_some());
+        // Within a run: the two runs' own standard errors and 0.01-quantile intervals, averaged.
+        let rewards = |s: u64| &row_of(&format!("{}-s{s}", arm.arm)).summary.rewards;
+        let (a, b) = (rewards(4), rewards(9));
+        assert!((arm.within_run.mean_se - (a.mean.se + b.mean.se) / 2.0).abs() < 1e-12);
+        let widths = (a.q01_ci.hi - a.q01_ci.lo) + (b.q01_ci.hi - b.q01_ci.lo);
+        assert!((arm.within_run.q01_ci_width - widths / 2.0).abs() < 1e-12);
+        assert!(arm.within_run.mean_se > 0.0);
     }
     // CPT − AVG per init, and each warm arm − Stage 1.
     let names: Vec<(String, String)> = r

@@ -131,13 +131,16 @@ fn across_seeds(s: &mut String, cond: &str, rows: &[ArmRow]) {
         "
 ### Across Stage 2 seeds, {cond} pedestrians (mean and 95 % t interval over seeds)
 
-| Method | Seeds | Mean | Median | 0.01-quantile | CVaR_0.25 | CPT | Success |
-| --- | --- | --- | --- | --- | --- | --- | --- |"
+Within a run: a run's own uncertainty from its test episodes, averaged over the seeds (the
+standard error of its mean; the width of its 0.01-quantile's bootstrap 95 % interval).
+
+| Method | Seeds | Mean | Median | 0.01-quantile | CVaR_0.25 | CPT | Success | Within a run: mean SE / 0.01-quantile CI width |
+| --- | --- | --- | --- | --- | --- | --- | --- | --- |"
     );
     for r in rows {
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {:.3} / {:.3} |",
             r.arm,
             r.seeds.len(),
             spread_cell(&r.mean, false),
@@ -145,7 +148,9 @@ fn across_seeds(s: &mut String, cond: &str, rows: &[ArmRow]) {
             spread_cell(&r.q01, false),
             spread_cell(&r.cvar_25, false),
             spread_cell(&r.cpt, false),
-            spread_cell(&r.success, false)
+            spread_cell(&r.success, false),
+            r.within_run.mean_se,
+            r.within_run.q01_ci_width
         );
     }
 }

@@ -123,6 +123,19 @@ pub struct ArmRow {
     pub cpt: Spread,
     pub success: Spread,
     pub velocity_mps: Spread,
+    /// The test episodes' own uncertainty, beside the spread across seeds.
+    #[serde(default)]
+    pub within_run: WithinRun,
+}
+
+/// What one run's statistics owe to its test episodes, averaged over the arm's seeds: when the
+/// between-seed interval is much wider than these, the training, not the test, is the noise.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct WithinRun {
+    /// The standard error of a run's mean reward.
+    pub mean_se: f64,
+    /// The width of a run's bootstrap 95 % interval of the 0.01-quantile.
+    pub q01_ci_width: f64,
 }
 
 /// `a − b` on the same test seeds, once per Stage 2 seed, and across seeds.
@@ -170,6 +183,13 @@ pub fn across_seeds(models: &[Model], rows: &[Row]) -> Result<Vec<ArmRow>, RiskE
             .collect();
         let of =
             |f: &dyn Fn(&Row) -> f64| spread(&mine.iter().map(|(_, r)| f(r)).collect::<Vec<_>>());
+        let average = |f: &dyn Fn(&Row) -> f64| {
+            mine.iter().map(|(_, r)| f(r)).sum::<f64>() / mine.len() as f64
+        };
+        let within_run = WithinRun {
+            mean_se: average(&|r| r.summary.rewards.mean.se),
+            q01_ci_width: average(&|r| r.summary.rewards.q01_ci.hi - r.summary.rewards.q01_ci.lo),
+        };
         out.push(ArmRow {
             seeds: mine.iter().map(|(s, _)| *s).collect(),
             mean: of(&|r| r.summary.rewards.mean.mean)?,
@@ -179,6 +199,7 @@ pub fn across_seeds(models: &[Model], rows: &[Row]) -> Result<Vec<ArmRow>, RiskE
             cpt: of(&|r| r.summary.scores.cpt)?,
             success: of(&|r| r.summary.behaviour.success)?,
             velocity_mps: of(&|r| r.summary.behaviour.velocity_mps.mean)?,
+            within_run,
             arm,
             condition,
         });
