@@ -88,3 +88,52 @@ fn a_stopped_run_is_the_prefix_of_the_full_schedule() {
         a.curve[..3].iter().map(|p| p.episodes as u64).sum::<u64>() + 8
     );
 }
+
+/// A run stopped after three updates and resumed from its checkpoint makes the updates the
+/// uninterrupted run makes, bit for bit: the checkpoint brings back the weights, Adam's moments
+/// and every episode in progress (replayed from its seed and actions).
+#[test]
+fn a_resumed_run_is_the_uninterrupted_run_bit_for_bit() {
+    let full = PpoConfig {
+        preset: Preset::Tiny,
+        total_steps: 8 * 8 * 6,
+        envs: 8,
+        window: 8,
+        minibatch: 32,
+        epochs: 2,
+        peds: PedCount::Fixed(2),
+        eval_every: 0,
+        ..PpoConfig::default()
+    };
+    let never = AtomicBool::new(false);
+    let uninterrupted = ppo::train(&full, None, 100, &never, |_| {}).unwrap();
+
+    let path = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("ppo-resume-{}.json", std::process::id()));
+    let _ = std::fs::remove_file(&path);
+    let first_half = PpoConfig {
+        stop_at_steps: Some(8 * 8 * 3),
+        ..full.clone()
+    };
+    let stopped = ppo::train(&first_half, Some(&path), 100, &never, |_| {}).unwrap();
+    assert_eq!(stopped.curve.len(), 3);
+    // 24 steps into episodes of up to 25 s: the resume lands mid-episode.
+    assert!(stopped.episodes.iter().any(|t| !t.actions.is_empty()));
+    assert!(stopped.adam.is_some());
+    let resumed = ppo::train(&full, Some(&path), 100, &never, |_| {}).unwrap();
+    std::fs::remove_file(&path).unwrap();
+
+    let untimed = |p: &ppo::CurvePoint| ppo::CurvePoint {
+        steps_per_s: 0.0,
+        network_share: 0.0,
+        ..p.clone()
+    };
+    assert_eq!(resumed.curve.len(), 6);
+    for (k, (x, y)) in uninterrupted.curve.iter().zip(&resumed.curve).enumerate() {
+        assert_eq!(untimed(x), untimed(y), "update {}", k + 1);
+    }
+    assert_eq!(resumed.weights, uninterrupted.weights);
+    assert_eq!(resumed.adam, uninterrupted.adam);
+    assert_eq!(resumed.episodes, uninterrupted.episodes);
+    assert_eq!(resumed.next_seed, uninterrupted.next_seed);
+}

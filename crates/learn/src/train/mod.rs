@@ -31,6 +31,11 @@ pub enum TrainError {
         "this build has no Stage 1 trainer: build cptrl with the cargo feature `stage1` (on by default)"
     )]
     NoTrainer,
+    /// The checkpoint's optimiser state could not be written or read back.
+    #[error("checkpoint: Adam's state: {source}")]
+    CheckpointOptimiser {
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
     /// The checkpoint is readable but belongs to another run.
     #[error("checkpoint: {0}")]
     CheckpointMismatch(&'static str),

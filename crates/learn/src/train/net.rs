@@ -25,6 +25,14 @@ fn tensor<const D: usize>(p: &Param, device: &Device) -> Tensor<D> {
     Tensor::from_data(TensorData::new(p.data.clone(), p.shape.clone()), device)
 }
 
+/// A trainable parameter holding `t` whose id is the next position.
+fn positioned<const D: usize>(next_id: &mut u64, t: Tensor<D>) -> burn::module::Param<Tensor<D>> {
+    *next_id += 1;
+    let mut p = burn::module::Param::from_tensor(t);
+    p.id = burn::module::ParamId::from(*next_id);
+    p
+}
+
 fn param_of<const D: usize>(t: Tensor<D>) -> Param {
     let shape = t.dims().to_vec();
     Param {
@@ -35,7 +43,11 @@ fn param_of<const D: usize>(t: Tensor<D>) -> Param {
 
 impl Net {
     /// The network holding `w` (initialise with [`CnnWeights::random`] for PyTorch's init).
+    /// Its parameters' ids are their positions (1, 2, … in layer order, weight before bias),
+    /// not burn's random ones, so an optimiser state saved against one such network loads into
+    /// another built from the same spec: a resumed run's Adam finds its moments.
     pub fn from_weights(w: &CnnWeights, device: &Device) -> Self {
+        let mut next_id = 0u64;
         let s = &w.spec;
         let mut in_c = s.frames;
         let convs = s
@@ -46,16 +58,16 @@ impl Net {
                 let mut conv = Conv2dConfig::new([in_c, c.out_channels], [c.kernel, c.kernel])
                     .with_stride([c.stride, c.stride])
                     .init(device);
-                conv.weight = burn::module::Param::from_tensor(tensor(wt, device));
-                conv.bias = Some(burn::module::Param::from_tensor(tensor(b, device)));
+                conv.weight = positioned(&mut next_id, tensor(wt, device));
+                conv.bias = Some(positioned(&mut next_id, tensor(b, device)));
                 in_c = c.out_channels;
                 conv
             })
             .collect();
-        let linear = |(wt, b): &(Param, Param)| {
+        let mut linear = |(wt, b): &(Param, Param)| {
             let mut l = LinearConfig::new(wt.shape[1], wt.shape[0]).init(device);
-            l.weight = burn::module::Param::from_tensor(tensor(&wt.transposed(), device));
-            l.bias = Some(burn::module::Param::from_tensor(tensor(b, device)));
+            l.weight = positioned(&mut next_id, tensor(&wt.transposed(), device));
+            l.bias = Some(positioned(&mut next_id, tensor(b, device)));
             l
         };
         Self {

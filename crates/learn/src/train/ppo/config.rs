@@ -242,8 +242,8 @@ pub struct CurvePoint {
     pub eval_success_rate: Option<f64>,
 }
 
-/// The resumable state of a training run. Adam's moments are not kept: a resumed run restarts
-/// them (they adapt within a few dozen steps).
+/// The resumable state of a training run: everything an update reads, so a run resumed from
+/// it makes the updates the uninterrupted run makes, bit for bit.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Checkpoint {
     pub config: PpoConfig,
@@ -252,6 +252,23 @@ pub struct Checkpoint {
     pub next_seed: u64,
     pub rng: ChaCha8Rng,
     pub curve: Vec<CurvePoint>,
+    /// Adam's state (burn's optimiser record as burnpack bytes, base64). Absent before the
+    /// first update, and in checkpoints written before it was kept: those resume with fresh
+    /// moments.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adam: Option<String>,
+    /// Each environment's episode in progress, in environment order. Empty before the first
+    /// update and in older checkpoints: those resume with new episodes.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub episodes: Vec<EpisodeTrail>,
+}
+
+/// An episode in progress as the seed it started on and the actions taken since: the
+/// simulator is a pure function of both, so replaying them restores the episode exactly.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EpisodeTrail {
+    pub seed: u64,
+    pub actions: Vec<u16>,
 }
 
 impl Checkpoint {
@@ -271,6 +288,8 @@ impl Checkpoint {
             next_seed: 0,
             rng: ChaCha8Rng::seed_from_u64(cfg.seed),
             curve: vec![],
+            adam: None,
+            episodes: vec![],
         })
     }
 }

@@ -14,7 +14,9 @@ mod loss;
 #[cfg(feature = "stage1")]
 mod trainer;
 
-pub use config::{Checkpoint, CurvePoint, HELD_OUT_SEED_BASE, PpoConfig, Preset, Progress};
+pub use config::{
+    Checkpoint, CurvePoint, EpisodeTrail, HELD_OUT_SEED_BASE, PpoConfig, Preset, Progress,
+};
 #[cfg(feature = "stage1")]
 pub use loss::{Loss, gae, normalise, ppo_loss};
 #[cfg(feature = "stage1")]

@@ -5,9 +5,10 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use burn::grad_clipping::GradientClippingConfig;
-use burn::optim::{AdamConfig, GradientsParams};
+use base64::Engine as _;
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
-use burn::tensor::TensorData;
+use burn::tensor::{Bytes, TensorData};
 use burn::tensor::activation::log_softmax;
 use prost::Message;
 use rand::seq::SliceRandom;
@@ -24,7 +25,9 @@ use cptrl_policy::contract::standard_metadata;
 use cptrl_policy::{ActionMode, Lineage, Policy};
 use cptrl_sim::{EnvBatch, EpisodeOutcome, ObsBuf, ScenarioConfig, StepBufs};
 
-use super::config::{Checkpoint, CurvePoint, HELD_OUT_SEED_BASE, PpoConfig, Progress};
+use super::config::{
+    Checkpoint, CurvePoint, EpisodeTrail, HELD_OUT_SEED_BASE, PpoConfig, Progress,
+};
 /// The policy file of `weights`, checked: tract's outputs on a few observations must match the
 /// training network's (1e-4), or the export is refused.
 pub fn export(
@@ -76,6 +79,11 @@ pub fn train(
 ) -> Result<Checkpoint, TrainError> {
     cfg.validate()?;
     let spec = cfg.preset.spec();
+    if spec.actions > usize::from(u16::MAX) {
+        return Err(TrainError::Config(
+            "episode trails keep actions as u16: at most 65,535 actions".into(),
+        ));
+    }
     let scenario = Arc::new(cfg.scenario());
     let mut run = open_run(cfg, checkpoint, &spec)?;
     let device = Device::flex().autodiff();
@@ -84,14 +92,12 @@ pub fn train(
         .with_epsilon(1e-5)
         .with_grad_clipping(Some(GradientClippingConfig::Norm(cfg.max_grad_norm as f32)))
         .init();
+    if let Some(state) = &run.adam {
+        optim = load_adam(optim, state)?;
+    }
     let obs_len = scenario.observation.len();
-    // Episodes take the run's seeds in order: the first `envs` now, then one per ended episode.
     let mut envs = EnvBatch::new(Arc::clone(&scenario), cfg.envs, false).map_err(sim_err)?;
-    let seeds: Vec<u64> = (run.next_seed..run.next_seed + cfg.envs as u64).collect();
-    let mut scratch = vec![0.0f32; cfg.envs * obs_len];
-    envs.reset(&seeds, None, ObsBuf::F32(&mut scratch))
-        .map_err(sim_err)?;
-    run.next_seed += cfg.envs as u64;
+    start_episodes(&mut envs, &mut run, obs_len)?;
     let (updates, run_updates) = (cfg.updates(), cfg.run_updates());
     let batch_n = cfg.envs * cfg.window;
     while run.update < run_updates {
@@ -185,6 +191,7 @@ pub fn train(
         if let Some(p) = checkpoint
             && (run.update % checkpoint_every.max(1) == 0 || last_update)
         {
+            run.adam = Some(save_adam(&optim)?);
             checkpoint::write(p, &run)?;
         }
         on_update(&Progress {
@@ -194,7 +201,72 @@ pub fn train(
         });
     }
     run.weights = net.to_weights(&spec);
+    run.adam = Some(save_adam(&optim)?);
     Ok(run)
+}
+
+/// Adam's state as the checkpoint keeps it: burn's optimiser record (keyed by the network's
+/// positional parameter ids, see [`Net::from_weights`]) as burnpack bytes, in base64.
+fn save_adam(optim: &ModuleOptimizer) -> Result<String, TrainError> {
+    let bytes = optim.into_bytes().map_err(adam_err)?;
+    Ok(base64::engine::general_purpose::STANDARD.encode(&*bytes))
+}
+
+/// `optim` holding the state [`save_adam`] wrote.
+fn load_adam(optim: ModuleOptimizer, state: &str) -> Result<ModuleOptimizer, TrainError> {
+    let bytes = base64::engine::general_purpose::STANDARD
+        .decode(state)
+        .map_err(adam_err)?;
+    optim.from_bytes(Bytes::from_bytes_vec(bytes)).map_err(adam_err)
+}
+
+fn adam_err(e: impl std::error::Error + Send + Sync + 'static) -> TrainError {
+    TrainError::CheckpointOptimiser {
+        source: Box::new(e),
+    }
+}
+
+/// Starts every environment: a resumed run (one trail per environment) on each trail's seed,
+/// replaying its actions, so the episodes go on where the checkpoint left them; a new run on
+/// the run's next seeds, which episodes take in order (the first `envs` now, then one per ended
+/// episode).
+fn start_episodes(
+    envs: &mut EnvBatch,
+    run: &mut Checkpoint,
+    obs_len: usize,
+) -> Result<(), TrainError> {
+    let n = envs.len();
+    if run.episodes.len() != n {
+        run.episodes = (run.next_seed..run.next_seed + n as u64)
+            .map(|seed| EpisodeTrail {
+                seed,
+                actions: vec![],
+            })
+            .collect();
+        run.next_seed += n as u64;
+    }
+    let seeds: Vec<u64> = run.episodes.iter().map(|t| t.seed).collect();
+    let mut first_obs = vec![0.0f32; n * obs_len];
+    envs.reset(&seeds, None, ObsBuf::F32(&mut first_obs))
+        .map_err(sim_err)?;
+    let trails = &run.episodes;
+    let longest = trails.iter().map(|t| t.actions.len()).max().unwrap_or(0);
+    let mut no_state = vec![(); n];
+    for t in 0..longest {
+        let which: Vec<usize> = (0..n).filter(|&i| trails[i].actions.len() > t).collect();
+        let ended = envs
+            .step_listed(&which, &mut no_state, |_, i, _| {
+                usize::from(trails[i].actions[t])
+            })
+            .map_err(sim_err)?;
+        // A trail's episode was running after its last action, or it would have been replaced.
+        if ended.contains(&true) {
+            return Err(TrainError::CheckpointMismatch(
+                "an episode in progress ends before its recorded actions do (another simulator?)",
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// The run `checkpoint` holds (with `cfg`'s budget and evaluation settings, which may change
@@ -315,6 +387,8 @@ fn collect_rollout(
         for (i, outcome) in outcomes.into_iter().enumerate() {
             let k = t * e + i;
             r.actions[k] = picks[i] as i64;
+            // Below the network's action count, which `train` checked fits.
+            run.episodes[i].actions.push(picks[i] as u16);
             r.logps[k] = logp_all[i * a_n + picks[i]];
             r.values[k] = value[i];
             r.rewards[k] = rewards[i] as f32;
@@ -322,6 +396,10 @@ fn collect_rollout(
             if let Some(o) = outcome {
                 r.finished.push(o);
                 seeds[i] = run.next_seed;
+                run.episodes[i] = EpisodeTrail {
+                    seed: run.next_seed,
+                    actions: vec![],
+                };
                 run.next_seed += 1;
             }
         }
