@@ -1,6 +1,7 @@
 //! Stage 1's training step (issue 6): forward + PPO loss + backward + Adam on a minibatch of 256,
 //! for the `cpu` and `paper` presets — the figure to set beside PyTorch's on the same network and
-//! batch (`benches/pytorch_reference.py`, run in the same session for a ratio).
+//! batch (`benches/pytorch_reference.py`, run in the same session for a ratio). Each backend the
+//! build has is timed: flex always, libtorch with `--features tch` (ids `…-libtorch`).
 
 use burn::grad_clipping::GradientClippingConfig;
 use burn::optim::{AdamConfig, GradientsParams};
@@ -8,7 +9,7 @@ use burn::prelude::*;
 use burn::tensor::TensorData;
 use cptrl::policy::build::CnnWeights;
 use cptrl::train::net::Net;
-use cptrl::train::ppo::{Preset, ppo_loss};
+use cptrl::train::ppo::{Backend, Preset, ppo_loss, training_device};
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 
 const BATCH: usize = 256;
@@ -17,9 +18,14 @@ fn train_step(c: &mut Criterion) {
     let mut g = c.benchmark_group("ppo_train_step");
     g.sample_size(10);
     g.throughput(Throughput::Elements(BATCH as u64));
-    for preset in [Preset::Cpu, Preset::Paper] {
+    let backends = [Backend::Flex, Backend::Libtorch];
+    for (backend, preset) in backends
+        .into_iter()
+        .filter(|b| b.available())
+        .flat_map(|b| [(b, Preset::Cpu), (b, Preset::Paper)])
+    {
         let spec = preset.spec();
-        let device = Device::flex().autodiff();
+        let device = training_device(backend).expect("available").autodiff();
         let mut net = Net::from_weights(&CnnWeights::random(&spec, 0), &device);
         let mut optim = AdamConfig::new()
             .with_epsilon(1e-5)
@@ -35,7 +41,11 @@ fn train_step(c: &mut Criterion) {
             .map(|i| (i as f32 / BATCH as f32) - 0.5)
             .collect();
         let ret = vec![0.3f32; BATCH];
-        g.bench_function(format!("{preset:?}").to_lowercase(), |b| {
+        let id = match backend {
+            Backend::Flex => format!("{preset:?}").to_lowercase(),
+            Backend::Libtorch => format!("{preset:?}-libtorch").to_lowercase(),
+        };
+        g.bench_function(id, |b| {
             b.iter(|| {
                 let x = Tensor::from_data(
                     TensorData::new(

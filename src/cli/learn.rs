@@ -13,7 +13,7 @@ use cptrl_learn::eval::{self, EvalConfig};
 use cptrl_learn::experiment::{self, ReproduceConfig};
 use cptrl_learn::fsio;
 use cptrl_learn::train::checkpoint;
-use cptrl_learn::train::ppo::{self, PpoConfig, Preset};
+use cptrl_learn::train::ppo::{self, Backend, PpoConfig, Preset};
 use cptrl_learn::train::spsa::{AdamConfig, HeadInit, SpsaConfig};
 use cptrl_learn::train::stage2::{self, Stage2Config};
 use cptrl_policy::build::{self, CnnSpec, CnnWeights, HeadStyle};
@@ -74,6 +74,10 @@ pub(super) struct TrainArgs {
     /// Learning curve, one JSON object per update. Default: OUT with `.curve.jsonl` appended.
     #[arg(long)]
     curve: Option<PathBuf>,
+    /// Where the network trains: flex (burn's pure-Rust CPU backend) or libtorch (a build with
+    /// the `tch` feature). Default: the config's, else flex.
+    #[arg(long)]
+    backend: Option<Backend>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -247,6 +251,7 @@ pub(super) fn train(a: TrainArgs) -> Result<()> {
     cfg.total_steps = a.steps;
     cfg.stop_at_steps = a.stop_at_steps.or(cfg.stop_at_steps);
     cfg.seed = a.seed;
+    cfg.backend = a.backend.unwrap_or(cfg.backend);
     if let Some(p) = &a.scene_from {
         let scene = super::load_scenario(Some(p))?;
         let paper = ScenarioConfig::default();

@@ -120,6 +120,18 @@ fn a_resumed_run_is_the_uninterrupted_run_bit_for_bit() {
     // 24 steps into episodes of up to 25 s: the resume lands mid-episode.
     assert!(stopped.episodes.iter().any(|t| !t.actions.is_empty()));
     assert!(stopped.adam.is_some());
+    // The control: the same checkpoint without Adam's state resumes into another run, so the
+    // equalities below are the moments' doing (burn's record of them is not byte-stable: its
+    // tensors are laid out in a different order per process, so it is not compared as bytes).
+    let forgetful = path.with_extension("no-adam.json");
+    let mut no_adam: ppo::Checkpoint =
+        serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    no_adam.adam = None;
+    std::fs::write(&forgetful, serde_json::to_vec(&no_adam).unwrap()).unwrap();
+    let fresh_moments = ppo::train(&full, Some(&forgetful), 100, &never, |_| {}).unwrap();
+    std::fs::remove_file(&forgetful).unwrap();
+    assert_ne!(fresh_moments.weights, uninterrupted.weights);
+
     let resumed = ppo::train(&full, Some(&path), 100, &never, |_| {}).unwrap();
     std::fs::remove_file(&path).unwrap();
 
@@ -133,7 +145,56 @@ fn a_resumed_run_is_the_uninterrupted_run_bit_for_bit() {
         assert_eq!(untimed(x), untimed(y), "update {}", k + 1);
     }
     assert_eq!(resumed.weights, uninterrupted.weights);
-    assert_eq!(resumed.adam, uninterrupted.adam);
     assert_eq!(resumed.episodes, uninterrupted.episodes);
     assert_eq!(resumed.next_seed, uninterrupted.next_seed);
+}
+
+/// libtorch (a second implementation of every layer, of the loss's gradients and of Adam)
+/// makes flex's first update: from the same weights and the same rollout (its actions are
+/// sampled from the same logits), the losses agree to float rounding and the updated weights
+/// to a hundredth of the step Adam takes.
+#[cfg(feature = "tch")]
+#[test]
+fn libtorch_makes_the_first_update_flex_makes() {
+    let flex = PpoConfig {
+        preset: Preset::Tiny,
+        total_steps: 8 * 8,
+        envs: 8,
+        window: 8,
+        minibatch: 64,
+        epochs: 1,
+        peds: PedCount::Fixed(2),
+        eval_every: 0,
+        ..PpoConfig::default()
+    };
+    let torch = PpoConfig {
+        backend: ppo::Backend::Libtorch,
+        ..flex.clone()
+    };
+    let never = AtomicBool::new(false);
+    let a = ppo::train(&flex, None, 100, &never, |_| {}).unwrap();
+    let b = ppo::train(&torch, None, 100, &never, |_| {}).unwrap();
+    let (x, y) = (&a.curve[0], &b.curve[0]);
+    assert_eq!((x.episodes, x.mean_reward), (y.episodes, y.mean_reward));
+    for (name, p, q) in [
+        ("policy loss", x.policy_loss, y.policy_loss),
+        ("value loss", x.value_loss, y.value_loss),
+        ("entropy", x.entropy, y.entropy),
+    ] {
+        assert!((p - q).abs() <= 1e-5 * (1.0 + p.abs()), "{name}: {p} vs {q}");
+    }
+    let all = |w: &cptrl::policy::build::CnnWeights| {
+        let mut v: Vec<f32> = vec![];
+        for (p, q) in w.convs.iter().chain([&w.fc, &w.policy, &w.value]) {
+            v.extend(&p.data);
+            v.extend(&q.data);
+        }
+        v
+    };
+    let worst = all(&a.weights)
+        .iter()
+        .zip(all(&b.weights))
+        .map(|(u, v)| (u - v).abs())
+        .fold(0.0f32, f32::max);
+    assert!(f64::from(worst) < 0.01 * flex.lr, "weights differ by up to {worst}");
 }

@@ -64,6 +64,48 @@ impl Preset {
     }
 }
 
+/// The burn backend the network trains on. Backends differ in the last bits of their float
+/// arithmetic, so a run is bit-for-bit repeatable on one backend, not across them: a
+/// checkpoint resumes on the backend it was written by.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Backend {
+    /// burn's pure-Rust CPU backend, in every build.
+    #[default]
+    Flex,
+    /// libtorch on the CPU (burn's `tch` backend): the build's `tch` feature, linked against
+    /// the libtorch inside PyPI's `torch` wheel (`LIBTORCH_USE_PYTORCH=1`).
+    Libtorch,
+}
+
+impl Backend {
+    /// Whether this build can train on it.
+    pub fn available(self) -> bool {
+        match self {
+            Backend::Flex => true,
+            Backend::Libtorch => cfg!(feature = "tch"),
+        }
+    }
+
+    fn is_flex(&self) -> bool {
+        *self == Backend::Flex
+    }
+}
+
+impl std::str::FromStr for Backend {
+    type Err = TrainError;
+
+    fn from_str(s: &str) -> Result<Self, TrainError> {
+        match s {
+            "flex" => Ok(Backend::Flex),
+            "libtorch" => Ok(Backend::Libtorch),
+            _ => Err(TrainError::Config(format!(
+                "backend {s:?}: expected flex or libtorch"
+            ))),
+        }
+    }
+}
+
 /// Every PPO setting, with the paper's / Atari defaults.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -115,6 +157,9 @@ pub struct PpoConfig {
     pub route: Option<RobotRoute>,
     #[serde(skip_serializing_if = "ObstacleSpec::is_empty")]
     pub obstacles: ObstacleSpec,
+    /// Where the network trains (left out of the JSON for the default, `flex`).
+    #[serde(skip_serializing_if = "Backend::is_flex")]
+    pub backend: Backend,
 }
 
 impl Default for PpoConfig {
@@ -143,6 +188,7 @@ impl Default for PpoConfig {
             arena: None,
             route: None,
             obstacles: ObstacleSpec::default(),
+            backend: Backend::Flex,
         }
     }
 }
@@ -153,6 +199,12 @@ pub const HELD_OUT_SEED_BASE: u64 = 1 << 40;
 impl PpoConfig {
     pub fn validate(&self) -> Result<(), TrainError> {
         let bad = |m: &str| Err(TrainError::Config(m.into()));
+        if !self.backend.available() {
+            return bad(
+                "backend libtorch: this build has no libtorch (build with `--features tch` \
+                 and LIBTORCH_USE_PYTORCH=1 beside a `pip install torch==2.9.0`)",
+            );
+        }
         if !(1..=4096).contains(&self.envs)
             || !(1..=4096).contains(&self.window)
             || self.epochs == 0

@@ -15,12 +15,12 @@ mod loss;
 mod trainer;
 
 pub use config::{
-    Checkpoint, CurvePoint, EpisodeTrail, HELD_OUT_SEED_BASE, PpoConfig, Preset, Progress,
+    Backend, Checkpoint, CurvePoint, EpisodeTrail, HELD_OUT_SEED_BASE, PpoConfig, Preset, Progress,
 };
 #[cfg(feature = "stage1")]
 pub use loss::{Loss, gae, normalise, ppo_loss};
 #[cfg(feature = "stage1")]
-pub use trainer::{export, export_run, train};
+pub use trainer::{export, export_run, train, training_device};
 #[cfg(not(feature = "stage1"))]
 pub use without_trainer::{export_run, train};
 

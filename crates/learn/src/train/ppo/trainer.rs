@@ -26,7 +26,7 @@ use cptrl_policy::{ActionMode, Lineage, Policy};
 use cptrl_sim::{EnvBatch, EpisodeOutcome, ObsBuf, ScenarioConfig, StepBufs};
 
 use super::config::{
-    Checkpoint, CurvePoint, EpisodeTrail, HELD_OUT_SEED_BASE, PpoConfig, Progress,
+    Backend, Checkpoint, CurvePoint, EpisodeTrail, HELD_OUT_SEED_BASE, PpoConfig, Progress,
 };
 /// The policy file of `weights`, checked: tract's outputs on a few observations must match the
 /// training network's (1e-4), or the export is refused.
@@ -86,7 +86,7 @@ pub fn train(
     }
     let scenario = Arc::new(cfg.scenario());
     let mut run = open_run(cfg, checkpoint, &spec)?;
-    let device = Device::flex().autodiff();
+    let device = training_device(cfg.backend)?.autodiff();
     let mut net = Net::from_weights(&run.weights, &device);
     let mut optim = AdamConfig::new()
         .with_epsilon(1e-5)
@@ -203,6 +203,24 @@ pub fn train(
     run.weights = net.to_weights(&spec);
     run.adam = Some(save_adam(&optim)?);
     Ok(run)
+}
+
+/// The device of `backend`, or why this build has none.
+pub fn training_device(backend: Backend) -> Result<Device, TrainError> {
+    Ok(match backend {
+        Backend::Flex => Device::flex(),
+        #[cfg(feature = "tch")]
+        // burn marks its libtorch backend deprecated in favour of CubeCL's; it is the one that
+        // links the same libtorch as PyTorch, which is the point of offering it.
+        #[allow(deprecated)]
+        Backend::Libtorch => Device::libtorch(),
+        #[cfg(not(feature = "tch"))]
+        Backend::Libtorch => {
+            return Err(TrainError::Config(
+                "backend libtorch: this build has no libtorch (the `tch` feature)".into(),
+            ));
+        }
+    })
 }
 
 /// Adam's state as the checkpoint keeps it: burn's optimiser record (keyed by the network's
