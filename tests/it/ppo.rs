@@ -181,7 +181,10 @@ fn libtorch_makes_the_first_update_flex_makes() {
         ("value loss", x.value_loss, y.value_loss),
         ("entropy", x.entropy, y.entropy),
     ] {
-        assert!((p - q).abs() <= 1e-5 * (1.0 + p.abs()), "{name}: {p} vs {q}");
+        assert!(
+            (p - q).abs() <= 1e-5 * (1.0 + p.abs()),
+            "{name}: {p} vs {q}"
+        );
     }
     let all = |w: &cptrl::policy::build::CnnWeights| {
         let mut v: Vec<f32> = vec![];
@@ -196,5 +199,8 @@ fn libtorch_makes_the_first_update_flex_makes() {
         .zip(all(&b.weights))
         .map(|(u, v)| (u - v).abs())
         .fold(0.0f32, f32::max);
-    assert!(f64::from(worst) < 0.01 * flex.lr, "weights differ by up to {worst}");
+    assert!(
+        f64::from(worst) < 0.01 * flex.lr,
+        "weights differ by up to {worst}"
+    );
 }

@@ -4,12 +4,12 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-use burn::grad_clipping::GradientClippingConfig;
 use base64::Engine as _;
+use burn::grad_clipping::GradientClippingConfig;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
-use burn::tensor::{Bytes, TensorData};
 use burn::tensor::activation::log_softmax;
+use burn::tensor::{Bytes, TensorData};
 use prost::Message;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
@@ -235,7 +235,9 @@ fn load_adam(optim: ModuleOptimizer, state: &str) -> Result<ModuleOptimizer, Tra
     let bytes = base64::engine::general_purpose::STANDARD
         .decode(state)
         .map_err(adam_err)?;
-    optim.from_bytes(Bytes::from_bytes_vec(bytes)).map_err(adam_err)
+    optim
+        .from_bytes(Bytes::from_bytes_vec(bytes))
+        .map_err(adam_err)
 }
 
 fn adam_err(e: impl std::error::Error + Send + Sync + 'static) -> TrainError {
