@@ -47,12 +47,9 @@ fn ppo_improves_on_an_empty_arena_and_exports_a_conforming_policy() {
     assert_eq!((policy.file.height_px, policy.file.features), (32, 32));
 }
 
-/// `stop_at_steps` ends the run early without changing its schedule: the stopped run is the
-/// first part of the full one, update for update, and its learning rate follows the full
-/// horizon's linear decay.
-#[test]
-fn a_stopped_run_is_the_prefix_of_the_full_schedule() {
-    let full = PpoConfig {
+/// Six updates of the tiny network on 8 environments × 8 steps, two pedestrians.
+fn six_tiny_updates() -> PpoConfig {
+    PpoConfig {
         preset: Preset::Tiny,
         total_steps: 8 * 8 * 6,
         envs: 8,
@@ -62,7 +59,24 @@ fn a_stopped_run_is_the_prefix_of_the_full_schedule() {
         peds: PedCount::Fixed(2),
         eval_every: 0,
         ..PpoConfig::default()
-    };
+    }
+}
+
+/// A curve point without its wall-clock fields, which no two runs share.
+fn untimed(p: &ppo::CurvePoint) -> ppo::CurvePoint {
+    ppo::CurvePoint {
+        steps_per_s: 0.0,
+        network_share: 0.0,
+        ..p.clone()
+    }
+}
+
+/// `stop_at_steps` ends the run early without changing its schedule: the stopped run is the
+/// first part of the full one, update for update, and its learning rate follows the full
+/// horizon's linear decay.
+#[test]
+fn a_stopped_run_is_the_prefix_of_the_full_schedule() {
+    let full = six_tiny_updates();
     let stopped = PpoConfig {
         // Not a multiple of the 64-step batch: the run finishes the update it is in.
         stop_at_steps: Some(8 * 8 * 2 + 1),
@@ -73,11 +87,6 @@ fn a_stopped_run_is_the_prefix_of_the_full_schedule() {
     let a = ppo::train(&full, None, 100, &never, |_| {}).unwrap();
     let b = ppo::train(&stopped, None, 100, &never, |_| {}).unwrap();
     assert_eq!((a.curve.len(), b.curve.len()), (6, 3));
-    let untimed = |p: &ppo::CurvePoint| ppo::CurvePoint {
-        steps_per_s: 0.0,
-        network_share: 0.0,
-        ..p.clone()
-    };
     for (k, (x, y)) in a.curve.iter().zip(&b.curve).enumerate() {
         assert_eq!(untimed(x), untimed(y), "update {}", k + 1);
         let want = full.lr * (1.0 - k as f64 / 6.0);
@@ -94,17 +103,7 @@ fn a_stopped_run_is_the_prefix_of_the_full_schedule() {
 /// and every episode in progress (replayed from its seed and actions).
 #[test]
 fn a_resumed_run_is_the_uninterrupted_run_bit_for_bit() {
-    let full = PpoConfig {
-        preset: Preset::Tiny,
-        total_steps: 8 * 8 * 6,
-        envs: 8,
-        window: 8,
-        minibatch: 32,
-        epochs: 2,
-        peds: PedCount::Fixed(2),
-        eval_every: 0,
-        ..PpoConfig::default()
-    };
+    let full = six_tiny_updates();
     let never = AtomicBool::new(false);
     let uninterrupted = ppo::train(&full, None, 100, &never, |_| {}).unwrap();
 
@@ -135,11 +134,6 @@ fn a_resumed_run_is_the_uninterrupted_run_bit_for_bit() {
     let resumed = ppo::train(&full, Some(&path), 100, &never, |_| {}).unwrap();
     std::fs::remove_file(&path).unwrap();
 
-    let untimed = |p: &ppo::CurvePoint| ppo::CurvePoint {
-        steps_per_s: 0.0,
-        network_share: 0.0,
-        ..p.clone()
-    };
     assert_eq!(resumed.curve.len(), 6);
     for (k, (x, y)) in uninterrupted.curve.iter().zip(&resumed.curve).enumerate() {
         assert_eq!(untimed(x), untimed(y), "update {}", k + 1);
