@@ -59,6 +59,26 @@ def check_against_rust(seeds_run):
             assert abs(lo - olo) < 1e-9 and abs(hi - ohi) < 1e-9, (c["a"], c["b"], stat)
 
 
+def non_dominated(points):
+    """Pareto front, as crates/risk/src/frontier.rs: dominated = another point at least as good
+    on both and strictly better on one."""
+    return [
+        not any(q[0] >= p[0] and q[1] >= p[1] and (q[0] > p[0] or q[1] > p[1]) for q in points)
+        for p in points
+    ]
+
+
+def frontier(rows, cond):
+    models = sorted(m for (m, c) in rows if c == cond)
+    st = {m: {k: f(rows[(m, cond)]) for k, f in STATS.items()} for m in models}
+    for tail in ("q01", "cvar_25"):
+        marks = non_dominated([(st[m]["mean"], st[m][tail]) for m in models])
+        on = [m for m, ok in zip(models, marks) if ok]
+        print(f"frontier mean/{tail}, {cond}: " + "; ".join(
+            f"{m} (mean {st[m]['mean']:.3f}, q01 {st[m]['q01']:.3f}, CVaR {st[m]['cvar_25']:.3f},"
+            f" success {st[m]['success']:.3f})" for m in on))
+
+
 def fmt(x):
     return f"{x:+.3f}".replace("-", "−")
 
@@ -90,6 +110,10 @@ def main():
                 m, lo, hi = across(contrast(rows_cvar, a, rows_avg, b, cond, seeds, stat))
                 cells.append(f"{fmt(m)} ({fmt(lo)} … {fmt(hi)})")
             print(f"| {label}, {cond.replace('-', '–')} | " + " | ".join(cells) + " |")
+    both = {**rows_avg, **rows_cvar}
+    print(f"\n{len({m for m, _ in both})} models")
+    for cond in ("10", "11-15"):
+        frontier(both, cond)
 
 
 if __name__ == "__main__":
