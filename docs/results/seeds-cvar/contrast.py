@@ -96,6 +96,19 @@ def main():
     # The Stage 1 model, evaluated in both runs on the same seeds, must give the same numbers.
     for cond in ("10", "11-15"):
         assert rows_avg[("Stage1", cond)] == rows_cvar[("Stage1", cond)], cond
+    for cond in ("10", "11-15"):
+        for a in cvar["across_seeds"]:
+            if a["condition"] != cond:
+                continue
+            cells = [
+                f"{a[k]['mean']:.3f} ({a[k]['ci']['lo']:.3f} … {a[k]['ci']['hi']:.3f})".replace("-", "−")
+                for k in ("mean", "median", "q01", "cvar_25", "success")
+            ]
+            print(f"| {a['arm']}, {cond.replace('-', '–')} | " + " | ".join(cells) + " |")
+    for c in cvar["contrasts"]:
+        cells = [f"{fmt(c[k]['mean'])} ({fmt(c[k]['ci']['lo'])} … {fmt(c[k]['ci']['hi'])})"
+                 for k in ("mean", "median", "q01", "cvar_25")]
+        print(f"| {c['a']} − {c['b']}, {c['condition']} | " + " | ".join(cells) + " |")
     print("| Paired contrast | Mean | Median | 0.01-quantile | CVaR_0.25 | Success |")
     print("| --- | --- | --- | --- | --- | --- |")
     for cond in ("10", "11-15"):
