@@ -15,6 +15,8 @@ use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 const BATCH: usize = 256;
 
 fn train_step(c: &mut Criterion) {
+    // What `cptrl train` sets for itself: freed tensors are reused, not faulted in again.
+    cptrl::cli::malloc::keep_freed_memory();
     let mut g = c.benchmark_group("ppo_train_step");
     g.sample_size(10);
     g.throughput(Throughput::Elements(BATCH as u64));

@@ -240,6 +240,7 @@ fn sibling(path: &std::path::Path, suffix: &str) -> PathBuf {
 }
 
 pub(super) fn train(a: TrainArgs) -> Result<()> {
+    super::malloc::keep_freed_memory();
     let mut cfg: PpoConfig = match &a.config {
         Some(p) => serde_json::from_str(
             &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
@@ -319,6 +320,7 @@ pub(super) fn reproduce(
     stage1: Option<PathBuf>,
     out: &std::path::Path,
 ) -> Result<()> {
+    super::malloc::keep_freed_memory();
     let text = match &config {
         Some(p) => {
             std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?

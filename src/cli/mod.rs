@@ -4,6 +4,7 @@
 mod bench_act;
 mod bench_engine;
 mod learn;
+pub mod malloc;
 mod ops;
 
 use learn::{

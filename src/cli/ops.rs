@@ -61,13 +61,7 @@ impl QueueArgs {
 
     /// Caps glibc's malloc arenas; called before the runtime starts any thread.
     fn limit_malloc_arenas(&self) {
-        #[cfg(all(target_os = "linux", target_env = "gnu"))]
-        if let Ok(arenas @ 1..) = libc::c_int::try_from(self.malloc_arenas) {
-            // SAFETY: mallopt only sets an allocator parameter, and no other thread exists yet.
-            if unsafe { libc::mallopt(libc::M_ARENA_MAX, arenas) } != 1 {
-                tracing::warn!("glibc refused M_ARENA_MAX={arenas}; keeping its default");
-            }
-        }
+        super::malloc::limit_arenas(self.malloc_arenas);
     }
 
     fn lease(&self) -> cptrl_store::LeaseTerms {
@@ -176,6 +170,9 @@ pub(super) fn worker(a: QueueArgs) -> Result<()> {
         chunk_episodes: a.chunk_episodes as usize,
     };
     a.limit_malloc_arenas();
+    // A worker's heaviest jobs are training (`train`, Stage 2); it answers no act requests, the
+    // load whose peak memory `serve` keeps glibc's defaults for.
+    super::malloc::keep_freed_memory();
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async move {
         let name = cfg.name.clone();
