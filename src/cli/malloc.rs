@@ -45,7 +45,10 @@ mod tests {
     fn thread_minor_faults() -> i64 {
         // SAFETY: getrusage writes into the struct it is given and nothing else.
         let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
-        assert_eq!(unsafe { libc::getrusage(libc::RUSAGE_THREAD, &mut usage) }, 0);
+        assert_eq!(
+            unsafe { libc::getrusage(libc::RUSAGE_THREAD, &mut usage) },
+            0
+        );
         usage.ru_minflt
     }
 
@@ -66,6 +69,9 @@ mod tests {
         // glibc's defaults map and unmap each buffer afresh, so every page faults every time
         // (20 × 12,288 here, measured with the same loop in C). Reused, none do but a few of the
         // thread's other allocations.
-        assert!(faults < PAGES / 4, "{faults} faults for 20 buffers of {PAGES} pages");
+        assert!(
+            faults < PAGES / 4,
+            "{faults} faults for 20 buffers of {PAGES} pages"
+        );
     }
 }
