@@ -106,9 +106,14 @@ impl Net {
 
     /// `(logits [N, A], value [N, 1], features [N, F])` of `obs` `[N, C, H, W]`.
     pub fn forward(&self, obs: Tensor<4>) -> (Tensor<2>, Tensor<2>, Tensor<2>) {
+        let first_by_matmul = obs.device().without_autodiff() == Device::flex();
         let mut x = obs;
-        for conv in &self.convs {
-            x = relu(conv.forward(x));
+        for (i, conv) in self.convs.iter().enumerate() {
+            x = relu(if i == 0 && first_by_matmul {
+                conv_by_matmul(conv, x)
+            } else {
+                conv.forward(x)
+            });
         }
         let features = relu(self.fc.forward(x.flatten::<2>(1, 3)));
         (
@@ -116,5 +121,94 @@ impl Net {
             self.value.forward(features.clone()),
             features,
         )
+    }
+}
+
+/// `conv` of `x` `[N, C, H, W]` as im2col (two unfolds, one copy) and one matrix product.
+///
+/// On Flex the network's first convolution runs this way. Flex sends a convolution with at most
+/// 4 input and 16 output channels (the `cpu` net's first) to a direct kernel that re-reads the
+/// input once per output channel: 70 % of a training step's time in a profile, the step at
+/// 0.25–0.28× PyTorch's. The product is burn's gemm, and the input (the observations) carries no
+/// gradient, so the unfolds' backward (a slice-add per window) never runs. Measured at batch 256,
+/// interleaved on 2 cores: the `cpu` net's step 740–810 samples/s → 2,400–2,900, the `paper`
+/// net's 380–440 → 600–680 (its first convolution was already im2col inside Flex, with a copy to
+/// NHWC first). The later convolutions stay Flex's own: by matmul their input gradients' slice-adds
+/// made the step slower (`paper` 420–450 with all three). libtorch's own convolution is faster
+/// than this on every layer (its `cpu` step 4,500 → 6,700 samples/s with none by matmul).
+fn conv_by_matmul(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    debug_assert!(conv.dilation == [1, 1] && conv.groups == 1);
+    let ([kh, kw], [sh, sw]) = (conv.kernel_size, conv.stride);
+    let [n, c, _, _] = x.dims();
+    // [N, C, OH, OW, KH, KW]: window (oh, ow) of channel c, in the weight's (C, KH, KW) order.
+    let cols: Tensor<6> = x.unfold::<5, _>(2, kh, sh).unfold(3, kw, sw);
+    let [_, _, oh, ow, _, _] = cols.dims();
+    let cols = cols
+        .permute([0, 2, 3, 1, 4, 5])
+        .reshape([n * oh * ow, c * kh * kw]);
+    let w = conv.weight.val();
+    let o = w.dims()[0];
+    let mut y = cols.matmul(w.reshape([o, c * kh * kw]).transpose());
+    if let Some(b) = &conv.bias {
+        y = y + b.val().unsqueeze::<2>();
+    }
+    y.reshape([n, oh, ow, o]).permute([0, 3, 1, 2])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ramp(len: usize, mul: usize) -> Vec<f32> {
+        (0..len)
+            .map(|k| ((k * mul) % 97) as f32 / 48.5 - 1.0)
+            .collect()
+    }
+
+    /// `(output, weight gradient, bias gradient)` of `conv` on `x` by `f`, the loss being the
+    /// output's inner product with a fixed ramp (so every output element's gradient differs).
+    fn run(
+        conv: &Conv2d,
+        x: &Tensor<4>,
+        f: fn(&Conv2d, Tensor<4>) -> Tensor<4>,
+    ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let y = f(conv, x.clone());
+        let len = y.dims().iter().product();
+        let probe = Tensor::<1>::from_data(TensorData::new(ramp(len, 13), [len]), &y.device());
+        let loss = (y.clone().flatten::<1>(0, 3) * probe).sum();
+        let grads = loss.backward();
+        let vec = |t: Tensor<4>| t.into_data().try_to_vec::<f32>().unwrap();
+        let gw = conv.weight.grad(&grads).unwrap();
+        let gb = conv.bias.as_ref().unwrap().grad(&grads).unwrap();
+        (vec(y), vec(gw), gb.into_data().try_to_vec::<f32>().unwrap())
+    }
+
+    fn close(a: &[f32], b: &[f32]) -> bool {
+        a.len() == b.len()
+            && a.iter()
+                .zip(b)
+                .all(|(x, y)| (x - y).abs() <= 1e-4 * (1.0 + y.abs()))
+    }
+
+    #[test]
+    fn a_convolution_by_matmul_is_burns_convolution_forward_and_backward() {
+        let device = Device::flex().autodiff();
+        // Both nets' first-layer geometries, and one whose windows leave input rows unused.
+        for (c_in, c_out, k, s, hw) in [(4, 16, 8, 4, 24), (4, 32, 12, 6, 30), (3, 5, 4, 2, 11)] {
+            let conv = Conv2dConfig::new([c_in, c_out], [k, k])
+                .with_stride([s, s])
+                .init(&device);
+            let len = 2 * c_in * hw * hw;
+            let x =
+                Tensor::<4>::from_data(TensorData::new(ramp(len, 7), [2, c_in, hw, hw]), &device);
+            let by_matmul = run(&conv, &x, conv_by_matmul);
+            let burns = run(&conv, &x, |c, x| c.forward(x));
+            assert!(
+                close(&by_matmul.0, &burns.0),
+                "output, kernel {k} stride {s}"
+            );
+            assert!(close(&by_matmul.1, &burns.1), "weight gradient, kernel {k}");
+            assert!(close(&by_matmul.2, &burns.2), "bias gradient, kernel {k}");
+        }
     }
 }
