@@ -5,7 +5,7 @@
 //! `transB = 1`, and PyTorch) store `[out, in]`: the conversion transposes both ways.
 
 use burn::nn::conv::{Conv2d, Conv2dConfig};
-use burn::nn::{Linear, LinearConfig};
+use burn::nn::{Linear, LinearConfig, PaddingConfig2d};
 use burn::prelude::*;
 use burn::tensor::TensorData;
 use burn::tensor::activation::relu;
@@ -137,7 +137,10 @@ impl Net {
 /// made the step slower (`paper` 420–450 with all three). libtorch's own convolution is faster
 /// than this on every layer (its `cpu` step 4,500 → 6,700 samples/s with none by matmul).
 fn conv_by_matmul(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
-    debug_assert!(conv.dilation == [1, 1] && conv.groups == 1);
+    // The nets' convolutions are unpadded, undilated and ungrouped (`Net::from_weights`).
+    debug_assert!(
+        conv.padding == PaddingConfig2d::Valid && conv.dilation == [1, 1] && conv.groups == 1
+    );
     let ([kh, kw], [sh, sw]) = (conv.kernel_size, conv.stride);
     let [n, c, _, _] = x.dims();
     // [N, C, OH, OW, KH, KW]: window (oh, ow) of channel c, in the weight's (C, KH, KW) order.
