@@ -1,5 +1,6 @@
-//! The trainable network (burn, Flex CPU backend with autodiff) and its conversion to and from
-//! the engine-independent [`CnnWeights`], which the ONNX exporter writes.
+//! The trainable network (burn, with autodiff, on the device it is given: Flex, or libtorch with
+//! the `tch` feature) and its conversion to and from the engine-independent [`CnnWeights`],
+//! which the ONNX exporter writes.
 //!
 //! burn's `Linear` stores its weight `[in, out]`; cptrl's weights (and ONNX's `Gemm` with
 //! `transB = 1`, and PyTorch) store `[out, in]`: the conversion transposes both ways.
