@@ -1,7 +1,8 @@
 //! Stage 1's training step (issue 6): forward + PPO loss + backward + Adam on a minibatch of 256,
 //! for the `cpu` and `paper` presets — the figure to set beside PyTorch's on the same network and
 //! batch (`benches/pytorch_reference.py`, run in the same session for a ratio). Each backend the
-//! build has is timed: flex always, libtorch with `--features tch` (ids `…-libtorch`).
+//! build has is timed: flex always, libtorch with `--features tch` (ids `…-libtorch`), wgpu with `--features wgpu`
+//! (ids `…-wgpu`).
 
 use burn::grad_clipping::GradientClippingConfig;
 use burn::optim::{AdamConfig, GradientsParams};
@@ -20,7 +21,7 @@ fn train_step(c: &mut Criterion) {
     let mut g = c.benchmark_group("ppo_train_step");
     g.sample_size(10);
     g.throughput(Throughput::Elements(BATCH as u64));
-    let backends = [Backend::Flex, Backend::Libtorch];
+    let backends = [Backend::Flex, Backend::Libtorch, Backend::Wgpu];
     for (backend, preset) in backends
         .into_iter()
         .filter(|b| b.available())
@@ -45,7 +46,7 @@ fn train_step(c: &mut Criterion) {
         let ret = vec![0.3f32; BATCH];
         let id = match backend {
             Backend::Flex => format!("{preset:?}").to_lowercase(),
-            Backend::Libtorch => format!("{preset:?}-libtorch").to_lowercase(),
+            other => format!("{preset:?}-{other}").to_lowercase(),
         };
         g.bench_function(id, |b| {
             b.iter(|| {
@@ -60,6 +61,8 @@ fn train_step(c: &mut Criterion) {
                 let loss = ppo_loss(logits, value, &actions, &old, &adv, &ret, 0.1, 1.0, 0.01);
                 let grads = GradientsParams::from_grads(loss.total.backward(), &net);
                 net = optim.step(2.5e-4, net.clone(), grads);
+                // A GPU backend only queues the step: time it to the end.
+                device.sync().expect("the step ran");
             })
         });
     }

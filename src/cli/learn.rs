@@ -74,8 +74,9 @@ pub(super) struct TrainArgs {
     /// Learning curve, one JSON object per update. Default: OUT with `.curve.jsonl` appended.
     #[arg(long)]
     curve: Option<PathBuf>,
-    /// Where the network trains: flex (burn's pure-Rust CPU backend) or libtorch (a build with
-    /// the `tch` feature). Default: the config's, else flex.
+    /// Where the network trains: flex (burn's pure-Rust CPU backend), libtorch (a build with
+    /// the `tch` feature) or wgpu (a GPU; a build with the `wgpu` feature). Default: the
+    /// config's, else flex.
     #[arg(long)]
     backend: Option<Backend>,
 }

@@ -143,13 +143,12 @@ fn a_resumed_run_is_the_uninterrupted_run_bit_for_bit() {
     assert_eq!(resumed.next_seed, uninterrupted.next_seed);
 }
 
-/// libtorch (a second implementation of every layer, of the loss's gradients and of Adam)
-/// makes flex's first update: from the same weights and the same rollout (its actions are
+/// Another backend (a second implementation of every layer, of the loss's gradients and of
+/// Adam) makes flex's first update: from the same weights and the same rollout (its actions are
 /// sampled from the same logits), the losses agree to float rounding and the updated weights
 /// to a hundredth of the step Adam takes.
-#[cfg(feature = "tch")]
-#[test]
-fn libtorch_makes_the_first_update_flex_makes() {
+#[cfg(any(feature = "tch", feature = "wgpu"))]
+fn makes_the_first_update_flex_makes(backend: ppo::Backend) {
     let flex = PpoConfig {
         preset: Preset::Tiny,
         total_steps: 8 * 8,
@@ -161,13 +160,13 @@ fn libtorch_makes_the_first_update_flex_makes() {
         eval_every: 0,
         ..PpoConfig::default()
     };
-    let torch = PpoConfig {
-        backend: ppo::Backend::Libtorch,
+    let other = PpoConfig {
+        backend,
         ..flex.clone()
     };
     let never = AtomicBool::new(false);
     let a = ppo::train(&flex, None, 100, &never, |_| {}).unwrap();
-    let b = ppo::train(&torch, None, 100, &never, |_| {}).unwrap();
+    let b = ppo::train(&other, None, 100, &never, |_| {}).unwrap();
     let (x, y) = (&a.curve[0], &b.curve[0]);
     assert_eq!((x.episodes, x.mean_reward), (y.episodes, y.mean_reward));
     for (name, p, q) in [
@@ -177,7 +176,7 @@ fn libtorch_makes_the_first_update_flex_makes() {
     ] {
         assert!(
             (p - q).abs() <= 1e-5 * (1.0 + p.abs()),
-            "{name}: {p} vs {q}"
+            "{backend} {name}: {p} vs {q}"
         );
     }
     let all = |w: &cptrl::policy::build::CnnWeights| {
@@ -195,6 +194,19 @@ fn libtorch_makes_the_first_update_flex_makes() {
         .fold(0.0f32, f32::max);
     assert!(
         f64::from(worst) < 0.01 * flex.lr,
-        "weights differ by up to {worst}"
+        "{backend}: weights differ by up to {worst}"
     );
+}
+
+#[cfg(feature = "tch")]
+#[test]
+fn libtorch_makes_the_first_update_flex_makes() {
+    makes_the_first_update_flex_makes(ppo::Backend::Libtorch);
+}
+
+/// On a machine without a GPU this runs on Mesa's lavapipe (Debian's `mesa-vulkan-drivers`).
+#[cfg(feature = "wgpu")]
+#[test]
+fn wgpu_makes_the_first_update_flex_makes() {
+    makes_the_first_update_flex_makes(ppo::Backend::Wgpu);
 }

@@ -76,6 +76,9 @@ pub enum Backend {
     /// libtorch on the CPU (burn's `tch` backend): the build's `tch` feature, linked against
     /// the libtorch inside PyPI's `torch` wheel (`LIBTORCH_USE_PYTORCH=1`).
     Libtorch,
+    /// A GPU through burn's wgpu backend (Vulkan, Metal, DX12 or OpenGL, the adapter wgpu prefers;
+    /// `CUBECL_WGPU_DEFAULT_DEVICE` picks another): the build's `wgpu` feature.
+    Wgpu,
 }
 
 impl Backend {
@@ -84,11 +87,33 @@ impl Backend {
         match self {
             Backend::Flex => true,
             Backend::Libtorch => cfg!(feature = "tch"),
+            Backend::Wgpu => cfg!(feature = "wgpu"),
+        }
+    }
+
+    /// The build feature that brings it, and what that feature needs.
+    pub fn needs(self) -> &'static str {
+        match self {
+            Backend::Flex => "nothing",
+            Backend::Libtorch => {
+                "`--features tch`, built with LIBTORCH_USE_PYTORCH=1 beside a `pip install torch==2.9.0`"
+            }
+            Backend::Wgpu => "`--features wgpu`, and a GPU adapter wgpu can use when it runs",
         }
     }
 
     fn is_flex(&self) -> bool {
         *self == Backend::Flex
+    }
+}
+
+impl std::fmt::Display for Backend {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Backend::Flex => "flex",
+            Backend::Libtorch => "libtorch",
+            Backend::Wgpu => "wgpu",
+        })
     }
 }
 
@@ -99,8 +124,9 @@ impl std::str::FromStr for Backend {
         match s {
             "flex" => Ok(Backend::Flex),
             "libtorch" => Ok(Backend::Libtorch),
+            "wgpu" => Ok(Backend::Wgpu),
             _ => Err(TrainError::Config(format!(
-                "backend {s:?}: expected flex or libtorch"
+                "backend {s:?}: expected flex, libtorch or wgpu"
             ))),
         }
     }
@@ -200,10 +226,11 @@ impl PpoConfig {
     pub fn validate(&self) -> Result<(), TrainError> {
         let bad = |m: &str| Err(TrainError::Config(m.into()));
         if !self.backend.available() {
-            return bad(
-                "backend libtorch: this build has no libtorch (build with `--features tch` \
-                 and LIBTORCH_USE_PYTORCH=1 beside a `pip install torch==2.9.0`)",
-            );
+            return Err(TrainError::Config(format!(
+                "backend {}: this build does not have it (it needs {})",
+                self.backend,
+                self.backend.needs()
+            )));
         }
         if !(1..=4096).contains(&self.envs)
             || !(1..=4096).contains(&self.window)

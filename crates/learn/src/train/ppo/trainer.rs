@@ -214,13 +214,33 @@ pub fn training_device(backend: Backend) -> Result<Device, TrainError> {
         // links the same libtorch as PyTorch, which is the point of offering it.
         #[allow(deprecated)]
         Backend::Libtorch => Device::libtorch(),
-        #[cfg(not(feature = "tch"))]
-        Backend::Libtorch => {
-            return Err(TrainError::Config(
-                "backend libtorch: this build has no libtorch (the `tch` feature)".into(),
-            ));
+        #[cfg(feature = "wgpu")]
+        Backend::Wgpu => wgpu_device()?,
+        #[allow(unreachable_patterns)] // every backend may be built in
+        other => {
+            return Err(TrainError::Config(format!(
+                "backend {other}: this build does not have it (it needs {})",
+                other.needs()
+            )));
         }
     })
+}
+
+/// wgpu's preferred adapter, checked by one small tensor: wgpu panics where the machine has
+/// none, and a run (a `train` job among them) gets an error instead.
+#[cfg(feature = "wgpu")]
+fn wgpu_device() -> Result<Device, TrainError> {
+    let device = Device::wgpu(burn::tensor::DeviceKind::DefaultDevice);
+    let probe = device.clone();
+    std::panic::catch_unwind(move || Tensor::<1>::zeros([1], &probe).into_data())
+        .map(|_| device)
+        .map_err(|_| {
+            TrainError::Config(
+                "backend wgpu: no adapter wgpu can use on this machine (Vulkan, Metal, DX12 or \
+                 OpenGL; without a GPU, Mesa's lavapipe serves: Debian's mesa-vulkan-drivers)"
+                    .into(),
+            )
+        })
 }
 
 /// Adam's state as the checkpoint keeps it: burn's optimiser record (keyed by the network's
