@@ -91,8 +91,16 @@ impl Backend {
         }
     }
 
+    /// The error for a build without it: what it is and what brings it.
+    pub fn missing(self) -> TrainError {
+        TrainError::Config(format!(
+            "backend {self}: this build does not have it (it needs {})",
+            self.needs()
+        ))
+    }
+
     /// The build feature that brings it, and what that feature needs.
-    pub fn needs(self) -> &'static str {
+    fn needs(self) -> &'static str {
         match self {
             Backend::Flex => "nothing",
             Backend::Libtorch => {
@@ -226,11 +234,7 @@ impl PpoConfig {
     pub fn validate(&self) -> Result<(), TrainError> {
         let bad = |m: &str| Err(TrainError::Config(m.into()));
         if !self.backend.available() {
-            return Err(TrainError::Config(format!(
-                "backend {}: this build does not have it (it needs {})",
-                self.backend,
-                self.backend.needs()
-            )));
+            return Err(self.backend.missing());
         }
         if !(1..=4096).contains(&self.envs)
             || !(1..=4096).contains(&self.window)
@@ -378,4 +382,36 @@ pub struct Progress<'a> {
     pub update: u64,
     pub updates: u64,
     pub point: &'a CurvePoint,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every backend's name parses back to it, and one this build lacks is refused by
+    /// `validate` with its name and the feature that brings it.
+    #[test]
+    fn backends_round_trip_and_a_missing_one_names_its_feature() {
+        for b in [Backend::Flex, Backend::Libtorch, Backend::Wgpu] {
+            assert_eq!(b.to_string().parse::<Backend>().unwrap(), b);
+            let cfg = PpoConfig {
+                backend: b,
+                ..PpoConfig::default()
+            };
+            match (b.available(), cfg.validate()) {
+                (true, r) => assert!(r.is_ok(), "{b}: {r:?}"),
+                (false, Err(TrainError::Config(m))) => {
+                    let feature = if b == Backend::Libtorch {
+                        "tch"
+                    } else {
+                        "wgpu"
+                    };
+                    assert!(m.contains(&format!("backend {b}")), "{m}");
+                    assert!(m.contains(&format!("--features {feature}")), "{m}");
+                }
+                (false, r) => panic!("{b}: {r:?}"),
+            }
+        }
+        assert!("cuda".parse::<Backend>().is_err());
+    }
 }

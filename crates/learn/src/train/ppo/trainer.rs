@@ -217,12 +217,7 @@ pub fn training_device(backend: Backend) -> Result<Device, TrainError> {
         #[cfg(feature = "wgpu")]
         Backend::Wgpu => wgpu_device()?,
         #[allow(unreachable_patterns)] // every backend may be built in
-        other => {
-            return Err(TrainError::Config(format!(
-                "backend {other}: this build does not have it (it needs {})",
-                other.needs()
-            )));
-        }
+        other => return Err(other.missing()),
     })
 }
 
