@@ -1,5 +1,5 @@
-//! The trainable network (burn, with autodiff, on the device it is given: Flex, or libtorch with
-//! the `tch` feature) and its conversion to and from the engine-independent [`CnnWeights`],
+//! The trainable network (burn, with autodiff, on the device it is given: Flex, libtorch with
+//! the `tch` feature or a GPU with `wgpu`) and its conversion to and from the engine-independent [`CnnWeights`],
 //! which the ONNX exporter writes.
 //!
 //! burn's `Linear` stores its weight `[in, out]`; cptrl's weights (and ONNX's `Gemm` with
@@ -136,7 +136,8 @@ impl Net {
 /// net's 380–440 → 600–680 (its first convolution was already im2col inside Flex, with a copy to
 /// NHWC first). The later convolutions stay Flex's own: by matmul their input gradients' slice-adds
 /// made the step slower (`paper` 420–450 with all three). libtorch's own convolution is faster
-/// than this on every layer (its `cpu` step 4,500 → 6,700 samples/s with none by matmul).
+/// than this on every layer (its `cpu` step 4,500 → 6,700 samples/s with none by matmul). wgpu
+/// keeps its own GPU kernels too (not measured against this: no GPU here).
 fn conv_by_matmul(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     // The nets' convolutions are unpadded, undilated and ungrouped (`Net::from_weights`).
     debug_assert!(

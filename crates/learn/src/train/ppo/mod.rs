@@ -4,9 +4,10 @@
 //! batch (64)": 64 environments step in parallel for 16 steps (one batched forward per step),
 //! then 4 epochs of minibatch updates of the clipped surrogate, value loss and entropy bonus with
 //! Adam, learning rate and clip range annealed linearly to zero, gradients clipped, advantages
-//! (GAE(λ)) normalised per minibatch. The network is burn's, with autodiff, on Flex or (feature
-//! `tch`) libtorch ([`Backend`]); the result is exported through [`cptrl_policy::build`] and checked against tract. The loss and
-//! advantage maths live in [`loss`].
+//! (GAE(λ)) normalised per minibatch. The network is burn's, with autodiff, on Flex, libtorch
+//! (feature `tch`) or a GPU (feature `wgpu`) ([`Backend`]); the result is exported through
+//! [`cptrl_policy::build`] and checked against tract. The loss and advantage maths live in
+//! [`loss`].
 
 mod config;
 #[cfg(feature = "stage1")]
