@@ -13,7 +13,7 @@ use super::config::{FrameMode, ScenarioConfig};
 use super::geom::{Arena, Vec2, first_contact_s};
 use super::orca::{Obstacles, Orca, OrcaAgent};
 use super::render::{Disc, Frame, Scene};
-use super::roadmap::{Roadmap, Route, Settle};
+use super::roadmap::{Roadmap, Route};
 use super::walls::{StaticGeometry, Walls};
 
 /// Spawn attempts per pedestrian before the scenario is declared too crowded.
@@ -113,9 +113,9 @@ pub struct World {
     orca_obstacles: Obstacles,
     /// The pedestrians' way around the obstacles, and each one's route to its goal.
     roadmap: Roadmap,
-    routes: Vec<Route>,
+    routes: Vec<Option<Route>>,
     /// Reused by every pedestrian's [`Roadmap::heading`].
-    heading_scratch: Vec<Settle>,
+    heading_scratch: Vec<f64>,
 }
 
 impl World {
@@ -262,7 +262,7 @@ impl World {
         let (roadmap, obstacles) = (&self.roadmap, &self.orca_obstacles);
         let scratch = &mut self.heading_scratch;
         self.orca_agents
-            .extend(self.peds.iter().zip(&self.routes).map(|(p, route)| {
+            .extend(self.peds.iter().zip(&mut self.routes).map(|(p, route)| {
                 let target = roadmap.heading((p.position, p.goal), route, obstacles, scratch);
                 let to_target = target - p.position;
                 let d = to_target.norm();
@@ -312,11 +312,7 @@ impl World {
             let p = &self.peds[i];
             if (p.goal - p.position).norm() < cfg.ped_goal_tolerance_m {
                 self.peds[i].goal = self.sample_goal(p.goal);
-                if !self.roadmap.is_empty() {
-                    self.routes[i] = self
-                        .roadmap
-                        .route_to(self.peds[i].goal, &self.orca_obstacles);
-                }
+                self.routes[i] = None;
             }
         }
 
@@ -481,17 +477,12 @@ impl World {
             .unwrap_or(fallback)
     }
 
-    /// Each pedestrian's route to its goal over the roadmap (nothing to plan in the open).
+    /// Forgets every pedestrian's route: each is planned when its pedestrian first loses
+    /// sight of its goal (a route depends on the goal alone, so when it is planned changes
+    /// nothing; among the pillars half the goals are never hidden).
     fn plan_routes(&mut self) {
-        let (map, obstacles) = (&self.roadmap, &self.orca_obstacles);
         self.routes.clear();
-        self.routes.extend(self.peds.iter().map(|p| {
-            if map.is_empty() {
-                Route::default()
-            } else {
-                map.route_to(p.goal, obstacles)
-            }
-        }));
+        self.routes.resize(self.peds.len(), None);
     }
 
     /// The scenario's obstacles.
