@@ -152,6 +152,7 @@ pub struct Orca {
     tree: Vec<Node>,
     neighbours: Vec<(f32, usize)>,
     obstacle_neighbours: Vec<(f32, usize)>,
+    neighbour_scratch: obstacles::NeighbourScratch,
     lines: Vec<Line>,
     proj_lines: Vec<Line>,
 }
@@ -202,7 +203,14 @@ impl Orca {
         for i in 0..working.len() {
             let me = &working[i];
             let range = horizon_obst * me.max_speed_mps + me.radius_m;
-            obstacles.neighbours(me.position, range * range, &mut self.obstacle_neighbours);
+            let range_sq = range * range;
+            let scratch = &mut self.neighbour_scratch;
+            obstacles.neighbours(
+                me.position,
+                range_sq,
+                scratch,
+                &mut self.obstacle_neighbours,
+            );
             self.neighbours.clear();
             if params.max_neighbors > 0 {
                 let mut range_sq = (params.neighbor_dist_m as f32).powi(2);

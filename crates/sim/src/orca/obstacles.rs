@@ -7,8 +7,12 @@
 //! (`tests/it/orca_rvo2.rs`, the Blocks example and random cases with obstacles).
 
 use super::{Agent32, Line, RVO_EPSILON, V, abs_sq, det, div, dot, normalize};
+
+mod neighbours;
 use crate::SimError;
 use crate::geom::Vec2;
+use neighbours::Columns;
+pub(super) use neighbours::NeighbourScratch;
 
 /// One directed edge of an obstacle: from `point` to the `next` vertex's point.
 #[derive(Clone, Copy, Debug)]
@@ -79,6 +83,8 @@ pub struct Obstacles {
     nodes: Vec<Node>,
     /// The partition's nodes with their edges' points (the same indices).
     splits: Vec<Split>,
+    /// The same nodes as columns, for the neighbour query.
+    columns: Columns,
     root: Option<usize>,
     /// Edges as given, before the partition split any (for drawing and contact).
     polygons: Vec<Vec<Vec2>>,
@@ -151,6 +157,7 @@ impl Obstacles {
         if let Some(root) = obstacles.root {
             obstacles.bound(root);
         }
+        obstacles.columns = Columns::new(&obstacles.splits);
         Ok(obstacles)
     }
 
@@ -359,13 +366,15 @@ impl Obstacles {
             && self.visible_below(q1, q2, radius, probe, node.right)
     }
 
-    /// RVO2's `computeObstacleNeighbors`: the edges within `range_sq` of `p` that face it,
-    /// nearest first, into `out` as (squared distance, edge).
-    pub(super) fn neighbours(&self, p: V, range_sq: f32, out: &mut Vec<(f32, usize)>) {
+    /// RVO2's `computeObstacleNeighbors` as RVO2 writes it, walking the partition: the
+    /// reference [`Obstacles::neighbours`] is held to.
+    #[cfg(test)]
+    fn neighbours_by_walk(&self, p: V, range_sq: f32, out: &mut Vec<(f32, usize)>) {
         out.clear();
         self.query(p, range_sq, self.root, out);
     }
 
+    #[cfg(test)]
     fn query(&self, p: V, range_sq: f32, node: Option<usize>, out: &mut Vec<(f32, usize)>) {
         let Some(node) = node.map(|n| &self.splits[n]) else {
             return;
@@ -389,6 +398,7 @@ impl Obstacles {
     }
 
     /// RVO2's `insertObstacleNeighbor`: distance to the segment, then insertion in order.
+    #[cfg(test)]
     fn insert(&self, p: V, (e, a, b): (usize, V, V), range_sq: f32, out: &mut Vec<(f32, usize)>) {
         let r = dot(p - a, b - a) / abs_sq(b - a);
         let dist_sq = if r < 0.0 {
