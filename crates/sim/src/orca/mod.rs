@@ -203,14 +203,8 @@ impl Orca {
         for i in 0..working.len() {
             let me = &working[i];
             let range = horizon_obst * me.max_speed_mps + me.radius_m;
-            let range_sq = range * range;
-            let scratch = &mut self.neighbour_scratch;
-            obstacles.neighbours(
-                me.position,
-                range_sq,
-                scratch,
-                &mut self.obstacle_neighbours,
-            );
+            let (scratch, found) = (&mut self.neighbour_scratch, &mut self.obstacle_neighbours);
+            obstacles.neighbours(me.position, range * range, scratch, found);
             self.neighbours.clear();
             if params.max_neighbors > 0 {
                 let mut range_sq = (params.neighbor_dist_m as f32).powi(2);

@@ -1,16 +1,18 @@
 //! RVO2's static obstacles: polygons as rings of directed edges (`addObstacle`), the binary
 //! space partition over them (`processObstacles`, which splits the edges a partition line
-//! crosses), the obstacle neighbours of an agent (`computeObstacleNeighbors`) and the
-//! half-planes they add to its linear program (the first part of `computeNewVelocity`).
+//! crosses), the obstacle neighbours of an agent (`computeObstacleNeighbors`, found without
+//! RVO2's walk of the partition in [`neighbours`]) and the half-planes they add to its linear
+//! program (the first part of `computeNewVelocity`).
 //!
-//! Every operation is RVO2's, in its order and in `f32`, so velocities equal RVO2's bit for bit
-//! (`tests/it/orca_rvo2.rs`, the Blocks example and random cases with obstacles).
+//! Every operation is RVO2's, in `f32` and, but for the neighbours' walk, in its order, so
+//! velocities equal RVO2's bit for bit (`tests/it/orca_rvo2.rs`, the Blocks example and random
+//! cases with obstacles).
 
 use super::{Agent32, Line, RVO_EPSILON, V, abs_sq, det, div, dot, normalize};
-
-mod neighbours;
 use crate::SimError;
 use crate::geom::Vec2;
+
+mod neighbours;
 use neighbours::Columns;
 pub(super) use neighbours::NeighbourScratch;
 
