@@ -626,6 +626,16 @@ impl ScenarioConfig {
     }
 }
 
+/// The shipped scenario preset `configs/scenarios/{name}.json`, for unit tests.
+#[cfg(test)]
+pub(crate) fn preset(name: &str) -> ScenarioConfig {
+    let path = format!(
+        "{}/../../configs/scenarios/{name}.json",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -290,12 +290,7 @@ mod tests {
     }
 
     fn preset(name: &str) -> (ScenarioConfig, Walls, Obstacles) {
-        let path = format!(
-            "{}/../../configs/scenarios/{name}.json",
-            env!("CARGO_MANIFEST_DIR")
-        );
-        let cfg: ScenarioConfig =
-            serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+        let cfg = crate::config::preset(name);
         let walls = Walls::new(&cfg.obstacles).unwrap();
         let obstacles = Obstacles::new(&walls.rings()).unwrap();
         (cfg, walls, obstacles)

@@ -228,18 +228,12 @@ impl NeighbourScratch {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::ScenarioConfig;
     use crate::geom::Vec2;
     use crate::walls::Walls;
     use rand::{Rng, SeedableRng};
 
     fn preset(name: &str) -> Obstacles {
-        let path = format!(
-            "{}/../../configs/scenarios/{name}.json",
-            env!("CARGO_MANIFEST_DIR")
-        );
-        let cfg: ScenarioConfig =
-            serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+        let cfg = crate::config::preset(name);
         Obstacles::new(&Walls::new(&cfg.obstacles).unwrap().rings()).unwrap()
     }
 
