@@ -1,4 +1,5 @@
-//! CrowdSim speed: ORCA agent-steps/s at 10, 100 and 1,000 agents, full environment steps/s with
+//! CrowdSim speed: ORCA agent-steps/s at 10, 100 and 1,000 agents, on RVO2's Circle and Blocks,
+//! and for 10 agents crossing a ring in the open and among the pillars; full environment steps/s with
 //! rendering at 10 pedestrians, and the time to render one 126×126 frame.
 //!
 //! Reference in the same run: `python3 benches/rvo2_reference.py` times RVO2's C++ `doStep` on the
@@ -8,6 +9,7 @@
 use std::hint::black_box;
 use std::sync::Arc;
 
+use cptrl::sim::walls::Walls;
 use cptrl::sim::{
     Baseline, BaselineController, Controller, Env, Obstacles, Orca, OrcaAgent, OrcaParams,
     Rvo2Example, ScenarioConfig, Vec2, World,
@@ -34,6 +36,52 @@ fn crowd(n: usize) -> Vec<OrcaAgent> {
             }
         })
         .collect()
+}
+
+/// 10 agents on a 4.5 m ring, each walking to the opposite point and back, with CrowdNav's ORCA
+/// parameters; `rvo2_reference.py` times RVO2 on the same, in the open and among the pillars.
+struct Ring {
+    agents: Vec<OrcaAgent>,
+    goals: Vec<Vec2>,
+}
+
+impl Ring {
+    fn new() -> Self {
+        let starts: Vec<Vec2> = (0..10)
+            .map(|i| {
+                let a = std::f64::consts::TAU * (i as f64 + 0.5) / 10.0;
+                4.5 * Vec2::new(a.cos(), a.sin())
+            })
+            .collect();
+        let agents = starts
+            .iter()
+            .map(|&position| OrcaAgent {
+                position,
+                velocity: Vec2::zeros(),
+                pref_velocity: Vec2::zeros(),
+                radius_m: 0.31,
+                max_speed_mps: 1.0,
+            })
+            .collect();
+        let goals = starts.iter().map(|&p| -p).collect();
+        Self { agents, goals }
+    }
+
+    /// Toward each goal at up to 1 m/s (turning back within 0.3 m of it), then one ORCA step.
+    fn step(&mut self, solver: &mut Orca, obstacles: &Obstacles, vel: &mut Vec<Vec2>) {
+        for (a, goal) in self.agents.iter_mut().zip(&mut self.goals) {
+            if (*goal - a.position).norm() < 0.3 {
+                *goal = -*goal;
+            }
+            let to_goal = *goal - a.position;
+            a.pref_velocity = to_goal / to_goal.norm().max(1.0);
+        }
+        solver.new_velocities(&self.agents, obstacles, &OrcaParams::default(), 0.25, vel);
+        for (a, v) in self.agents.iter_mut().zip(vel.iter()) {
+            a.velocity = *v;
+            a.position += *v * 0.25;
+        }
+    }
 }
 
 fn orca(c: &mut Criterion) {
@@ -70,6 +118,18 @@ fn orca(c: &mut Criterion) {
                 }
                 ex.step();
             })
+        });
+    }
+    // What obstacles cost ORCA itself: the ring in the open and among the hall's pillars.
+    let pillars = Walls::new(&scene("pillars").obstacles).unwrap().rings();
+    for (name, obstacles) in [
+        ("ring_10", Obstacles::none()),
+        ("pillars_10", Obstacles::new(&pillars).unwrap()),
+    ] {
+        let (mut ring, mut solver, mut vel) = (Ring::new(), Orca::new(), Vec::new());
+        group.throughput(Throughput::Elements(10));
+        group.bench_function(format!("agent_steps_{name}"), |b| {
+            b.iter(|| ring.step(&mut solver, &obstacles, &mut vel))
         });
     }
     group.finish();
