@@ -300,14 +300,20 @@ pub enum BenchCommand {
         /// Observations as `u8` (as SB3's CNN policies take them) rather than `f32`.
         #[arg(long)]
         uint8: bool,
-        #[arg(long, default_value_t = 5.0)]
+        /// Seconds each scene is stepped in each round.
+        #[arg(long, default_value_t = 2.0)]
         seconds: f64,
+        /// Rounds, each timing the open arena and then every scene: a scene's rate is its
+        /// median over the rounds, its ratio the median of its ratios to the same round's open
+        /// arena (a busy machine moves a single run's rates by half).
+        #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..=100))]
+        rounds: u32,
         /// Robot-centred frames (as Stage 1 trains), drawn afresh every step, instead of the
         /// paper's arena-centred ones.
         #[arg(long)]
         robot_centred: bool,
         /// Comma-separated scenario files whose scenes (arena, route, obstacles) are timed
-        /// after the open arena in the same run, each with its rate relative to it.
+        /// beside the open arena in the same rounds, each with its rate relative to it.
         #[arg(long, value_delimiter = ',')]
         scenes: Vec<PathBuf>,
     },
@@ -353,6 +359,7 @@ pub(super) fn bench(cmd: BenchCommand) -> Result<()> {
             peds,
             uint8,
             seconds,
+            rounds,
             robot_centred,
             scenes,
         } => {
@@ -365,27 +372,67 @@ pub(super) fn bench(cmd: BenchCommand) -> Result<()> {
             if robot_centred {
                 open.observation.frame = cptrl_sim::FrameMode::RobotCentred;
             }
-            let reference = bench_env(&open, envs, uint8, seconds)?;
-            let line = |name: &str, rate: f64| {
-                println!(
-                    "{}",
-                    serde_json::json!({"scene": name, "envs": envs, "size": size, "uint8": uint8,
-                        "robot_centred": robot_centred, "env_steps_per_s": rate,
-                        "vs_open": rate / reference})
-                );
-            };
-            line("open", reference);
+            let mut timed = vec![("open".to_string(), open.clone())];
             for path in &scenes {
                 let scene = super::load_scenario(Some(path))?;
                 let cfg = open.in_scene(Some(scene.arena), Some(&scene.route), &scene.obstacles);
-                line(
-                    &path.display().to_string(),
-                    bench_env(&cfg, envs, uint8, seconds)?,
+                timed.push((path.display().to_string(), cfg));
+            }
+            let rates = env_rounds(&timed, rounds, |cfg| bench_env(cfg, envs, uint8, seconds))?;
+            for ((name, _), rate) in timed.iter().zip(rates) {
+                println!(
+                    "{}",
+                    serde_json::json!({"scene": name, "envs": envs, "size": size, "uint8": uint8,
+                        "robot_centred": robot_centred, "rounds": rounds,
+                        "env_steps_per_s": rate.median, "vs_open": rate.vs_open,
+                        "vs_open_min": rate.vs_open_min, "vs_open_max": rate.vs_open_max})
                 );
             }
             Ok(())
         }
     }
+}
+
+/// One scene's rates over the rounds of `cptrl bench env`.
+#[derive(Debug, PartialEq)]
+struct SceneRate {
+    /// Median env-steps/s.
+    median: f64,
+    /// Median, least and greatest ratio to the open arena's rate in the same round.
+    vs_open: f64,
+    vs_open_min: f64,
+    vs_open_max: f64,
+}
+
+/// Times every scene once per round, the first (the open arena) first, logging each timing as
+/// it ends; the rates per scene (the first's ratios are all 1).
+fn env_rounds<T>(
+    scenes: &[(String, T)],
+    rounds: u32,
+    mut time: impl FnMut(&T) -> Result<f64>,
+) -> Result<Vec<SceneRate>> {
+    let mut rates = vec![Vec::new(); scenes.len()];
+    for round in 1..=rounds {
+        for ((name, scene), rates) in scenes.iter().zip(&mut rates) {
+            let rate = time(scene)?;
+            tracing::info!(round, rounds, scene = %name, env_steps_per_s = rate, "bench env");
+            rates.push(rate);
+        }
+    }
+    let median = |v: &[f64]| cptrl_risk::measures::quantile(v, 0.5);
+    let open = rates[0].clone();
+    rates
+        .iter()
+        .map(|r| {
+            let ratios: Vec<f64> = r.iter().zip(&open).map(|(x, o)| x / o).collect();
+            Ok(SceneRate {
+                median: median(r)?,
+                vs_open: median(&ratios)?,
+                vs_open_min: ratios.iter().copied().fold(f64::INFINITY, f64::min),
+                vs_open_max: ratios.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+            })
+        })
+        .collect()
 }
 
 /// Env-steps/s of `envs` environments of `cfg` stepped in lockstep for `seconds`.
@@ -428,4 +475,42 @@ fn bench_env(
         steps += envs as u64;
     }
     Ok(steps as f64 / start.elapsed().as_secs_f64())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// By hand: the open arena at 100, 200 and 120 env-steps/s over three rounds and a scene at
+    /// 50, 60 and 30 give the scene ratios 0.5, 0.3 and 0.25, so its median ratio is 0.3 (not
+    /// the ratio of the medians, 50 / 120) and its median rate 50.
+    #[test]
+    fn a_scenes_ratio_is_the_median_of_its_rounds_ratios() {
+        let scenes = [("open".to_string(), 0), ("hall".to_string(), 1)];
+        let mut timings = [100.0, 50.0, 200.0, 60.0, 120.0, 30.0].into_iter();
+        let mut calls = Vec::new();
+        let rates = env_rounds(&scenes, 3, |&scene| {
+            calls.push(scene);
+            Ok(timings.next().unwrap())
+        })
+        .unwrap();
+        assert_eq!(calls, [0, 1, 0, 1, 0, 1], "open first in every round");
+        assert_eq!(
+            rates,
+            [
+                SceneRate {
+                    median: 120.0,
+                    vs_open: 1.0,
+                    vs_open_min: 1.0,
+                    vs_open_max: 1.0
+                },
+                SceneRate {
+                    median: 50.0,
+                    vs_open: 0.3,
+                    vs_open_min: 0.25,
+                    vs_open_max: 0.5
+                },
+            ]
+        );
+    }
 }
