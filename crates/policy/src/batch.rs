@@ -76,6 +76,10 @@ async fn gather(
     on_batch: impl Fn(usize) + Send + Sync + 'static,
 ) {
     let mut pending: Option<Request> = None;
+    // The concatenation of a batch of several, kept from one batch to the next: a paper-net
+    // batch of 64 is 16 MB, and allocated afresh per batch it churned the heap that one
+    // malloc arena shares with every body in flight.
+    let mut joined: Vec<f32> = Vec::new();
     loop {
         let first = match pending.take() {
             Some(r) => r,
@@ -113,18 +117,30 @@ async fn gather(
         on_batch(total);
         let engine = Arc::clone(&engine);
         // A lone request's buffer goes to the engine as it is; a batch is one concatenation.
-        let obs: Vec<f32> = match &mut batch[..] {
-            [one] => std::mem::take(&mut one.obs),
+        let (obs, kept) = match &mut batch[..] {
+            [one] => (std::mem::take(&mut one.obs), false),
             many => {
+                let mut all = std::mem::take(&mut joined);
+                all.clear();
                 // Copied slice by slice (a per-value `flat_map` took 6 % of a loaded server).
-                let mut all = Vec::with_capacity(many.iter().map(|r| r.obs.len()).sum());
                 many.iter().for_each(|r| all.extend_from_slice(&r.obs));
-                all
+                (all, true)
             }
         };
-        let result = tokio::task::spawn_blocking(move || engine.run(&obs, total))
-            .await
-            .unwrap_or_else(|e| Err(PolicyError::Engine(e.to_string())));
+        let ran = tokio::task::spawn_blocking(move || {
+            let result = engine.run(&obs, total);
+            (obs, result)
+        })
+        .await;
+        let result = match ran {
+            Ok((obs, result)) => {
+                if kept {
+                    joined = obs;
+                }
+                result
+            }
+            Err(e) => Err(PolicyError::Engine(e.to_string())),
+        };
         match result {
             Ok(out) if batch.len() == 1 => {
                 if let Some(one) = batch.pop() {
