@@ -170,3 +170,97 @@ async fn gather(
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use parking_lot::Mutex;
+
+    /// Observations of three values; each row's outputs are its sum and first value, its
+    /// maximum, and twice its sum, computed row by row. It records every call's input.
+    #[derive(Default)]
+    struct Rows {
+        calls: Mutex<Vec<Vec<f32>>>,
+    }
+
+    impl InferenceEngine for Rows {
+        fn run(&self, obs: &[f32], n: usize) -> Result<Outputs, PolicyError> {
+            if obs.len() != 3 * n {
+                return Err(PolicyError::Input(format!(
+                    "{} values for {n} rows",
+                    obs.len()
+                )));
+            }
+            self.calls.lock().push(obs.to_vec());
+            let rows = || obs.chunks_exact(3);
+            Ok(Outputs {
+                n,
+                logits: rows().flat_map(|r| [r.iter().sum(), r[0]]).collect(),
+                value: rows()
+                    .map(|r| r.iter().copied().fold(f32::MIN, f32::max))
+                    .collect(),
+                features: rows().map(|r| 2.0 * r.iter().sum::<f32>()).collect(),
+            })
+        }
+
+        fn name(&self) -> &'static str {
+            "rows"
+        }
+    }
+
+    /// A batch of three requests, then a smaller one of two: each request gets its own rows'
+    /// answers, and the second batch's input is its own rows alone (the buffer kept from the
+    /// first holds nothing of it).
+    #[tokio::test]
+    async fn consecutive_batches_answer_each_request_with_its_own_rows() {
+        let engine = Arc::new(Rows::default());
+        let cfg = BatchConfig {
+            max_batch: 64,
+            max_delay: Duration::from_millis(200),
+        };
+        let batcher = Arc::new(Batcher::new(engine.clone(), cfg, |_| {}));
+        let ask = |rows: Vec<f32>| {
+            let batcher = Arc::clone(&batcher);
+            tokio::spawn(async move {
+                let n = rows.len() / 3;
+                batcher.run(rows, n).await
+            })
+        };
+        let first = [
+            vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
+            vec![7.0, 8.0, 9.0],
+            vec![-1.0, 0.5, 2.0],
+        ];
+        let second = [vec![10.0, 20.0, 30.0], vec![0.0, -3.0, 1.0]];
+        for requests in [&first[..], &second[..]] {
+            // All sent before any is awaited: they meet in the batcher's 200 ms window.
+            let pending: Vec<_> = requests.iter().cloned().map(ask).collect();
+            let mut answers = Vec::new();
+            for p in pending {
+                answers.push(p.await.unwrap().unwrap());
+            }
+            for (rows, got) in requests.iter().zip(&answers) {
+                let want = engine.run(rows, rows.len() / 3).unwrap();
+                assert_eq!(
+                    (got.n, &got.logits, &got.value),
+                    (want.n, &want.logits, &want.value)
+                );
+                assert_eq!(got.features, want.features);
+            }
+        }
+        // The recorded calls: each batch, then the reference runs of its requests.
+        let calls = engine.calls.lock();
+        let sorted = |v: &[f32]| {
+            let mut v = v.to_vec();
+            v.sort_by(f32::total_cmp);
+            v
+        };
+        assert_eq!(calls.len(), 7, "one call per batch: {calls:?}");
+        assert_eq!(sorted(&calls[0]), sorted(&first.concat()));
+        assert_eq!(
+            sorted(&calls[4]),
+            sorted(&second.concat()),
+            "the second batch is its two requests' rows alone"
+        );
+    }
+}
