@@ -77,8 +77,8 @@ async fn gather(
 ) {
     let mut pending: Option<Request> = None;
     // The concatenation of a batch of several, kept from one batch to the next: a paper-net
-    // batch of 64 is 16 MB, and allocated afresh per batch it churned the heap that one
-    // malloc arena shares with every body in flight.
+    // batch of 64 is 16 MB, 4,096 pages to fault in when allocated afresh (onnxruntime served
+    // 11–17 % more requests/s at 256 clients with it kept; docs/ARCHITECTURE.md).
     let mut joined: Vec<f32> = Vec::new();
     loop {
         let first = match pending.take() {
