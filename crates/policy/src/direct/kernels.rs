@@ -27,15 +27,18 @@ impl Packed {
         self.n.div_ceil(LANES)
     }
 
-    /// Where lane `l` of panel `p` at row `kk` is stored.
-    fn index(&self, p: usize, kk: usize, l: usize) -> usize {
-        let pair = p / 2;
-        let width = if 2 * pair + 1 < self.panel_count() {
+    /// Panels stored side by side per `k` where panel `p` is: 2 in a pair, 1 for a lone last.
+    fn width(&self, p: usize) -> usize {
+        if 2 * (p / 2) + 1 < self.panel_count() {
             2
         } else {
             1
-        };
-        pair * 2 * self.k * LANES + (kk * width + p % 2) * LANES + l
+        }
+    }
+
+    /// Where lane `l` of panel `p` at row `kk` is stored.
+    fn index(&self, p: usize, kk: usize, l: usize) -> usize {
+        (p / 2) * 2 * self.k * LANES + (kk * self.width(p) + p % 2) * LANES + l
     }
 
     /// Packs row-major `w` (`[k, n]`).
@@ -111,15 +114,46 @@ impl Kernel {
     }
 }
 
+/// A convolution whose im2col rows are read in place (`x86::conv_avx512`, `x86::conv_avx2`).
+#[cfg(target_arch = "x86_64")]
+type InPlaceConv = unsafe fn(&Conv, &[f32], std::ops::Range<usize>, &mut [f32]);
+
+/// One row's columns of a range of panels (`x86::row_panels_avx512`, `x86::row_panels_avx2`).
+#[cfg(target_arch = "x86_64")]
+type RowPanels = unsafe fn(&[f32], &Packed, std::ops::Range<usize>, &mut [f32]);
+
 impl Kernel {
+    /// The in-place convolution of this kernel, where the CPU has its instructions (asked
+    /// here, so a `Kernel` named by hand cannot run what the CPU lacks).
+    #[cfg(target_arch = "x86_64")]
+    fn in_place(self) -> Option<InPlaceConv> {
+        use std::arch::is_x86_feature_detected as has;
+        match self {
+            Kernel::Avx512 if has!("avx512f") => Some(x86::conv_avx512),
+            Kernel::Avx2 if has!("avx2") && has!("fma") => Some(x86::conv_avx2),
+            _ => None,
+        }
+    }
+
+    /// The one-row kernel over a range of panels, where the CPU has its instructions.
+    #[cfg(target_arch = "x86_64")]
+    fn row_panels(self) -> Option<RowPanels> {
+        use std::arch::is_x86_feature_detected as has;
+        match self {
+            Kernel::Avx512 if has!("avx512f") => Some(x86::row_panels_avx512),
+            Kernel::Avx2 if has!("avx2") && has!("fma") => Some(x86::row_panels_avx2),
+            _ => None,
+        }
+    }
+
     /// `y = x · w` for one row `x`, its columns spread over `threads` threads in whole pairs of
-    /// panels (AVX-512; other kernels run it on one). Each output is the same chain as in
-    /// [`Kernel::matmul`], so the bits do not change.
+    /// panels (AVX-512 and AVX2; the portable loop runs it on one). Each output is the same
+    /// chain as in [`Kernel::matmul`], so the bits do not change.
     pub fn matvec_parallel(self, x: &[f32], w: &Packed, y: &mut [f32], threads: usize) {
         use rayon::prelude::*;
         assert!(x.len() >= w.k && y.len() >= w.n, "x or y too short");
         #[cfg(target_arch = "x86_64")]
-        if self == Kernel::Avx512 && threads > 1 && std::arch::is_x86_feature_detected!("avx512f") {
+        if let Some(row_panels) = self.row_panels().filter(|_| threads > 1) {
             let pairs = w.panel_count().div_ceil(2);
             let per = pairs.div_ceil(threads) * 2;
             y[..w.n]
@@ -128,9 +162,9 @@ impl Kernel {
                 .for_each(|(t, cols)| {
                     let first = t * per;
                     let panels = first..(first + per).min(w.panel_count());
-                    // SAFETY: AVX-512F is present (asked above); `x` holds `k` values and `cols`
-                    // exactly the columns of `panels`.
-                    unsafe { x86::row_panels_avx512(x, w, panels, cols) };
+                    // SAFETY: the instructions are present (`row_panels` asked); `x` holds `k`
+                    // values and `cols` exactly the columns of `panels`.
+                    unsafe { row_panels(x, w, panels, cols) };
                 });
             return;
         }
@@ -189,23 +223,29 @@ mod x86 {
     }
 
     /// A convolution's im2col rows read in place: row `r`'s value `kk` is at
-    /// `bases[r] + offsets[kk]` of `x`, so no im2col copy (and no transpose of the
-    /// observation) is made.
+    /// `rows[r] + offsets[kk]`, so no im2col copy (and no transpose of the observation) is
+    /// made. Each row's window start is a pointer of its own, so a value is one load from a
+    /// register pair (the start kept as an index beside `x` cost AVX2's loop a spill per row).
     #[derive(Clone, Copy)]
     pub(super) struct Windows<'a, const R: usize> {
-        pub x: *const f32,
-        pub bases: [usize; R],
+        pub rows: [*const f32; R],
         pub offsets: &'a [u32],
     }
 
     impl<const R: usize> Rows for Windows<'_, R> {
         #[inline(always)]
         unsafe fn at(self, r: usize, kk: usize) -> f32 {
-            unsafe {
-                *self
-                    .x
-                    .add(self.bases[r] + *self.offsets.get_unchecked(kk) as usize)
-            }
+            unsafe { *self.rows[r].add(*self.offsets.get_unchecked(kk) as usize) }
+        }
+    }
+
+    /// The im2col rows of `R` positions from `p`, read in place from `x`.
+    ///
+    /// SAFETY: the positions' windows lie in the input `x` points into.
+    unsafe fn windows<const R: usize>(conv: &Conv, x: *const f32, p: usize) -> Windows<'_, R> {
+        Windows {
+            rows: std::array::from_fn(|r| unsafe { x.add(conv.base(p + r)) }),
+            offsets: &conv.offsets,
         }
     }
 
@@ -322,13 +362,6 @@ mod x86 {
         positions: std::ops::Range<usize>,
         y: &mut [f32],
     ) {
-        fn windows<const R: usize>(conv: &Conv, x: *const f32, p: usize) -> Windows<'_, R> {
-            Windows {
-                x,
-                bases: std::array::from_fn(|r| conv.base(p + r)),
-                offsets: &conv.offsets,
-            }
-        }
         let (x, n) = (input.as_ptr(), conv.out_c);
         let w = &conv.weight;
         let mut p = positions.start;
@@ -349,50 +382,174 @@ mod x86 {
         }
     }
 
-    /// One panel (two 8-lane halves) × `R` rows with AVX2 + FMA.
+    /// Rows `R` × panels `P` (from panel `p0`) of `y` with AVX2 + FMA, each panel two 8-lane
+    /// halves, reading rows from `x`; `y` starts at column `y_col0`.
     ///
-    /// SAFETY: as [`tile512`], for one panel `p`.
+    /// SAFETY: as [`tile512`].
     #[inline]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn tile256<const R: usize>(x: *const f32, w: &Packed, p: usize, y: &mut [f32]) {
-        let (k, n) = (w.k, w.n);
-        let mut acc = [[_mm256_setzero_ps(); 2]; R];
-        for kk in 0..k {
-            let at = unsafe { w.panels.as_ptr().add(w.index(p, kk, 0)) };
-            let b = unsafe { [_mm256_loadu_ps(at), _mm256_loadu_ps(at.add(8))] };
+    unsafe fn tile256<const R: usize, const P: usize>(
+        x: impl Rows,
+        w: &Packed,
+        p0: usize,
+        y: &mut [f32],
+        y_col0: usize,
+        ks: std::ops::Range<usize>,
+    ) {
+        let n = w.n;
+        let mut acc = [[[_mm256_setzero_ps(); 2]; P]; R];
+        if ks.start > 0 {
+            // Each chain goes on from the value the block before it left in `y`: the same
+            // sequence of FMAs as one pass over `k`.
             for (r, acc_r) in acc.iter_mut().enumerate() {
-                let a = _mm256_set1_ps(unsafe { *x.add(r * k + kk) });
-                acc_r[0] = _mm256_fmadd_ps(a, b[0], acc_r[0]);
-                acc_r[1] = _mm256_fmadd_ps(a, b[1], acc_r[1]);
+                for (p, halves) in acc_r.iter_mut().enumerate() {
+                    let c0 = (p0 + p) * LANES;
+                    let len = LANES.min(n - c0);
+                    let mut tmp = [0.0f32; LANES];
+                    tmp[..len].copy_from_slice(&y[r * n + c0 - y_col0..][..len]);
+                    *halves = unsafe {
+                        [
+                            _mm256_loadu_ps(tmp.as_ptr()),
+                            _mm256_loadu_ps(tmp.as_ptr().add(8)),
+                        ]
+                    };
+                }
             }
         }
-        let c0 = p * LANES;
-        for (r, acc_r) in acc.iter().enumerate() {
-            let mut tmp = [0.0f32; LANES];
-            unsafe {
-                _mm256_storeu_ps(tmp.as_mut_ptr(), acc_r[0]);
-                _mm256_storeu_ps(tmp.as_mut_ptr().add(8), acc_r[1]);
+        // Each panel's first value and the step from one `kk` to the next (a lone last panel
+        // is not interleaved with a partner).
+        let start: [usize; P] = std::array::from_fn(|p| w.index(p0 + p, 0, 0));
+        let step: [usize; P] = std::array::from_fn(|p| w.width(p0 + p) * LANES);
+        let panels = w.panels.as_ptr();
+        for kk in ks {
+            let mut b = [[_mm256_setzero_ps(); 2]; P];
+            for (p, bp) in b.iter_mut().enumerate() {
+                let at = unsafe { panels.add(start[p] + kk * step[p]) };
+                *bp = unsafe { [_mm256_loadu_ps(at), _mm256_loadu_ps(at.add(8))] };
             }
-            store_lanes(tmp, &mut y[r * n + c0..], LANES.min(n - c0));
+            for (r, acc_r) in acc.iter_mut().enumerate() {
+                let a = _mm256_set1_ps(unsafe { x.at(r, kk) });
+                for p in 0..P {
+                    acc_r[p][0] = _mm256_fmadd_ps(a, b[p][0], acc_r[p][0]);
+                    acc_r[p][1] = _mm256_fmadd_ps(a, b[p][1], acc_r[p][1]);
+                }
+            }
+        }
+        for (r, acc_r) in acc.iter().enumerate() {
+            for (p, halves) in acc_r.iter().enumerate() {
+                let c0 = (p0 + p) * LANES;
+                let mut tmp = [0.0f32; LANES];
+                unsafe {
+                    _mm256_storeu_ps(tmp.as_mut_ptr(), halves[0]);
+                    _mm256_storeu_ps(tmp.as_mut_ptr().add(8), halves[1]);
+                }
+                store_lanes(tmp, &mut y[r * n + c0 - y_col0..], LANES.min(n - c0));
+            }
+        }
+    }
+
+    /// `R` rows from `x`, every panel, one at a time (a convolution's few panels stay in L1
+    /// while its rows stream past).
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn rows256<const R: usize>(x: impl Rows, w: &Packed, y: &mut [f32]) {
+        for p in 0..w.panel_count() {
+            unsafe { tile256::<R, 1>(x, w, p, y, 0, 0..w.k) };
+        }
+    }
+
+    /// One row's columns of panels `panels` into `y`, which holds exactly those columns:
+    /// four panels at a time, so eight independent chains hide the FMA's latency (one row
+    /// has no other work to overlap).
+    ///
+    /// SAFETY: the CPU has AVX2 and FMA; `x` holds `k` values.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn row_panels_avx2(
+        x: &[f32],
+        w: &Packed,
+        panels: std::ops::Range<usize>,
+        y: &mut [f32],
+    ) {
+        let col0 = panels.start * LANES;
+        let x = Contiguous {
+            x: x.as_ptr(),
+            k: w.k,
+        };
+        let mut p0 = panels.start;
+        while p0 + 4 <= panels.end {
+            unsafe { tile256::<1, 4>(x, w, p0, y, col0, 0..w.k) };
+            p0 += 4;
+        }
+        while p0 < panels.end {
+            unsafe { tile256::<1, 1>(x, w, p0, y, col0, 0..w.k) };
+            p0 += 1;
         }
     }
 
     /// SAFETY: the CPU has AVX2 and FMA; `x` holds `rows × k` values and `y` `rows × n`.
     #[target_feature(enable = "avx2,fma")]
     pub unsafe fn matmul_avx2(rows: usize, x: &[f32], w: &Packed, y: &mut [f32]) {
-        let (k, n) = (w.k, w.n);
-        let mut r0 = 0;
-        while r0 + 4 <= rows {
-            for p in 0..w.panel_count() {
-                unsafe { tile256::<4>(x.as_ptr().add(r0 * k), w, p, &mut y[r0 * n..]) };
-            }
-            r0 += 4;
+        if rows == 1 {
+            unsafe { row_panels_avx2(x, w, 0..w.panel_count(), y) };
+            return;
         }
-        while r0 < rows {
+        let (k, n) = (w.k, w.n);
+        let at = |r0: usize| Contiguous {
+            x: unsafe { x.as_ptr().add(r0 * k) },
+            k,
+        };
+        // Panel by panel over every row, `k` in blocks: a block of one panel (64 KB) stays in
+        // L2 while all the rows pass, so a weight is read from memory once per call rather
+        // than once per four rows (the paper net's first dense layer is 18.9 MB).
+        for k0 in (0..k).step_by(K_BLOCK) {
+            let ks = k0..(k0 + K_BLOCK).min(k);
             for p in 0..w.panel_count() {
-                unsafe { tile256::<1>(x.as_ptr().add(r0 * k), w, p, &mut y[r0 * n..]) };
+                let mut r0 = 0;
+                while r0 + 4 <= rows {
+                    let y = &mut y[r0 * n..];
+                    unsafe { tile256::<4, 1>(at(r0), w, p, y, 0, ks.clone()) };
+                    r0 += 4;
+                }
+                while r0 < rows {
+                    let y = &mut y[r0 * n..];
+                    unsafe { tile256::<1, 1>(at(r0), w, p, y, 0, ks.clone()) };
+                    r0 += 1;
+                }
             }
-            r0 += 1;
+        }
+    }
+
+    /// The `k` a matrix product's panels are cut at (one panel's block: 64 KB).
+    const K_BLOCK: usize = 1024;
+
+    /// [`conv_avx512`] with AVX2 + FMA.
+    ///
+    /// SAFETY: the CPU has AVX2 and FMA; every window of `positions` lies in `input` and `y`
+    /// holds the rows.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn conv_avx2(
+        conv: &Conv,
+        input: &[f32],
+        positions: std::ops::Range<usize>,
+        y: &mut [f32],
+    ) {
+        let (x, n) = (input.as_ptr(), conv.out_c);
+        let w = &conv.weight;
+        let mut p = positions.start;
+        while p + 6 <= positions.end {
+            let y = &mut y[(p - positions.start) * n..];
+            unsafe { rows256::<6>(windows::<6>(conv, x, p), w, y) };
+            p += 6;
+        }
+        while p + 4 <= positions.end {
+            let y = &mut y[(p - positions.start) * n..];
+            unsafe { rows256::<4>(windows::<4>(conv, x, p), w, y) };
+            p += 4;
+        }
+        while p < positions.end {
+            let y = &mut y[(p - positions.start) * n..];
+            unsafe { rows256::<1>(windows::<1>(conv, x, p), w, y) };
+            p += 1;
         }
     }
 }
@@ -445,7 +602,7 @@ pub fn conv_rows(
 ) {
     let out = &mut dst[..positions.len() * conv.out_c];
     #[cfg(target_arch = "x86_64")]
-    if kernel == Kernel::Avx512 && std::arch::is_x86_feature_detected!("avx512f") {
+    if let Some(in_place) = kernel.in_place() {
         // The last position's window ends furthest in, at its last offset (the window's
         // bottom-right value of the last channel, the largest in either layout): every window
         // lies in `input`. No scan of the offsets per call.
@@ -455,9 +612,9 @@ pub fn conv_rows(
             positions.is_empty() || reach < input.len(),
             "a window past the input"
         );
-        // SAFETY: AVX-512F is present (asked above); the windows were checked above and
-        // `out` holds the positions' rows.
-        unsafe { x86::conv_avx512(conv, input, positions, out) };
+        // SAFETY: the kernel's instructions are present (`in_place` asked); the windows were
+        // checked above and `out` holds the positions' rows.
+        unsafe { in_place(conv, input, positions, out) };
         bias_relu(out, Some(&conv.bias), conv.relu);
         return;
     }
@@ -513,6 +670,9 @@ mod tests {
             (3, 64, 1),
             (1, 300, 100),
             (1, 64, 512),
+            // Past one block of `k` (AVX2's `K_BLOCK`), a last block part-full.
+            (9, 2_500, 40),
+            (1, 2_100, 70),
         ] {
             let x: Vec<f32> = (0..rows * k)
                 .map(|i| ((i * 37 % 101) as f32 - 50.0) / 7.0)
@@ -544,9 +704,9 @@ mod tests {
         }
     }
 
-    /// A convolution's rows read in place (AVX-512) are the bits of its im2col rows through
-    /// the portable loop, on an `[H, W, C]` input and on a `[C, H, W]` one (each remainder of
-    /// 8 and 4 rows met), and both layouts agree on the same tensor.
+    /// A convolution's rows read in place (AVX-512, AVX2) are the bits of its im2col rows
+    /// through the portable loop, on an `[H, W, C]` input and on a `[C, H, W]` one (each
+    /// kernel's tiles of 8, 6, 4 and 1 rows met), and both layouts agree on the same tensor.
     #[test]
     fn convolutions_read_in_place_give_the_im2col_bits_in_either_layout() {
         let (c, h, w, oc, kh, kw, s) = (3, 11, 13, 20, 3, 4, 2);
@@ -587,9 +747,13 @@ mod tests {
                     "{kernel:?}, hwc {}",
                     conv.input_hwc
                 );
-                // A range that starts inside (21 rows: 8 + 8 + 4 + 1): those positions' rows.
-                let part = run(kernel, conv, input, 3..positions - 1);
-                assert_eq!(bits(&part), bits(&want[3 * oc..(positions - 1) * oc]));
+                // Ranges that start inside: 21 rows (AVX-512 8 + 8 + 4 + 1, AVX2 6 + 6 + 6 +
+                // 1 + 1 + 1) and 10 (8 + 1 + 1, 6 + 4): those positions' rows.
+                for range in [3..positions - 1, 5..15] {
+                    let part = run(kernel, conv, input, range.clone());
+                    let want = &want[range.start * oc..range.end * oc];
+                    assert_eq!(bits(&part), bits(want), "{kernel:?}, {range:?}");
+                }
             }
         }
     }
