@@ -239,6 +239,25 @@ mod x86 {
         }
     }
 
+    /// A convolution's `positions` into `y` in tiles of each height in turn (tallest first,
+    /// the last 1), each tile's rows read in place through the row kernel `$rows`. A macro,
+    /// not a function taking the kernel, so the kernel is inlined into its caller's
+    /// instruction set.
+    macro_rules! conv_in_tiles {
+        ($rows:ident, [$($tall:literal),+], $conv:expr, $input:expr, $positions:expr, $y:expr) => {{
+            let (conv, positions, y) = ($conv, $positions, $y);
+            let (x, n) = ($input.as_ptr(), conv.out_c);
+            let mut p = positions.start;
+            $(
+                while positions.end.saturating_sub(p) >= $tall {
+                    let y = &mut y[(p - positions.start) * n..];
+                    $rows::<$tall>(windows::<$tall>(conv, x, p), &conv.weight, y);
+                    p += $tall;
+                }
+            )+
+        }};
+    }
+
     /// The im2col rows of `R` positions from `p`, read in place from `x`.
     ///
     /// SAFETY: the positions' windows lie in the input `x` points into.
@@ -362,24 +381,8 @@ mod x86 {
         positions: std::ops::Range<usize>,
         y: &mut [f32],
     ) {
-        let (x, n) = (input.as_ptr(), conv.out_c);
-        let w = &conv.weight;
-        let mut p = positions.start;
-        while p + 8 <= positions.end {
-            let y = &mut y[(p - positions.start) * n..];
-            unsafe { rows512::<8>(windows::<8>(conv, x, p), w, y) };
-            p += 8;
-        }
-        while p + 4 <= positions.end {
-            let y = &mut y[(p - positions.start) * n..];
-            unsafe { rows512::<4>(windows::<4>(conv, x, p), w, y) };
-            p += 4;
-        }
-        while p < positions.end {
-            let y = &mut y[(p - positions.start) * n..];
-            unsafe { rows512::<1>(windows::<1>(conv, x, p), w, y) };
-            p += 1;
-        }
+        // SAFETY: as this function's.
+        unsafe { conv_in_tiles!(rows512, [8, 4, 1], conv, input, positions, y) }
     }
 
     /// Rows `R` × panels `P` (from panel `p0`) of `y` with AVX2 + FMA, each panel two 8-lane
@@ -533,24 +536,8 @@ mod x86 {
         positions: std::ops::Range<usize>,
         y: &mut [f32],
     ) {
-        let (x, n) = (input.as_ptr(), conv.out_c);
-        let w = &conv.weight;
-        let mut p = positions.start;
-        while p + 6 <= positions.end {
-            let y = &mut y[(p - positions.start) * n..];
-            unsafe { rows256::<6>(windows::<6>(conv, x, p), w, y) };
-            p += 6;
-        }
-        while p + 4 <= positions.end {
-            let y = &mut y[(p - positions.start) * n..];
-            unsafe { rows256::<4>(windows::<4>(conv, x, p), w, y) };
-            p += 4;
-        }
-        while p < positions.end {
-            let y = &mut y[(p - positions.start) * n..];
-            unsafe { rows256::<1>(windows::<1>(conv, x, p), w, y) };
-            p += 1;
-        }
+        // SAFETY: as this function's.
+        unsafe { conv_in_tiles!(rows256, [6, 4, 1], conv, input, positions, y) }
     }
 }
 
