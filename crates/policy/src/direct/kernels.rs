@@ -1,9 +1,10 @@
 //! The direct engine's arithmetic: `y = x · W` over rows, with `W` packed once at load, and
-//! the convolutions as the same product over im2col rows (read in place by the AVX-512
-//! kernel, copied out for the others).
+//! the convolutions as the same product over im2col rows (read in place by the AVX-512 and
+//! AVX2 kernels, copied out for the portable loop).
 //!
-//! **Every output is one fused multiply-add chain over `k` in order**, starting from 0: the
-//! AVX-512 kernel, the AVX2 kernel and the portable loop all compute exactly that, so a row's
+//! **Every output is one fused multiply-add chain over `k` in order**, starting from 0 (AVX2
+//! may stop a chain at a block of `k` and go on from the stored value, which is the same
+//! chain): the AVX-512 kernel, the AVX2 kernel and the portable loop all compute exactly that, so a row's
 //! result does not depend on the batch it came in, its position in it, the number of threads,
 //! or which of these CPUs runs it. An evaluation's episodes are then the same bit for bit on
 //! every worker of a fleet, whatever the chunking (docs/ARCHITECTURE.md, "Determinism").
