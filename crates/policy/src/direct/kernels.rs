@@ -3,8 +3,8 @@
 //! AVX2 kernels, copied out for the portable loop).
 //!
 //! **Every output is one fused multiply-add chain over `k` in order**, starting from 0 (AVX2
-//! may stop a chain at a block of `k` and go on from the stored value, which is the same
-//! chain): the AVX-512 kernel, the AVX2 kernel and the portable loop all compute exactly that, so a row's
+//! may stop a chain at a block of `k` and go on from the stored value: the same chain): the
+//! AVX-512 kernel, the AVX2 kernel and the portable loop all compute exactly that, so a row's
 //! result does not depend on the batch it came in, its position in it, the number of threads,
 //! or which of these CPUs runs it. An evaluation's episodes are then the same bit for bit on
 //! every worker of a fleet, whatever the chunking (docs/ARCHITECTURE.md, "Determinism").
