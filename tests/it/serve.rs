@@ -168,7 +168,9 @@ fn a_sigkilled_server_loses_no_committed_episodes() {
     let (mut child, addr) = serve_process(&dir);
     let policy = request(addr, "GET", "/v1/policies", &[], b"").json()["items"][0]["id"].clone();
     let spec = json!({ "kind": "evaluate", "policy": policy,
-        "evaluation": { "episodes": 300, "seed_base": 9000, "max_envs": 8 } });
+        // Enough episodes that the job outlives several progress reports (every 0.5 s): with
+        // 300 the engine got fast enough for a report past 0.2 to come after the last episode.
+        "evaluation": { "episodes": 1500, "seed_base": 9000, "max_envs": 8 } });
     let id = post_json(addr, "/v1/jobs", &spec)["id"].as_i64().unwrap();
     let t = Instant::now();
     while job(addr, id)["progress"].as_f64().unwrap() < 0.2 {
@@ -219,7 +221,7 @@ fn a_sigkilled_server_loses_no_committed_episodes() {
         .json()
     };
     let (resumed, fresh) = (episodes(id), episodes(again));
-    assert_eq!(resumed.as_array().unwrap().len(), 300);
+    assert_eq!(resumed.as_array().unwrap().len(), 1500);
     assert_eq!(resumed, fresh);
     child.kill().unwrap();
     child.wait().unwrap();
