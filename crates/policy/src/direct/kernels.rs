@@ -96,89 +96,110 @@ impl Kernel {
 
     /// `y[rows, n] = x[rows, k] · w`, row-major.
     pub fn matmul(self, rows: usize, x: &[f32], w: &Packed, y: &mut [f32]) {
+        self.matmul_panels(rows, x, w, 0..w.panel_count(), y);
+    }
+
+    /// The columns of panels `panels` of `y[rows, n] = x[rows, k] · w` (`y` full width,
+    /// row-major; its other columns untouched). `panels` starts at an even panel and ends at
+    /// one or at the last: the kernels read panels in their stored pairs.
+    fn matmul_panels(
+        self,
+        rows: usize,
+        x: &[f32],
+        w: &Packed,
+        panels: std::ops::Range<usize>,
+        y: &mut [f32],
+    ) {
         assert!(x.len() >= rows * w.k, "x is shorter than rows × k");
         assert!(y.len() >= rows * w.n, "y is shorter than rows × n");
-        // SAFETY (both arms): the CPU has the instructions (asked again here, so a `Kernel`
-        // named by hand cannot run what the CPU lacks), and the bounds are checked above.
-        match self {
-            #[cfg(target_arch = "x86_64")]
-            Kernel::Avx512 if std::arch::is_x86_feature_detected!("avx512f") => unsafe {
-                x86::matmul_avx512(rows, x, w, y)
-            },
-            #[cfg(target_arch = "x86_64")]
-            Kernel::Avx2
-                if std::arch::is_x86_feature_detected!("avx2")
-                    && std::arch::is_x86_feature_detected!("fma") =>
-            unsafe { x86::matmul_avx2(rows, x, w, y) },
-            _ => portable(rows, x, w, y),
-        }
-    }
-}
-
-/// A convolution whose im2col rows are read in place (`x86::conv_avx512`, `x86::conv_avx2`).
-#[cfg(target_arch = "x86_64")]
-type InPlaceConv = unsafe fn(&Conv, &[f32], std::ops::Range<usize>, &mut [f32]);
-
-/// One row's columns of a range of panels (`x86::row_panels_avx512`, `x86::row_panels_avx2`).
-#[cfg(target_arch = "x86_64")]
-type RowPanels = unsafe fn(&[f32], &Packed, std::ops::Range<usize>, &mut [f32]);
-
-impl Kernel {
-    /// The in-place convolution of this kernel, where the CPU has its instructions (asked
-    /// here, so a `Kernel` named by hand cannot run what the CPU lacks).
-    #[cfg(target_arch = "x86_64")]
-    fn in_place(self) -> Option<InPlaceConv> {
-        use std::arch::is_x86_feature_detected as has;
-        match self {
-            Kernel::Avx512 if has!("avx512f") => Some(x86::conv_avx512),
-            Kernel::Avx2 if has!("avx2") && has!("fma") => Some(x86::conv_avx2),
-            _ => None,
-        }
-    }
-
-    /// The one-row kernel over a range of panels, where the CPU has its instructions.
-    #[cfg(target_arch = "x86_64")]
-    fn row_panels(self) -> Option<RowPanels> {
-        use std::arch::is_x86_feature_detected as has;
-        match self {
-            Kernel::Avx512 if has!("avx512f") => Some(x86::row_panels_avx512),
-            Kernel::Avx2 if has!("avx2") && has!("fma") => Some(x86::row_panels_avx2),
-            _ => None,
-        }
-    }
-
-    /// `y = x · w` for one row `x`, its columns spread over `threads` threads in whole pairs of
-    /// panels (AVX-512 and AVX2; the portable loop runs it on one). Each output is the same
-    /// chain as in [`Kernel::matmul`], so the bits do not change.
-    pub fn matvec_parallel(self, x: &[f32], w: &Packed, y: &mut [f32], threads: usize) {
-        use rayon::prelude::*;
-        assert!(x.len() >= w.k && y.len() >= w.n, "x or y too short");
+        assert!(
+            panels.start % 2 == 0
+                && panels.start <= panels.end
+                && (panels.end % 2 == 0 || panels.end == w.panel_count())
+                && panels.end <= w.panel_count(),
+            "panels {panels:?} split a stored pair"
+        );
         #[cfg(target_arch = "x86_64")]
-        if let Some(row_panels) = self.row_panels().filter(|_| threads > 1) {
-            let pairs = w.panel_count().div_ceil(2);
-            let per = pairs.div_ceil(threads) * 2;
-            y[..w.n]
-                .par_chunks_mut(per * LANES)
-                .enumerate()
-                .for_each(|(t, cols)| {
-                    let first = t * per;
-                    let panels = first..(first + per).min(w.panel_count());
-                    // SAFETY: the instructions are present (`row_panels` asked); `x` holds `k`
-                    // values and `cols` exactly the columns of `panels`.
-                    unsafe { row_panels(x, w, panels, cols) };
-                });
+        if let Some(simd) = self.simd() {
+            // SAFETY: the instructions are present (`simd` asked) and the bounds and the
+            // panel range are checked above.
+            unsafe { (simd.panels)(rows, x, w, panels, y) };
             return;
         }
-        let _ = threads;
-        self.matmul(1, x, w, y);
+        portable(rows, x, w, panels, y);
+    }
+
+    /// `y[rows, n] = x[rows, k] · w` with its panels spread over `threads` threads in whole
+    /// pairs: each thread reads its share of the weights once for every row (a split of the
+    /// rows would read all of them on each thread, and the paper net's first dense layer is
+    /// 18.9 MB). Each output is the same chain as in [`Kernel::matmul`], so the bits do not
+    /// change.
+    pub fn matmul_parallel(
+        self,
+        rows: usize,
+        x: &[f32],
+        w: &Packed,
+        y: &mut [f32],
+        threads: usize,
+    ) {
+        use rayon::prelude::*;
+        let (count, n) = (w.panel_count(), w.n);
+        let per = count.div_ceil(2).div_ceil(threads.max(1)) * 2;
+        if per >= count {
+            self.matmul(rows, x, w, y);
+            return;
+        }
+        // Each thread's columns land in a buffer of its own (a thread's columns are not one
+        // slice of a row-major `y`), copied in after: `rows × n` values, small beside the
+        // product.
+        let parts: Vec<(std::ops::Range<usize>, Vec<f32>)> = (0..count.div_ceil(per))
+            .into_par_iter()
+            .map(|t| {
+                let panels = t * per..((t + 1) * per).min(count);
+                let mut part = vec![0.0; rows * n];
+                self.matmul_panels(rows, x, w, panels.clone(), &mut part);
+                (panels, part)
+            })
+            .collect();
+        for (panels, part) in parts {
+            let cols = panels.start * LANES..(panels.end * LANES).min(n);
+            for (dst, src) in y.chunks_exact_mut(n).zip(part.chunks_exact(n)).take(rows) {
+                dst[cols.clone()].copy_from_slice(&src[cols.clone()]);
+            }
+        }
     }
 }
 
-fn portable(rows: usize, x: &[f32], w: &Packed, y: &mut [f32]) {
+/// One SIMD instruction set's kernels (`x86::AVX512`, `x86::AVX2`).
+#[cfg(target_arch = "x86_64")]
+struct Simd {
+    /// A convolution's positions with its im2col rows read in place
+    /// (`positions.len() × out_c` rows into `y`).
+    conv: unsafe fn(&Conv, &[f32], std::ops::Range<usize>, &mut [f32]),
+    /// [`Kernel::matmul_panels`].
+    panels: unsafe fn(usize, &[f32], &Packed, std::ops::Range<usize>, &mut [f32]),
+}
+
+impl Kernel {
+    /// This kernel's SIMD functions, where the CPU has their instructions (asked here, so a
+    /// `Kernel` named by hand cannot run what the CPU lacks); `None` for the portable loop.
+    #[cfg(target_arch = "x86_64")]
+    fn simd(self) -> Option<&'static Simd> {
+        use std::arch::is_x86_feature_detected as has;
+        match self {
+            Kernel::Avx512 if has!("avx512f") => Some(&x86::AVX512),
+            Kernel::Avx2 if has!("avx2") && has!("fma") => Some(&x86::AVX2),
+            _ => None,
+        }
+    }
+}
+
+fn portable(rows: usize, x: &[f32], w: &Packed, panels: std::ops::Range<usize>, y: &mut [f32]) {
     let (k, n) = (w.k, w.n);
+    let cols = panels.start * LANES..(panels.end * LANES).min(n);
     for r in 0..rows {
         let xr = &x[r * k..(r + 1) * k];
-        for o in 0..n {
+        for o in cols.clone() {
             let (p, l) = (o / LANES, o % LANES);
             let mut acc = 0.0f32;
             for (kk, &xv) in xr.iter().enumerate() {
@@ -193,7 +214,17 @@ fn portable(rows: usize, x: &[f32], w: &Packed, y: &mut [f32]) {
 mod x86 {
     use std::arch::x86_64::*;
 
-    use super::{Conv, LANES, Packed};
+    use super::{Conv, LANES, Packed, Simd};
+
+    pub(super) static AVX512: Simd = Simd {
+        conv: conv_avx512,
+        panels: panels_avx512,
+    };
+
+    pub(super) static AVX2: Simd = Simd {
+        conv: conv_avx2,
+        panels: panels_avx2,
+    };
 
     /// Copies the first `len` lanes of `v` to `dst`.
     #[inline(always)]
@@ -252,7 +283,8 @@ mod x86 {
             $(
                 while positions.end.saturating_sub(p) >= $tall {
                     let y = &mut y[(p - positions.start) * n..];
-                    $rows::<$tall>(windows::<$tall>(conv, x, p), &conv.weight, y);
+                    let w = &conv.weight;
+                    $rows::<$tall>(windows::<$tall>(conv, x, p), w, 0..w.panel_count(), y);
                     p += $tall;
                 }
             )+
@@ -279,7 +311,6 @@ mod x86 {
         w: &Packed,
         p0: usize,
         y: &mut [f32],
-        y_col0: usize,
     ) {
         let (k, n) = (w.k, w.n);
         let mut acc = [[_mm512_setzero_ps(); P]; R];
@@ -301,55 +332,43 @@ mod x86 {
                 let c0 = (p0 + p) * LANES;
                 let mut tmp = [0.0f32; LANES];
                 unsafe { _mm512_storeu_ps(tmp.as_mut_ptr(), *v) };
-                store_lanes(tmp, &mut y[r * n + c0 - y_col0..], LANES.min(n - c0));
+                store_lanes(tmp, &mut y[r * n + c0..], LANES.min(n - c0));
             }
         }
     }
 
-    /// One row's columns of panels `panels` (starting at an even panel) into `y`, which holds
-    /// exactly those columns.
-    ///
-    /// SAFETY: the CPU has AVX-512F; `x` holds `k` values.
+    /// `R` rows from `x`, the panels `panels` (a whole number of stored pairs, or ending at
+    /// the last panel).
+    #[inline]
     #[target_feature(enable = "avx512f")]
-    pub unsafe fn row_panels_avx512(
+    unsafe fn rows512<const R: usize>(
+        x: impl Rows,
+        w: &Packed,
+        panels: std::ops::Range<usize>,
+        y: &mut [f32],
+    ) {
+        let mut p0 = panels.start;
+        while p0 + 2 <= panels.end {
+            unsafe { tile512::<R, 2>(x, w, p0, y) };
+            p0 += 2;
+        }
+        if p0 < panels.end {
+            unsafe { tile512::<R, 1>(x, w, p0, y) };
+        }
+    }
+
+    /// [`super::Kernel::matmul_panels`] with AVX-512F.
+    ///
+    /// SAFETY: the CPU has AVX-512F; `x` holds `rows × k` values, `y` `rows × n`, and
+    /// `panels` is whole stored pairs or ends at the last panel.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn panels_avx512(
+        rows: usize,
         x: &[f32],
         w: &Packed,
         panels: std::ops::Range<usize>,
         y: &mut [f32],
     ) {
-        let col0 = panels.start * LANES;
-        let mut p0 = panels.start;
-        let x = Contiguous {
-            x: x.as_ptr(),
-            k: w.k,
-        };
-        while p0 + 2 <= panels.end {
-            unsafe { tile512::<1, 2>(x, w, p0, y, col0) };
-            p0 += 2;
-        }
-        if p0 < panels.end {
-            unsafe { tile512::<1, 1>(x, w, p0, y, col0) };
-        }
-    }
-
-    /// `R` rows from `x`, every panel.
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn rows512<const R: usize>(x: impl Rows, w: &Packed, y: &mut [f32]) {
-        let panels = w.panel_count();
-        let mut p0 = 0;
-        while p0 + 2 <= panels {
-            unsafe { tile512::<R, 2>(x, w, p0, y, 0) };
-            p0 += 2;
-        }
-        if p0 < panels {
-            unsafe { tile512::<R, 1>(x, w, p0, y, 0) };
-        }
-    }
-
-    /// SAFETY: the CPU has AVX-512F; `x` holds `rows × k` values and `y` `rows × n`.
-    #[target_feature(enable = "avx512f")]
-    pub unsafe fn matmul_avx512(rows: usize, x: &[f32], w: &Packed, y: &mut [f32]) {
         let (k, n) = (w.k, w.n);
         let at = |r0: usize| Contiguous {
             x: unsafe { x.as_ptr().add(r0 * k) },
@@ -357,15 +376,15 @@ mod x86 {
         };
         let mut r0 = 0;
         while r0 + 8 <= rows {
-            unsafe { rows512::<8>(at(r0), w, &mut y[r0 * n..]) };
+            unsafe { rows512::<8>(at(r0), w, panels.clone(), &mut y[r0 * n..]) };
             r0 += 8;
         }
         while r0 + 4 <= rows {
-            unsafe { rows512::<4>(at(r0), w, &mut y[r0 * n..]) };
+            unsafe { rows512::<4>(at(r0), w, panels.clone(), &mut y[r0 * n..]) };
             r0 += 4;
         }
         while r0 < rows {
-            unsafe { rows512::<1>(at(r0), w, &mut y[r0 * n..]) };
+            unsafe { rows512::<1>(at(r0), w, panels.clone(), &mut y[r0 * n..]) };
             r0 += 1;
         }
     }
@@ -376,7 +395,7 @@ mod x86 {
     /// SAFETY: the CPU has AVX-512F; every window of `positions` lies in `input` and `y` holds
     /// the rows.
     #[target_feature(enable = "avx512f")]
-    pub unsafe fn conv_avx512(
+    unsafe fn conv_avx512(
         conv: &Conv,
         input: &[f32],
         positions: std::ops::Range<usize>,
@@ -452,12 +471,17 @@ mod x86 {
         }
     }
 
-    /// `R` rows from `x`, every panel, one at a time (a convolution's few panels stay in L1
-    /// while its rows stream past).
+    /// `R` rows from `x`, the panels `panels` one at a time (a convolution's few panels stay
+    /// in L1 while its rows stream past).
     #[inline]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn rows256<const R: usize>(x: impl Rows, w: &Packed, y: &mut [f32]) {
-        for p in 0..w.panel_count() {
+    unsafe fn rows256<const R: usize>(
+        x: impl Rows,
+        w: &Packed,
+        panels: std::ops::Range<usize>,
+        y: &mut [f32],
+    ) {
+        for p in panels {
             unsafe { tile256::<R, 1>(x, w, p, y, 0, 0..w.k) };
         }
     }
@@ -468,7 +492,7 @@ mod x86 {
     ///
     /// SAFETY: the CPU has AVX2 and FMA; `x` holds `k` values.
     #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn row_panels_avx2(
+    unsafe fn row_panels_avx2(
         x: &[f32],
         w: &Packed,
         panels: std::ops::Range<usize>,
@@ -490,11 +514,20 @@ mod x86 {
         }
     }
 
+    /// [`super::Kernel::matmul_panels`] with AVX2 + FMA.
+    ///
     /// SAFETY: the CPU has AVX2 and FMA; `x` holds `rows × k` values and `y` `rows × n`.
     #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn matmul_avx2(rows: usize, x: &[f32], w: &Packed, y: &mut [f32]) {
+    unsafe fn panels_avx2(
+        rows: usize,
+        x: &[f32],
+        w: &Packed,
+        panels: std::ops::Range<usize>,
+        y: &mut [f32],
+    ) {
         if rows == 1 {
-            unsafe { row_panels_avx2(x, w, 0..w.panel_count(), y) };
+            let col0 = panels.start * LANES;
+            unsafe { row_panels_avx2(x, w, panels, &mut y[col0..]) };
             return;
         }
         let (k, n) = (w.k, w.n);
@@ -507,7 +540,7 @@ mod x86 {
         // than once per four rows (the paper net's first dense layer is 18.9 MB).
         for k0 in (0..k).step_by(K_BLOCK) {
             let ks = k0..(k0 + K_BLOCK).min(k);
-            for p in 0..w.panel_count() {
+            for p in panels.clone() {
                 let mut r0 = 0;
                 while r0 + 4 <= rows {
                     let y = &mut y[r0 * n..];
@@ -531,7 +564,7 @@ mod x86 {
     /// SAFETY: the CPU has AVX2 and FMA; every window of `positions` lies in `input` and `y`
     /// holds the rows.
     #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn conv_avx2(
+    unsafe fn conv_avx2(
         conv: &Conv,
         input: &[f32],
         positions: std::ops::Range<usize>,
@@ -590,7 +623,7 @@ pub fn conv_rows(
 ) {
     let out = &mut dst[..positions.len() * conv.out_c];
     #[cfg(target_arch = "x86_64")]
-    if let Some(in_place) = kernel.in_place() {
+    if let Some(simd) = kernel.simd() {
         // The last position's window ends furthest in, at its last offset (the window's
         // bottom-right value of the last channel, the largest in either layout): every window
         // lies in `input`. No scan of the offsets per call.
@@ -600,9 +633,9 @@ pub fn conv_rows(
             positions.is_empty() || reach < input.len(),
             "a window past the input"
         );
-        // SAFETY: the kernel's instructions are present (`in_place` asked); the windows were
+        // SAFETY: the kernel's instructions are present (`simd` asked); the windows were
         // checked above and `out` holds the positions' rows.
-        unsafe { in_place(conv, input, positions, out) };
+        unsafe { (simd.conv)(conv, input, positions, out) };
         bias_relu(out, Some(&conv.bias), conv.relu);
         return;
     }
@@ -670,7 +703,7 @@ mod tests {
                 .collect();
             let packed = Packed::new(&w, k, n);
             let mut want = vec![0.0; rows * n];
-            portable(rows, &x, &packed, &mut want);
+            portable(rows, &x, &packed, 0..packed.panel_count(), &mut want);
             // The portable loop is the plain sum, fused.
             for r in 0..rows {
                 for o in 0..n {
@@ -683,10 +716,14 @@ mod tests {
                 kernel.matmul(rows, &x, &packed, &mut got);
                 let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
                 assert_eq!(bits(&got), bits(&want), "{kernel:?} on {rows}×{k}×{n}");
-                if rows == 1 {
-                    let mut spread = vec![f32::NAN; n];
-                    kernel.matvec_parallel(&x, &packed, &mut spread, 3);
-                    assert_eq!(bits(&spread), bits(&want), "{kernel:?} spread over threads");
+                for threads in [2, 3] {
+                    let mut spread = vec![f32::NAN; rows * n];
+                    kernel.matmul_parallel(rows, &x, &packed, &mut spread, threads);
+                    assert_eq!(
+                        bits(&spread),
+                        bits(&want),
+                        "{kernel:?} on {rows}×{k}×{n} spread over {threads} threads"
+                    );
                 }
             }
         }

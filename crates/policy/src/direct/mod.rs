@@ -26,12 +26,9 @@ use super::PolicyError;
 use super::contract::ModelFile;
 use super::engine::{InferenceEngine, Outputs};
 
-/// Convolutions and dense layers with fewer multiply-adds than this run on one thread even at
-/// batch 1: below it, waking a second thread costs more than it saves.
+/// Convolutions (at batch 1) and dense layers with fewer multiply-adds than this run on one
+/// thread: below it, waking a second thread costs more than it saves.
 const SPLIT_MACS: usize = 1 << 20;
-
-/// Dense layers over at least this many rows spread their rows over the threads.
-const PARALLEL_DENSE_ROWS: usize = 8;
 
 thread_local! {
     /// Per-thread scratch: im2col rows, two activations and the transposed input (reused across
@@ -135,14 +132,9 @@ impl DirectEngine {
         let x = &vals[input];
         match step {
             Step::Dense(d) => {
-                if n >= PARALLEL_DENSE_ROWS && self.threads > 1 {
-                    let per = n.div_ceil(self.threads);
-                    y.par_chunks_mut(per * d.n)
-                        .zip(x.par_chunks(per * d.k))
-                        .for_each(|(y, x)| self.kernel.matmul(x.len() / d.k, x, &d.weight, y));
-                } else if n == 1 && d.k * d.n >= SPLIT_MACS {
+                if self.threads > 1 && n * d.k * d.n >= SPLIT_MACS {
                     self.kernel
-                        .matvec_parallel(x, &d.weight, &mut y, self.threads);
+                        .matmul_parallel(n, x, &d.weight, &mut y, self.threads);
                 } else {
                     self.kernel.matmul(n, x, &d.weight, &mut y);
                 }
