@@ -5,7 +5,7 @@ use std::fmt;
 use serde::Deserialize;
 use serde::de::{self, DeserializeSeed, MapAccess, Visitor};
 
-use super::{MAX_BATCH, Slot, fail, first_outside_unit};
+use super::{MAX_BATCH, Slot, f32_bytes, fail, first_outside_unit, from_le_in_place};
 
 #[derive(Clone, Copy, Debug, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -37,7 +37,10 @@ pub(super) fn decode_encoded<'de, A: MapAccess<'de>>(
                 shape = Some(s);
             }
             "data" if data.is_none() => {
-                data = Some(map.next_value_seed(DataSeed { encoding, slot })?);
+                data = Some(
+                    map.next_value_seed(DataSeed { encoding, slot })
+                        .map_err(|e| fail::<A::Error>(slot, "observations.data", e))?,
+                );
             }
             other => {
                 return Err(fail(
@@ -67,7 +70,7 @@ pub(super) fn decode_encoded<'de, A: MapAccess<'de>>(
         }
     };
     let per = chw[0] * chw[1] * chw[2];
-    let values = data.into_values(encoding);
+    let values = data.into_values(encoding, slot)?;
     if values.len() != n * per {
         return Err(fail(
             slot,
@@ -92,36 +95,47 @@ fn same(chw: [usize; 3], given: [u64; 3]) -> bool {
     chw.iter().zip(given).all(|(&a, b)| a as u64 == b)
 }
 
-/// Decoded `data`: floats already, or bytes waiting for an encoding that came after them.
+/// Decoded `data`: values already, or bytes waiting for an encoding named after them.
 enum Data {
-    Floats(Vec<f32>),
-    Bytes(Vec<u8>),
+    Values(Vec<f32>),
+    /// `len` decoded bytes, held in `f32`s' memory: an `f32_base64` encoding named after them
+    /// takes them as they are.
+    Bytes {
+        words: Vec<f32>,
+        len: usize,
+    },
 }
 
 impl Data {
-    fn into_values(self, encoding: Encoding) -> Vec<f32> {
-        match self {
-            Data::Floats(v) => v,
-            Data::Bytes(b) => {
-                let mut out = Vec::new();
-                push_values(encoding, &b, &mut out);
-                out
+    fn into_values<E: de::Error>(self, encoding: Encoding, slot: Slot<'_>) -> Result<Vec<f32>, E> {
+        match (self, encoding) {
+            (Data::Values(v), _) => Ok(v),
+            (Data::Bytes { words, len }, Encoding::F32Base64) => f32s(words, len, slot),
+            (Data::Bytes { words, len }, Encoding::U8Base64) => {
+                Ok(f32_bytes(&words)[..len].iter().map(|&b| unit(b)).collect())
             }
         }
     }
 }
 
-/// Appends the values `bytes` encode; a trailing partial `f32` is dropped (the length check
-/// that follows refuses it).
-fn push_values(encoding: Encoding, bytes: &[u8], out: &mut Vec<f32>) {
-    match encoding {
-        Encoding::F32Base64 => out.extend(
-            bytes
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
-        ),
-        Encoding::U8Base64 => out.extend(bytes.iter().map(|&b| f32::from(b) / 255.0)),
+/// A byte scaled by 1/255.
+fn unit(b: u8) -> f32 {
+    f32::from(b) / 255.0
+}
+
+/// The `f32`s of `len` little-endian bytes held in `words`; refused when `len` is not a whole
+/// number of them.
+fn f32s<E: de::Error>(mut words: Vec<f32>, len: usize, slot: Slot<'_>) -> Result<Vec<f32>, E> {
+    if !len.is_multiple_of(4) {
+        return Err(fail(
+            slot,
+            "observations.data",
+            format!("f32_base64 data is {len} bytes, not a whole number of 4-byte floats"),
+        ));
     }
+    words.truncate(len / 4);
+    from_le_in_place(&mut words);
+    Ok(words)
 }
 
 struct DataSeed<'a> {
@@ -132,7 +146,9 @@ struct DataSeed<'a> {
 impl<'de> DeserializeSeed<'de> for DataSeed<'_> {
     type Value = Data;
     fn deserialize<D: de::Deserializer<'de>>(self, d: D) -> Result<Data, D::Error> {
-        d.deserialize_str(self)
+        // As bytes: serde_json then skips the UTF-8 check of a string (base64's alphabet is
+        // ASCII, checked by the decoder), a pass over the whole body.
+        d.deserialize_bytes(self)
     }
 }
 
@@ -144,6 +160,10 @@ impl<'de> Visitor<'de> for DataSeed<'_> {
     }
 
     fn visit_str<E: de::Error>(self, s: &str) -> Result<Data, E> {
+        self.visit_bytes(s.as_bytes())
+    }
+
+    fn visit_bytes<E: de::Error>(self, s: &[u8]) -> Result<Data, E> {
         let bad = |e: base64_simd::Error| {
             fail::<E>(self.slot, "observations.data", format!("not base64: {e}"))
         };
@@ -154,40 +174,64 @@ impl<'de> Visitor<'de> for DataSeed<'_> {
                 "not base64: the length is not a multiple of 4",
             ));
         }
-        // Whole 4-character groups decode independently: 4,096 characters (3,072 bytes, a
-        // whole number of f32s) at a time, so no second copy of the data is made. SIMD
-        // decoding: the scalar `base64` crate took half of a paper-net act's decode time.
-        let b64 = base64_simd::STANDARD;
-        let mut buf = [0u8; 3072];
-        let bytes_len = s.len() / 4 * 3;
-        let mut floats = Vec::new();
-        let mut bytes = Vec::new();
-        match self.encoding {
-            Some(Encoding::F32Base64) => floats.reserve(bytes_len / 4),
-            Some(Encoding::U8Base64) => floats.reserve(bytes_len),
-            None => bytes.reserve(bytes_len),
+        let len = base64_simd::STANDARD.decoded_length(s).map_err(bad)?;
+        let data = |e: String| fail::<E>(self.slot, "observations.data", e);
+        if let Some(Encoding::U8Base64) = self.encoding {
+            return decode_u8s(s, len).map(Data::Values).map_err(data);
         }
-        for chunk in s.as_bytes().chunks(4096) {
-            let k = b64
-                .decode(chunk, base64_simd::Out::from_slice(&mut buf))
-                .map_err(bad)?
-                .len();
-            match self.encoding {
-                Some(enc) => push_values(enc, &buf[..k], &mut floats),
-                None => bytes.extend_from_slice(&buf[..k]),
-            }
-            if k % 4 != 0 && chunk.len() == 4096 {
-                // Only the last chunk may end inside a float (padding).
-                return Err(fail(
-                    self.slot,
-                    "observations.data",
-                    "not base64: padding inside",
-                ));
-            }
-        }
+        let words = decode_words(s, len).map_err(data)?;
         Ok(match self.encoding {
-            Some(_) => Data::Floats(floats),
-            None => Data::Bytes(bytes),
+            Some(_) => Data::Values(f32s(words, len, self.slot)?),
+            None => Data::Bytes { words, len },
         })
     }
+}
+
+/// The `len` bytes base64 `s` decodes to (`len` from `decoded_length`), in `f32`s' memory, the
+/// last word zero-padded. SIMD decoding straight into the values' memory, not zeroed first:
+/// no second copy of the data and no pass to clear it (zeroing was 2.5 % of a paper-net act's
+/// server time; the scalar `base64` crate had taken half of its decode time).
+fn decode_words(s: &[u8], len: usize) -> Result<Vec<f32>, String> {
+    let n = len.div_ceil(4);
+    let mut words = Vec::<f32>::with_capacity(n);
+    let spare = &mut words.spare_capacity_mut()[..n];
+    if let Some(last) = spare.last_mut() {
+        last.write(0.0);
+    }
+    // SAFETY: the `n` words are `4 n >= len` bytes, each a `MaybeUninit<u8>` (no alignment,
+    // no invalid value).
+    let bytes = unsafe { std::slice::from_raw_parts_mut(spare.as_mut_ptr().cast(), len) };
+    let written = base64_simd::STANDARD
+        .decode(s, base64_simd::Out::from_uninit_slice(bytes))
+        .map_err(|e| format!("not base64: {e}"))?
+        .len();
+    if written != len {
+        return Err(format!(
+            "not base64: {written} bytes where its length says {len}"
+        ));
+    }
+    // SAFETY: the decoder wrote the first `len` bytes (checked above) and the last word's
+    // tail was zeroed before, so the `n` words are initialised.
+    unsafe { words.set_len(n) };
+    Ok(words)
+}
+
+/// The `len` bytes `s` decodes to, each scaled to [0, 1]: 4,096 characters (3,072 bytes) at a
+/// time through a buffer that stays in L1, so the bytes are not held whole beside the values.
+fn decode_u8s(s: &[u8], len: usize) -> Result<Vec<f32>, String> {
+    let b64 = base64_simd::STANDARD;
+    let mut buf = [0u8; 3072];
+    let mut values = Vec::with_capacity(len);
+    for chunk in s.chunks(4096) {
+        let bytes = b64
+            .decode(chunk, base64_simd::Out::from_slice(&mut buf))
+            .map_err(|e| format!("not base64: {e}"))?;
+        values.extend(bytes.iter().map(|&b| unit(b)));
+    }
+    // Each chunk decodes on its own, so padding that ends one before the last is only seen
+    // here: the total falls short of what the string's length and final padding say.
+    if values.len() != len {
+        return Err("not base64: padding inside".into());
+    }
+    Ok(values)
 }

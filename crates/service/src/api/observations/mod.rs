@@ -77,6 +77,27 @@ pub fn first_outside_unit(values: &[f32]) -> Option<usize> {
     })
 }
 
+/// The bytes of `values`, for decoding into them in place.
+pub(crate) fn f32_bytes_mut(values: &mut [f32]) -> &mut [u8] {
+    // SAFETY: any byte pattern is a valid f32, u8 has no alignment requirement, and the
+    // length covers exactly the slice's memory.
+    unsafe { std::slice::from_raw_parts_mut(values.as_mut_ptr().cast::<u8>(), size_of_val(values)) }
+}
+
+/// The bytes of `values`.
+pub(crate) fn f32_bytes(values: &[f32]) -> &[u8] {
+    // SAFETY: as in `f32_bytes_mut`.
+    unsafe { std::slice::from_raw_parts(values.as_ptr().cast::<u8>(), size_of_val(values)) }
+}
+
+/// Reads each value's bytes, written in place, as little-endian (nothing to do on a
+/// little-endian CPU: the loop compiles away).
+pub(crate) fn from_le_in_place(values: &mut [f32]) {
+    for v in values {
+        *v = f32::from_le_bytes(v.to_ne_bytes());
+    }
+}
+
 /// A decoded act request.
 #[derive(Debug)]
 pub struct ActBody {

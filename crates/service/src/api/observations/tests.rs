@@ -156,6 +156,101 @@ fn bad_encoded_observations_name_their_field() {
     assert_eq!(field(r), "observations.data");
 }
 
+/// Base64 decoded into the values' own memory: either encoding in either field order gives the
+/// values a scalar decoder gives (the `base64` crate, a second implementation), over several of
+/// the u8 path's 4,096-character chunks and with JSON's escaped `\/`; broken data is refused
+/// naming `observations.data`.
+#[test]
+fn long_base64_decodes_as_a_scalar_decoder_does_and_broken_data_names_its_field() {
+    let b64 = base64::engine::general_purpose::STANDARD;
+    let chw = [3, 50, 70];
+    let per = 3 * 50 * 70;
+    let pixels: Vec<u8> = (0..per).map(|i| (i * 89 % 256) as u8).collect();
+    let floats: Vec<f32> = (0..per).map(|i| (i * 7 % 1000) as f32 / 999.0).collect();
+    let f32_bytes: Vec<u8> = floats.iter().flat_map(|v| v.to_le_bytes()).collect();
+    let body = |encoding: &str, data: &str, data_first: bool| {
+        let shape = "[3, 50, 70]";
+        if data_first {
+            format!(
+                r#"{{"observations": {{"data": "{data}", "shape": {shape}, "encoding": "{encoding}"}}}}"#
+            )
+        } else {
+            format!(
+                r#"{{"observations": {{"encoding": "{encoding}", "shape": {shape}, "data": "{data}"}}}}"#
+            )
+        }
+    };
+    let both = |text: &str| {
+        let whole = decode_act_slice(text.as_bytes(), chw);
+        let streamed = decode_act(text.as_bytes(), chw);
+        match (whole, streamed) {
+            (Ok(a), Ok(b)) => {
+                assert_eq!(a.obs, b.obs);
+                Ok(a.obs)
+            }
+            (Err(a), Err(b)) => {
+                assert_eq!(refused(&a), refused(&b));
+                Err(refused(&a))
+            }
+            (a, b) => panic!("the paths disagree: {a:?} against {b:?}"),
+        }
+    };
+    let u8_data = b64.encode(&pixels);
+    let f32_data = b64.encode(&f32_bytes);
+    assert!(u8_data.contains('/') && u8_data.len() > 3 * 4096);
+    let scaled: Vec<f32> = pixels.iter().map(|&b| f32::from(b) / 255.0).collect();
+    for data_first in [false, true] {
+        for escaped in [false, true] {
+            let esc = |d: &str| {
+                if escaped {
+                    d.replace('/', "\\/")
+                } else {
+                    d.to_owned()
+                }
+            };
+            let got = both(&body("u8_base64", &esc(&u8_data), data_first)).unwrap();
+            assert_eq!(
+                got, scaled,
+                "u8, data first {data_first}, escaped {escaped}"
+            );
+            let got = both(&body("f32_base64", &esc(&f32_data), data_first)).unwrap();
+            assert_eq!(
+                got, floats,
+                "f32, data first {data_first}, escaped {escaped}"
+            );
+        }
+    }
+    // Padding that ends the first 4,096-character chunk: each chunk alone is valid base64.
+    let short_first = b64.encode(&pixels[..3070]) + &b64.encode(&pixels[3070..]);
+    assert_eq!(b64.encode(&pixels[..3070]).len(), 4096);
+    // Two bytes past a whole number of f32s.
+    let ragged = b64.encode([&f32_bytes[..], &[0, 0]].concat());
+    for data_first in [false, true] {
+        for (encoding, data) in [
+            ("u8_base64", short_first.as_str()),
+            ("f32_base64", short_first.as_str()),
+            ("f32_base64", ragged.as_str()),
+            ("u8_base64", "AAAA\\u00e9AAA"),
+        ] {
+            let r = both(&body(encoding, data, data_first));
+            assert_eq!(
+                r,
+                Err("observations.data".into()),
+                "{encoding} {data_first}"
+            );
+        }
+    }
+    let not_a_string =
+        r#"{"observations": {"encoding": "u8_base64", "shape": [3, 50, 70], "data": [1, 2]}}"#;
+    assert_eq!(both(not_a_string), Err("observations.data".into()));
+    // Bytes that are not UTF-8 inside the string: refused as base64, not a panic.
+    let mut raw = body("u8_base64", &u8_data, false).into_bytes();
+    let at = raw.len() - 10;
+    raw[at] = 0xff;
+    let r = decode_act_slice(&raw, chw);
+    assert_eq!(field(r), "observations.data");
+}
+
 #[test]
 fn other_fields_are_checked_and_broken_json_is_a_400() {
     let one = "[[[0,0,0],[0,0,0]],[[0,0,0],[0,0,0]]]";

@@ -16,7 +16,9 @@ use serde::de::{self, DeserializeSeed, IgnoredAny, MapAccess, SeqAccess, Visitor
 
 use super::{Datatype, OutputName};
 use crate::api::ApiError;
-use crate::api::observations::{MAX_BATCH, Slot, fail, first_outside_unit};
+use crate::api::observations::{
+    MAX_BATCH, Slot, f32_bytes_mut, fail, first_outside_unit, from_le_in_place,
+};
 
 /// Most requested outputs (the model has three; repeats are refused).
 const MAX_OUTPUTS: usize = 8;
@@ -232,11 +234,10 @@ fn from_binary(
     match datatype {
         Datatype::Fp32 => {
             // Little-endian f32s, read into the values' own bytes (no second buffer).
-            let bytes: &mut [u8] = bytemuck_f32(&mut values);
-            reader.read_exact(bytes).map_err(short)?;
-            for v in &mut values {
-                *v = f32::from_le_bytes(v.to_ne_bytes());
-            }
+            reader
+                .read_exact(f32_bytes_mut(&mut values))
+                .map_err(short)?;
+            from_le_in_place(&mut values);
         }
         Datatype::Uint8 => {
             let mut bytes = vec![0u8; count];
@@ -247,13 +248,6 @@ fn from_binary(
         }
     }
     Ok(values)
-}
-
-/// The bytes of `values`, for reading into them in place.
-fn bytemuck_f32(values: &mut [f32]) -> &mut [u8] {
-    // SAFETY: any byte pattern is a valid f32, u8 has no alignment requirement, and the
-    // length covers exactly the slice's memory.
-    unsafe { std::slice::from_raw_parts_mut(values.as_mut_ptr().cast::<u8>(), size_of_val(values)) }
 }
 
 fn requested_outputs(
