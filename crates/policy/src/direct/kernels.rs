@@ -113,9 +113,9 @@ impl Kernel {
         assert!(x.len() >= rows * w.k, "x is shorter than rows × k");
         assert!(y.len() >= rows * w.n, "y is shorter than rows × n");
         assert!(
-            panels.start % 2 == 0
+            panels.start.is_multiple_of(2)
                 && panels.start <= panels.end
-                && (panels.end % 2 == 0 || panels.end == w.panel_count())
+                && (panels.end.is_multiple_of(2) || panels.end == w.panel_count())
                 && panels.end <= w.panel_count(),
             "panels {panels:?} split a stored pair"
         );
