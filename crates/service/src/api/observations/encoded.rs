@@ -5,7 +5,7 @@ use std::fmt;
 use serde::Deserialize;
 use serde::de::{self, DeserializeSeed, MapAccess, Visitor};
 
-use super::{MAX_BATCH, Slot, f32_bytes, fail, first_outside_unit, from_le_in_place};
+use super::{MAX_BATCH, Slot, extend_unit, f32_bytes, fail, first_outside_unit, from_le_in_place};
 
 #[derive(Clone, Copy, Debug, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -81,7 +81,12 @@ pub(super) fn decode_encoded<'de, A: MapAccess<'de>>(
             ),
         ));
     }
-    if let Some(i) = first_outside_unit(&values) {
+    // Scaled bytes are in [0, 1] by construction; floats are checked.
+    let outside = match encoding {
+        Encoding::F32Base64 => first_outside_unit(&values),
+        Encoding::U8Base64 => None,
+    };
+    if let Some(i) = outside {
         return Err(fail(
             slot,
             "observations.data",
@@ -112,15 +117,12 @@ impl Data {
             (Data::Values(v), _) => Ok(v),
             (Data::Bytes { words, len }, Encoding::F32Base64) => f32s(words, len, slot),
             (Data::Bytes { words, len }, Encoding::U8Base64) => {
-                Ok(f32_bytes(&words)[..len].iter().map(|&b| unit(b)).collect())
+                let mut values = Vec::with_capacity(len);
+                extend_unit(&mut values, &f32_bytes(&words)[..len]);
+                Ok(values)
             }
         }
     }
-}
-
-/// A byte scaled by 1/255.
-fn unit(b: u8) -> f32 {
-    f32::from(b) / 255.0
 }
 
 /// The `f32`s of `len` little-endian bytes held in `words`; refused when `len` is not a whole
@@ -226,7 +228,7 @@ fn decode_u8s(s: &[u8], len: usize) -> Result<Vec<f32>, String> {
         let bytes = b64
             .decode(chunk, base64_simd::Out::from_slice(&mut buf))
             .map_err(|e| format!("not base64: {e}"))?;
-        values.extend(bytes.iter().map(|&b| unit(b)));
+        extend_unit(&mut values, bytes);
     }
     // Each chunk decodes on its own, so padding that ends one before the last is only seen
     // here: the total falls short of what the string's length and final padding say.

@@ -17,7 +17,7 @@ use serde::de::{self, DeserializeSeed, IgnoredAny, MapAccess, SeqAccess, Visitor
 use super::{Datatype, OutputName};
 use crate::api::ApiError;
 use crate::api::observations::{
-    MAX_BATCH, Slot, f32_bytes_mut, fail, first_outside_unit, from_le_in_place,
+    MAX_BATCH, Slot, extend_unit, f32_bytes_mut, fail, first_outside_unit, from_le_in_place,
 };
 
 /// Most requested outputs (the model has three; repeats are refused).
@@ -230,24 +230,24 @@ fn from_binary(
         ),
         _ => body_error(e),
     };
-    let mut values = vec![0f32; count];
     match datatype {
         Datatype::Fp32 => {
             // Little-endian f32s, read into the values' own bytes (no second buffer).
+            let mut values = vec![0f32; count];
             reader
                 .read_exact(f32_bytes_mut(&mut values))
                 .map_err(short)?;
             from_le_in_place(&mut values);
+            Ok(values)
         }
         Datatype::Uint8 => {
             let mut bytes = vec![0u8; count];
             reader.read_exact(&mut bytes).map_err(short)?;
-            for (v, b) in values.iter_mut().zip(bytes) {
-                *v = f32::from(b) / 255.0;
-            }
+            let mut values = Vec::with_capacity(count);
+            extend_unit(&mut values, &bytes);
+            Ok(values)
         }
     }
-    Ok(values)
 }
 
 fn requested_outputs(
