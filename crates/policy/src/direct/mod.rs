@@ -8,11 +8,13 @@
 //! random observations before it serves one (`direct_checked` in the crate root); anything else
 //! runs on tract.
 //!
-//! Layout: the convolutions run per observation on `[H, W, C]` activations (the input is
-//! transposed once) so one im2col row is `kh` contiguous runs; the flatten is free (the first dense layer's rows are permuted at
+//! Layout: the convolutions run per observation on `[H, W, C]` activations (the first reads
+//! the observation as it came, `[C, H, W]`, through its window offsets) so one im2col row is
+//! `kh` contiguous runs; the flatten is free (the first dense layer's rows are permuted at
 //! load to read `[H, W, C]` order); the dense layers run over the whole batch. A batch of one
 //! splits each large convolution's output positions over the threads; a larger batch spreads
-//! its observations over them.
+//! its observations over them. A large dense layer splits its columns over the threads at any
+//! batch, so each thread reads its share of the weights once.
 
 pub mod kernels;
 pub mod plan;
