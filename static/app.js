@@ -155,7 +155,7 @@ function describe(j) {
     case "evaluate": return `evaluate ${policyName(p.policy)} · ${episodes}${low}`;
     case "stage2": {
       const s2 = p.stage2 || {};
-      return `Stage 2 ${objectiveLabel(s2.objective)} of ${policyName(p.policy)} · ${s2.updates ?? 1500} updates${s2.init === "stage1" ? " from the Stage 1 head" : ""}, then ${episodes}${low}`;
+      return `Stage 2 ${objectiveLabel(s2.objective)} of ${policyName(p.policy)} · ${s2.updates ?? 1500} ${s2.optimizer === "likelihood_ratio" ? "likelihood-ratio" : "SPSA"} updates${s2.init === "stage1" ? " from the Stage 1 head" : ""}, then ${episodes}${low}`;
     }
     case "sweep": {
       const axes = Object.entries(p.grid || {}).filter(([, v]) => v.length).map(([k, v]) => `${k} ${v.join("/")}`);
@@ -255,6 +255,7 @@ function jobSpec() {
     objective: o === "cvar" ? { measure: "cvar", alpha: 0.25 } : o === "mean" ? { measure: "mean" } : { measure: "cpt" },
     updates: Number($("#job-updates").value),
     init: $("#job-init").value,
+    optimizer: $("#job-optimizer").value,
   };
   if (kind === "evaluate") return { kind, policy: $("#job-policy").value, evaluation };
   if (kind === "stage2") return { kind, policy: $("#job-policy").value, stage2, evaluation };
@@ -358,9 +359,18 @@ function cdfChart(title, series, top, w = 420, h = 240) {
   return root;
 }
 
-function lineChart(title, xs, ys, xlabel, ylabel, w = 420, h = 240) {
-  const { root, x, y } = frame(title, w, h, extent(xs), extent(ys), xlabel, ylabel);
+// One line, and optionally a second series (`extra`: {xs, ys, label}) drawn with markers.
+function lineChart(title, xs, ys, xlabel, ylabel, extra = null, w = 420, h = 240) {
+  const all = extra ? ys.concat(extra.ys) : ys;
+  const { root, x, y } = frame(title, w, h, extent(xs), extent(all), xlabel, ylabel);
   root.append(svg("path", { d: xs.map((v, i) => `${i ? "L" : "M"} ${x(v)} ${y(ys[i])}`).join(" "), fill: "none", stroke: COLOURS[0] }));
+  if (extra) {
+    root.append(svg("path", { d: extra.xs.map((v, i) => `${i ? "L" : "M"} ${x(v)} ${y(extra.ys[i])}`).join(" "), fill: "none", stroke: COLOURS[1], "data-series": extra.label }));
+    extra.xs.forEach((v, i) => root.append(svg("circle", { cx: x(v), cy: y(extra.ys[i]), r: 3, fill: COLOURS[1] })));
+    const key = svg("text", { x: w - 8, y: 14, "font-size": 10, "text-anchor": "end", fill: COLOURS[1] });
+    key.textContent = `● ${extra.label}`;
+    root.append(key);
+  }
   return root;
 }
 
@@ -446,7 +456,12 @@ async function openEvaluation(id) {
     const job = await api(`/v1/jobs/${d.job_id}`);
     if (job.kind === "stage2" && job.result && job.result.curve) {
       const c = job.result.curve;
-      charts.append(lineChart("Stage 2 objective per update (Figure 3)", c.map((p) => p.iteration), c.map((p) => p.objective), "update", "objective estimate"));
+      // The validation score where it was taken (update 0: the starting head), beside the
+      // estimate on each update's training episodes.
+      const v = c.filter((p) => p.validation != null).map((p) => [p.iteration, p.validation]);
+      if (job.result.start_validation != null) v.unshift([0, job.result.start_validation]);
+      const validation = v.length ? { xs: v.map((p) => p[0]), ys: v.map((p) => p[1]), label: "validation seeds" } : null;
+      charts.append(lineChart("Stage 2 objective per update (Figure 3)", c.map((p) => p.iteration), c.map((p) => p.objective), "update", "objective", validation));
     }
   }
   parts.push(charts);

@@ -14,8 +14,9 @@ use cptrl_learn::experiment::{self, ReproduceConfig};
 use cptrl_learn::fsio;
 use cptrl_learn::train::checkpoint;
 use cptrl_learn::train::ppo::{self, Backend, PpoConfig, Preset};
+use cptrl_learn::train::score::LikelihoodRatioConfig;
 use cptrl_learn::train::spsa::{AdamConfig, HeadInit, SpsaConfig};
-use cptrl_learn::train::stage2::{self, Stage2Config};
+use cptrl_learn::train::stage2::{self, Optimizer, Stage2Config, ValidationConfig};
 use cptrl_policy::build::{self, CnnSpec, CnnWeights, HeadStyle};
 use cptrl_policy::contract::standard_metadata;
 use cptrl_policy::{ActionMode, EngineKind, Lineage, Policy};
@@ -95,18 +96,30 @@ pub(super) struct Stage2Args {
     /// Updates N.
     #[arg(long, default_value_t = 1500)]
     updates: u64,
-    /// Perturbations M averaged per update.
-    #[arg(long, default_value_t = 4)]
-    perturbations: usize,
-    /// Episodes m per objective estimate.
-    #[arg(long, default_value_t = 32)]
-    episodes: usize,
-    /// Initial perturbation size δ₀.
-    #[arg(long, default_value_t = 0.02)]
-    delta0: f64,
-    /// Adam step size.
-    #[arg(long, default_value_t = 0.01)]
-    lr: f64,
+    /// The gradient: spsa (the paper's Algorithm 2) or likelihood_ratio (the score function of
+    /// the risk measure; needs --mode sample).
+    #[arg(long, default_value = "spsa")]
+    optimizer: Optimizer,
+    /// Perturbations M averaged per SPSA update [default: SPSA's, 4].
+    #[arg(long)]
+    perturbations: Option<usize>,
+    /// Episodes m per objective estimate (SPSA) or per update (likelihood ratio) [default: the
+    /// optimiser's, 32 or 128].
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// SPSA's initial perturbation size δ₀ [default: 0.02].
+    #[arg(long)]
+    delta0: Option<f64>,
+    /// Adam's step size [default: the optimiser's, 0.01 or 0.003].
+    #[arg(long)]
+    lr: Option<f64>,
+    /// Score the head on the validation seeds every this many updates and export the best
+    /// [default: 25].
+    #[arg(long)]
+    validation_every: Option<u64>,
+    /// Validation episodes; 0 exports the last iterate [default: 256].
+    #[arg(long)]
+    validation_episodes: Option<usize>,
     /// Pedestrians per training episode: N or A-B.
     #[arg(long, default_value = "10")]
     peds: PedCount,
@@ -362,25 +375,43 @@ pub(super) fn reproduce(
 
 pub(super) fn stage2(a: Stage2Args) -> Result<()> {
     let policy = Policy::load(&a.policy, a.engine)?;
+    let defaults = Stage2Config::default();
+    let (spsa, lr) = (defaults.spsa, defaults.likelihood_ratio);
     let cfg = Stage2Config {
         objective: a.objective,
         updates: a.updates,
+        optimizer: a.optimizer,
         spsa: SpsaConfig {
-            delta0: a.delta0,
-            perturbations: a.perturbations,
-            episodes: a.episodes,
+            delta0: a.delta0.unwrap_or(spsa.delta0),
+            perturbations: a.perturbations.unwrap_or(spsa.perturbations),
+            episodes: a.episodes.unwrap_or(spsa.episodes),
             adam: AdamConfig {
-                lr: a.lr,
-                ..AdamConfig::default()
+                lr: a.lr.unwrap_or(spsa.adam.lr),
+                ..spsa.adam
             },
-            ..Stage2Config::default().spsa
+            ..spsa
+        },
+        likelihood_ratio: LikelihoodRatioConfig {
+            episodes: a.episodes.unwrap_or(lr.episodes),
+            adam: AdamConfig {
+                lr: a.lr.unwrap_or(lr.adam.lr),
+                ..lr.adam
+            },
+            ..lr
+        },
+        validation: ValidationConfig {
+            every: a.validation_every.unwrap_or(defaults.validation.every),
+            episodes: a
+                .validation_episodes
+                .unwrap_or(defaults.validation.episodes),
+            ..defaults.validation
         },
         peds: a.peds,
         seed: a.seed,
         init: a.init,
         mode: a.mode,
         checkpoint_every: a.checkpoint_every,
-        ..Stage2Config::default()
+        ..defaults
     };
     let checkpoint = a
         .checkpoint
@@ -393,7 +424,15 @@ pub(super) fn stage2(a: Stage2Args) -> Result<()> {
             bar.println(format!("resumed from update {}", p.resumed_from));
         }
         bar.set_position(p.update);
-        bar.set_message(format!("{} {:.4}", cfg.objective, p.point.objective));
+        let validation = p
+            .point
+            .validation
+            .map(|v| format!(" | validation {v:.4}"))
+            .unwrap_or_default();
+        bar.set_message(format!(
+            "{} {:.4}{validation}",
+            cfg.objective, p.point.objective
+        ));
     })?;
     bar.finish();
     fsio::write_atomic(&a.out, &stage2::export(&policy, &run)?)
@@ -408,9 +447,13 @@ pub(super) fn stage2(a: Stage2Args) -> Result<()> {
             .with_context(|| format!("writing {}", path.display()))?;
     }
     let last = run.curve.last().map(|p| p.objective);
+    let selected = run
+        .best
+        .as_ref()
+        .map(|b| serde_json::json!({ "update": b.update, "validation": b.validation }));
     println!(
         "{}",
-        serde_json::json!({ "out": a.out, "updates": run.state.iteration, "objective": cfg.objective.label(), "final_estimate": last })
+        serde_json::json!({ "out": a.out, "updates": run.state.iteration, "objective": cfg.objective.label(), "final_estimate": last, "selected": selected })
     );
     Ok(())
 }

@@ -3,6 +3,7 @@
 
 mod bench_act;
 mod bench_engine;
+mod bench_stage2;
 mod learn;
 pub mod malloc;
 mod ops;

@@ -317,6 +317,10 @@ pub enum BenchCommand {
         #[arg(long, value_delimiter = ',')]
         scenes: Vec<PathBuf>,
     },
+    /// Stage 2's gradient estimators at one head of POLICY: for each objective, the cosine
+    /// between independent estimates and to a high-budget likelihood-ratio reference (the
+    /// gradient's signal-to-noise), and episodes/s; one JSON line per estimator and objective.
+    Stage2(super::bench_stage2::Stage2Bench),
 }
 
 pub(super) fn bench(cmd: BenchCommand) -> Result<()> {
@@ -390,6 +394,7 @@ pub(super) fn bench(cmd: BenchCommand) -> Result<()> {
             }
             Ok(())
         }
+        BenchCommand::Stage2(b) => super::bench_stage2::run(b),
     }
 }
 

@@ -251,3 +251,118 @@ fn a_warm_start_refines_the_stage1_head() {
     let (cold, step) = distance(HeadInit::FanIn);
     assert!(cold > 2.0 * step, "re-initialised: {cold}, step {step}");
 }
+
+fn likelihood_ratio(objective: Objective, updates: u64) -> Stage2Config {
+    use cptrl::train::score::LikelihoodRatioConfig;
+    use cptrl::train::stage2::{Optimizer, ValidationConfig};
+    Stage2Config {
+        optimizer: Optimizer::LikelihoodRatio,
+        likelihood_ratio: LikelihoodRatioConfig {
+            episodes: 16,
+            adam: AdamConfig {
+                lr: 0.05,
+                ..AdamConfig::default()
+            },
+            ..LikelihoodRatioConfig::default()
+        },
+        validation: ValidationConfig {
+            every: 10,
+            episodes: 32,
+            ..ValidationConfig::default()
+        },
+        ..quick(objective, updates)
+    }
+}
+
+/// The likelihood-ratio gradient on a real (tiny) policy in the empty arena: every objective's
+/// own validation score climbs from the re-initialised head, and the exported head is the best
+/// validated one. Its gradient's sign flipped, the run descends and this fails.
+#[test]
+fn likelihood_ratio_stage2_raises_its_own_objective_on_validation_seeds() {
+    let policy = tiny_policy();
+    for objective in [
+        Objective::MEAN,
+        Objective::paper_cpt(),
+        Objective::cvar(0.25).unwrap(),
+    ] {
+        let run = stage2::run(
+            &policy,
+            &likelihood_ratio(objective, 40),
+            None,
+            &AtomicBool::new(false),
+            |_| {},
+        )
+        .unwrap();
+        let start = run.start_validation.unwrap();
+        let scored: Vec<f64> = run.curve.iter().filter_map(|p| p.validation).collect();
+        assert_eq!(scored.len(), 4, "validated at 10, 20, 30 and 40");
+        let best = run.best.as_ref().unwrap();
+        assert!(
+            best.validation > start + 0.2,
+            "{objective}: validation {start} -> {scored:?}"
+        );
+        assert_eq!(
+            best.validation,
+            scored.iter().copied().fold(start, f64::max)
+        );
+        let child = Policy::from_bytes(&stage2::export(&policy, &run).unwrap()).unwrap();
+        assert_eq!(child.head, Head::from_theta(33, 32, &best.theta));
+    }
+}
+
+/// Stopped at a checkpoint and run again, a likelihood-ratio run with validation ends in the
+/// same state, curve and selected head as one that was never stopped.
+#[test]
+fn likelihood_ratio_stage2_resumes_bit_identically() {
+    let policy = tiny_policy();
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("stage2-lr-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let ckpt = dir.join("run.json");
+    let _ = std::fs::remove_file(&ckpt);
+    let cfg = likelihood_ratio(Objective::paper_cpt(), 14);
+    let straight = stage2::run(&policy, &cfg, None, &AtomicBool::new(false), |_| {}).unwrap();
+    // Cancelled after update 11 (past a validation): the update in flight is dropped and the
+    // state before it checkpointed, as a worker told to stop does.
+    let cancel = AtomicBool::new(false);
+    let stopped = stage2::run(&policy, &cfg, Some(&ckpt), &cancel, |p| {
+        if p.update == 11 {
+            cancel.store(true, std::sync::atomic::Ordering::Relaxed);
+        }
+    });
+    assert!(stopped.is_err(), "the cancelled run stops");
+    let mut resumed_from = None;
+    let resumed = stage2::run(&policy, &cfg, Some(&ckpt), &AtomicBool::new(false), |p| {
+        resumed_from.get_or_insert(p.resumed_from);
+    })
+    .unwrap();
+    assert_eq!(resumed_from, Some(11));
+    assert!(resumed.state == straight.state, "the resumed run diverged");
+    assert_eq!(resumed.best, straight.best);
+    assert_eq!(resumed.start_validation, straight.start_validation);
+    let validations = |c: &stage2::Checkpoint| {
+        c.curve
+            .iter()
+            .map(|p| (p.update.iteration, p.objective, p.validation))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(validations(&resumed), validations(&straight));
+    assert_eq!(
+        stage2::export(&policy, &resumed).unwrap(),
+        stage2::export(&policy, &straight).unwrap()
+    );
+}
+
+/// The likelihood ratio differentiates the sampled policy: a greedy run is refused by name.
+#[test]
+fn likelihood_ratio_needs_sampled_actions() {
+    let policy = tiny_policy();
+    let cfg = Stage2Config {
+        mode: ActionMode::Greedy,
+        ..likelihood_ratio(Objective::MEAN, 2)
+    };
+    let e = stage2::run(&policy, &cfg, None, &AtomicBool::new(false), |_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("mode sample"), "{e}");
+}

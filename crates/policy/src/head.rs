@@ -80,6 +80,11 @@ impl Head {
         self.weight.nrows()
     }
 
+    /// The length of the flat parameter vector, `A·F + A`.
+    pub fn theta_len(&self) -> usize {
+        self.actions() * (self.features() + 1)
+    }
+
     pub fn features(&self) -> usize {
         self.weight.ncols()
     }
@@ -95,6 +100,35 @@ impl Head {
             col += &self.bias;
         }
         y.as_slice().to_vec()
+    }
+}
+
+impl Head {
+    /// Adds `∇_θ log π(action | features)` to `score`, in [`Head::from_theta`]'s layout: for a
+    /// softmax of `W·f + b` it is `(e_action − π) ⊗ f` for the weights and `e_action − π` for
+    /// the biases. `logits` are this head's for `features`. Summed over an episode's steps it
+    /// is the episode's score function, exact because only the head depends on θ.
+    pub fn accumulate_score(
+        &self,
+        features: &[f32],
+        logits: &[f32],
+        action: usize,
+        score: &mut [f64],
+    ) {
+        let (a, f) = (self.actions(), self.features());
+        debug_assert_eq!(score.len(), a * f + a);
+        let p = softmax(logits);
+        let (weights, biases) = score.split_at_mut(a * f);
+        for (k, (row, bias)) in weights.chunks_exact_mut(f).zip(biases).enumerate() {
+            let c = f64::from(f32::from(k == action) - p[k]);
+            if c == 0.0 {
+                continue;
+            }
+            *bias += c;
+            for (s, &x) in row.iter_mut().zip(features) {
+                *s += c * f64::from(x);
+            }
+        }
     }
 }
 
@@ -144,6 +178,36 @@ mod tests {
     use super::*;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
+
+    /// The score against a central difference of `log softmax` computed in f64 on a 3×4 head.
+    #[test]
+    fn the_score_is_the_gradient_of_the_log_probability() {
+        let theta: Vec<f64> = (0..15).map(|i| ((i * 7 % 11) as f64 - 5.0) / 8.0).collect();
+        let x = [0.5f32, -1.0, 0.25, 2.0];
+        let log_p = |t: &[f64], a: usize| {
+            let l: Vec<f64> = (0..3)
+                .map(|k| t[12 + k] + (0..4).map(|j| t[k * 4 + j] * f64::from(x[j])).sum::<f64>())
+                .collect();
+            let max = l.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            l[a] - max - l.iter().map(|v| (v - max).exp()).sum::<f64>().ln()
+        };
+        for action in 0..3 {
+            let h = Head::from_theta(3, 4, &theta);
+            let mut score = vec![0.0; 15];
+            h.accumulate_score(&x, &h.logits(&x), action, &mut score);
+            for i in 0..15 {
+                let (mut up, mut down) = (theta.clone(), theta.clone());
+                up[i] += 1e-5;
+                down[i] -= 1e-5;
+                let fd = (log_p(&up, action) - log_p(&down, action)) / 2e-5;
+                assert!(
+                    (score[i] - fd).abs() < 1e-5,
+                    "action {action}, θ[{i}]: {} vs {fd}",
+                    score[i]
+                );
+            }
+        }
+    }
 
     #[test]
     fn head_applies_w_times_features_plus_b() {

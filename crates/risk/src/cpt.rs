@@ -127,6 +127,24 @@ impl Weighting {
             Weighting::Identity => p,
         }
     }
+
+    /// `w'(p)` for `p ∈ (0, 1)`: the weight an outcome's probability mass gets at decumulative
+    /// level `p`, which the CPT policy gradient needs. Both parametric families are infinitely
+    /// steep at 0 and 1 (for η < 1); callers use it inside the open interval only.
+    pub fn slope(&self, p: f64) -> f64 {
+        match *self {
+            // ln w = η ln p − (1/η) ln D with D = p^η + (1−p)^η, so
+            // w' = w·(η/p − (p^{η−1} − (1−p)^{η−1})/D).
+            Weighting::TverskyKahneman { eta } => {
+                let d = p.powf(eta) + (1.0 - p).powf(eta);
+                let dd = p.powf(eta - 1.0) - (1.0 - p).powf(eta - 1.0);
+                self.weight(p) * (eta / p - dd / d)
+            }
+            // w' = w·η·(−ln p)^{η−1}/p.
+            Weighting::Prelec { eta } => self.weight(p) * eta * (-p.ln()).powf(eta - 1.0) / p,
+            Weighting::Identity => 1.0,
+        }
+    }
 }
 
 /// The CPT functional's parameters: utility and the two weighting functions.
@@ -278,6 +296,30 @@ mod tests {
         // Prelec's fixed point is 1/e for every η.
         let w = Weighting::Prelec { eta: 0.5 };
         assert!((w.weight((-1.0f64).exp()) - (-1.0f64).exp()).abs() < 1e-15);
+    }
+
+    /// The slope against a central difference of the weighting itself, across the interval.
+    #[test]
+    fn weighting_slopes_match_central_differences() {
+        for w in [
+            Weighting::TK92_GAINS,
+            Weighting::TK92_LOSSES,
+            Weighting::TverskyKahneman { eta: 1.4 },
+            Weighting::Prelec { eta: 0.65 },
+            Weighting::Prelec { eta: 2.0 },
+            Weighting::Identity,
+        ] {
+            for k in 1..100 {
+                let p = k as f64 / 100.0;
+                let h = 1e-6;
+                let fd = (w.weight(p + h) - w.weight(p - h)) / (2.0 * h);
+                let s = w.slope(p);
+                assert!(
+                    (s - fd).abs() < 1e-6 * (1.0 + fd.abs()),
+                    "{w:?} at {p}: {s} vs {fd}"
+                );
+            }
+        }
     }
 
     #[test]

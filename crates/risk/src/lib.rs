@@ -4,6 +4,7 @@
 //! - [`cpt`]: utility, probability weighting and the CPT-value estimator (Algorithm 1);
 //! - [`measures`]: mean, quantiles, CVaR, exponential utility;
 //! - [`objective`]: one validated, serialisable description of what to maximise;
+//! - [`sensitivity`]: each sample's influence on a measure, the weights of its policy gradient;
 //! - [`stats`]: Tables 1–2, histograms, bootstrap intervals, paired comparisons.
 
 pub mod cpt;
@@ -12,6 +13,7 @@ pub mod grid;
 pub mod measures;
 pub mod objective;
 pub mod report;
+pub mod sensitivity;
 pub mod spread;
 pub mod stats;
 

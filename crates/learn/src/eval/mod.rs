@@ -63,8 +63,37 @@ impl Rollout<'_> {
         heads: &[Head],
         jobs: &[EpisodeJob],
         cancel: &AtomicBool,
-        mut on_done: impl FnMut(&[EpisodeOutcome]),
+        on_done: impl FnMut(&[EpisodeOutcome]),
     ) -> Result<Vec<EpisodeOutcome>, EvalError> {
+        Ok(self.run_lanes(heads, jobs, cancel, on_done, false)?.0)
+    }
+
+    /// Runs `jobs` as [`Rollout::run`] does and also returns each episode's score function
+    /// `Σₜ ∇_θ log π(aₜ | sₜ)` with respect to its head's parameters ([`Head::from_theta`]'s
+    /// layout), summed as the episode steps: the likelihood-ratio gradient's raw material,
+    /// without keeping any step's features.
+    pub fn run_scored(
+        &self,
+        heads: &[Head],
+        jobs: &[EpisodeJob],
+        cancel: &AtomicBool,
+    ) -> Result<(Vec<EpisodeOutcome>, Vec<Vec<f64>>), EvalError> {
+        if self.mode != ActionMode::Sample {
+            return Err(EvalError::Config(
+                "a score function needs sampled actions (mode sample)".into(),
+            ));
+        }
+        self.run_lanes(heads, jobs, cancel, |_| {}, true)
+    }
+
+    fn run_lanes(
+        &self,
+        heads: &[Head],
+        jobs: &[EpisodeJob],
+        cancel: &AtomicBool,
+        mut on_done: impl FnMut(&[EpisodeOutcome]),
+        scored: bool,
+    ) -> Result<(Vec<EpisodeOutcome>, Vec<Vec<f64>>), EvalError> {
         let (scenario, max_envs) = (&self.scenario, self.max_envs);
         if max_envs == 0 {
             return Err(EvalError::Config("max_envs must be positive".into()));
@@ -79,14 +108,20 @@ impl Rollout<'_> {
         let obs_len = scenario.observation.len();
         let n_envs = max_envs.min(jobs.len()).max(1);
         let mut envs = EnvBatch::new(Arc::clone(scenario), n_envs, false)?;
-        let mut rngs = vec![ChaCha8Rng::seed_from_u64(0); n_envs];
+        let mut lanes = vec![Lane::new(0, 0); n_envs];
         let mut batch = vec![0.0f32; n_envs * obs_len];
         let mut outcomes = Vec::with_capacity(jobs.len());
+        let mut scores = Vec::with_capacity(if scored { jobs.len() } else { 0 });
         for chunk in jobs.chunks(n_envs) {
             let (mut seeds, mut mask) = (vec![0; n_envs], vec![false; n_envs]);
-            for (i, (job, rng)) in chunk.iter().zip(rngs.iter_mut()).enumerate() {
+            for (i, (job, lane)) in chunk.iter().zip(lanes.iter_mut()).enumerate() {
                 (seeds[i], mask[i]) = (job.seed, true);
-                *rng = action_rng(job.seed);
+                let params = if scored {
+                    heads[job.head].theta_len()
+                } else {
+                    0
+                };
+                *lane = Lane::new(job.seed, params);
             }
             envs.reset(&seeds, Some(&mask), ObsBuf::F32(&mut batch))?;
             let mut alive: Vec<usize> = (0..chunk.len()).collect();
@@ -95,7 +130,7 @@ impl Rollout<'_> {
                     return Err(EvalError::Cancelled);
                 }
                 let head_of = |i: usize| &heads[chunk[i].head];
-                let ended = self.step(&mut envs, &alive, &mut rngs, &mut batch, head_of)?;
+                let ended = self.step(&mut envs, &alive, &mut lanes, &mut batch, head_of)?;
                 alive = alive
                     .into_iter()
                     .zip(ended)
@@ -113,8 +148,15 @@ impl Rollout<'_> {
                 .collect();
             on_done(&done);
             outcomes.extend(done);
+            if scored {
+                scores.extend(
+                    lanes[..chunk.len()]
+                        .iter_mut()
+                        .map(|l| std::mem::take(&mut l.score)),
+                );
+            }
         }
-        Ok(outcomes)
+        Ok((outcomes, scores))
     }
 
     /// One lockstep step of the environments `alive`: their observations through the engine as
@@ -125,7 +167,7 @@ impl Rollout<'_> {
         &self,
         envs: &mut EnvBatch,
         alive: &[usize],
-        rngs: &mut [ChaCha8Rng],
+        lanes: &mut [Lane],
         batch: &mut [f32],
         head_of: impl Fn(usize) -> &'h Head + Sync,
     ) -> Result<Vec<bool>, EvalError> {
@@ -135,18 +177,36 @@ impl Rollout<'_> {
         let out = self.engine.run(obs, n)?;
         let f = out.features.len() / n;
         let mode = self.mode;
-        Ok(envs.step_listed(alive, rngs, |k, i, rng| {
-            let logits = head_of(i).logits(&out.features[k * f..(k + 1) * f]);
-            select(&logits, mode, rng)
+        Ok(envs.step_listed(alive, lanes, |k, i, lane| {
+            let (head, features) = (head_of(i), &out.features[k * f..(k + 1) * f]);
+            let logits = head.logits(features);
+            let action = select(&logits, mode, &mut lane.rng);
+            if !lane.score.is_empty() {
+                head.accumulate_score(features, &logits, action, &mut lane.score);
+            }
+            action
         })?)
     }
 }
 
-/// An episode's action sampler: the episode seed's own stream, apart from its world's.
-fn action_rng(seed: u64) -> ChaCha8Rng {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    rng.set_stream(ACTION_STREAM);
-    rng
+/// What each environment of a rollout carries besides its world: its episode's action sampler
+/// and, when the rollout is scored, the running score function (empty otherwise).
+#[derive(Clone)]
+struct Lane {
+    rng: ChaCha8Rng,
+    score: Vec<f64>,
+}
+
+impl Lane {
+    /// The sampler is the episode seed's own stream, apart from its world's.
+    fn new(seed: u64, params: usize) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(ACTION_STREAM);
+        Self {
+            rng,
+            score: vec![0.0; params],
+        }
+    }
 }
 
 /// The statistics' view of an episode.
@@ -303,14 +363,14 @@ pub fn replay(
     envs.set_recording(true);
     let mut obs = vec![0.0f32; roll.scenario.observation.len()];
     envs.reset(&[seed], None, ObsBuf::F32(&mut obs))?;
-    let mut rngs = [action_rng(seed)];
+    let mut lanes = [Lane::new(seed, 0)];
     let newest = |envs: &EnvBatch| envs.env(0).expect("one env").newest_frame().to_vec();
     let mut frames = vec![];
     loop {
         if with_frames {
             frames.push(newest(&envs));
         }
-        if roll.step(&mut envs, &[0], &mut rngs, &mut obs, |_| &policy.head)?[0] {
+        if roll.step(&mut envs, &[0], &mut lanes, &mut obs, |_| &policy.head)?[0] {
             break;
         }
     }

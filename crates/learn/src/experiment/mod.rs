@@ -316,7 +316,7 @@ pub fn reproduce(
     let results = Results {
         config: cfg.clone(),
         across_seeds: seeds::across_seeds(&models, &rows)?,
-        contrasts: seeds::contrasts(cfg, &models, &outcomes)?,
+        contrasts: seeds::contrasts(cfg, &models, &rows, &outcomes)?,
         rows,
         cpt_minus_avg,
         histograms,
@@ -332,7 +332,8 @@ pub fn reproduce(
         out,
         &models,
         &stage1_curve,
-        &seeds::mean_curves(&models, &curves),
+        &seeds::mean_curves(&models, &curves.training),
+        &seeds::mean_curves(&models, &curves.validation),
     )?;
     Ok(results)
 }
@@ -386,8 +387,13 @@ fn stage_one<F: FnMut(&StageProgress<'_>)>(
     Ok(curve)
 }
 
-/// Each Stage 2 run's objective curve: `(label, [(update, value)])`.
-type Curves = Vec<(String, Vec<(f64, f64)>)>;
+/// Each Stage 2 run's learning curve, by model label: the objective estimated on its training
+/// episodes at every update, and its validation score where it was taken (update 0 the start).
+#[derive(Default)]
+struct Curves {
+    training: Vec<(String, Vec<(f64, f64)>)>,
+    validation: Vec<(String, Vec<(f64, f64)>)>,
+}
 
 /// A Stage 2 head per arm and seed (trained, resumed, or already there); returns each one's
 /// objective curve `(update, value)`.
@@ -399,7 +405,7 @@ fn stage_two<F: FnMut(&StageProgress<'_>)>(
     tracker: &mut Tracker<F>,
     wall: &mut Wall,
 ) -> Result<Curves, ExperimentError> {
-    let mut curves = vec![];
+    let mut curves = Curves::default();
     for model in models {
         let (Some(arm), Some(seed)) = (model.arm, model.seed) else {
             continue;
@@ -423,13 +429,21 @@ fn stage_two<F: FnMut(&StageProgress<'_>)>(
         let run: stage2::Checkpoint =
             serde_json::from_slice(&std::fs::read(&ckpt).map_err(io(&ckpt))?)
                 .map_err(|e| ExperimentError::Io(ckpt.clone(), std::io::Error::other(e)))?;
-        curves.push((
+        curves.training.push((
             label.clone(),
             run.curve
                 .iter()
                 .map(|p| (p.update.iteration as f64, p.objective))
                 .collect::<Vec<_>>(),
         ));
+        let validated = run
+            .curve
+            .iter()
+            .filter_map(|p| Some((p.update.iteration as f64, p.validation?)));
+        let start = run.start_validation.map(|v| (0.0, v));
+        curves
+            .validation
+            .push((label.clone(), start.into_iter().chain(validated).collect()));
         let spent: f64 = run.curve.iter().map(|p| p.update.wall_s).sum();
         wall.push((format!("stage2 {label}"), spent));
     }

@@ -8,6 +8,7 @@ use super::seeds::{ArmRow, Contrast, Model, STAGE1, arm_label_of};
 use super::{ExperimentError, Figure, Results, write};
 use crate::plot;
 use crate::train::ppo;
+use crate::train::stage2::Optimizer;
 use cptrl_risk::frontier::non_dominated;
 use cptrl_risk::spread::Spread;
 
@@ -166,13 +167,13 @@ fn contrasts(s: &mut String, cond: &str, rows: &[Contrast]) {
         "
 ### Paired contrasts per Stage 2 seed, {cond} pedestrians (mean over seed pairs and its 95 % t interval)
 
-| Contrast | Seeds | Mean | Median | 0.01-quantile | CVaR_0.25 | Seeds with the 0.01-quantile CI above 0 / below 0 |
-| --- | --- | --- | --- | --- | --- | --- |"
+| Contrast | Seeds | Mean | Median | 0.01-quantile | CVaR_0.25 | CPT value | Seeds with the 0.01-quantile CI above 0 / below 0 |
+| --- | --- | --- | --- | --- | --- | --- | --- |"
     );
     for r in rows {
         let _ = writeln!(
             s,
-            "| {} − {} | {} | {} | {} | {} | {} | {} / {} |",
+            "| {} − {} | {} | {} | {} | {} | {} | {} | {} / {} |",
             r.a,
             r.b,
             r.seeds.len(),
@@ -180,6 +181,9 @@ fn contrasts(s: &mut String, cond: &str, rows: &[Contrast]) {
             spread_cell(&r.median, true),
             spread_cell(&r.q01, true),
             spread_cell(&r.cvar_25, true),
+            r.cpt
+                .as_ref()
+                .map_or_else(|| "–".to_string(), |c| spread_cell(c, true)),
             r.q01_above,
             r.q01_below
         );
@@ -192,6 +196,7 @@ pub(super) fn figures(
     models: &[Model],
     stage1_curve: &[ppo::CurvePoint],
     stage2_curves: &[(String, Vec<(f64, f64)>)],
+    stage2_validation: &[(String, Vec<(f64, f64)>)],
 ) -> Result<(), ExperimentError> {
     // Each arm keeps one colour across the figures: its place in the tables (a model of one
     // seed takes its arm's).
@@ -219,24 +224,38 @@ pub(super) fn figures(
         );
         write(&out.join("fig2-stage1.svg"), svg.as_bytes())?;
     }
-    let series: Vec<plot::Series<'_>> = stage2_curves
-        .iter()
-        .map(|(n, p)| plot::Series {
-            name: n,
-            points: p.clone(),
-            colour: colour(n),
-        })
-        .collect();
-    write(
-        &out.join("fig3-stage2.svg"),
-        plot::lines(
-            "Stage 2 (SPSA + Adam)",
-            "update",
-            "objective estimate",
-            &series,
-        )
-        .as_bytes(),
-    )?;
+    let optimiser = match r.config.stage2.optimizer {
+        Optimizer::Spsa => "SPSA + Adam",
+        Optimizer::LikelihoodRatio => "likelihood ratio + Adam",
+    };
+    let stage2_figures = [
+        (
+            "fig3-stage2.svg",
+            stage2_curves,
+            "objective on the training episodes",
+        ),
+        (
+            "fig3-stage2-validation.svg",
+            stage2_validation,
+            "objective on the validation seeds",
+        ),
+    ];
+    for (file, curves, y_label) in stage2_figures {
+        if curves.iter().all(|(_, p)| p.is_empty()) {
+            continue;
+        }
+        let series: Vec<plot::Series<'_>> = curves
+            .iter()
+            .map(|(n, p)| plot::Series {
+                name: n,
+                points: p.clone(),
+                colour: colour(n),
+            })
+            .collect();
+        let title = format!("Stage 2 ({optimiser})");
+        let svg = plot::lines(&title, "update", y_label, &series);
+        write(&out.join(file), svg.as_bytes())?;
+    }
     for Figure {
         condition: cond,
         metric,

@@ -151,6 +151,10 @@ pub struct Contrast {
     pub median: Spread,
     pub q01: Spread,
     pub cvar_25: Spread,
+    /// The paper's CPT value of `a` less that of `b` on the same test episodes (absent from
+    /// results written before it was reported).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cpt: Option<Spread>,
     /// Seeds whose paired 0.01-quantile interval lies wholly above zero, and wholly below.
     pub q01_above: usize,
     pub q01_below: usize,
@@ -213,6 +217,7 @@ pub fn across_seeds(models: &[Model], rows: &[Row]) -> Result<Vec<ArmRow>, RiskE
 pub fn contrasts(
     cfg: &ReproduceConfig,
     models: &[Model],
+    rows: &[Row],
     outcomes: &Outcomes,
 ) -> Result<Vec<Contrast>, RiskError> {
     let arms = cfg.arms();
@@ -249,6 +254,12 @@ pub fn contrasts(
         for (a, b) in &pairs {
             let mut seeds = vec![];
             let mut per_seed = vec![];
+            let mut cpt = vec![];
+            let cpt_of = |label: &str| {
+                rows.iter()
+                    .find(|r| r.model == label && r.condition == condition)
+                    .map(|r| r.summary.scores.cpt)
+            };
             for seed in cfg.stage2_seeds() {
                 let (Some(ma), Some(mb)) = (model_of(Some(*a), seed), model_of(*b, seed)) else {
                     continue;
@@ -261,6 +272,9 @@ pub fn contrasts(
                 };
                 per_seed.push(paired_difference(&ra, &rb, &Bootstrap::default())?);
                 seeds.push(seed);
+                if let (Some(x), Some(y)) = (cpt_of(&ma.label), cpt_of(&mb.label)) {
+                    cpt.push(x - y);
+                }
             }
             if per_seed.is_empty() {
                 continue;
@@ -276,6 +290,9 @@ pub fn contrasts(
                 median: of(|d| d.median)?,
                 q01: of(|d| d.q01)?,
                 cvar_25: of(|d| d.cvar_25)?,
+                cpt: (cpt.len() == per_seed.len())
+                    .then(|| spread(&cpt))
+                    .transpose()?,
                 q01_above: per_seed.iter().filter(|d| d.q01_ci.lo > 0.0).count(),
                 q01_below: per_seed.iter().filter(|d| d.q01_ci.hi < 0.0).count(),
                 seeds,

@@ -1,4 +1,4 @@
-//! Training: Stage 1 PPO ([`ppo`], on the burn network of [`net`]), the Stage 2 optimiser ([`spsa`]: SPSA gradients averaged over perturbations, Adam)
+//! Training: Stage 1 PPO ([`ppo`], on the burn network of [`net`]), the Stage 2 optimisers ([`spsa`]: SPSA gradients averaged over perturbations, Adam; [`score`]: likelihood-ratio gradients of the risk measure)
 //! and Stage 2 of Algorithm 2 on a real policy ([`stage2`]); both keep their checkpoints in a
 //! [`checkpoint::CheckpointStore`].
 
@@ -6,8 +6,10 @@ pub mod checkpoint;
 #[cfg(feature = "stage1")]
 pub mod net;
 pub mod ppo;
+pub mod score;
 pub mod spsa;
 pub mod stage2;
+pub mod study;
 
 /// What can go wrong while training.
 #[derive(Debug, thiserror::Error)]

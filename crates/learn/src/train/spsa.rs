@@ -57,7 +57,38 @@ pub struct SpsaConfig {
     pub common_random_numbers: bool,
     /// Projection box Θ = [lo, hi]^d.
     pub bounds: (f64, f64),
+    /// How the gradient estimate becomes a step: Adam (`adam`'s settings) or Spall's gains.
+    pub step: SpsaStep,
     pub adam: AdamConfig,
+}
+
+/// The step rule of SPSA's recursion.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "rule", rename_all = "snake_case", deny_unknown_fields)]
+pub enum SpsaStep {
+    /// Adam on the estimate (the paper's Algorithm 2).
+    #[default]
+    Adam,
+    /// Spall (1998)'s gain sequence `θ ← θ + aₖ·ĝ`, `aₖ = a/(A + k + 1)^α`, with `a` calibrated
+    /// from the first estimate so the first step moves each parameter by `first_step` on
+    /// average: `a = first_step·(A + 1)^α / mean|ĝ₀|`.
+    Spall {
+        /// The stability constant `A` (Spall: about a tenth of the updates).
+        stability: f64,
+        /// The decay exponent `α` (Spall's practical 0.602).
+        alpha: f64,
+        /// The mean absolute change of a parameter at the first update.
+        first_step: f64,
+    },
+}
+
+impl SpsaStep {
+    /// Spall's practical values for a run of 1,500 updates and a first step of 0.01.
+    pub const SPALL: SpsaStep = SpsaStep::Spall {
+        stability: 150.0,
+        alpha: 0.602,
+        first_step: 0.01,
+    };
 }
 
 impl Default for SpsaConfig {
@@ -72,6 +103,7 @@ impl Default for SpsaConfig {
             episodes: 32,
             common_random_numbers: true,
             bounds: (-10.0, 10.0),
+            step: SpsaStep::Adam,
             adam: AdamConfig::default(),
         }
     }
@@ -97,16 +129,23 @@ impl SpsaConfig {
                 "spsa.bounds must be finite with lo < hi, got ({lo}, {hi})"
             ));
         }
-        let a = &self.adam;
-        if !(a.lr > 0.0
-            && a.lr.is_finite()
-            && (0.0..1.0).contains(&a.beta1)
-            && (0.0..1.0).contains(&a.beta2)
-            && a.eps > 0.0)
+        if let SpsaStep::Spall {
+            stability,
+            alpha,
+            first_step,
+        } = self.step
+            && !(stability >= 0.0
+                && stability.is_finite()
+                && alpha > 0.0
+                && alpha <= 1.0
+                && first_step > 0.0
+                && first_step.is_finite())
         {
-            return bad("adam needs lr > 0, beta1 and beta2 in [0, 1), eps > 0".into());
+            return bad(format!(
+                "spsa.step (spall) needs stability ≥ 0, alpha in (0, 1] and first_step > 0, got {stability}, {alpha}, {first_step}"
+            ));
         }
-        Ok(())
+        self.adam.validate()
     }
 
     /// `δₙ`.
@@ -115,7 +154,8 @@ impl SpsaConfig {
     }
 }
 
-/// Everything needed to continue an optimisation exactly where it stopped.
+/// Everything needed to continue an optimisation exactly where it stopped (either optimiser's:
+/// both keep θ, Adam's moments and one random stream).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SpsaState {
     pub theta: Vec<f64>,
@@ -125,6 +165,9 @@ pub struct SpsaState {
     /// Updates done so far.
     pub iteration: u64,
     rng: ChaCha8Rng,
+    /// Spall's gain `a`, once the first estimate has calibrated it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    spall_a: Option<f64>,
 }
 
 impl SpsaState {
@@ -141,7 +184,17 @@ impl SpsaState {
             v: vec![0.0; d],
             iteration: 0,
             rng: ChaCha8Rng::seed_from_u64(seed),
+            spall_a: None,
         }
+    }
+
+    /// The update stream: every random draw of an update comes from it.
+    pub(super) fn rng(&self) -> &ChaCha8Rng {
+        &self.rng
+    }
+
+    pub(super) fn rng_mut(&mut self) -> &mut ChaCha8Rng {
+        &mut self.rng
     }
 }
 
@@ -255,17 +308,50 @@ pub fn update(
     let (grad, f_plus, f_minus) = gradient(cfg, state, f).inspect_err(|_| {
         state.rng = rng_before;
     })?;
-    let a = &cfg.adam;
+    let step_norm = match cfg.step {
+        SpsaStep::Adam => ascend(&cfg.adam, cfg.bounds, state, &grad),
+        SpsaStep::Spall {
+            stability,
+            alpha,
+            first_step,
+        } => {
+            let a = *state.spall_a.get_or_insert_with(|| {
+                let mean_abs = grad.iter().map(|g| g.abs()).sum::<f64>() / grad.len().max(1) as f64;
+                first_step * (stability + 1.0).powf(alpha) / mean_abs.max(f64::MIN_POSITIVE)
+            });
+            let gain = a / (stability + state.iteration as f64 + 1.0).powf(alpha);
+            gain_step(gain, cfg.bounds, state, &grad)
+        }
+    };
+    Ok(UpdateRecord {
+        iteration: state.iteration,
+        delta,
+        f_plus,
+        f_minus,
+        grad_norm: grad.iter().map(|g| g * g).sum::<f64>().sqrt(),
+        step_norm,
+        wall_s: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// One Adam step *up* `grad`, projected onto the box `bounds`; counts the update and returns
+/// the step's length. Shared by every Stage 2 optimiser: they differ only in the gradient.
+pub(super) fn ascend(
+    a: &AdamConfig,
+    bounds: (f64, f64),
+    state: &mut SpsaState,
+    grad: &[f64],
+) -> f64 {
     let t = (state.iteration + 1) as i32;
     let (c1, c2) = (1.0 - a.beta1.powi(t), 1.0 - a.beta2.powi(t));
-    let (lo, hi) = cfg.bounds;
+    let (lo, hi) = bounds;
     let mut step_sq = 0.0;
     for (((theta, m), v), g) in state
         .theta
         .iter_mut()
         .zip(&mut state.m)
         .zip(&mut state.v)
-        .zip(&grad)
+        .zip(grad)
     {
         *m = a.beta1 * *m + (1.0 - a.beta1) * g;
         *v = a.beta2 * *v + (1.0 - a.beta2) * g * g;
@@ -274,15 +360,35 @@ pub fn update(
         *theta = new;
     }
     state.iteration += 1;
-    Ok(UpdateRecord {
-        iteration: state.iteration,
-        delta,
-        f_plus,
-        f_minus,
-        grad_norm: grad.iter().map(|g| g * g).sum::<f64>().sqrt(),
-        step_norm: step_sq.sqrt(),
-        wall_s: started.elapsed().as_secs_f64(),
-    })
+    step_sq.sqrt()
+}
+
+/// `θ ← Γ(θ + gain·ĝ)`; counts the update and returns the step's length.
+fn gain_step(gain: f64, bounds: (f64, f64), state: &mut SpsaState, grad: &[f64]) -> f64 {
+    let mut step_sq = 0.0;
+    for (theta, g) in state.theta.iter_mut().zip(grad) {
+        let new = (*theta + gain * g).clamp(bounds.0, bounds.1);
+        step_sq += (new - *theta) * (new - *theta);
+        *theta = new;
+    }
+    state.iteration += 1;
+    step_sq.sqrt()
+}
+
+impl AdamConfig {
+    pub(super) fn validate(&self) -> Result<(), TrainError> {
+        if !(self.lr > 0.0
+            && self.lr.is_finite()
+            && (0.0..1.0).contains(&self.beta1)
+            && (0.0..1.0).contains(&self.beta2)
+            && self.eps > 0.0)
+        {
+            return Err(TrainError::Config(
+                "adam needs lr > 0, beta1 and beta2 in [0, 1), eps > 0".into(),
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// Where Stage 2 starts: Algorithm 2's step 4 re-initialises the head as `Uniform(−b, b)` (the
@@ -394,6 +500,38 @@ mod tests {
             .map(|(t, c)| (t - c).abs())
             .fold(0.0, f64::max);
         assert!(err < 0.1, "theta {:?}", s.theta);
+    }
+
+    /// Spall's gains on the same quadratic: calibrated from the first estimate, decaying.
+    #[test]
+    fn spall_gains_converge_on_a_noisy_quadratic() {
+        let cfg = SpsaConfig {
+            delta0: 0.1,
+            perturbations: 4,
+            episodes: 8,
+            step: SpsaStep::Spall {
+                stability: 40.0,
+                alpha: 0.602,
+                first_step: 0.1,
+            },
+            ..SpsaConfig::default()
+        };
+        let mut s = SpsaState::new(vec![0.0; 4], cfg.bounds, 1);
+        run(&cfg, &mut s, noisy_quadratic, 400);
+        let a = s.spall_a.expect("calibrated at the first update");
+        assert!(a > 0.0);
+        let err: f64 = s
+            .theta
+            .iter()
+            .zip([1.0, -2.0, 0.5, 3.0])
+            .map(|(t, c)| (t - c).abs())
+            .fold(0.0, f64::max);
+        assert!(err < 0.1, "theta {:?}", s.theta);
+        let saved: SpsaState = serde_json::from_str(&serde_json::to_string(&s).unwrap()).unwrap();
+        assert_eq!(
+            saved, s,
+            "the calibrated gain is part of the resumable state"
+        );
     }
 
     #[test]

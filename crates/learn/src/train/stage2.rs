@@ -1,10 +1,13 @@
 //! Stage 2 of Algorithm 2 on a loaded policy: freeze the trunk, re-initialise the policy head
-//! (or keep Stage 1's: a warm start), and maximise a risk measure of full-episode reward (CPT, CVaR or the mean) with SPSA + Adam.
+//! (or keep Stage 1's: a warm start), and maximise a risk measure of full-episode reward (CPT,
+//! CVaR or the mean) with Adam on SPSA's gradient (the paper's) or the likelihood-ratio one.
 //!
-//! The trunk runs in the inference engine once per environment step; the perturbed heads are
-//! applied in nalgebra. All 2·M·m episodes of an update are rolled out together, so every step's
-//! observations form one inference batch. The result is a new ONNX file identical to the parent
-//! but for the head's initializers and the lineage metadata.
+//! The trunk runs in the inference engine once per environment step; the heads are applied in
+//! nalgebra. All episodes of an update are rolled out together (SPSA's 2·M·m at perturbed heads,
+//! the likelihood ratio's m at θ), so every step's observations form one inference batch. Every
+//! `validation.every` updates the head is scored on fixed validation seeds — neither the
+//! training stream nor any test seeds — and the best iterate is the one exported. The result is
+//! a new ONNX file identical to the parent but for the head's initializers and the lineage.
 
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
@@ -15,13 +18,14 @@ use serde::{Deserialize, Serialize};
 
 use super::TrainError;
 use super::checkpoint::{self, CheckpointStore};
+use super::score::{self, LikelihoodRatioConfig, ScoredRollout};
 use super::spsa::{
-    HeadInit, NoisyObjective, Probe, SpsaConfig, SpsaState, UpdateRecord, initial_head, update,
+    self, HeadInit, NoisyObjective, Probe, SpsaConfig, SpsaState, UpdateRecord, initial_head,
 };
 use crate::eval::{EpisodeJob, Rollout};
 use cptrl_policy::{ActionMode, Head, Lineage, Policy};
 use cptrl_risk::{Objective, Sample};
-use cptrl_sim::PedCount;
+use cptrl_sim::{EpisodeOutcome, PedCount};
 
 /// Everything that defines a Stage 2 run.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -30,7 +34,12 @@ pub struct Stage2Config {
     pub objective: Objective,
     /// Updates N (the paper: 1,500).
     pub updates: u64,
+    /// Which gradient the updates follow.
+    pub optimizer: Optimizer,
     pub spsa: SpsaConfig,
+    pub likelihood_ratio: LikelihoodRatioConfig,
+    /// How the exported iterate is chosen.
+    pub validation: ValidationConfig,
     /// Where the head starts: re-initialised (the paper) or the Stage 1 head (a warm start).
     pub init: HeadInit,
     pub mode: ActionMode,
@@ -51,7 +60,10 @@ impl Default for Stage2Config {
         Self {
             objective: Objective::paper_cpt(),
             updates: 1500,
+            optimizer: Optimizer::Spsa,
             spsa: SpsaConfig::default(),
+            likelihood_ratio: LikelihoodRatioConfig::default(),
+            validation: ValidationConfig::default(),
             init: HeadInit::FanIn,
             mode: ActionMode::Sample,
             peds: PedCount::Fixed(10),
@@ -64,7 +76,18 @@ impl Default for Stage2Config {
 
 impl Stage2Config {
     pub fn validate(&self) -> Result<(), TrainError> {
-        self.spsa.validate()?;
+        match self.optimizer {
+            Optimizer::Spsa => self.spsa.validate()?,
+            Optimizer::LikelihoodRatio => {
+                self.likelihood_ratio.validate()?;
+                if self.mode != ActionMode::Sample {
+                    return Err(TrainError::Config(
+                        "optimizer likelihood_ratio needs mode sample: it differentiates the sampled policy".into(),
+                    ));
+                }
+            }
+        }
+        self.validation.validate()?;
         if !(1..=1_000_000).contains(&self.updates) {
             return Err(TrainError::Config(format!(
                 "updates must be in 1..=1000000, got {}",
@@ -77,6 +100,14 @@ impl Stage2Config {
             ));
         }
         Ok(())
+    }
+
+    /// The projection box of the chosen optimiser.
+    fn bounds(&self) -> (f64, f64) {
+        match self.optimizer {
+            Optimizer::Spsa => self.spsa.bounds,
+            Optimizer::LikelihoodRatio => self.likelihood_ratio.bounds,
+        }
     }
 
     /// Two configs describe the same run when they differ at most in the number of updates
@@ -92,13 +123,109 @@ impl Stage2Config {
     }
 }
 
+/// The gradient a Stage 2 update follows.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Optimizer {
+    /// Simultaneous perturbations (the paper's Algorithm 2): `spsa`'s settings.
+    #[default]
+    Spsa,
+    /// The score-function gradient of the risk measure: `likelihood_ratio`'s settings.
+    LikelihoodRatio,
+}
+
+impl Optimizer {
+    pub const NAMES: &'static str = "spsa or likelihood_ratio";
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Spsa => "spsa",
+            Self::LikelihoodRatio => "likelihood_ratio",
+        }
+    }
+}
+
+impl std::str::FromStr for Optimizer {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        [Self::Spsa, Self::LikelihoodRatio]
+            .into_iter()
+            .find(|o| o.name() == s)
+            .ok_or_else(|| format!("unknown optimizer {s:?}: expected {}", Self::NAMES))
+    }
+}
+
+/// Where validation seeds start: far from evaluations' test seeds (1,000,000 on), PPO's held-out
+/// ones (2⁴⁰ on) and the random 64-bit training seeds' likely draws.
+pub const VALIDATION_SEED_BASE: u64 = 3 << 40;
+
+/// How a run picks the iterate it exports: the head is scored under the run's own objective on
+/// `episodes` fixed seeds at the start, every `every` updates and after the last, and the best
+/// score wins (`episodes` 0: no validation, the last iterate is exported).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ValidationConfig {
+    pub every: u64,
+    pub episodes: usize,
+    pub seed_base: u64,
+}
+
+impl Default for ValidationConfig {
+    /// 256 episodes every 25 updates: a tenth of the likelihood ratio's episodes, and enough to
+    /// rank heads whose objective differs by a few hundredths.
+    fn default() -> Self {
+        Self {
+            every: 25,
+            episodes: 256,
+            seed_base: VALIDATION_SEED_BASE,
+        }
+    }
+}
+
+impl ValidationConfig {
+    fn validate(&self) -> Result<(), TrainError> {
+        if self.episodes > 100_000 || (self.episodes > 0 && self.every == 0) {
+            return Err(TrainError::Config(format!(
+                "validation.episodes must be at most 100000 and validation.every positive, got {} and {}",
+                self.episodes, self.every
+            )));
+        }
+        Ok(())
+    }
+
+    /// Whether the head after update `i` of `updates` is scored.
+    fn due(&self, i: u64, updates: u64) -> bool {
+        self.episodes > 0 && (i % self.every == 0 || i == updates)
+    }
+
+    fn seeds(&self) -> Vec<u64> {
+        (0..self.episodes as u64)
+            .map(|k| self.seed_base.wrapping_add(k))
+            .collect()
+    }
+}
+
+/// The best iterate validation has seen.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Best {
+    /// Updates done when it was scored (0: the starting head).
+    pub update: u64,
+    pub validation: f64,
+    pub theta: Vec<f64>,
+}
+
 /// One point of the learning curve (paper Figure 3).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CurvePoint {
     #[serde(flatten)]
     pub update: UpdateRecord,
-    /// The objective near θ: the mean of the ± estimates.
+    /// The objective near θ on this update's training episodes: the mean of SPSA's ±
+    /// estimates, or the likelihood ratio's estimate at θ.
     pub objective: f64,
+    /// The objective on the validation seeds after this update, where it was scored.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub validation: Option<f64>,
 }
 
 /// The resumable state of a run, written as JSON.
@@ -108,6 +235,29 @@ pub struct Checkpoint {
     pub config: Stage2Config,
     pub state: SpsaState,
     pub curve: Vec<CurvePoint>,
+    /// The starting head's validation score.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub start_validation: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub best: Option<Best>,
+}
+
+impl Checkpoint {
+    /// The head to export: the best validated iterate, or the last one without validation.
+    pub fn selected_theta(&self) -> &[f64] {
+        self.best.as_ref().map_or(&self.state.theta, |b| &b.theta)
+    }
+
+    /// Records a validation score of the current head.
+    fn validated(&mut self, value: f64) {
+        if self.best.as_ref().is_none_or(|b| value > b.validation) {
+            self.best = Some(Best {
+                update: self.state.iteration,
+                validation: value,
+                theta: self.state.theta.clone(),
+            });
+        }
+    }
 }
 
 /// Progress after each update.
@@ -119,8 +269,8 @@ pub struct Progress<'a> {
     pub resumed_from: u64,
 }
 
-/// The risk measure of episodes rolled out with candidate heads.
-struct HeadObjective<'a> {
+/// The risk measure of episodes rolled out with candidate heads, in the run's training scenario.
+pub(crate) struct HeadObjective<'a> {
     rollout: Rollout<'a>,
     objective: Objective,
     actions: usize,
@@ -146,21 +296,72 @@ impl NoisyObjective for HeadObjective<'_> {
         for p in probes {
             let (mine, tail) = rest.split_at(p.seeds.len());
             rest = tail;
-            let samples: Vec<Sample> = mine
-                .iter()
-                .map(|o| Sample {
-                    reward: o.reward,
-                    progress_frac: o.progress_m / self.full_progress_m,
-                    reference: None,
-                })
-                .collect();
             values.push(
                 self.objective
-                    .evaluate(&samples)
+                    .evaluate(&self.samples(mine))
                     .map_err(|e| TrainError::Objective(e.to_string()))?,
             );
         }
         Ok(values)
+    }
+}
+
+impl ScoredRollout for HeadObjective<'_> {
+    fn rollout(
+        &self,
+        theta: &[f64],
+        seeds: &[u64],
+    ) -> Result<(Vec<Sample>, Vec<Vec<f64>>), TrainError> {
+        let head = Head::from_theta(self.actions, self.features, theta);
+        let jobs: Vec<EpisodeJob> = seeds
+            .iter()
+            .map(|&seed| EpisodeJob { head: 0, seed })
+            .collect();
+        let (outcomes, scores) =
+            self.rollout
+                .run_scored(std::slice::from_ref(&head), &jobs, self.cancel)?;
+        Ok((self.samples(&outcomes), scores))
+    }
+}
+
+impl<'a> HeadObjective<'a> {
+    pub(crate) fn new(policy: &'a Policy, cfg: &Stage2Config, cancel: &'a AtomicBool) -> Self {
+        let mut scenario = policy.file.scenario.clone();
+        scenario.peds = cfg.peds;
+        Self {
+            full_progress_m: scenario.full_progress_m(),
+            rollout: Rollout {
+                engine: policy.engine.as_ref(),
+                scenario: Arc::new(scenario),
+                mode: cfg.mode,
+                max_envs: cfg.max_envs,
+            },
+            objective: cfg.objective,
+            actions: policy.file.actions,
+            features: policy.file.features,
+            cancel,
+        }
+    }
+
+    /// The risk measures' view of episodes.
+    fn samples(&self, outcomes: &[EpisodeOutcome]) -> Vec<Sample> {
+        outcomes
+            .iter()
+            .map(|o| Sample {
+                reward: o.reward,
+                progress_frac: o.progress_m / self.full_progress_m,
+                reference: None,
+            })
+            .collect()
+    }
+
+    /// The objective of `theta` on `seeds`.
+    pub(crate) fn validation(&self, theta: &[f64], seeds: &[u64]) -> Result<f64, TrainError> {
+        let probe = Probe {
+            theta: theta.to_vec(),
+            seeds: seeds.to_vec(),
+        };
+        Ok(self.evaluate(std::slice::from_ref(&probe))?[0])
     }
 }
 
@@ -174,7 +375,7 @@ pub fn run(
     mut on_update: impl FnMut(&Progress<'_>),
 ) -> Result<Checkpoint, TrainError> {
     cfg.validate()?;
-    let (a, f) = (policy.file.actions, policy.file.features);
+    let f = policy.file.features;
     let stored: Option<Checkpoint> = checkpoint.map(checkpoint::read).transpose()?.flatten();
     let mut run = match stored {
         Some(c) => {
@@ -195,43 +396,52 @@ pub fn run(
             Checkpoint {
                 parent_sha256: policy.file.sha256.clone(),
                 config: cfg.clone(),
-                state: SpsaState::new(theta, cfg.spsa.bounds, cfg.seed),
+                state: SpsaState::new(theta, cfg.bounds(), cfg.seed),
                 curve: vec![],
+                start_validation: None,
+                best: None,
             }
         }
     };
     let resumed_from = run.state.iteration;
-    let mut scenario = policy.file.scenario.clone();
-    scenario.peds = cfg.peds;
-    let objective = HeadObjective {
-        rollout: Rollout {
-            engine: policy.engine.as_ref(),
-            scenario: Arc::new(scenario.clone()),
-            mode: cfg.mode,
-            max_envs: cfg.max_envs,
-        },
-        objective: cfg.objective,
-        actions: a,
-        features: f,
-        full_progress_m: scenario.full_progress_m(),
-        cancel,
+    let objective = HeadObjective::new(policy, cfg, cancel);
+    let validation_seeds = cfg.validation.seeds();
+    // Whatever fails keeps what was done: the state before the update in flight, and every
+    // validation already scored (a missing one is scored on resume: it depends on θ alone).
+    let stop = |run: &Checkpoint, e: TrainError| -> Result<Checkpoint, TrainError> {
+        if let Some(p) = checkpoint {
+            checkpoint::write(p, run)?;
+        }
+        Err(e)
     };
-    while run.state.iteration < cfg.updates {
-        let record = match update(&cfg.spsa, &mut run.state, &objective) {
-            Ok(r) => r,
-            Err(e) => {
-                // The update in flight is lost, the state before it is kept.
-                if let Some(p) = checkpoint {
-                    checkpoint::write(p, &run)?;
-                }
-                return Err(e);
-            }
+    loop {
+        if let Err(e) = validate_pending(&mut run, cfg, &objective, &validation_seeds) {
+            return stop(&run, e);
+        }
+        if run.state.iteration >= cfg.updates {
+            break;
+        }
+        let record = match cfg.optimizer {
+            Optimizer::Spsa => spsa::update(&cfg.spsa, &mut run.state, &objective),
+            Optimizer::LikelihoodRatio => score::update(
+                &cfg.likelihood_ratio,
+                &cfg.objective,
+                &mut run.state,
+                &objective,
+            ),
         };
-        let point = CurvePoint {
+        let record = match record {
+            Ok(r) => r,
+            Err(e) => return stop(&run, e),
+        };
+        run.curve.push(CurvePoint {
             objective: 0.5 * (record.f_plus + record.f_minus),
             update: record,
-        };
-        run.curve.push(point);
+            validation: None,
+        });
+        if let Err(e) = validate_pending(&mut run, cfg, &objective, &validation_seeds) {
+            return stop(&run, e);
+        }
         let i = run.state.iteration;
         if let Some(p) = checkpoint
             && (i % cfg.checkpoint_every == 0 || i == cfg.updates)
@@ -248,9 +458,40 @@ pub fn run(
     Ok(run)
 }
 
+/// Scores the current head on the validation seeds if it is due and not scored yet.
+fn validate_pending(
+    run: &mut Checkpoint,
+    cfg: &Stage2Config,
+    objective: &HeadObjective<'_>,
+    seeds: &[u64],
+) -> Result<(), TrainError> {
+    let i = run.state.iteration;
+    if !cfg.validation.due(i, cfg.updates) {
+        return Ok(());
+    }
+    let pending = match run.curve.last() {
+        Some(last) => last.update.iteration == i && last.validation.is_none(),
+        None => run.start_validation.is_none(),
+    };
+    if !pending {
+        return Ok(());
+    }
+    let value = objective.validation(&run.state.theta, seeds)?;
+    match run.curve.last_mut() {
+        Some(last) => last.validation = Some(value),
+        None => run.start_validation = Some(value),
+    }
+    run.validated(value);
+    Ok(())
+}
+
 /// The retrained policy file: the parent with the optimised head and Stage 2 lineage.
 pub fn export(policy: &Policy, run: &Checkpoint) -> Result<Vec<u8>, TrainError> {
-    let head = Head::from_theta(policy.file.actions, policy.file.features, &run.state.theta);
+    let head = Head::from_theta(
+        policy.file.actions,
+        policy.file.features,
+        run.selected_theta(),
+    );
     let (w, b) = head.rows();
     let lineage = Lineage {
         parent_sha256: Some(run.parent_sha256.clone()),

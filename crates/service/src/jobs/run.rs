@@ -346,7 +346,14 @@ fn retrain(ctx: &mut Ctx, s: &Stage2Spec) -> Result<Value, JobError> {
     let (row, _) = ctx.block(ctx.queue.library.import(bytes, &name, Some(ctx.job.id)))?;
     let child = load(ctx, &row.id)?;
     let evaluation = evaluate_into(ctx, &child, &s.evaluation, TRAIN_SHARE..1.0)?;
-    Ok(json!({ "policy": row.id, "evaluation": evaluation, "curve": run.curve }))
+    let selected = run
+        .best
+        .as_ref()
+        .map(|b| json!({ "update": b.update, "validation": b.validation }));
+    Ok(
+        json!({ "policy": row.id, "evaluation": evaluation, "curve": run.curve,
+        "start_validation": run.start_validation, "selected": selected }),
+    )
 }
 
 fn train(ctx: &mut Ctx, s: &TrainSpec) -> Result<Value, JobError> {

@@ -1,0 +1,308 @@
+//! The likelihood-ratio (score-function) gradient of a risk measure of full-episode reward,
+//! the first-order alternative to SPSA for Stage 2.
+//!
+//! Only the last layer trains and actions are sampled from its softmax, so an episode's score
+//! `Gᵢ = Σₜ ∇_θ log π_θ(aₜ | sₜ)` is exact and cheap ([`cptrl_policy::Head::accumulate_score`]),
+//! and `∇ρ(θ) = E[ψ(X)·G]` with `ψ` the measure's influence function
+//! ([`cptrl_risk::Objective::sensitivities`]: the mean's deviation — REINFORCE with a baseline —,
+//! CVaR's tail indicator, CPT's rank-dependent weights). One update rolls out `m` episodes at θ
+//! itself — not `2·M·m` at perturbed points —, forms `ĝ = (1/m)·Σᵢ ψᵢ·Gᵢ` and takes the same
+//! projected Adam step as SPSA. Seeds are drawn before the rollout, so the update is a function
+//! of the state alone and a resume is bit for bit.
+
+use std::time::Instant;
+
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+use super::TrainError;
+use super::spsa::{AdamConfig, SpsaState, UpdateRecord, ascend};
+use cptrl_risk::{Objective, Sample};
+
+/// The likelihood-ratio optimiser's settings.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LikelihoodRatioConfig {
+    /// Episodes per update, `m`: every one is a sample of both ρ and its gradient.
+    pub episodes: usize,
+    /// Projection box Θ = [lo, hi]^d.
+    pub bounds: (f64, f64),
+    pub adam: AdamConfig,
+}
+
+impl Default for LikelihoodRatioConfig {
+    /// m = 128 episodes an update (what `cptrl bench stage2` found the gradient usable at for
+    /// every objective on the shipped trunk) and Adam at 0.003: the gradient is unbiased but a
+    /// softmax head sharpens quickly, and a smaller step keeps a warm-started head near PPO's.
+    fn default() -> Self {
+        Self {
+            episodes: 128,
+            bounds: (-10.0, 10.0),
+            adam: AdamConfig {
+                lr: 0.003,
+                ..AdamConfig::default()
+            },
+        }
+    }
+}
+
+impl LikelihoodRatioConfig {
+    pub fn validate(&self) -> Result<(), TrainError> {
+        if !(2..=100_000).contains(&self.episodes) {
+            return Err(TrainError::Config(format!(
+                "likelihood_ratio.episodes must be in 2..=100000, got {}",
+                self.episodes
+            )));
+        }
+        let (lo, hi) = self.bounds;
+        if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+            return Err(TrainError::Config(format!(
+                "likelihood_ratio.bounds must be finite with lo < hi, got ({lo}, {hi})"
+            )));
+        }
+        self.adam.validate()
+    }
+}
+
+/// Episodes rolled out at θ: one [`Sample`] and one score function per seed, in seed order.
+pub trait ScoredRollout {
+    fn rollout(
+        &self,
+        theta: &[f64],
+        seeds: &[u64],
+    ) -> Result<(Vec<Sample>, Vec<Vec<f64>>), TrainError>;
+}
+
+/// `ĝ = (1/m)·Σᵢ ψᵢ·Gᵢ` and the measure's estimate on the same episodes.
+pub fn gradient(
+    objective: &Objective,
+    samples: &[Sample],
+    scores: &[Vec<f64>],
+) -> Result<(Vec<f64>, f64), TrainError> {
+    let objective_error = |e: cptrl_risk::RiskError| TrainError::Objective(e.to_string());
+    let psi = objective.sensitivities(samples).map_err(objective_error)?;
+    let estimate = objective.evaluate(samples).map_err(objective_error)?;
+    let d = scores.first().map_or(0, Vec::len);
+    if scores.len() != samples.len() || scores.iter().any(|s| s.len() != d) {
+        return Err(TrainError::Objective(format!(
+            "{} samples came with {} score functions",
+            samples.len(),
+            scores.len()
+        )));
+    }
+    let m = samples.len() as f64;
+    let mut grad = vec![0.0; d];
+    for (p, score) in psi.iter().zip(scores) {
+        for (g, s) in grad.iter_mut().zip(score) {
+            *g += p * s / m;
+        }
+    }
+    Ok((grad, estimate))
+}
+
+/// One update: `m` fresh seeds, their rollout at θ, the gradient, an Adam step up it. An
+/// update that fails (a cancelled rollout) leaves the state as it was, its random stream too.
+pub fn update(
+    cfg: &LikelihoodRatioConfig,
+    objective: &Objective,
+    state: &mut SpsaState,
+    f: &impl ScoredRollout,
+) -> Result<UpdateRecord, TrainError> {
+    let started = Instant::now();
+    let rng_before = state.rng().clone();
+    let seeds: Vec<u64> = (0..cfg.episodes)
+        .map(|_| state.rng_mut().random())
+        .collect();
+    let rolled = f
+        .rollout(&state.theta, &seeds)
+        .and_then(|(samples, scores)| gradient(objective, &samples, &scores));
+    let (grad, estimate) = match rolled {
+        Ok(g) => g,
+        Err(e) => {
+            *state.rng_mut() = rng_before;
+            return Err(e);
+        }
+    };
+    if grad.len() != state.theta.len() || grad.iter().any(|g| !g.is_finite()) {
+        *state.rng_mut() = rng_before;
+        return Err(TrainError::Objective(format!(
+            "the gradient has {} components for {} parameters, or a non-finite one",
+            grad.len(),
+            state.theta.len()
+        )));
+    }
+    let step_norm = ascend(&cfg.adam, cfg.bounds, state, &grad);
+    Ok(UpdateRecord {
+        iteration: state.iteration,
+        delta: 0.0,
+        f_plus: estimate,
+        f_minus: estimate,
+        grad_norm: grad.iter().map(|g| g * g).sum::<f64>().sqrt(),
+        step_norm,
+        wall_s: started.elapsed().as_secs_f64(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cptrl_policy::Head;
+    use cptrl_risk::Measure;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    /// A one-step episode: a context `s` (two, equally likely), an action from the softmax of a
+    /// 3×2 head on the context's features, a reward fixed by (s, a), reached progress fixed by
+    /// the action. Its reward distribution is known exactly, so ρ(θ) and its finite-difference
+    /// gradient are too.
+    struct Bandit;
+
+    const FEATURES: [[f32; 2]; 2] = [[1.0, 0.5], [-0.5, 1.0]];
+    const REWARD: [[f64; 3]; 2] = [[0.9, 0.2, -0.4], [-0.6, 0.5, 0.1]];
+    const PROGRESS: [f64; 3] = [0.9, 0.5, 0.2];
+
+    fn probabilities(theta: &[f64], s: usize) -> Vec<f64> {
+        let h = Head::from_theta(3, 2, theta);
+        let l: Vec<f64> = h
+            .logits(&FEATURES[s])
+            .iter()
+            .map(|&v| f64::from(v))
+            .collect();
+        let z: f64 = l.iter().map(|v| v.exp()).sum();
+        l.iter().map(|v| v.exp() / z).collect()
+    }
+
+    fn sample(s: usize, a: usize) -> Sample {
+        Sample {
+            reward: REWARD[s][a],
+            progress_frac: PROGRESS[a],
+            reference: None,
+        }
+    }
+
+    /// ρ of the exact outcome distribution.
+    fn exact(objective: &Objective, theta: &[f64]) -> f64 {
+        let (mut samples, mut mass) = (vec![], vec![]);
+        for s in 0..2 {
+            for (a, p) in probabilities(theta, s).into_iter().enumerate() {
+                samples.push(sample(s, a));
+                mass.push(0.5 * p);
+            }
+        }
+        objective.evaluate_weighted(&samples, &mass).unwrap()
+    }
+
+    impl ScoredRollout for Bandit {
+        fn rollout(
+            &self,
+            theta: &[f64],
+            seeds: &[u64],
+        ) -> Result<(Vec<Sample>, Vec<Vec<f64>>), TrainError> {
+            let head = Head::from_theta(3, 2, theta);
+            Ok(seeds
+                .iter()
+                .map(|&seed| {
+                    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                    let s = rng.random_range(0..2);
+                    let logits = head.logits(&FEATURES[s]);
+                    let a = cptrl_policy::head::select(&logits, Default::default(), &mut rng);
+                    let mut score = vec![0.0; 9];
+                    head.accumulate_score(&FEATURES[s], &logits, a, &mut score);
+                    (sample(s, a), score)
+                })
+                .unzip())
+        }
+    }
+
+    fn cosine(a: &[f64], b: &[f64]) -> f64 {
+        let dot: f64 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+        let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
+        dot / (norm(a) * norm(b))
+    }
+
+    /// The estimator's mean over many batches against a central difference of the exact ρ, for
+    /// the mean, CVaR_0.25 and the paper's CPT (its dynamic reference included). A flipped sign
+    /// or a wrong factor fails the cosine or the length.
+    #[test]
+    fn the_expected_gradient_is_the_gradient_of_the_measure() {
+        let theta = [0.3, -0.2, 0.1, 0.4, -0.3, 0.2, 0.05, -0.1, 0.0];
+        let cpt_linear: Objective = Measure::Cpt {
+            params: cptrl_risk::CptParams {
+                utility: cptrl_risk::Utility::Identity,
+                ..Default::default()
+            },
+            reference: cptrl_risk::Reference::PAPER,
+        }
+        .try_into()
+        .unwrap();
+        for objective in [
+            Objective::MEAN,
+            Objective::cvar(0.25).unwrap(),
+            Objective::paper_cpt(),
+            cpt_linear,
+        ] {
+            let truth: Vec<f64> = (0..9)
+                .map(|i| {
+                    let (mut up, mut down) = (theta, theta);
+                    up[i] += 1e-4;
+                    down[i] -= 1e-4;
+                    (exact(&objective, &up) - exact(&objective, &down)) / 2e-4
+                })
+                .collect();
+            let (batches, m) = (400, 1000);
+            let mut mean = vec![0.0; 9];
+            for b in 0..batches {
+                let seeds: Vec<u64> = (0..m).map(|i| (b * m + i) as u64).collect();
+                let (samples, scores) = Bandit.rollout(&theta, &seeds).unwrap();
+                let (g, _) = gradient(&objective, &samples, &scores).unwrap();
+                for (acc, v) in mean.iter_mut().zip(g) {
+                    *acc += v / batches as f64;
+                }
+            }
+            let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
+            let (c, ratio) = (cosine(&mean, &truth), norm(&mean) / norm(&truth));
+            assert!(
+                c > 0.99 && (0.9..1.1).contains(&ratio),
+                "{objective}: cosine {c}, length ratio {ratio}\n{mean:?}\n{truth:?}"
+            );
+        }
+    }
+
+    /// A short run of updates from a uniform head raises the exact measure.
+    #[test]
+    fn updates_climb_the_measure() {
+        for objective in [
+            Objective::MEAN,
+            Objective::cvar(0.25).unwrap(),
+            Objective::paper_cpt(),
+        ] {
+            let cfg = LikelihoodRatioConfig {
+                episodes: 64,
+                adam: AdamConfig {
+                    lr: 0.05,
+                    ..AdamConfig::default()
+                },
+                ..LikelihoodRatioConfig::default()
+            };
+            let start = vec![0.0; 9];
+            let mut state = SpsaState::new(start.clone(), cfg.bounds, 1);
+            for _ in 0..60 {
+                update(&cfg, &objective, &mut state, &Bandit).unwrap();
+            }
+            let (before, after) = (exact(&objective, &start), exact(&objective, &state.theta));
+            assert!(after > before + 0.05, "{objective}: {before} -> {after}");
+        }
+    }
+
+    #[test]
+    fn bad_settings_are_named() {
+        let e = LikelihoodRatioConfig {
+            episodes: 1,
+            ..LikelihoodRatioConfig::default()
+        }
+        .validate()
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("likelihood_ratio.episodes"), "{e}");
+    }
+}
