@@ -8,6 +8,7 @@ use anyhow::{Context, Result, bail};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+use cptrl_learn::train::score::Baseline;
 use cptrl_learn::train::spsa::{HeadInit, initial_head};
 use cptrl_learn::train::stage2::{Optimizer, Stage2Config};
 use cptrl_learn::train::study::{Estimator, Study, gradient_study};
@@ -55,15 +56,21 @@ fn parse_estimator(s: &str) -> Result<Estimator> {
     Ok(match (parts[0], parts.len()) {
         ("spsa", 3) => Estimator {
             optimizer: Optimizer::Spsa,
+            baseline: Baseline::None,
             perturbations: n(1)?,
             episodes: n(2)?,
         },
-        ("lr", 2) => Estimator {
+        (lr @ ("lr" | "lrv"), 2) => Estimator {
             optimizer: Optimizer::LikelihoodRatio,
+            baseline: if lr == "lr" {
+                Baseline::None
+            } else {
+                Baseline::Value
+            },
             perturbations: 0,
             episodes: n(1)?,
         },
-        _ => bail!("estimator {s:?}: expected spsa:M:m or lr:m"),
+        _ => bail!("estimator {s:?}: expected spsa:M:m, lr:m or lrv:m"),
     })
 }
 

@@ -104,15 +104,17 @@ impl Head {
 }
 
 impl Head {
-    /// Adds `∇_θ log π(action | features)` to `score`, in [`Head::from_theta`]'s layout: for a
-    /// softmax of `W·f + b` it is `(e_action − π) ⊗ f` for the weights and `e_action − π` for
-    /// the biases. `logits` are this head's for `features`. Summed over an episode's steps it
-    /// is the episode's score function, exact because only the head depends on θ.
+    /// Adds `weight·∇_θ log π(action | features)` to `score`, in [`Head::from_theta`]'s layout:
+    /// for a softmax of `W·f + b` the gradient is `(e_action − π) ⊗ f` for the weights and
+    /// `e_action − π` for the biases. `logits` are this head's for `features`. Summed over an
+    /// episode's steps it is the episode's score function, exact because only the head depends
+    /// on θ.
     pub fn accumulate_score(
         &self,
         features: &[f32],
         logits: &[f32],
         action: usize,
+        weight: f64,
         score: &mut [f64],
     ) {
         let (a, f) = (self.actions(), self.features());
@@ -120,7 +122,7 @@ impl Head {
         let p = softmax(logits);
         let (weights, biases) = score.split_at_mut(a * f);
         for (k, (row, bias)) in weights.chunks_exact_mut(f).zip(biases).enumerate() {
-            let c = f64::from(f32::from(k == action) - p[k]);
+            let c = weight * f64::from(f32::from(k == action) - p[k]);
             if c == 0.0 {
                 continue;
             }
@@ -194,7 +196,7 @@ mod tests {
         for action in 0..3 {
             let h = Head::from_theta(3, 4, &theta);
             let mut score = vec![0.0; 15];
-            h.accumulate_score(&x, &h.logits(&x), action, &mut score);
+            h.accumulate_score(&x, &h.logits(&x), action, 1.0, &mut score);
             for i in 0..15 {
                 let (mut up, mut down) = (theta.clone(), theta.clone());
                 up[i] += 1e-5;

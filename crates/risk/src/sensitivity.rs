@@ -18,20 +18,40 @@ use super::objective::{Measure, Objective, Sample};
 impl Objective {
     /// `ψᵢ` for every sample, in sample order (see the module doc).
     pub fn sensitivities(&self, samples: &[Sample]) -> Result<Vec<f64>, RiskError> {
+        self.influence(samples, samples)
+    }
+
+    /// The influence function of `samples`' empirical distribution evaluated at the outcomes
+    /// `at`, which need not be among them: `ψ(y)` is what moving a little mass onto `y` does to
+    /// the measure. A baseline for a step of an episode in flight is `ψ` of a guess at its
+    /// outcome (its reward so far plus the value of its state): a function of the past alone.
+    /// CPT's influence past the sample's largest gain or loss is taken flat there: the exact one
+    /// grows without bound where the weighting's slope at 0 is infinite (TK92's, Prelec's).
+    pub fn influence(&self, samples: &[Sample], at: &[Sample]) -> Result<Vec<f64>, RiskError> {
         let mut xs: Vec<f64> = samples.iter().map(|s| s.reward).collect();
+        let mut ys: Vec<f64> = at.iter().map(|s| s.reward).collect();
         check_samples(&xs)?;
+        if let Some(i) = ys.iter().position(|y| !y.is_finite()) {
+            return Err(RiskError::NotFinite {
+                index: i,
+                value: ys[i],
+            });
+        }
         match *self.measure() {
             Measure::Mean => {
                 let mean = measures::mean(&xs)?;
-                Ok(xs.iter().map(|x| x - mean).collect())
+                Ok(ys.iter().map(|y| y - mean).collect())
             }
-            Measure::Cvar { alpha } => cvar(&xs, alpha),
-            Measure::ExpUtility { beta } => Ok(exp_utility(&xs, beta)),
+            Measure::Cvar { alpha } => cvar(&xs, &ys, alpha),
+            Measure::ExpUtility { beta } => Ok(exp_utility(&xs, &ys, beta)),
             Measure::Cpt { params, reference } => {
                 for (x, r) in xs.iter_mut().zip(reference.points(samples)?) {
                     *x -= r;
                 }
-                Ok(cpt(&params, &xs))
+                for (y, r) in ys.iter_mut().zip(reference.points(at)?) {
+                    *y -= r;
+                }
+                Ok(cpt(&params, &xs, &ys))
             }
         }
     }
@@ -122,81 +142,115 @@ fn weighted_layer_cake(us: &[f64], mass: &[f64], weighting: &Weighting) -> f64 {
         .sum()
 }
 
-/// `ψ(x) = min(x − q, 0)/α − (CVaR − q)` with `q` the α-quantile the estimator's tail ends in
+/// `ψ(y) = min(y − q, 0)/α − (CVaR − q)` with `q` the α-quantile the estimator's tail ends in
 /// (the order statistic holding the fractional atom; the lower one when `α·m` is whole, where
 /// the estimator has a kink and this is its one-sided derivative from below).
-fn cvar(xs: &[f64], alpha: f64) -> Result<Vec<f64>, RiskError> {
+fn cvar(xs: &[f64], ys: &[f64], alpha: f64) -> Result<Vec<f64>, RiskError> {
     let mut sorted = xs.to_vec();
     sorted.sort_unstable_by(f64::total_cmp);
     let value = measures::cvar_sorted(&sorted, alpha)?;
     let k = alpha * sorted.len() as f64;
     let q = sorted[(k.ceil() as usize).clamp(1, sorted.len()) - 1];
-    Ok(xs
+    Ok(ys
         .iter()
-        .map(|&x| (x - q).min(0.0) / alpha - (value - q))
+        .map(|&y| (y - q).min(0.0) / alpha - (value - q))
         .collect())
 }
 
-/// `ψ(x) = (e^{βx}/E e^{βX} − 1)/β`, the mean's `x − E X` at `β = 0`; shifted like the measure.
-fn exp_utility(xs: &[f64], beta: f64) -> Vec<f64> {
-    let mean = xs.iter().sum::<f64>() / xs.len() as f64;
+/// `ψ(y) = (e^{βy}/E e^{βX} − 1)/β`, the mean's `y − E X` at `β = 0`; shifted like the measure.
+fn exp_utility(xs: &[f64], ys: &[f64], beta: f64) -> Vec<f64> {
     if beta == 0.0 {
-        return xs.iter().map(|x| x - mean).collect();
+        let mean = xs.iter().sum::<f64>() / xs.len() as f64;
+        return ys.iter().map(|y| y - mean).collect();
     }
     let shift = xs
         .iter()
         .map(|x| beta * x)
         .fold(f64::NEG_INFINITY, f64::max);
-    let e: Vec<f64> = xs.iter().map(|x| (beta * x - shift).exp()).collect();
-    let m = e.iter().sum::<f64>() / e.len() as f64;
-    e.iter().map(|v| (v / m - 1.0) / beta).collect()
+    let m = xs.iter().map(|x| (beta * x - shift).exp()).sum::<f64>() / xs.len() as f64;
+    ys.iter()
+        .map(|y| ((beta * y - shift).exp() / m - 1.0) / beta)
+        .collect()
 }
 
 /// CPT of outcomes already measured from their references: gains' part minus losses' part.
-fn cpt(params: &CptParams, ys: &[f64]) -> Vec<f64> {
-    let gains: Vec<f64> = ys.iter().map(|&y| params.utility.gain(y)).collect();
-    let losses: Vec<f64> = ys.iter().map(|&y| params.utility.loss(y)).collect();
-    let plus = layer_cake(&gains, |p| params.gains.slope(p));
-    let minus = layer_cake(&losses, |p| params.losses.slope(p));
-    plus.iter().zip(minus).map(|(g, l)| g - l).collect()
+fn cpt(params: &CptParams, xs: &[f64], ys: &[f64]) -> Vec<f64> {
+    let u = &params.utility;
+    let gains = Layers::new(xs.iter().map(|&x| u.gain(x)).collect(), |p| {
+        params.gains.slope(p)
+    });
+    let losses = Layers::new(xs.iter().map(|&x| u.loss(x)).collect(), |p| {
+        params.losses.slope(p)
+    });
+    ys.iter()
+        .map(|&y| gains.influence(u.gain(y)) - losses.influence(u.loss(y)))
+        .collect()
 }
 
-/// The influence on `∫₀^∞ w(P(U > z)) dz` of each non-negative utility `uᵢ`.
+/// `∫₀^∞ w(P(U > z)) dz` of non-negative utilities as a stack of layers, for its influence.
 ///
-/// Sorted descending, `u₍₁₎ ≥ … ≥ u₍ₘ₎`, the integral is a stack of layers: between `u₍ₖ₊₁₎`
-/// and `u₍ₖ₎` (width `hₖ`, `u₍ₘ₊₁₎ = 0`) the survival is `k/m`. Moving mass ε onto sample `i`
-/// changes layer `k`'s survival by `ε·(1{rank(i) ≤ k} − k/m)`, so
-/// `ψᵢ = Σₖ hₖ·w'(k/m)·(1{rank(i) ≤ k} − k/m)`. The layer at survival 1 (every sample above it)
-/// changes for no one and is left out — where `w'(1)` is infinite.
-fn layer_cake(us: &[f64], slope: impl Fn(f64) -> f64) -> Vec<f64> {
-    let m = us.len();
-    let mut order: Vec<usize> = (0..m).collect();
-    order.sort_unstable_by(|&a, &b| us[b].total_cmp(&us[a]));
-    // layer[k-1] = hₖ·w'(k/m) for k < m; 0 for the last layer and for empty ones.
-    let layer: Vec<f64> = (1..=m)
-        .map(|k| {
-            let next = if k < m { us[order[k]] } else { 0.0 };
-            let h = us[order[k - 1]] - next;
-            if k == m || h == 0.0 {
-                0.0
-            } else {
-                h * slope(k as f64 / m as f64)
-            }
-        })
-        .collect();
-    let shared: f64 = layer
-        .iter()
-        .enumerate()
-        .map(|(k, l)| l * (k + 1) as f64 / m as f64)
-        .sum();
-    // Suffix sums: the sample of rank r is inside every layer k ≥ r.
-    let mut psi = vec![0.0; m];
-    let mut inside = 0.0;
-    for (rank, &i) in order.iter().enumerate().rev() {
-        inside += layer[rank];
-        psi[i] = inside - shared;
+/// Sorted descending, `u₍₁₎ ≥ … ≥ u₍ₘ₎`, the integral's layers lie between `u₍ₖ₊₁₎` and `u₍ₖ₎`
+/// (`u₍ₘ₊₁₎ = 0`), where the survival is `k/m`. Moving mass ε onto an outcome of utility `v`
+/// changes layer `k`'s survival at the heights below `v` by `ε·(1 − k/m)` and above it by
+/// `−ε·k/m`, so `ψ(v) = Σₖ w'(k/m)·(|layer k below v| − hₖ·k/m)`. The layer at survival 1
+/// (every sample above it) is left out: there `w'(1)` may be infinite, and no outcome inside
+/// the sample's range moves it.
+struct Layers {
+    /// Layer tops, ascending: `u₍ₘ₎ ≤ … ≤ u₍₁₎`, with each layer's `w'(k/m)` (0 for the last).
+    tops: Vec<f64>,
+    slopes: Vec<f64>,
+    /// `Σₖ w'(k/m)·hₖ` over the layers below each top, inclusive: the influence's first term
+    /// for an outcome at that top.
+    below: Vec<f64>,
+    /// `Σₖ w'(k/m)·hₖ·k/m`.
+    shared: f64,
+}
+
+impl Layers {
+    fn new(mut us: Vec<f64>, slope: impl Fn(f64) -> f64) -> Self {
+        us.sort_unstable_by(f64::total_cmp);
+        let m = us.len();
+        // Ascending index j is rank k = m − j: its layer spans (us[j−1], us[j]].
+        let slopes: Vec<f64> = (0..m)
+            .map(|j| {
+                let k = m - j;
+                if k == m {
+                    0.0
+                } else {
+                    slope(k as f64 / m as f64)
+                }
+            })
+            .collect();
+        let (mut below, mut acc, mut shared) = (Vec::with_capacity(m), 0.0, 0.0);
+        for j in 0..m {
+            let h = us[j] - if j == 0 { 0.0 } else { us[j - 1] };
+            acc += slopes[j] * h;
+            shared += slopes[j] * h * (m - j) as f64 / m as f64;
+            below.push(acc);
+        }
+        Self {
+            tops: us,
+            slopes,
+            below,
+            shared,
+        }
     }
-    psi
+
+    fn influence(&self, v: f64) -> f64 {
+        // The layers wholly below v, then the part of the one v ends in; above the top the
+        // survival is 0 and w'(0) is never reached, so nothing more is added.
+        let j = self.tops.partition_point(|&t| t <= v);
+        let whole = if j == 0 { 0.0 } else { self.below[j - 1] };
+        let part = match self.tops.get(j) {
+            Some(&top) => {
+                let floor = if j == 0 { 0.0 } else { self.tops[j - 1] };
+                debug_assert!(v < top);
+                self.slopes[j] * (v - floor).max(0.0)
+            }
+            None => 0.0,
+        };
+        whole + part - self.shared
+    }
 }
 
 #[cfg(test)]
@@ -283,6 +337,45 @@ mod tests {
                 }
                 let sum: f64 = psi.iter().sum();
                 assert!(sum.abs() < 1e-9 * n as f64, "{o}: ψ sums to {sum}");
+            }
+        }
+    }
+
+    /// The influence at outcomes that are not samples — between them and, for the measures
+    /// whose influence stays finite there, beyond them — against a central difference
+    /// of the weighted estimator as mass ε moves onto the new outcome.
+    #[test]
+    fn influence_at_new_outcomes_matches_finite_differences() {
+        for o in objectives() {
+            let s = samples(33, 9);
+            let rewards: Vec<f64> = s.iter().map(|x| x.reward).collect();
+            let (lo, hi) = rewards
+                .iter()
+                .fold((f64::MAX, f64::MIN), |(a, b), &x| (a.min(x), b.max(x)));
+            let mut points = vec![lo + 0.013, 0.5 * (lo + hi) + 0.0071, hi - 0.021];
+            if !matches!(o.measure(), Measure::Cpt { .. }) {
+                points.extend([lo - 0.3, hi + 0.4]);
+            }
+            for (k, &y) in points.iter().enumerate() {
+                let at = Sample {
+                    reward: y,
+                    progress_frac: 0.37,
+                    reference: None,
+                };
+                let psi = o.influence(&s, &[at]).unwrap()[0];
+                let mut with = s.clone();
+                with.push(at);
+                let mix = |e: f64| {
+                    let mut w = vec![(1.0 - e) / 33.0; 33];
+                    w.push(e);
+                    o.evaluate_weighted(&with, &w).unwrap()
+                };
+                let h = 1e-7;
+                let fd = (mix(h) - mix(h / 2.0)) / (h / 2.0);
+                assert!(
+                    (psi - fd).abs() < 1e-4 * (1.0 + fd.abs()),
+                    "{o} point {k} ({y}): psi {psi} vs fd {fd}"
+                );
             }
         }
     }

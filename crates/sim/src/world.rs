@@ -435,6 +435,16 @@ impl World {
         self.time_s
     }
 
+    /// The reward accumulated since the reset (eq. 3 summed over the steps taken).
+    pub fn reward(&self) -> f64 {
+        self.reward
+    }
+
+    /// Progress toward the goal since the reset, as the episode's outcome reports it.
+    pub fn progress_m(&self) -> f64 {
+        self.cfg.full_progress_m() - self.dist_m
+    }
+
     pub fn termination(&self) -> Option<Termination> {
         self.done
     }
@@ -447,7 +457,7 @@ impl World {
     /// The episode's record, once it has ended.
     pub fn outcome(&self) -> Option<EpisodeOutcome> {
         let outcome = self.done?;
-        let progress_m = self.cfg.full_progress_m() - self.dist_m;
+        let progress_m = self.progress_m();
         Some(EpisodeOutcome {
             seed: self.seed,
             peds: self.peds.len() as u32,

@@ -68,22 +68,26 @@ impl Rollout<'_> {
         Ok(self.run_lanes(heads, jobs, cancel, on_done, false)?.0)
     }
 
-    /// Runs `jobs` as [`Rollout::run`] does and also returns each episode's score function
-    /// `Σₜ ∇_θ log π(aₜ | sₜ)` with respect to its head's parameters ([`Head::from_theta`]'s
-    /// layout), summed as the episode steps: the likelihood-ratio gradient's raw material,
-    /// without keeping any step's features.
+    /// Runs `jobs` as [`Rollout::run`] does and also records every step of every episode
+    /// (what the policy saw and chose, and where the episode stood before it): the
+    /// likelihood-ratio gradient's raw material ([`ScoredEpisode`]).
     pub fn run_scored(
         &self,
         heads: &[Head],
         jobs: &[EpisodeJob],
         cancel: &AtomicBool,
-    ) -> Result<(Vec<EpisodeOutcome>, Vec<Vec<f64>>), EvalError> {
+    ) -> Result<Vec<ScoredEpisode>, EvalError> {
         if self.mode != ActionMode::Sample {
             return Err(EvalError::Config(
                 "a score function needs sampled actions (mode sample)".into(),
             ));
         }
-        self.run_lanes(heads, jobs, cancel, |_| {}, true)
+        let (outcomes, steps) = self.run_lanes(heads, jobs, cancel, |_| {}, true)?;
+        Ok(outcomes
+            .into_iter()
+            .zip(steps)
+            .map(|(outcome, steps)| ScoredEpisode { outcome, steps })
+            .collect())
     }
 
     fn run_lanes(
@@ -93,7 +97,7 @@ impl Rollout<'_> {
         cancel: &AtomicBool,
         mut on_done: impl FnMut(&[EpisodeOutcome]),
         scored: bool,
-    ) -> Result<(Vec<EpisodeOutcome>, Vec<Vec<f64>>), EvalError> {
+    ) -> Result<(Vec<EpisodeOutcome>, Vec<Vec<ScoredStep>>), EvalError> {
         let (scenario, max_envs) = (&self.scenario, self.max_envs);
         if max_envs == 0 {
             return Err(EvalError::Config("max_envs must be positive".into()));
@@ -108,20 +112,15 @@ impl Rollout<'_> {
         let obs_len = scenario.observation.len();
         let n_envs = max_envs.min(jobs.len()).max(1);
         let mut envs = EnvBatch::new(Arc::clone(scenario), n_envs, false)?;
-        let mut lanes = vec![Lane::new(0, 0); n_envs];
+        let mut lanes = vec![Lane::new(0, false); n_envs];
         let mut batch = vec![0.0f32; n_envs * obs_len];
         let mut outcomes = Vec::with_capacity(jobs.len());
-        let mut scores = Vec::with_capacity(if scored { jobs.len() } else { 0 });
+        let mut steps = Vec::with_capacity(if scored { jobs.len() } else { 0 });
         for chunk in jobs.chunks(n_envs) {
             let (mut seeds, mut mask) = (vec![0; n_envs], vec![false; n_envs]);
             for (i, (job, lane)) in chunk.iter().zip(lanes.iter_mut()).enumerate() {
                 (seeds[i], mask[i]) = (job.seed, true);
-                let params = if scored {
-                    heads[job.head].theta_len()
-                } else {
-                    0
-                };
-                *lane = Lane::new(job.seed, params);
+                *lane = Lane::new(job.seed, scored);
             }
             envs.reset(&seeds, Some(&mask), ObsBuf::F32(&mut batch))?;
             let mut alive: Vec<usize> = (0..chunk.len()).collect();
@@ -149,14 +148,14 @@ impl Rollout<'_> {
             on_done(&done);
             outcomes.extend(done);
             if scored {
-                scores.extend(
+                steps.extend(
                     lanes[..chunk.len()]
                         .iter_mut()
-                        .map(|l| std::mem::take(&mut l.score)),
+                        .map(|l| l.steps.take().unwrap_or_default()),
                 );
             }
         }
-        Ok((outcomes, scores))
+        Ok((outcomes, steps))
     }
 
     /// One lockstep step of the environments `alive`: their observations through the engine as
@@ -177,34 +176,69 @@ impl Rollout<'_> {
         let out = self.engine.run(obs, n)?;
         let f = out.features.len() / n;
         let mode = self.mode;
+        // Where each scored episode stands before the step: a step's baseline may use its past.
+        let before: Vec<(f64, f64)> = alive
+            .iter()
+            .map(|&i| match (&lanes[i].steps, envs.env(i)) {
+                (Some(_), Some(env)) => (env.world().reward(), env.world().progress_m()),
+                _ => (0.0, 0.0),
+            })
+            .collect();
         Ok(envs.step_listed(alive, lanes, |k, i, lane| {
             let (head, features) = (head_of(i), &out.features[k * f..(k + 1) * f]);
             let logits = head.logits(features);
             let action = select(&logits, mode, &mut lane.rng);
-            if !lane.score.is_empty() {
-                head.accumulate_score(features, &logits, action, &mut lane.score);
+            if let Some(steps) = &mut lane.steps {
+                steps.push(ScoredStep {
+                    features: features.to_vec(),
+                    logits,
+                    action,
+                    reward_before: before[k].0,
+                    progress_before_m: before[k].1,
+                    value: out.value[k],
+                });
             }
             action
         })?)
     }
 }
 
+/// One step of a scored episode: the trunk's features, the head's logits and the action drawn
+/// from them, and the episode's reward and progress before the step with the model's value of
+/// the state (a guess at the reward still to come).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ScoredStep {
+    pub features: Vec<f32>,
+    pub logits: Vec<f32>,
+    pub action: usize,
+    pub reward_before: f64,
+    pub progress_before_m: f64,
+    pub value: f32,
+}
+
+/// An episode and its steps, in order.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ScoredEpisode {
+    pub outcome: EpisodeOutcome,
+    pub steps: Vec<ScoredStep>,
+}
+
 /// What each environment of a rollout carries besides its world: its episode's action sampler
-/// and, when the rollout is scored, the running score function (empty otherwise).
+/// and, when the rollout is scored, the steps so far.
 #[derive(Clone)]
 struct Lane {
     rng: ChaCha8Rng,
-    score: Vec<f64>,
+    steps: Option<Vec<ScoredStep>>,
 }
 
 impl Lane {
     /// The sampler is the episode seed's own stream, apart from its world's.
-    fn new(seed: u64, params: usize) -> Self {
+    fn new(seed: u64, scored: bool) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(ACTION_STREAM);
         Self {
             rng,
-            score: vec![0.0; params],
+            steps: scored.then(Vec::new),
         }
     }
 }
@@ -363,7 +397,7 @@ pub fn replay(
     envs.set_recording(true);
     let mut obs = vec![0.0f32; roll.scenario.observation.len()];
     envs.reset(&[seed], None, ObsBuf::F32(&mut obs))?;
-    let mut lanes = [Lane::new(seed, 0)];
+    let mut lanes = [Lane::new(seed, false)];
     let newest = |envs: &EnvBatch| envs.env(0).expect("one env").newest_frame().to_vec();
     let mut frames = vec![];
     loop {

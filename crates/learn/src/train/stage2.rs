@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 
 use super::TrainError;
 use super::checkpoint::{self, CheckpointStore};
-use super::score::{self, LikelihoodRatioConfig, ScoredRollout};
+use super::score::{self, Batch, LikelihoodRatioConfig, ScoredRollout};
 use super::spsa::{
     self, HeadInit, NoisyObjective, Probe, SpsaConfig, SpsaState, UpdateRecord, initial_head,
 };
@@ -307,20 +307,19 @@ impl NoisyObjective for HeadObjective<'_> {
 }
 
 impl ScoredRollout for HeadObjective<'_> {
-    fn rollout(
-        &self,
-        theta: &[f64],
-        seeds: &[u64],
-    ) -> Result<(Vec<Sample>, Vec<Vec<f64>>), TrainError> {
-        let head = Head::from_theta(self.actions, self.features, theta);
+    fn rollout(&self, theta: &[f64], seeds: &[u64]) -> Result<Batch, TrainError> {
+        let head = self.head(theta);
         let jobs: Vec<EpisodeJob> = seeds
             .iter()
             .map(|&seed| EpisodeJob { head: 0, seed })
             .collect();
-        let (outcomes, scores) =
-            self.rollout
-                .run_scored(std::slice::from_ref(&head), &jobs, self.cancel)?;
-        Ok((self.samples(&outcomes), scores))
+        let episodes = self
+            .rollout
+            .run_scored(std::slice::from_ref(&head), &jobs, self.cancel)?;
+        Ok(Batch {
+            episodes,
+            full_progress_m: self.full_progress_m,
+        })
     }
 }
 
@@ -341,6 +340,11 @@ impl<'a> HeadObjective<'a> {
             features: policy.file.features,
             cancel,
         }
+    }
+
+    /// The head of parameters `theta`.
+    pub(crate) fn head(&self, theta: &[f64]) -> Head {
+        Head::from_theta(self.actions, self.features, theta)
     }
 
     /// The risk measures' view of episodes.
@@ -426,6 +430,7 @@ pub fn run(
             Optimizer::LikelihoodRatio => score::update(
                 &cfg.likelihood_ratio,
                 &cfg.objective,
+                (objective.actions, objective.features),
                 &mut run.state,
                 &objective,
             ),

@@ -12,16 +12,18 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use super::TrainError;
-use super::score::{self, ScoredRollout};
+use super::score::{self, Baseline, Batch, ScoredRollout};
 use super::spsa::{self, SpsaConfig, SpsaState};
 use super::stage2::{HeadObjective, Optimizer, Stage2Config};
-use cptrl_policy::Policy;
-use cptrl_risk::{Objective, Sample};
+use cptrl_policy::{Head, Policy};
+use cptrl_risk::Objective;
 
 /// One estimator under study.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Estimator {
     pub optimizer: Optimizer,
+    /// The likelihood ratio's per-step baseline; ignored by SPSA.
+    pub baseline: Baseline,
     /// Episodes per estimate of the objective (SPSA's m) or per gradient (the likelihood ratio).
     pub episodes: usize,
     /// SPSA's M; ignored by the likelihood ratio.
@@ -40,7 +42,10 @@ impl Estimator {
     pub fn label(&self) -> String {
         match self.optimizer {
             Optimizer::Spsa => format!("spsa M={} m={}", self.perturbations, self.episodes),
-            Optimizer::LikelihoodRatio => format!("likelihood_ratio m={}", self.episodes),
+            Optimizer::LikelihoodRatio => match self.baseline {
+                Baseline::None => format!("likelihood_ratio m={}", self.episodes),
+                Baseline::Value => format!("likelihood_ratio+value m={}", self.episodes),
+            },
         }
     }
 }
@@ -92,10 +97,16 @@ pub fn gradient_study(
     let mut seeds = |n: usize| -> Vec<u64> { (0..n).map(|_| rng.random()).collect() };
     let roll = HeadObjective::new(policy, base, cancel);
     let half = study.reference_episodes / 2;
+    let head = roll.head(study.theta);
     let reference = [
         roll.rollout(study.theta, &seeds(half))?,
         roll.rollout(study.theta, &seeds(half))?,
     ];
+    // The reference is the value-baselined estimate: unbiased like every other, and the least
+    // noisy one.
+    let reference_gradient = |objective: &Objective, batch: &Batch| {
+        lr_gradient(objective, batch, Baseline::Value, &head)
+    };
     let mut rows = vec![];
     for estimator in study.estimators {
         let draws: Vec<Vec<u64>> = (0..study.estimates)
@@ -113,14 +124,14 @@ pub fn gradient_study(
         let lr_wall_s = started.elapsed().as_secs_f64();
         for objective in study.objectives {
             let refs = [
-                lr_gradient(objective, &reference[0])?,
-                lr_gradient(objective, &reference[1])?,
+                reference_gradient(objective, &reference[0])?,
+                reference_gradient(objective, &reference[1])?,
             ];
             let started = Instant::now();
             let grads: Vec<Vec<f64>> = match estimator.optimizer {
                 Optimizer::LikelihoodRatio => lr_rolls
                     .iter()
-                    .map(|r| lr_gradient(objective, r))
+                    .map(|r| lr_gradient(objective, r, estimator.baseline, &head))
                     .collect::<Result<_, _>>()?,
                 Optimizer::Spsa => {
                     spsa_estimates(policy, base, study, estimator, objective, spsa_seed, cancel)?
@@ -156,9 +167,11 @@ pub fn gradient_study(
 
 fn lr_gradient(
     objective: &Objective,
-    (samples, scores): &(Vec<Sample>, Vec<Vec<f64>>),
+    batch: &Batch,
+    baseline: Baseline,
+    head: &Head,
 ) -> Result<Vec<f64>, TrainError> {
-    Ok(score::gradient(objective, samples, scores)?.0)
+    Ok(score::gradient(objective, batch, baseline, head)?.0)
 }
 
 /// `K` SPSA estimates at θ, each from its own perturbations and seeds.
