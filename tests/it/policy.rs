@@ -405,9 +405,21 @@ fn the_shipped_models_meet_the_contract_and_their_lineage_holds() {
         // the run's init and seed are the child's own, from among the preset's.
         let recorded: cptrl::train::stage2::Stage2Config =
             serde_json::from_value(child.file.lineage.settings.clone().unwrap()).unwrap();
-        let inits = if preset.inits.is_empty() { vec![preset.stage2.init] } else { preset.inits.clone() };
-        assert!(inits.contains(&recorded.init), "{label}: init {:?}", recorded.init);
-        assert!(preset.stage2_seeds().contains(&recorded.seed), "{label}: seed {}", recorded.seed);
+        let inits = if preset.inits.is_empty() {
+            vec![preset.stage2.init]
+        } else {
+            preset.inits.clone()
+        };
+        assert!(
+            inits.contains(&recorded.init),
+            "{label}: init {:?}",
+            recorded.init
+        );
+        assert!(
+            preset.stage2_seeds().contains(&recorded.seed),
+            "{label}: seed {}",
+            recorded.seed
+        );
         let settings = cptrl::train::stage2::Stage2Config {
             objective: *objective,
             init: recorded.init,

@@ -69,7 +69,7 @@ impl Objective {
         let total: f64 = weights.iter().sum();
         if weights.len() != xs.len()
             || weights.iter().any(|w| !(w.is_finite() && *w >= 0.0))
-            || !(total > 0.0)
+            || total.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater)
         {
             return Err(RiskError::Param(format!(
                 "weights must be {} finite non-negative numbers with a positive sum",
@@ -78,8 +78,7 @@ impl Objective {
         }
         let w: Vec<f64> = weights.iter().map(|v| v / total).collect();
         Ok(match *self.measure() {
-            Measure::Mean => xs.iter().zip(&w).map(|(x, w)| x * w).sum(),
-            Measure::ExpUtility { beta } if beta == 0.0 => {
+            Measure::Mean | Measure::ExpUtility { beta: 0.0 } => {
                 xs.iter().zip(&w).map(|(x, w)| x * w).sum()
             }
             Measure::ExpUtility { beta } => {

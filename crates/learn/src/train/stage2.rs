@@ -196,7 +196,7 @@ impl ValidationConfig {
 
     /// Whether the head after update `i` of `updates` is scored.
     fn due(&self, i: u64, updates: u64) -> bool {
-        self.episodes > 0 && (i % self.every == 0 || i == updates)
+        self.episodes > 0 && (i.is_multiple_of(self.every) || i == updates)
     }
 
     fn seeds(&self) -> Vec<u64> {
