@@ -372,12 +372,13 @@ fn every_engine_agrees_with_tract_on_the_shipped_models() {
 }
 
 /// The models shipped in `models/` load under the contract, each Stage 2 model names the
-/// shipped Stage 1 file (by its SHA-256) as its parent, and all four were made with the `cpu`
-/// preset's settings (`configs/reproduce-cpu.json`, as docs/RESULTS.md says).
+/// shipped Stage 1 file (by its SHA-256) as its parent, and all four were made with the settings
+/// docs/RESULTS.md says: the `cpu` preset's Stage 1 and the likelihood-ratio run's Stage 2
+/// (`configs/reproduce-cpu-lr.json`, one of its seeds and starts).
 #[test]
 fn the_shipped_models_meet_the_contract_and_their_lineage_holds() {
     let preset: cptrl::experiment::ReproduceConfig =
-        serde_json::from_str(include_str!("../../configs/reproduce-cpu.json")).unwrap();
+        serde_json::from_str(include_str!("../../configs/reproduce-cpu-lr.json")).unwrap();
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
     let load = |name: &str| {
         cptrl::policy::Policy::load(&dir.join(name), Default::default())
