@@ -467,6 +467,15 @@ mod tests {
             + 0.5 * noise
     }
 
+    /// The largest distance of a coordinate from [`noisy_quadratic`]'s optimum.
+    fn distance_to_optimum(s: &SpsaState) -> f64 {
+        s.theta
+            .iter()
+            .zip([1.0, -2.0, 0.5, 3.0])
+            .map(|(t, c)| (t - c).abs())
+            .fold(0.0, f64::max)
+    }
+
     fn run(
         cfg: &SpsaConfig,
         state: &mut SpsaState,
@@ -493,13 +502,7 @@ mod tests {
         };
         let mut s = SpsaState::new(vec![0.0; 4], cfg.bounds, 1);
         run(&cfg, &mut s, noisy_quadratic, 400);
-        let err: f64 = s
-            .theta
-            .iter()
-            .zip([1.0, -2.0, 0.5, 3.0])
-            .map(|(t, c)| (t - c).abs())
-            .fold(0.0, f64::max);
-        assert!(err < 0.1, "theta {:?}", s.theta);
+        assert!(distance_to_optimum(&s) < 0.1, "theta {:?}", s.theta);
     }
 
     /// Spall's gains on the same quadratic: calibrated from the first estimate, decaying.
@@ -520,13 +523,7 @@ mod tests {
         run(&cfg, &mut s, noisy_quadratic, 400);
         let a = s.spall_a.expect("calibrated at the first update");
         assert!(a > 0.0);
-        let err: f64 = s
-            .theta
-            .iter()
-            .zip([1.0, -2.0, 0.5, 3.0])
-            .map(|(t, c)| (t - c).abs())
-            .fold(0.0, f64::max);
-        assert!(err < 0.1, "theta {:?}", s.theta);
+        assert!(distance_to_optimum(&s) < 0.1, "theta {:?}", s.theta);
         let saved: SpsaState = serde_json::from_str(&serde_json::to_string(&s).unwrap()).unwrap();
         assert_eq!(
             saved, s,
