@@ -303,3 +303,83 @@ fn train_init_from_starts_from_the_given_network() {
     let fresh = train("c.onnx", &["--config", still]);
     assert_ne!(fresh, source);
 }
+
+/// `cptrl stage2` killed with SIGKILL mid-run and started again ends with the same file, byte
+/// for byte, as a run never stopped — for SPSA and the likelihood ratio, validation included.
+#[test]
+fn a_sigkilled_stage2_resumes_to_the_same_bytes_with_either_optimiser() {
+    use crate::fixtures::{Naming, tiny_model};
+    use cptrl::policy::build::HeadStyle;
+    let dir = tempdir();
+    let policy = dir.join("tiny.onnx");
+    std::fs::write(&policy, tiny_model(7, Naming::PyTorch, HeadStyle::Gemm)).unwrap();
+    for (optimizer, extra) in [
+        ("spsa", ["--perturbations", "2", "--episodes", "4"]),
+        ("likelihood_ratio", ["--episodes", "8", "--lr", "0.05"]),
+    ] {
+        let run = |out: &std::path::Path| {
+            let mut c = cptrl();
+            c.args([
+                "stage2",
+                "--objective",
+                "cpt",
+                "--optimizer",
+                optimizer,
+                "--updates",
+                "80",
+            ])
+            .args([
+                "--peds",
+                "0",
+                "--checkpoint-every",
+                "1",
+                "--validation-every",
+                "20",
+            ])
+            .args(["--validation-episodes", "16"])
+            .args(extra)
+            .arg("--policy")
+            .arg(&policy)
+            .arg("--out")
+            .arg(out)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null());
+            c
+        };
+        let (straight, killed) = (
+            dir.join(format!("{optimizer}-a.onnx")),
+            dir.join(format!("{optimizer}-b.onnx")),
+        );
+        assert!(run(&straight).status().unwrap().success());
+        let mut child = run(&killed).spawn().unwrap();
+        let checkpoint = dir.join(format!("{optimizer}-b.onnx.checkpoint.json"));
+        let t = std::time::Instant::now();
+        let done = |p: &std::path::Path| -> u64 {
+            std::fs::read(p)
+                .ok()
+                .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+                .and_then(|v| v["state"]["iteration"].as_u64())
+                .unwrap_or(0)
+        };
+        while done(&checkpoint) < 20 {
+            assert!(
+                t.elapsed() < std::time::Duration::from_secs(120),
+                "no progress"
+            );
+            std::thread::sleep(std::time::Duration::from_millis(2));
+        }
+        child.kill().unwrap(); // SIGKILL: no checkpoint on the way out
+        child.wait().unwrap();
+        let at = done(&checkpoint);
+        assert!(
+            !killed.exists() && at < 80,
+            "{optimizer}: the run ended before the kill"
+        );
+        assert!(run(&killed).status().unwrap().success());
+        assert_eq!(
+            std::fs::read(&killed).unwrap(),
+            std::fs::read(&straight).unwrap(),
+            "{optimizer}: killed at update {at} and resumed, the file differs"
+        );
+    }
+}
