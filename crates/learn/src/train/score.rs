@@ -21,6 +21,7 @@ use super::spsa::{AdamConfig, SpsaState, UpdateRecord, ascend};
 use crate::eval::ScoredEpisode;
 use cptrl_policy::Head;
 use cptrl_risk::{Objective, Sample};
+use cptrl_sim::EpisodeOutcome;
 
 /// The likelihood-ratio optimiser's settings.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -99,12 +100,17 @@ impl Batch {
     pub fn samples(&self) -> Vec<Sample> {
         self.episodes
             .iter()
-            .map(|e| Sample {
-                reward: e.outcome.reward,
-                progress_frac: e.outcome.progress_m / self.full_progress_m,
-                reference: None,
-            })
+            .map(|e| sample(&e.outcome, self.full_progress_m))
             .collect()
+    }
+}
+
+/// The risk measures' view of one episode on a route of `full_progress_m`.
+pub fn sample(outcome: &EpisodeOutcome, full_progress_m: f64) -> Sample {
+    Sample {
+        reward: outcome.reward,
+        progress_frac: outcome.progress_m / full_progress_m,
+        reference: None,
     }
 }
 
@@ -126,8 +132,9 @@ pub fn gradient(
     let psi = objective.sensitivities(&samples).map_err(objective_error)?;
     let estimate = objective.evaluate(&samples).map_err(objective_error)?;
     let steps = batch.episodes.iter().flat_map(|e| &e.steps);
+    // One baseline per step, in step order; none at all without one.
     let baselines = match baseline {
-        Baseline::None => vec![0.0; steps.count()],
+        Baseline::None => None,
         Baseline::Value => {
             let guesses: Vec<Sample> = steps
                 .map(|s| Sample {
@@ -136,14 +143,16 @@ pub fn gradient(
                     reference: None,
                 })
                 .collect();
-            objective
-                .influence(&samples, &guesses)
-                .map_err(objective_error)?
+            Some(
+                objective
+                    .influence(&samples, &guesses)
+                    .map_err(objective_error)?,
+            )
         }
     };
     let m = samples.len() as f64;
     let mut grad = vec![0.0; head.theta_len()];
-    let mut b = baselines.iter();
+    let mut b = baselines.iter().flatten();
     for (episode, psi) in batch.episodes.iter().zip(psi) {
         for step in &episode.steps {
             let weight = (psi - b.next().copied().unwrap_or(0.0)) / m;

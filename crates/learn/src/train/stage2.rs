@@ -351,11 +351,7 @@ impl<'a> HeadObjective<'a> {
     fn samples(&self, outcomes: &[EpisodeOutcome]) -> Vec<Sample> {
         outcomes
             .iter()
-            .map(|o| Sample {
-                reward: o.reward,
-                progress_frac: o.progress_m / self.full_progress_m,
-                reference: None,
-            })
+            .map(|o| score::sample(o, self.full_progress_m))
             .collect()
     }
 
