@@ -3,7 +3,7 @@
 //! rendering at 10 pedestrians, and the time to render one 126×126 frame.
 //!
 //! Reference in the same run: `python3 benches/rvo2_reference.py` times RVO2's C++ `doStep` on the
-//! same scenarios (RVO2 ~0.7 M agent-steps/s on one core here, per the issue); CrowdNav's Python
+//! same scenarios (benches/README.md has the latest figures of both); CrowdNav's Python
 //! environment steps at ~2.5 k/s.
 
 use std::hint::black_box;

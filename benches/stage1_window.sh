@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Stage 1 speed in one window (docs/ARCHITECTURE.md, "Stage 1 training step"): the training step
+# Stage 1 speed in one window (benches/README.md, "Stage 1 training step"): the training step
 # beside PyTorch, `cptrl train` beside SB3, each reference also with our malloc settings.
 # Needs a `--features tch` release build; run it with nothing else on the machine. The venv:
 #   python3 -m venv runs/venv-torch && runs/venv-torch/bin/pip install torch==2.9.0 numpy stable-baselines3 gymnasium pyrvo

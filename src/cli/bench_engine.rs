@@ -1,6 +1,6 @@
 //! `cptrl bench engine`: each inference engine on one model at the given batch sizes, beside
-//! PyPI onnxruntime driven from Python on the same file in the same run (the issue's
-//! reference), as ratios.
+//! PyPI onnxruntime driven from Python on the same file in the same run (the reference
+//! users compare against), as ratios.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;

@@ -16,8 +16,8 @@ pub fn limit_arenas(arenas: u32) {
 /// kernel. A training step allocates and frees the same tensors on every layer, several of them
 /// above the 32 MiB where glibc's dynamic mmap threshold stops rising; with glibc's defaults each
 /// of those is a fresh `mmap` (and a freed heap top is trimmed), so every step faults the same
-/// pages in again. Measured on `cptrl train --preset cpu` (docs/ARCHITECTURE.md,
-/// "Stage 1 training step"): minor faults 1.3–2.4 M → 0.1 M per 8 updates, system time 5–9 s → 0.6 s,
+/// pages in again. Measured on `cptrl train --preset cpu` (benches/README.md,
+/// "Whole PPO against Stable-Baselines3"): minor faults 1.3–2.4 M → 0.1 M per 8 updates, system time 5–9 s → 0.6 s,
 /// env-steps/s ×1.06–1.10 on flex and ×1.6 on libtorch. The process keeps its peak heap instead of
 /// returning it, which a training process, whose peak recurs every update, does anyway.
 pub fn keep_freed_memory() {

@@ -47,7 +47,7 @@ pub struct QueueArgs {
     max_attempts: u32,
     /// glibc malloc arenas the process may use (0: glibc's default, 8 per core). One keeps the
     /// peak memory of many concurrent act bodies at about two thirds of the default's at the
-    /// same throughput (docs/ARCHITECTURE.md).
+    /// same throughput (benches/README.md, "Act over HTTP").
     #[arg(long, env = "CPTRL_MALLOC_ARENAS", default_value_t = 1, value_parser = clap::value_parser!(u32).range(0..=1024))]
     malloc_arenas: u32,
 }
@@ -109,7 +109,7 @@ pub(super) fn serve(a: ServeArgs) -> Result<()> {
     }
     let workers = a.queue.workers();
     let db = a.queue.db.clone();
-    let cfg = cptrl_service::api::ServiceConfig {
+    let cfg = crate::service::ServiceConfig {
         db: db.clone(),
         models_dir: a.models.clone(),
         workers,
@@ -120,7 +120,7 @@ pub(super) fn serve(a: ServeArgs) -> Result<()> {
         lease: a.queue.lease(),
         poll: Duration::from_millis(a.queue.poll_ms),
         registry_bytes: (a.queue.model_cache_mb as usize) << 20,
-        batch: cptrl_policy::batch::BatchConfig {
+        batch: cptrl_serving::batch::BatchConfig {
             max_batch: a.max_batch as usize,
             max_delay: std::time::Duration::try_from_secs_f64(a.max_delay_ms / 1e3)
                 .ok()
@@ -132,11 +132,11 @@ pub(super) fn serve(a: ServeArgs) -> Result<()> {
     a.queue.limit_malloc_arenas();
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async move {
-        let service = cptrl_service::api::Service::start(cfg)
+        let service = crate::service::Service::start(cfg)
             .await
             .with_context(|| format!("opening {db}"))?;
         let server =
-            cptrl_service::api::Server::bind(a.addr, std::sync::Arc::clone(&service.state))
+            cptrl_api::Server::bind(a.addr, std::sync::Arc::clone(&service.state))
                 .await
                 .with_context(|| format!("binding {}", a.addr))?;
         tracing::info!(
@@ -161,12 +161,12 @@ pub(super) fn worker(a: QueueArgs) -> Result<()> {
     if workers == 0 {
         bail!("--workers must be at least 1 for `cptrl worker`");
     }
-    let cfg = cptrl_service::jobs::QueueConfig {
+    let cfg = cptrl_jobs::QueueConfig {
         workers,
-        name: cptrl_service::jobs::process_name(),
+        name: cptrl_jobs::process_name(),
         lease: a.lease(),
         poll: Duration::from_millis(a.poll_ms),
-        work_dir: cptrl_service::jobs::QueueConfig::work_dir_for(&a.db),
+        work_dir: cptrl_jobs::QueueConfig::work_dir_for(&a.db),
         chunk_episodes: a.chunk_episodes as usize,
     };
     a.limit_malloc_arenas();
@@ -176,7 +176,7 @@ pub(super) fn worker(a: QueueArgs) -> Result<()> {
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async move {
         let name = cfg.name.clone();
-        let (queue, handles) = cptrl_service::jobs::Queue::open(
+        let (queue, handles) = cptrl_jobs::Queue::open(
             &a.db,
             a.engine,
             (a.model_cache_mb as usize) << 20,

@@ -8,7 +8,7 @@ use cptrl::sim::{Obstacles, Orca, OrcaAgent, OrcaParams, Rvo2Example, Vec2};
 use serde::Deserialize;
 
 /// RVO2 computes in f32 and so does the port, with the same operation order: the velocities agree
-/// to rounding. The stated tolerance is the bound.
+/// to rounding, well inside this bound.
 const TOLERANCE_MPS: f64 = 1e-4;
 
 #[derive(Deserialize)]

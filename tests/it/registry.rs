@@ -4,7 +4,7 @@
 use std::sync::Arc;
 
 use cptrl::jobs::Library;
-use cptrl::policy::batch::Batcher;
+use cptrl::serving::batch::Batcher;
 use cptrl::policy::build::HeadStyle;
 use cptrl::store::Store;
 

@@ -7,7 +7,8 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use cptrl::api::{Server, Service, ServiceConfig};
+use cptrl::api::Server;
+use cptrl::service::{Service, ServiceConfig};
 use cptrl::policy::build::HeadStyle;
 
 use crate::fixtures::{Naming, tiny_model};

@@ -201,7 +201,7 @@ fn metadata_health_and_errors_speak_the_protocol() {
 #[test]
 fn v1_and_v2_requests_share_one_dynamic_batch() {
     let app = App::start_with(&scratch("v2-batch"), |cfg| {
-        cfg.batch = cptrl::policy::batch::BatchConfig {
+        cfg.batch = cptrl::serving::batch::BatchConfig {
             max_batch: 64,
             max_delay: std::time::Duration::from_millis(1500),
         };

@@ -1,7 +1,7 @@
 //! Running a policy file: the [`InferenceEngine`] trait and its default, pure-Rust `tract`
 //! implementation (load → optimise → run, as tract intends).
 //!
-//! tract runs large batches slowly on CPU (the figures on the paper net: ~870 samples/s
+//! tract runs large batches slowly on CPU (on the paper net: ~870 samples/s
 //! at batch 64 on one thread, against ~3,700 for the same batch split into batch-1 runs over two
 //! threads), so the model is optimised for batch 1 and a batch is spread over the rayon pool.
 //! `benches/policy.rs` measured this layout at 2,731 samples/s for batch 64 on two cores here.

@@ -2,7 +2,6 @@
 //! running them ([`engine`]: tract, [`direct`] and [`ort_engine`]), and the policy head with
 //! action selection ([`head`]). The only crate that knows tract and onnxruntime.
 
-pub mod batch;
 pub mod build;
 pub mod contract;
 pub mod direct;
@@ -68,7 +67,7 @@ pub struct Policy {
 pub enum EngineKind {
     /// The fastest engine that runs the model: [`EngineKind::Direct`] where the graph is its
     /// family and agrees with tract (fastest on evaluation and Stage 2, and the same bits in
-    /// any batch, docs/ARCHITECTURE.md), else onnxruntime where its library loads, else tract.
+    /// any batch, docs/ARCHITECTURE.md "Invariants"), else onnxruntime where its library loads, else tract.
     #[default]
     Auto,
     /// tract: pure Rust, any conforming graph.

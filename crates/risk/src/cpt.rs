@@ -241,7 +241,7 @@ mod tests {
 
     /// Tversky & Kahneman (1992), equiprobable two-outcome lotteries with their parameters.
     /// (100, ½; 0, ½): only the gain counts, with decision weight w⁺(½) = 0.4206...:
-    /// 100^0.88 · w⁺(½) = 24.2053 (the value).
+    /// 100^0.88 · w⁺(½) = 24.2053 (worked by hand from TK92's parameters).
     #[test]
     fn tk92_gain_lottery() {
         let v = cpt(&CptParams::default(), &[100.0, 0.0]);

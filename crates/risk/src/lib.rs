@@ -5,8 +5,10 @@
 //! - [`measures`]: mean, quantiles, CVaR, exponential utility;
 //! - [`objective`]: one validated, serialisable description of what to maximise;
 //! - [`sensitivity`]: each sample's influence on a measure, the weights of its policy gradient;
-//! - [`stats`]: Tables 1–2, histograms, bootstrap intervals, paired comparisons.
+//! - [`stats`]: Tables 1–2, histograms, bootstrap intervals, paired comparisons;
+//! - [`compare`]: evaluations side by side (shared histogram edges, pairing, quantile curves).
 
+pub mod compare;
 pub mod cpt;
 pub mod frontier;
 pub mod grid;

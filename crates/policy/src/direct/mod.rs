@@ -1,9 +1,9 @@
 //! The direct engine: the contract's Conv/ReLU/Gemm family as im2col + packed matrix products
 //! (AVX-512 or AVX2 kernels where the CPU has them), in pure Rust, bit-identical across batch
-//! sizes, threads and CPUs ([`kernels`]).
+//! sizes, threads and CPUs (the `cptrl-kernels` crate).
 //!
 //! Why it exists: tract ran the paper net at 0.25–0.36× onnxruntime on this project's 2-core
-//! machines (docs/ARCHITECTURE.md, "Inference engines"). A graph is taken only when it is
+//! machines (benches/README.md, "Inference engines"). A graph is taken only when it is
 //! exactly that family ([`plan::read`]), and every load checks its answers against tract's on
 //! random observations before it serves one (`direct_checked` in the crate root); anything else
 //! runs on tract.
@@ -16,8 +16,9 @@
 //! its observations over them. A large dense layer splits its columns over the threads at any
 //! batch, so each thread reads its share of the weights once.
 
-pub mod kernels;
 pub mod plan;
+
+use cptrl_kernels as kernels;
 
 use std::cell::RefCell;
 
@@ -106,7 +107,7 @@ impl DirectEngine {
         }
     }
 
-    fn conv_split(&self, conv: &plan::Conv, input: &[f32], dst: &mut [f32]) {
+    fn conv_split(&self, conv: &kernels::Conv, input: &[f32], dst: &mut [f32]) {
         let positions = conv.positions();
         if conv.out_len() * conv.k() < SPLIT_MACS || self.threads == 1 {
             SCRATCH.with_borrow_mut(|s| {

@@ -155,7 +155,7 @@ pub struct PpoConfig {
     pub envs: usize,
     /// Steps per window (paper: 16).
     pub window: usize,
-    /// Epochs over each batch (Atari: 3; 4 as in the reference runs).
+    /// Epochs over each batch (Atari: 3; 4 as in the reference SB3 runs).
     pub epochs: usize,
     pub minibatch: usize,
     pub gamma: f64,

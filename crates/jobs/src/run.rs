@@ -14,9 +14,10 @@ use std::sync::atomic::AtomicBool;
 
 use tokio_util::sync::CancellationToken;
 
-use super::{
-    Control, EvaluateSpec, JobError, JobSpec, LibraryError, ProgressDetail, Queue, Renewal,
-    ReproduceSpec, Stage2Spec, SweepSpec, TrainSpec, keep_renewing,
+use crate::worker::{Control, Renewal, keep_renewing};
+use crate::{
+    EvaluateSpec, JobError, JobSpec, LibraryError, ProgressDetail, Queue, ReproduceSpec,
+    Stage2Spec, SweepSpec, TrainSpec,
 };
 use cptrl_learn::eval::{EpisodeJob, EvalConfig, Rollout, rollout};
 use cptrl_learn::experiment::{self, eval_path};

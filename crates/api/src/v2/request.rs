@@ -15,8 +15,8 @@ use serde::Deserialize;
 use serde::de::{self, DeserializeSeed, IgnoredAny, MapAccess, SeqAccess, Visitor};
 
 use super::{Datatype, OutputName};
-use crate::api::ApiError;
-use crate::api::observations::{
+use crate::ApiError;
+use crate::observations::{
     MAX_BATCH, Slot, extend_unit, f32_bytes_mut, fail, first_outside_unit, from_le_in_place,
 };
 

@@ -10,7 +10,7 @@ use std::time::Duration;
 
 use tokio::sync::{mpsc, oneshot};
 
-use super::{InferenceEngine, Outputs, PolicyError};
+use cptrl_policy::{InferenceEngine, Outputs, PolicyError};
 
 /// How requests are gathered.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -78,7 +78,7 @@ async fn gather(
     let mut pending: Option<Request> = None;
     // The concatenation of a batch of several, kept from one batch to the next: a paper-net
     // batch of 64 is 16 MB, 4,096 pages to fault in when allocated afresh (onnxruntime served
-    // 11–17 % more requests/s at 256 clients with it kept; docs/ARCHITECTURE.md).
+    // 11–17 % more requests/s at 256 clients with it kept).
     let mut joined: Vec<f32> = Vec::new();
     loop {
         let first = match pending.take() {

@@ -19,7 +19,7 @@ pub enum ApiError {
     Unauthorized,
     /// The body is over the route's limit; `field` is `body`.
     #[error(
-        "the request body is over this route's limit: {} bytes for uploads and act, {} elsewhere",
+        "the request body is over this route's limit: {} bytes for uploads, what a full batch of the model's observations takes for act and infer, {} elsewhere",
         super::MAX_BODY_BYTES,
         super::SMALL_BODY_BYTES
     )]
@@ -157,9 +157,9 @@ impl From<cptrl_store::StoreError> for ApiError {
     }
 }
 
-impl From<crate::jobs::LibraryError> for ApiError {
-    fn from(e: crate::jobs::LibraryError) -> Self {
-        use crate::jobs::LibraryError;
+impl From<cptrl_jobs::LibraryError> for ApiError {
+    fn from(e: cptrl_jobs::LibraryError) -> Self {
+        use cptrl_jobs::LibraryError;
         match e {
             LibraryError::Store(s) => s.into(),
             LibraryError::NotFound(m) => ApiError::NotFound(m),
@@ -169,9 +169,9 @@ impl From<crate::jobs::LibraryError> for ApiError {
     }
 }
 
-impl From<crate::jobs::JobError> for ApiError {
-    fn from(e: crate::jobs::JobError) -> Self {
-        use crate::jobs::JobError;
+impl From<cptrl_jobs::JobError> for ApiError {
+    fn from(e: cptrl_jobs::JobError) -> Self {
+        use cptrl_jobs::JobError;
         match e {
             JobError::Invalid { field, detail } => ApiError::Invalid { field, detail },
             JobError::Library(l) => l.into(),

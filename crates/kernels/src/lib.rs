@@ -7,9 +7,11 @@
 //! AVX-512 kernel, the AVX2 kernel and the portable loop all compute exactly that, so a row's
 //! result does not depend on the batch it came in, its position in it, the number of threads,
 //! or which of these CPUs runs it. An evaluation's episodes are then the same bit for bit on
-//! every worker of a fleet, whatever the chunking (docs/ARCHITECTURE.md, "Determinism").
+//! every worker of a fleet, whatever the chunking (docs/ARCHITECTURE.md, "Invariants").
 
-use super::plan::Conv;
+mod conv;
+
+pub use conv::{Conv, ConvShape};
 
 /// Columns per packed panel (one AVX-512 register of `f32`).
 pub const LANES: usize = 16;
@@ -676,7 +678,6 @@ pub fn to_hwc(x: &[f32], [c, h, w]: [usize; 3], out: &mut Vec<f32>) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::direct::plan::ConvShape;
 
     /// Every kernel this CPU has gives the portable loop's bits, for shapes that exercise
     /// each row and panel remainder.

@@ -17,10 +17,9 @@ use parking_lot::Mutex;
 use super::{ApiError, ApiPath as Path, ApiQuery as Query, AppState};
 use cptrl_learn::eval::{EvalConfig, replay, stats_row};
 use cptrl_policy::Description;
-use cptrl_risk::measures::quantile_sorted;
+use cptrl_risk::compare::{Compared as Input, ComparedStats, RewardQuantiles, linspace};
 use cptrl_risk::stats::{
-    Bins, Bootstrap, Histogram, PairedDifference, Summary, histogram as bin, paired_difference,
-    summarize,
+    Bins, Bootstrap, Episode, Histogram, PairedDifference, Summary, histogram as bin, summarize,
 };
 use cptrl_sim::{EpisodeOutcome, Trajectory};
 use cptrl_store::EvaluationRow;
@@ -245,11 +244,6 @@ fn parse_bins(q: &HistogramQuery) -> Result<Bins, ApiError> {
     }
 }
 
-fn linspace(lo: f64, hi: f64, bins: usize) -> Vec<f64> {
-    (0..=bins)
-        .map(|i| lo + (hi - lo) * i as f64 / bins as f64)
-        .collect()
-}
 
 #[derive(Serialize)]
 pub struct HistogramView {
@@ -477,46 +471,11 @@ fn check_bootstrap_budget(
     Ok(())
 }
 
-/// Probabilities of the quantile curves a comparison returns: the whole distribution, and its
-/// lowest tenth (where a risk measure looks).
-const QUANTILE_POINTS: usize = 101;
-const TAIL_P: f64 = 0.1;
-
-/// An evaluation's reward quantile function, for CDF plots: `reward_quantiles[k]` is the
-/// `k/100`-quantile and `tail_quantiles[k]` the `0.1·k/100`-quantile (type 7, as everywhere).
-#[derive(Serialize)]
-struct RewardQuantiles {
-    reward_quantiles: Vec<f64>,
-    tail_quantiles: Vec<f64>,
-}
-
-fn reward_quantiles(rewards: &[f64]) -> Result<RewardQuantiles, cptrl_risk::RiskError> {
-    let mut sorted = rewards.to_vec();
-    sorted.sort_unstable_by(f64::total_cmp);
-    let curve = |top: f64| {
-        (0..QUANTILE_POINTS)
-            .map(|k| quantile_sorted(&sorted, top * k as f64 / (QUANTILE_POINTS - 1) as f64))
-            .collect::<Result<Vec<f64>, _>>()
-    };
-    Ok(RewardQuantiles {
-        reward_quantiles: curve(1.0)?,
-        tail_quantiles: curve(TAIL_P)?,
-    })
-}
-
-/// What the compute pool works out for one compared evaluation.
-struct ComparedStats {
-    summary: Summary,
-    paired_vs_first: Option<PairedDifference>,
-    reward_histogram: Histogram,
-    velocity_histogram: Histogram,
-    quantiles: RewardQuantiles,
-}
-
 /// One compared evaluation's data, with what the cache already knew.
 struct Loaded {
     row: EvaluationRow,
-    episodes: Vec<EpisodeOutcome>,
+    seeds: Vec<u64>,
+    episodes: Vec<Episode>,
     full_m: f64,
     summary: Option<Summary>,
     paired: Option<PairedDifference>,
@@ -527,52 +486,17 @@ fn compare_stats(
     loaded: &[Loaded],
     bins: usize,
 ) -> Result<(bool, Vec<ComparedStats>), cptrl_risk::RiskError> {
-    let seeds = |e: &[EpisodeOutcome]| e.iter().map(|x| x.seed).collect::<Vec<_>>();
-    let base_seeds = seeds(&loaded[0].episodes);
-    let same_seeds = loaded.iter().all(|l| seeds(&l.episodes) == base_seeds);
-    let edges = |m: Metric| {
-        let all = loaded
-            .iter()
-            .flat_map(|l| l.episodes.iter().map(move |x| metric_of(m, x)));
-        let (lo, hi) = all.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
-            (a.min(v), b.max(v))
-        });
-        let hi = if hi > lo { hi } else { lo + 1.0 };
-        Bins::Edges(linspace(lo, hi, bins))
-    };
-    let (reward_bins, velocity_bins) = (edges(Metric::Reward), edges(Metric::Velocity));
-    let base_rewards: Vec<f64> = loaded[0].episodes.iter().map(|e| e.reward).collect();
-    let mut out = Vec::with_capacity(loaded.len());
-    for (k, l) in loaded.iter().enumerate() {
-        let values = |m: Metric| {
-            l.episodes
-                .iter()
-                .map(|e| metric_of(m, e))
-                .collect::<Vec<_>>()
-        };
-        let rewards = values(Metric::Reward);
-        let paired_vs_first = match l.paired {
-            Some(p) => Some(p),
-            None if same_seeds && k > 0 => Some(paired_difference(
-                &rewards,
-                &base_rewards,
-                &Bootstrap::default(),
-            )?),
-            None => None,
-        };
-        let summary = match l.summary {
-            Some(s) => s,
-            None => summary_now(&l.episodes, l.full_m)?,
-        };
-        out.push(ComparedStats {
-            summary,
-            paired_vs_first,
-            reward_histogram: bin(&rewards, &reward_bins)?,
-            velocity_histogram: bin(&values(Metric::Velocity), &velocity_bins)?,
-            quantiles: reward_quantiles(&rewards)?,
-        });
-    }
-    Ok((same_seeds, out))
+    let items: Vec<Input> = loaded
+        .iter()
+        .map(|l| Input {
+            seeds: &l.seeds,
+            episodes: &l.episodes,
+            full_progress_m: l.full_m,
+            summary: l.summary,
+            paired_vs_first: l.paired,
+        })
+        .collect();
+    cptrl_risk::compare::compare(&items, bins)
 }
 
 pub async fn compare(
@@ -620,7 +544,8 @@ pub async fn compare(
         let paired = s.summaries.paired.lock().get(&(ids[0], id)).copied();
         loaded.push(Loaded {
             row,
-            episodes,
+            seeds: episodes.iter().map(|e| e.seed).collect(),
+            episodes: episodes.iter().map(stats_row).collect(),
             full_m,
             summary,
             paired,

@@ -9,7 +9,7 @@ use std::sync::{Arc, OnceLock};
 
 use parking_lot::Mutex;
 
-use cptrl_policy::batch::Batcher;
+use crate::batch::Batcher;
 use cptrl_policy::{EngineKind, Policy, PolicyError};
 use cptrl_store::{NewPolicy, PolicyRow, Store, StoreError};
 

@@ -6,7 +6,7 @@ use serde_json::{Value, json};
 use super::OutputName;
 use super::request::{InferRequest, decode_infer};
 use super::response::{Tensor, encode};
-use crate::api::ApiError;
+use crate::ApiError;
 
 /// One observation of this shape has 4 values.
 const CHW: [usize; 3] = [1, 2, 2];

@@ -16,7 +16,6 @@ mod ui;
 mod v2;
 
 use std::net::SocketAddr;
-use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
@@ -27,7 +26,6 @@ use axum::http::{StatusCode, header};
 use axum::response::IntoResponse;
 use axum::routing::{MethodRouter, get, post, put};
 use axum::{Json, Router};
-use sha2::Digest;
 use tokio_util::sync::CancellationToken;
 
 pub use error::ApiError;
@@ -35,11 +33,10 @@ pub use evaluations::MAX_UNCACHED_EPISODES;
 pub use extract::{ApiJson, ApiPath, ApiQuery};
 pub use observations::MAX_BATCH;
 
-use crate::jobs::{Library, Queue, QueueConfig};
-use cptrl_policy::batch::{BatchConfig, Batcher};
-use cptrl_policy::{EngineKind, Policy};
+use cptrl_jobs::{Library, Queue};
+use cptrl_serving::batch::{BatchConfig, Batcher};
+use cptrl_policy::Policy;
 use cptrl_risk::report::{RiskReport, RiskRequest, report};
-use cptrl_store::Store;
 
 /// Largest body of a policy upload.
 pub const MAX_BODY_BYTES: usize = 64 << 20;
@@ -54,27 +51,13 @@ pub const DRAIN: Duration = Duration::from_secs(10);
 /// Act bodies decoded at once; more wait (each holds at most one batch of observations).
 const CONCURRENT_ACT_DECODES: usize = 32;
 
-/// How the service runs.
-#[derive(Clone, Debug)]
-pub struct ServiceConfig {
-    /// A SQLite file or a PostgreSQL server.
-    pub db: cptrl_store::Location,
-    /// Shipped models imported at start-up (top-level `*.onnx`).
-    pub models_dir: PathBuf,
-    pub workers: usize,
+/// What the API needs besides the registry and the queue.
+#[derive(Clone, Debug, Default)]
+pub struct ApiConfig {
     /// Bearer token for state-changing endpoints; `None` leaves them open (loopback only).
     pub token: Option<String>,
-    pub engine: EngineKind,
     /// Seeds sampled actions of requests that bring no seed.
     pub seed: u64,
-    /// Episodes an evaluation job commits at a time (what a crash can lose at most).
-    pub chunk_episodes: usize,
-    /// How long a worker's claim on a job lasts unless renewed, and claims per job.
-    pub lease: cptrl_store::LeaseTerms,
-    /// How often idle workers look for work no one woke them for.
-    pub poll: Duration,
-    /// Memory the loaded policies may take (least recently used evicted first).
-    pub registry_bytes: usize,
     /// How concurrent act requests for one policy are batched.
     pub batch: BatchConfig,
     /// `Host` names answered besides the bound address's own (see [`guard::Hosts`]).
@@ -104,6 +87,34 @@ pub struct AppState {
 }
 
 impl AppState {
+    pub fn new(library: Arc<Library>, queue: Arc<Queue>, cfg: ApiConfig) -> Self {
+        Self {
+            library,
+            queue,
+            token: cfg.token,
+            ready: AtomicBool::new(false),
+            next_seed: AtomicU64::new(cfg.seed),
+            metrics: Arc::default(),
+            batch: cfg.batch,
+            compute: compute::Compute::new(compute::Compute::default_threads()),
+            act_decodes: tokio::sync::Semaphore::new(CONCURRENT_ACT_DECODES),
+            summaries: evaluations::SummaryCache::default(),
+            shutdown: CancellationToken::new(),
+            allowed_hosts: cfg.allowed_hosts,
+            v2_stats: v2::Stats::default(),
+        }
+    }
+
+    /// `/readyz` answers 200 from now on: the start-up import is done.
+    pub fn set_ready(&self) {
+        self.ready.store(true, Ordering::SeqCst);
+    }
+
+    /// Cancelled when the service stops: event streams end and the server drains.
+    pub fn shutdown_token(&self) -> &CancellationToken {
+        &self.shutdown
+    }
+
     /// The batcher of a loaded policy's engine, kept by the model registry with the policy.
     fn batcher(&self, policy: &Arc<Policy>) -> Arc<Batcher> {
         self.library.batcher(policy, || {
@@ -113,147 +124,6 @@ impl AppState {
             })
         })
     }
-}
-
-/// The running service: state, job workers, and the start-up import.
-pub struct Service {
-    pub state: Arc<AppState>,
-    workers: Vec<tokio::task::JoinHandle<()>>,
-    startup: tokio::task::JoinHandle<()>,
-}
-
-#[derive(Debug, thiserror::Error)]
-pub enum ServiceError {
-    #[error(transparent)]
-    Store(#[from] cptrl_store::StoreError),
-    #[error(transparent)]
-    Jobs(#[from] crate::jobs::JobError),
-}
-
-impl Service {
-    /// Opens the database (applying migrations), starts the job workers (resuming orphaned
-    /// jobs), and in the background imports the shipped models and warms each up with one
-    /// inference — `/readyz` says when that is done.
-    pub async fn start(cfg: ServiceConfig) -> Result<Self, ServiceError> {
-        let store = Store::connect(&cfg.db).await?;
-        let library = Arc::new(Library::new(store, cfg.engine, cfg.registry_bytes));
-        let queue = Queue::new(
-            Arc::clone(&library),
-            QueueConfig {
-                workers: cfg.workers,
-                name: crate::jobs::process_name(),
-                lease: cfg.lease,
-                poll: cfg.poll,
-                work_dir: QueueConfig::work_dir_for(&cfg.db),
-                chunk_episodes: cfg.chunk_episodes,
-            },
-        );
-        let workers = queue.start().await?;
-        let state = Arc::new(AppState {
-            library,
-            queue,
-            token: cfg.token.clone(),
-            ready: AtomicBool::new(false),
-            next_seed: AtomicU64::new(cfg.seed),
-            metrics: Arc::default(),
-            batch: cfg.batch,
-            compute: compute::Compute::new(compute::Compute::default_threads()),
-            act_decodes: tokio::sync::Semaphore::new(CONCURRENT_ACT_DECODES),
-            summaries: evaluations::SummaryCache::default(),
-            shutdown: CancellationToken::new(),
-            allowed_hosts: cfg.allowed_hosts.clone(),
-            v2_stats: v2::Stats::default(),
-        });
-        // The one token: when a shutdown is asked for, the workers hear it at once.
-        let (queue, token) = (Arc::clone(&state.queue), state.shutdown.clone());
-        tokio::spawn(async move {
-            token.cancelled().await;
-            queue.stop();
-        });
-        let s = Arc::clone(&state);
-        let startup = tokio::spawn(async move {
-            match warm_up(&s, &cfg.models_dir).await {
-                Ok(()) => s.ready.store(true, Ordering::SeqCst),
-                Err(e) => tracing::error!(
-                    models = %cfg.models_dir.display(),
-                    error = %e,
-                    "start-up import failed"
-                ),
-            }
-        });
-        Ok(Self {
-            state,
-            workers,
-            startup,
-        })
-    }
-
-    /// Waits for the start-up import (tests use it to start from a known state).
-    pub async fn ready(&mut self) {
-        let _ = (&mut self.startup).await;
-    }
-
-    /// Stops the workers (running jobs checkpoint and go back to the queue) and closes the pool.
-    pub async fn shutdown(self) {
-        self.state.shutdown.cancel();
-        self.startup.abort();
-        self.state.queue.shutdown(self.workers).await;
-        self.state.library.store().close().await;
-    }
-}
-
-/// The evaluations every shipped model gets (`models/evaluations.json`), so a fresh service can
-/// compare them without anyone submitting a job.
-#[derive(serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-struct ShippedEvaluations {
-    evaluations: Vec<cptrl_learn::eval::EvalConfig>,
-}
-
-async fn warm_up(s: &AppState, models_dir: &std::path::Path) -> Result<(), ApiError> {
-    let rows = s.library.import_dir(models_dir).await?;
-    let manifest = models_dir.join("evaluations.json");
-    let shipped: Vec<cptrl_learn::eval::EvalConfig> = match std::fs::read(&manifest) {
-        Ok(bytes) => {
-            serde_json::from_slice::<ShippedEvaluations>(&bytes)
-                .map_err(|e| ApiError::invalid("evaluations.json", e.to_string()))?
-                .evaluations
-        }
-        Err(_) => vec![],
-    };
-    for row in &rows {
-        for cfg in &shipped {
-            // Idempotent per (model, settings): a restart queues nothing twice.
-            let settings =
-                serde_json::to_vec(cfg).map_err(|e| ApiError::Internal(e.to_string()))?;
-            let digest = sha2::Sha256::digest(&settings);
-            let key = format!(
-                "shipped:{}:{}",
-                row.id,
-                cptrl_policy::contract::hex(&digest[..8])
-            );
-            let spec = crate::jobs::JobSpec::Evaluate(crate::jobs::EvaluateSpec {
-                policy: row.id.clone(),
-                evaluation: cfg.clone(),
-            });
-            // Below what users submit: a user's first job does not wait for 40,000 episodes.
-            s.queue
-                .submit_at(spec, Some(&key), cptrl_store::Priority::Background)
-                .await?;
-        }
-    }
-    for row in rows {
-        let policy = s.library.get(&row.id).await?;
-        tokio::task::spawn_blocking(move || {
-            let obs =
-                vec![0.0f32; policy.file.frames * policy.file.height_px * policy.file.width_px];
-            policy.engine.run(&obs, 1).map(|_| ())
-        })
-        .await
-        .map_err(|e| ApiError::Internal(e.to_string()))?
-        .map_err(|e| ApiError::Internal(e.to_string()))?;
-    }
-    Ok(())
 }
 
 /// Proof that a request carries the service's bearer token (or that none is configured).
@@ -634,7 +504,7 @@ mod tests {
             .execute(&pool)
             .await
             .unwrap_err();
-        let job = crate::jobs::JobError::Store(cptrl_store::StoreError::Db(e));
+        let job = cptrl_jobs::JobError::Store(cptrl_store::StoreError::Db(e));
         assert!(!job.public_message().contains("nowhere"));
     }
 }

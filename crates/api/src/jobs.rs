@@ -15,7 +15,7 @@ use tokio_stream::{Stream, StreamExt};
 use super::extract::from_value;
 use super::policies::{Page, page_limit};
 use super::{ApiError, ApiJson, ApiPath as Path, ApiQuery as Query, AppState, Authorized};
-use crate::jobs::{JobEvent, JobSpec, ProgressDetail, event};
+use cptrl_jobs::{JobEvent, JobSpec, ProgressDetail, event};
 use cptrl_store::{JobRow, JobStatus};
 
 #[derive(Serialize)]

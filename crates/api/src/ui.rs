@@ -10,20 +10,20 @@ fn file(content_type: &'static str, body: &'static str) -> impl IntoResponse {
 pub async fn index() -> impl IntoResponse {
     file(
         "text/html; charset=utf-8",
-        include_str!("../../../../static/index.html"),
+        include_str!("../../../static/index.html"),
     )
 }
 
 pub async fn app_js() -> impl IntoResponse {
     file(
         "text/javascript; charset=utf-8",
-        include_str!("../../../../static/app.js"),
+        include_str!("../../../static/app.js"),
     )
 }
 
 pub async fn style_css() -> impl IntoResponse {
     file(
         "text/css; charset=utf-8",
-        include_str!("../../../../static/style.css"),
+        include_str!("../../../static/style.css"),
     )
 }
