@@ -10,11 +10,11 @@
 pub mod cli;
 pub mod service;
 
+pub use cptrl_api as api;
+pub use cptrl_jobs as jobs;
 pub use cptrl_learn::{eval, experiment, fsio, plot, train};
 pub use cptrl_policy as policy;
 pub use cptrl_risk as risk;
-pub use cptrl_api as api;
-pub use cptrl_jobs as jobs;
 pub use cptrl_serving as serving;
 pub use cptrl_sim as sim;
 pub use cptrl_store as store;

@@ -135,10 +135,9 @@ pub(super) fn serve(a: ServeArgs) -> Result<()> {
         let service = crate::service::Service::start(cfg)
             .await
             .with_context(|| format!("opening {db}"))?;
-        let server =
-            cptrl_api::Server::bind(a.addr, std::sync::Arc::clone(&service.state))
-                .await
-                .with_context(|| format!("binding {}", a.addr))?;
+        let server = cptrl_api::Server::bind(a.addr, std::sync::Arc::clone(&service.state))
+            .await
+            .with_context(|| format!("binding {}", a.addr))?;
         tracing::info!(
             "cptrl serving on http://{} (database {db}, models from {}, {workers} job workers)",
             server.local_addr,
@@ -176,14 +175,10 @@ pub(super) fn worker(a: QueueArgs) -> Result<()> {
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async move {
         let name = cfg.name.clone();
-        let (queue, handles) = cptrl_jobs::Queue::open(
-            &a.db,
-            a.engine,
-            (a.model_cache_mb as usize) << 20,
-            cfg,
-        )
-        .await
-        .with_context(|| format!("opening {}", a.db))?;
+        let (queue, handles) =
+            cptrl_jobs::Queue::open(&a.db, a.engine, (a.model_cache_mb as usize) << 20, cfg)
+                .await
+                .with_context(|| format!("opening {}", a.db))?;
         tracing::info!(
             "cptrl worker {name}: {workers} job workers on database {}",
             a.db

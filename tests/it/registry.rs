@@ -4,8 +4,8 @@
 use std::sync::Arc;
 
 use cptrl::jobs::Library;
-use cptrl::serving::batch::Batcher;
 use cptrl::policy::build::HeadStyle;
+use cptrl::serving::batch::Batcher;
 use cptrl::store::Store;
 
 use crate::fixtures::{Naming, tiny_model};

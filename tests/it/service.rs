@@ -8,8 +8,8 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use cptrl::api::Server;
-use cptrl::service::{Service, ServiceConfig};
 use cptrl::policy::build::HeadStyle;
+use cptrl::service::{Service, ServiceConfig};
 
 use crate::fixtures::{Naming, tiny_model};
 

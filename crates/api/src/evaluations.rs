@@ -244,7 +244,6 @@ fn parse_bins(q: &HistogramQuery) -> Result<Bins, ApiError> {
     }
 }
 
-
 #[derive(Serialize)]
 pub struct HistogramView {
     metric: Metric,

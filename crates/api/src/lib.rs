@@ -12,6 +12,7 @@ mod jobs;
 mod metrics;
 mod observations;
 mod policies;
+pub mod trace;
 mod ui;
 mod v2;
 
@@ -34,9 +35,9 @@ pub use extract::{ApiJson, ApiPath, ApiQuery};
 pub use observations::MAX_BATCH;
 
 use cptrl_jobs::{Library, Queue};
-use cptrl_serving::batch::{BatchConfig, Batcher};
 use cptrl_policy::Policy;
 use cptrl_risk::report::{RiskReport, RiskRequest, report};
+use cptrl_serving::batch::{BatchConfig, Batcher};
 
 /// Largest body of a policy upload.
 pub const MAX_BODY_BYTES: usize = 64 << 20;
@@ -369,7 +370,8 @@ pub fn router(state: Arc<AppState>) -> Router {
 }
 
 /// The layers every route gets: problem+json for unknown routes and methods, the default body
-/// limit, and a panic turned into a 500 problem (the last line of defence).
+/// limit, a panic turned into a 500 problem (the last line of defence), a span per request, and
+/// the request's id (outermost, so even a panic's answer carries it).
 fn defended(routes: Router) -> Router {
     routes
         .fallback(|| async { ApiError::NotFound("no such route".into()) })
@@ -378,6 +380,8 @@ fn defended(routes: Router) -> Router {
         .layer(tower_http::catch_panic::CatchPanicLayer::custom(
             panic_response,
         ))
+        .layer(trace::layer())
+        .layer(axum::middleware::from_fn(trace::request_id))
 }
 
 /// A bound server: its address, and a future that serves until `shutdown` resolves.
@@ -469,11 +473,43 @@ mod tests {
             r.headers()[header::CONTENT_TYPE],
             "application/problem+json"
         );
+        assert!(!r.headers()[trace::REQUEST_ID].is_empty());
         let r = app
             .oneshot(Request::get("/nowhere").body(Body::empty()).unwrap())
             .await
             .unwrap();
         assert_eq!(r.status(), StatusCode::NOT_FOUND);
+    }
+
+    /// Every answer carries the request's id: the caller's when it sent a usable one, else a
+    /// fresh one per request.
+    #[tokio::test]
+    async fn every_answer_carries_the_request_id() {
+        let app = defended(Router::new().route("/ok", get(|| async { "ok" })));
+        let send = |path: &str, id: Option<&str>| {
+            let mut r = Request::get(path);
+            if let Some(id) = id {
+                r = r.header("x-request-id", id);
+            }
+            let app = app.clone();
+            let r = r.body(Body::empty()).unwrap();
+            async move {
+                let res = app.oneshot(r).await.unwrap();
+                res.headers()[trace::REQUEST_ID]
+                    .to_str()
+                    .unwrap()
+                    .to_owned()
+            }
+        };
+        assert_eq!(send("/ok", Some("client-7")).await, "client-7");
+        assert_eq!(send("/nowhere", Some("client-8")).await, "client-8");
+        let (a, b) = (send("/ok", None).await, send("/nowhere", None).await);
+        assert!(!a.is_empty() && !b.is_empty() && a != b, "{a} {b}");
+        let long = "x".repeat(200);
+        for unusable in [long.as_str(), "two words"] {
+            let got = send("/ok", Some(unusable)).await;
+            assert!(got != unusable && !got.is_empty(), "{got}");
+        }
     }
 
     /// Constraint violations are 409 in our words: the driver's text (table and column names)

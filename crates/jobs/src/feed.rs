@@ -6,9 +6,7 @@ use std::sync::atomic::Ordering;
 
 use cptrl_store::{ChangeKind, JobRow, JobStatus};
 
-use super::{
-    FEED_BACKSTOP, FEED_BATCH, FEED_KEEP, FEED_POLL, Queue, SENT_REMEMBERED, event,
-};
+use super::{FEED_BACKSTOP, FEED_BATCH, FEED_KEEP, FEED_POLL, Queue, SENT_REMEMBERED, event};
 
 impl Queue {
     /// Tells subscribers of a job's new state, once: the same state again (heard from the

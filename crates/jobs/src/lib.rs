@@ -35,9 +35,7 @@ pub use spec::{EvaluateSpec, JobSpec, ReproduceSpec, Stage2Spec, SweepSpec, Trai
 use cptrl_learn::eval::EvalConfig;
 use cptrl_sim::ScenarioConfig;
 use cptrl_sim::walls::ObstacleSpec;
-use cptrl_store::{
-    JobRow, JobStatus, LeaseTerms, NewJob, Priority, WorkerId,
-};
+use cptrl_store::{JobRow, JobStatus, LeaseTerms, NewJob, Priority, WorkerId};
 
 use worker::Control;
 

@@ -7,6 +7,7 @@ use std::time::Duration;
 
 use cptrl_store::{JobRow, JobStatus, Lease, LeaseTerms, StoreError, WorkerId};
 use tokio_util::sync::CancellationToken;
+use tracing::Instrument;
 
 use super::{JobError, Queue, UNREACHABLE_BACKOFF, run};
 
@@ -83,7 +84,22 @@ impl Queue {
         }
     }
 
+    /// Runs one attempt of `job` inside its span (job id, kind, lease owner, attempt), which the
+    /// blocking thread, the lease ticker and every log line of the attempt carry.
     async fn execute(self: &Arc<Self>, job: JobRow, lease: Lease) {
+        let span = tracing::info_span!(
+            "job",
+            id = job.id,
+            kind = %job.kind,
+            owner = %lease.owner,
+            attempt = job.attempts
+        );
+        self.attempt(job, lease, span.clone())
+            .instrument(span)
+            .await
+    }
+
+    async fn attempt(self: &Arc<Self>, job: JobRow, lease: Lease, span: tracing::Span) {
         let control = Arc::new(Control::default());
         if job.cancel_requested || self.stopping.load(Ordering::SeqCst) {
             control.stop.store(true, Ordering::SeqCst);
@@ -94,15 +110,15 @@ impl Queue {
         self.emit(&job);
         let started = std::time::Instant::now();
         let done = CancellationToken::new();
-        let ticker =
-            tokio::spawn(Arc::clone(self).hold(lease.clone(), Arc::clone(&control), done.clone()));
+        let hold = Arc::clone(self).hold(lease.clone(), Arc::clone(&control), done.clone());
+        let ticker = tokio::spawn(hold.instrument(span.clone()));
         let ctx = run::Ctx::new(
             Arc::clone(self),
             job.clone(),
             lease.clone(),
             Arc::clone(&control),
         );
-        let outcome = tokio::task::spawn_blocking(move || run::execute(ctx))
+        let outcome = tokio::task::spawn_blocking(move || span.in_scope(|| run::execute(ctx)))
             .await
             .unwrap_or_else(|e| Err(JobError::from_join(job.id, e)));
         done.cancel();
@@ -203,9 +219,12 @@ impl Queue {
             .insert(id.clone(), (claim.job_id, Arc::clone(&control)));
         let queue = Arc::clone(self);
         let (job_id, first) = (claim.job_id, claim.lease.first_idx);
-        let ran = tokio::task::spawn_blocking(move || run::help(&queue, &claim, control))
-            .await
-            .unwrap_or_else(|e| Err(JobError::from_join(job_id, e)));
+        let span = tracing::info_span!("chunk", job = job_id, owner = %id, first);
+        let ran = tokio::task::spawn_blocking(move || {
+            span.in_scope(|| run::help(&queue, &claim, control))
+        })
+        .await
+        .unwrap_or_else(|e| Err(JobError::from_join(job_id, e)));
         self.running.lock().remove(id);
         match ran {
             Ok(n) => tracing::debug!(job = job_id, first, episodes = n, "helped with a chunk"),

@@ -113,4 +113,3 @@ pub struct ConvShape {
     pub kernel: [usize; 2],
     pub stride: [usize; 2],
 }
-

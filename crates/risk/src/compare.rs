@@ -159,7 +159,10 @@ mod tests {
         let (same, stats) = compare(&[item(&a), item(&b)], 5).unwrap();
         assert!(same);
         assert_eq!(stats[0].reward_histogram.edges, linspace(0.0, 1.225, 5));
-        assert_eq!(stats[0].reward_histogram.edges, stats[1].reward_histogram.edges);
+        assert_eq!(
+            stats[0].reward_histogram.edges,
+            stats[1].reward_histogram.edges
+        );
         assert_eq!(stats[1].velocity_histogram.edges, linspace(0.5, 1.0, 5));
         let counts = |h: &Histogram| h.counts.iter().sum::<u64>() + h.below + h.above;
         assert_eq!(counts(&stats[0].reward_histogram), 40);

@@ -6,8 +6,8 @@ use std::collections::HashMap;
 
 use tract_onnx::pb;
 
-use cptrl_kernels::{Conv, ConvShape, Packed};
 use crate::contract::{INPUT, OUT_FEATURES, OUT_LOGITS, OUT_VALUE, initializer_values};
+use cptrl_kernels::{Conv, ConvShape, Packed};
 
 /// Why a graph is not one the direct engine runs (tract runs it instead).
 #[derive(Debug, thiserror::Error)]
