@@ -26,6 +26,69 @@ fn json(body: &str) -> serde_json::Value {
     serde_json::from_str(body).unwrap()
 }
 
+/// An act answer says where its time went (`Server-Timing`: decoding, waiting for its batch, the
+/// engine call — disjoint parts of the request, so they add up to less than the client waited)
+/// and carries the request id the client sent, or one made for it.
+#[test]
+fn act_answers_carry_their_request_id_and_server_timing() {
+    let app = App::start(&scratch("api-timing"));
+    let addr = app.addr;
+    let id = json(&http(addr, "GET", "/v1/policies", None).2)["items"][0]["id"]
+        .as_str()
+        .unwrap()
+        .to_owned();
+    let obs = vec![0.5f32; 4 * 32 * 32];
+    let b64 = base64::engine::general_purpose::STANDARD.encode(
+        obs.iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect::<Vec<u8>>(),
+    );
+    let body = serde_json::json!({ "observations": { "encoding": "f32_base64", "shape": [4, 32, 32], "data": b64 } })
+        .to_string();
+    let act = format!("/v1/policies/{id}/act");
+    let sent = std::time::Instant::now();
+    let r = request(
+        addr,
+        "POST",
+        &act,
+        &[
+            ("Content-Type", "application/json"),
+            ("X-Request-Id", "it-42"),
+        ],
+        body.as_bytes(),
+    );
+    let waited_ms = sent.elapsed().as_secs_f64() * 1e3;
+    assert_eq!(r.status, 200, "{}", r.text());
+    assert_eq!(r.header("x-request-id"), Some("it-42"));
+    let timing = r.header("server-timing").expect("a Server-Timing header");
+    let parts: Vec<(&str, f64)> = timing
+        .split(", ")
+        .map(|p| {
+            let (name, dur) = p.split_once(";dur=").unwrap_or_else(|| panic!("{timing}"));
+            (name, dur.parse().unwrap_or_else(|_| panic!("{timing}")))
+        })
+        .collect();
+    let names: Vec<&str> = parts.iter().map(|p| p.0).collect();
+    assert_eq!(names, ["decode", "queue", "engine"], "{timing}");
+    assert!(parts.iter().all(|p| p.1 >= 0.0), "{timing}");
+    assert!(parts[2].1 > 0.0, "the engine ran: {timing}");
+    let total: f64 = parts.iter().map(|p| p.1).sum();
+    assert!(
+        total <= waited_ms,
+        "{timing} in a request of {waited_ms} ms"
+    );
+
+    let other = request(
+        addr,
+        "POST",
+        &act,
+        &[("Content-Type", "application/json")],
+        body.as_bytes(),
+    );
+    let made = other.header("x-request-id").unwrap_or_default();
+    assert!(!made.is_empty() && made != "it-42", "{made}");
+}
+
 #[test]
 fn policies_are_listed_and_act_answers_in_every_encoding() {
     let app = App::start(&scratch("api-act"));

@@ -15,6 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use super::extract::{body_rejection, require_content_type};
 use super::observations::{checked_limit, read_act};
+use super::trace::ServerTiming;
 use super::{ApiError, ApiJson, ApiPath as Path, ApiQuery as Query, AppState, Authorized};
 use cptrl_policy::head::{select, softmax};
 use cptrl_policy::{ActionMode, Policy};
@@ -308,7 +309,7 @@ pub struct ActResponse {
 }
 
 /// Runs `n` observations through `policy` and picks actions; `to_world` maps an observation-frame
-/// velocity to the answer's frame.
+/// velocity to the answer's frame. The timing holds the wait for the batch and the engine call.
 async fn decide(
     s: &AppState,
     policy: Arc<Policy>,
@@ -317,13 +318,17 @@ async fn decide(
     mode: ActionMode,
     seed: Option<u64>,
     to_world: impl Fn(Vec2) -> Vec2,
-) -> Result<ActResponse, ApiError> {
+) -> Result<(ServerTiming, ActResponse), ApiError> {
     let seed = seed.unwrap_or_else(|| s.next_seed.fetch_add(1, Ordering::Relaxed));
-    let out = s
+    let served = s
         .batcher(&policy)
         .run(obs, n)
         .await
         .map_err(|e| ApiError::Internal(e.to_string()))?;
+    let timing = ServerTiming::default()
+        .with("queue", served.queue)
+        .with("engine", served.engine);
+    let out = served.outputs;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let f = policy.file.features;
     let actions = (0..n)
@@ -346,12 +351,13 @@ async fn decide(
             }
         })
         .collect();
-    Ok(ActResponse {
+    let response = ActResponse {
         policy: policy.file.sha256.clone(),
         mode,
         seed,
         actions,
-    })
+    };
+    Ok((timing, response))
 }
 
 /// `POST /v1/policies/{id}/act`: the body is decoded as it arrives, against the model's
@@ -361,7 +367,7 @@ pub async fn act(
     Path(id): Path<String>,
     headers: HeaderMap,
     body: Body,
-) -> Result<Json<ActResponse>, ApiError> {
+) -> Result<(ServerTiming, Json<ActResponse>), ApiError> {
     require_content_type(&headers, &["application/json"])?;
     let id = s.library.resolve(&id).await?;
     let policy = s.library.get(&id).await?;
@@ -373,10 +379,16 @@ pub async fn act(
         .acquire()
         .await
         .map_err(|_| ApiError::Unavailable)?;
+    let started = std::time::Instant::now();
     let req = read_act(body, limit, chw).await?;
     drop(permit);
-    Ok(Json(
-        decide(&s, policy, req.obs, req.n, req.mode, req.seed, |v| v).await?,
+    let decode = started.elapsed();
+    let (timing, response) = decide(&s, policy, req.obs, req.n, req.mode, req.seed, |v| v).await?;
+    Ok((
+        ServerTiming::default()
+            .with("decode", decode)
+            .extend(timing),
+        Json(response),
     ))
 }
 
@@ -440,7 +452,7 @@ pub async fn act_scene(
     State(s): State<Arc<AppState>>,
     Path(id): Path<String>,
     ApiJson(req): ApiJson<ActSceneRequest>,
-) -> Result<Json<ActResponse>, ApiError> {
+) -> Result<(ServerTiming, Json<ActResponse>), ApiError> {
     let id = s.library.resolve(&id).await?;
     let policy = s.library.get(&id).await?;
     let scenario = &policy.file.scenario;
@@ -522,6 +534,7 @@ pub async fn act_scene(
     if let Some(spec) = req.obstacles {
         scenario.obstacles = checked_obstacles(spec)?;
     }
+    let started = std::time::Instant::now();
     let (obs, frame) = s
         .compute
         .run(move || {
@@ -530,10 +543,15 @@ pub async fn act_scene(
         })
         .await?
         .map_err(|e| ApiError::invalid("start", e.to_string()))?;
-    Ok(Json(
-        decide(&s, policy, obs, 1, req.mode, req.seed, move |v| {
-            frame.dir_to_world(v)
-        })
-        .await?,
+    let render = started.elapsed();
+    let (timing, response) = decide(&s, policy, obs, 1, req.mode, req.seed, move |v| {
+        frame.dir_to_world(v)
+    })
+    .await?;
+    Ok((
+        ServerTiming::default()
+            .with("render", render)
+            .extend(timing),
+        Json(response),
     ))
 }

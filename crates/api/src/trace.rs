@@ -74,3 +74,46 @@ impl<B> MakeSpan<B> for RequestSpan {
 pub fn layer() -> TraceLayer<SharedClassifier<ServerErrorsAsFailures>, RequestSpan> {
     TraceLayer::new_for_http().make_span_with(RequestSpan)
 }
+
+/// `Server-Timing` (W3C): where a request's time went in the server, each part in milliseconds
+/// — for act and infer, decoding the body, waiting for its batch, and the engine call.
+#[derive(Clone, Debug, Default)]
+pub struct ServerTiming(Vec<(&'static str, std::time::Duration)>);
+
+impl ServerTiming {
+    pub fn with(mut self, name: &'static str, took: std::time::Duration) -> Self {
+        self.0.push((name, took));
+        self
+    }
+
+    /// These parts, then `other`'s.
+    pub fn extend(mut self, other: ServerTiming) -> Self {
+        self.0.extend(other.0);
+        self
+    }
+
+    pub fn value(&self) -> HeaderValue {
+        let parts: Vec<String> = self
+            .0
+            .iter()
+            .map(|(name, took)| format!("{name};dur={:.3}", took.as_secs_f64() * 1e3))
+            .collect();
+        // Names are static tokens and durations digits: always a valid header value.
+        HeaderValue::try_from(parts.join(", ")).unwrap_or(HeaderValue::from_static(""))
+    }
+}
+
+impl axum::response::IntoResponseParts for ServerTiming {
+    type Error = std::convert::Infallible;
+
+    fn into_response_parts(
+        self,
+        mut res: axum::response::ResponseParts,
+    ) -> Result<axum::response::ResponseParts, Self::Error> {
+        res.headers_mut().insert(
+            axum::http::header::HeaderName::from_static("server-timing"),
+            self.value(),
+        );
+        Ok(res)
+    }
+}

@@ -6,7 +6,7 @@
 //! batch (tested in `tests/it/policy.rs`).
 
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use tokio::sync::{mpsc, oneshot};
 
@@ -35,7 +35,17 @@ impl Default for BatchConfig {
 struct Request {
     obs: Vec<f32>,
     n: usize,
-    reply: oneshot::Sender<Result<Outputs, PolicyError>>,
+    arrived: Instant,
+    reply: oneshot::Sender<Result<Served, PolicyError>>,
+}
+
+/// A request's outputs and where its time went: waiting for its batch's engine call, and the
+/// call itself (shared by every request of the batch).
+#[derive(Clone, Debug)]
+pub struct Served {
+    pub outputs: Outputs,
+    pub queue: Duration,
+    pub engine: Duration,
 }
 
 /// The gatherer of one engine; cheap to share. Dropping every handle stops its task.
@@ -57,10 +67,16 @@ impl Batcher {
     }
 
     /// Runs `n` observations, batched with whatever else is waiting.
-    pub async fn run(&self, obs: Vec<f32>, n: usize) -> Result<Outputs, PolicyError> {
+    pub async fn run(&self, obs: Vec<f32>, n: usize) -> Result<Served, PolicyError> {
         let (reply, answer) = oneshot::channel();
+        let arrived = Instant::now();
         self.tx
-            .send(Request { obs, n, reply })
+            .send(Request {
+                obs,
+                n,
+                arrived,
+                reply,
+            })
             .await
             .map_err(|_| PolicyError::Engine("the batcher stopped".into()))?;
         answer
@@ -127,24 +143,32 @@ async fn gather(
                 (all, true)
             }
         };
+        let called = Instant::now();
         let ran = tokio::task::spawn_blocking(move || {
+            let t = Instant::now();
             let result = engine.run(&obs, total);
-            (obs, result)
+            (obs, result, t.elapsed())
         })
         .await;
-        let result = match ran {
-            Ok((obs, result)) => {
+        let (result, engine_time) = match ran {
+            Ok((obs, result, took)) => {
                 if kept {
                     joined = obs;
                 }
-                result
+                (result, took)
             }
-            Err(e) => Err(PolicyError::Engine(e.to_string())),
+            Err(e) => (Err(PolicyError::Engine(e.to_string())), Duration::ZERO),
+        };
+        let served = |r: &Request, outputs| Served {
+            outputs,
+            queue: called.saturating_duration_since(r.arrived),
+            engine: engine_time,
         };
         match result {
             Ok(out) if batch.len() == 1 => {
                 if let Some(one) = batch.pop() {
-                    let _ = one.reply.send(Ok(out));
+                    let answer = served(&one, out);
+                    let _ = one.reply.send(Ok(answer));
                 }
             }
             Ok(out) => {
@@ -158,7 +182,8 @@ async fn gather(
                         features: out.features[at * f..(at + r.n) * f].to_vec(),
                     };
                     at += r.n;
-                    let _ = r.reply.send(Ok(part));
+                    let answer = served(&r, part);
+                    let _ = r.reply.send(Ok(answer));
                 }
             }
             Err(e) => {
@@ -239,7 +264,12 @@ mod tests {
             for p in pending {
                 answers.push(p.await.unwrap().unwrap());
             }
+            // The first waited out the 200 ms window; one engine call served them all.
+            let longest = answers.iter().map(|a| a.queue).max().unwrap();
+            assert!(longest >= cfg.max_delay, "{longest:?}");
+            assert!(answers.iter().all(|a| a.engine == answers[0].engine));
             for (rows, got) in requests.iter().zip(&answers) {
+                let got = &got.outputs;
                 let want = engine.run(rows, rows.len() / 3).unwrap();
                 assert_eq!(
                     (got.n, &got.logits, &got.value),

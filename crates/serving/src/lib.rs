@@ -6,5 +6,5 @@
 pub mod batch;
 pub mod library;
 
-pub use batch::{BatchConfig, Batcher};
+pub use batch::{BatchConfig, Batcher, Served};
 pub use library::{DEFAULT_REGISTRY_BYTES, Library, LibraryError};

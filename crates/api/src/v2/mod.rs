@@ -20,6 +20,8 @@ mod tests;
 use std::sync::Arc;
 use std::time::Instant;
 
+use super::trace::ServerTiming;
+
 use axum::Json;
 use axum::body::Body;
 use axum::extract::State;
@@ -338,6 +340,7 @@ async fn infer_on(
         .acquire()
         .await
         .map_err(|_| ApiError::Unavailable)?;
+    let decoding = Instant::now();
     let mut req = decode_body(
         body,
         limit,
@@ -349,15 +352,21 @@ async fn infer_on(
     )
     .await?;
     drop(permit);
+    let decode = decoding.elapsed();
     check_named(&req, name, version)?;
     let n = req.n;
     let engine_start = Instant::now();
-    let out = s
+    let served = s
         .batcher(&m.policy)
         .run(std::mem::take(&mut req.obs), n)
         .await
         .map_err(|e| ApiError::Internal(e.to_string()))?;
     let compute = engine_start.elapsed();
+    let timing = ServerTiming::default()
+        .with("decode", decode)
+        .with("queue", served.queue)
+        .with("engine", served.engine);
+    let out = served.outputs;
     let policy = Arc::clone(&m.policy);
     let (model_name, version) = (name.to_owned(), m.id.clone());
     // The head and the encoding are CPU work proportional to the batch: off the runtime.
@@ -373,7 +382,11 @@ async fn infer_on(
     })
     .await
     .map_err(|e| ApiError::Internal(format!("response encoder: {e}")))?;
-    Ok((binary_response(encoded), n, compute))
+    Ok((
+        (timing, binary_response(encoded)).into_response(),
+        n,
+        compute,
+    ))
 }
 
 /// The requested outputs of `out`, encoded as asked (JSON or binary).
