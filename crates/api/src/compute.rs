@@ -49,7 +49,7 @@ impl Compute {
             work()
         })
         .await
-        .map_err(|e| ApiError::Internal(format!("compute task: {e}")))
+        .map_err(|e| ApiError::internal("a compute task", e))
     }
 }
 

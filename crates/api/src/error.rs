@@ -38,12 +38,52 @@ pub enum ApiError {
     MethodNotAllowed,
     #[error("the request body is not valid JSON for this endpoint: {0}")]
     Body(String),
-    /// A failure on our side: logged, never sent in detail.
+    /// A failure on our side: logged with its whole chain of causes, never sent in detail.
     #[error("internal error")]
-    Internal(String),
+    Internal(#[source] Internal),
+}
+
+/// What failed on our side, and why.
+#[derive(Debug, thiserror::Error)]
+#[error("{what}")]
+pub struct Internal {
+    what: String,
+    #[source]
+    source: Option<Box<dyn std::error::Error + Send + Sync>>,
+}
+
+/// `e` and its causes, `": "`-separated, for the log.
+fn chain(e: &(dyn std::error::Error + 'static)) -> String {
+    let mut out = e.to_string();
+    let mut next = e.source();
+    while let Some(s) = next {
+        out.push_str(": ");
+        out.push_str(&s.to_string());
+        next = s.source();
+    }
+    out
 }
 
 impl ApiError {
+    /// A failure on our side while doing `what`, caused by `source`.
+    pub fn internal(
+        what: impl Into<String>,
+        source: impl Into<Box<dyn std::error::Error + Send + Sync>>,
+    ) -> Self {
+        ApiError::Internal(Internal {
+            what: what.into(),
+            source: Some(source.into()),
+        })
+    }
+
+    /// A failure on our side with no error value behind it (a panic's message).
+    pub fn internal_message(what: impl Into<String>) -> Self {
+        ApiError::Internal(Internal {
+            what: what.into(),
+            source: None,
+        })
+    }
+
     pub fn invalid(field: impl Into<String>, detail: impl Into<String>) -> Self {
         ApiError::Invalid {
             field: field.into(),
@@ -83,7 +123,7 @@ impl ApiError {
     /// Logs a failure on our side (whose cause is never sent).
     pub fn log_internal(&self) {
         if let ApiError::Internal(cause) = self {
-            tracing::error!(%cause, "internal error");
+            tracing::error!(cause = %chain(cause), "internal error");
         }
     }
 }
@@ -152,7 +192,7 @@ impl From<cptrl_store::StoreError> for ApiError {
                     "the key {key:?} was used for a different request: send a new key for new work"
                 ),
             ),
-            other => ApiError::Internal(other.to_string()),
+            other => ApiError::internal("the store", other),
         }
     }
 }
@@ -164,7 +204,7 @@ impl From<cptrl_jobs::LibraryError> for ApiError {
             LibraryError::Store(s) => s.into(),
             LibraryError::NotFound(m) => ApiError::NotFound(m),
             LibraryError::Policy(p) => ApiError::invalid("onnx", p.to_string()),
-            other => ApiError::Internal(other.to_string()),
+            other => ApiError::internal("the policy library", other),
         }
     }
 }
@@ -176,7 +216,7 @@ impl From<cptrl_jobs::JobError> for ApiError {
             JobError::Invalid { field, detail } => ApiError::Invalid { field, detail },
             JobError::Library(l) => l.into(),
             JobError::Store(s) => s.into(),
-            other => ApiError::Internal(other.to_string()),
+            other => ApiError::internal("the job queue", other),
         }
     }
 }

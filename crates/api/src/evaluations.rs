@@ -101,8 +101,8 @@ async fn full_progress_m(s: &AppState, row: &EvaluationRow) -> Result<f64, ApiEr
         .policy(&row.policy_id)
         .await?
         .ok_or_else(|| ApiError::NotFound(format!("policy {} is gone", row.policy_id)))?;
-    let d: Description =
-        serde_json::from_str(&p.info).map_err(|e| ApiError::Internal(e.to_string()))?;
+    let d: Description = serde_json::from_str(&p.info)
+        .map_err(|e| ApiError::internal("a stored policy's description", e))?;
     Ok(d.scenario.full_progress_m())
 }
 
@@ -372,8 +372,8 @@ pub async fn trajectory(
             format!("episode {idx} is not stored ({} are)", episodes.len()),
         )
     })?;
-    let cfg: EvalConfig =
-        serde_json::from_str(&r.config).map_err(|e| ApiError::Internal(e.to_string()))?;
+    let cfg: EvalConfig = serde_json::from_str(&r.config)
+        .map_err(|e| ApiError::internal("a stored evaluation's settings", e))?;
     let policy = s.library.get(&r.policy_id).await?;
     let shape = [policy.file.height_px, policy.file.width_px];
     let arena = policy.file.scenario.arena;
@@ -381,7 +381,7 @@ pub async fn trajectory(
         .compute
         .run(move || replay(&policy, &cfg, stored.seed, q.frames))
         .await?
-        .map_err(|e| ApiError::Internal(e.to_string()))?;
+        .map_err(|e| ApiError::internal("replaying an episode", e))?;
     let b64 = base64::engine::general_purpose::STANDARD;
     Ok(Json(ReplayView {
         matches_stored: replayed.outcome == stored,

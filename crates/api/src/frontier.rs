@@ -211,7 +211,7 @@ pub async fn of_sweep(
         return Ok(Json(frontier_of(&s, vec![], pending).await?));
     };
     let result: SweepResult = serde_json::from_str(result)
-        .map_err(|e| ApiError::Internal(format!("job {id}'s result: {e}")))?;
+        .map_err(|e| ApiError::internal(format!("job {id}'s result"), e))?;
     let children = std::iter::once(Child {
         job: result.stage1_job,
         label: "Stage 1".into(),

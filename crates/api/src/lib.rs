@@ -354,7 +354,7 @@ fn panic_response(cause: Box<dyn std::any::Any + Send + 'static>) -> axum::respo
         .map(|s| s.to_string())
         .or_else(|| cause.downcast_ref::<String>().cloned())
         .unwrap_or_default();
-    ApiError::Internal(format!("a request handler panicked: {msg}")).into_response()
+    ApiError::internal_message(format!("a request handler panicked: {msg}")).into_response()
 }
 
 /// The API's routes and the UI.

@@ -54,8 +54,8 @@ fn view_with(row: PolicyRow, all_aliases: &[AliasRow]) -> Result<PolicyView, Api
         .filter(|a| a.policy_id == row.id)
         .map(|a| a.name.clone())
         .collect();
-    let description =
-        serde_json::from_str(&row.info).map_err(|e| ApiError::Internal(e.to_string()))?;
+    let description = serde_json::from_str(&row.info)
+        .map_err(|e| ApiError::internal("a stored policy's description", e))?;
     Ok(PolicyView {
         seq: row.seq,
         id: row.id,
@@ -324,7 +324,7 @@ async fn decide(
         .batcher(&policy)
         .run(obs, n)
         .await
-        .map_err(|e| ApiError::Internal(e.to_string()))?;
+        .map_err(|e| ApiError::internal("the engine", e))?;
     let timing = ServerTiming::default()
         .with("queue", served.queue)
         .with("engine", served.engine);

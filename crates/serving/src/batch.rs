@@ -36,7 +36,19 @@ struct Request {
     obs: Vec<f32>,
     n: usize,
     arrived: Instant,
-    reply: oneshot::Sender<Result<Served, PolicyError>>,
+    reply: oneshot::Sender<Result<Served, ServeError>>,
+}
+
+/// Why a batched request got no outputs. One engine failure answers every request of its
+/// batch, so the cause is shared, not copied into each.
+#[derive(Clone, Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("the batcher stopped")]
+    Stopped,
+    #[error(transparent)]
+    Engine(Arc<PolicyError>),
+    #[error("the engine's thread: {0}")]
+    Thread(Arc<tokio::task::JoinError>),
 }
 
 /// A request's outputs and where its time went: waiting for its batch's engine call, and the
@@ -67,7 +79,7 @@ impl Batcher {
     }
 
     /// Runs `n` observations, batched with whatever else is waiting.
-    pub async fn run(&self, obs: Vec<f32>, n: usize) -> Result<Served, PolicyError> {
+    pub async fn run(&self, obs: Vec<f32>, n: usize) -> Result<Served, ServeError> {
         let (reply, answer) = oneshot::channel();
         let arrived = Instant::now();
         self.tx
@@ -78,10 +90,8 @@ impl Batcher {
                 reply,
             })
             .await
-            .map_err(|_| PolicyError::Engine("the batcher stopped".into()))?;
-        answer
-            .await
-            .map_err(|_| PolicyError::Engine("the batcher dropped the request".into()))?
+            .map_err(|_| ServeError::Stopped)?;
+        answer.await.map_err(|_| ServeError::Stopped)?
     }
 }
 
@@ -155,9 +165,9 @@ async fn gather(
                 if kept {
                     joined = obs;
                 }
-                (result, took)
+                (result.map_err(|e| ServeError::Engine(Arc::new(e))), took)
             }
-            Err(e) => (Err(PolicyError::Engine(e.to_string())), Duration::ZERO),
+            Err(e) => (Err(ServeError::Thread(Arc::new(e))), Duration::ZERO),
         };
         let served = |r: &Request, outputs| Served {
             outputs,
@@ -187,9 +197,8 @@ async fn gather(
                 }
             }
             Err(e) => {
-                let msg = e.to_string();
                 for r in batch {
-                    let _ = r.reply.send(Err(PolicyError::Engine(msg.clone())));
+                    let _ = r.reply.send(Err(e.clone()));
                 }
             }
         }

@@ -6,5 +6,5 @@
 pub mod batch;
 pub mod library;
 
-pub use batch::{BatchConfig, Batcher, Served};
+pub use batch::{BatchConfig, Batcher, ServeError, Served};
 pub use library::{DEFAULT_REGISTRY_BYTES, Library, LibraryError};

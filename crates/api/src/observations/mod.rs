@@ -228,7 +228,7 @@ pub async fn decode_body<T: Send + 'static>(
         )))
     })
     .await
-    .map_err(|e| ApiError::Internal(format!("body decoder: {e}")))?;
+    .map_err(|e| ApiError::internal("the body decoder", e))?;
     match decoded {
         Err(_) if over.load(Ordering::SeqCst) => Err(ApiError::TooLarge),
         other => other,

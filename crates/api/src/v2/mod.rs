@@ -360,7 +360,7 @@ async fn infer_on(
         .batcher(&m.policy)
         .run(std::mem::take(&mut req.obs), n)
         .await
-        .map_err(|e| ApiError::Internal(e.to_string()))?;
+        .map_err(|e| ApiError::internal("the engine", e))?;
     let compute = engine_start.elapsed();
     let timing = ServerTiming::default()
         .with("decode", decode)
@@ -381,7 +381,7 @@ async fn infer_on(
         )
     })
     .await
-    .map_err(|e| ApiError::Internal(format!("response encoder: {e}")))?;
+    .map_err(|e| ApiError::internal("the response encoder", e))?;
     Ok((
         (timing, binary_response(encoded)).into_response(),
         n,

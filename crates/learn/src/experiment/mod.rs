@@ -146,7 +146,7 @@ impl ReproduceConfig {
         }
         self.test(self.conditions[0])
             .validate()
-            .map_err(|e| TrainError::Config(e.to_string()))
+            .map_err(TrainError::Eval)
     }
 }
 

@@ -18,6 +18,11 @@ pub enum TrainError {
     Config(String),
     #[error("the objective could not be evaluated: {0}")]
     Objective(String),
+    #[error("the objective could not be evaluated: {0}")]
+    Risk(#[from] cptrl_risk::RiskError),
+    /// The run's scenario does not validate.
+    #[error("invalid training settings: {0}")]
+    Scenario(#[from] cptrl_sim::SimError),
     /// The checkpoint's place (a file, a database row) could not be read or written.
     #[error("checkpoint {at}: {source}")]
     CheckpointIo {

@@ -127,7 +127,7 @@ pub fn gradient(
     baseline: Baseline,
     head: &Head,
 ) -> Result<(Vec<f64>, f64), TrainError> {
-    let objective_error = |e: cptrl_risk::RiskError| TrainError::Objective(e.to_string());
+    let objective_error = TrainError::Risk;
     let samples = batch.samples();
     let psi = objective.sensitivities(&samples).map_err(objective_error)?;
     let estimate = objective.evaluate(&samples).map_err(objective_error)?;

@@ -299,7 +299,7 @@ impl NoisyObjective for HeadObjective<'_> {
             values.push(
                 self.objective
                     .evaluate(&self.samples(mine))
-                    .map_err(|e| TrainError::Objective(e.to_string()))?,
+                    .map_err(TrainError::Risk)?,
             );
         }
         Ok(values)

@@ -260,9 +260,7 @@ impl PpoConfig {
                 "total_steps and stop_at_steps must be positive: a run needs at least one update",
             );
         }
-        self.scenario()
-            .validate()
-            .map_err(|e| TrainError::Config(e.to_string()))
+        self.scenario().validate().map_err(TrainError::Scenario)
     }
 
     /// Updates in the schedule (the annealing horizon).
