@@ -380,18 +380,26 @@ impl ModelFile {
         Ok(file)
     }
 
+    /// The model's graph (a validated file has one).
+    pub fn graph(&self) -> Result<&pb::GraphProto, PolicyError> {
+        self.proto
+            .graph
+            .as_ref()
+            .ok_or_else(|| bad("not an ONNX model: no graph"))
+    }
+
     /// The head's weight `[A, F]` (row-major, whatever the file's layout) and bias `[A]`.
     pub fn head_params(&self) -> Result<(Vec<f32>, Vec<f32>), PolicyError> {
-        let graph = self.proto.graph.as_ref().expect("validated");
+        let graph = self.graph()?;
         let find = |name: &str| {
             graph
                 .initializer
                 .iter()
                 .find(|t| t.name == name)
-                .expect("validated")
+                .ok_or_else(|| bad(format!("no initializer {name:?}")))
         };
-        let w = initializer_values(find(&self.head.weight))?;
-        let b = initializer_values(find(&self.head.bias))?;
+        let w = initializer_values(find(&self.head.weight)?)?;
+        let b = initializer_values(find(&self.head.bias)?)?;
         let (a, f) = (self.actions, self.features);
         let w = if self.head.transposed {
             w
@@ -423,7 +431,10 @@ impl ModelFile {
             transpose(weight, a, f)
         };
         let mut proto = self.proto.clone();
-        let graph = proto.graph.as_mut().expect("validated");
+        let graph = proto
+            .graph
+            .as_mut()
+            .ok_or_else(|| bad("not an ONNX model: no graph"))?;
         for t in &mut graph.initializer {
             let values = if t.name == self.head.weight {
                 &stored
@@ -435,11 +446,9 @@ impl ModelFile {
             t.float_data.clear();
             t.raw_data = values.iter().flat_map(|v| v.to_le_bytes()).collect();
         }
-        set_meta(
-            &mut proto,
-            META_LINEAGE,
-            serde_json::to_string(lineage).expect("lineage serialises"),
-        );
+        let lineage = serde_json::to_string(lineage)
+            .map_err(|e| bad(format!("metadata {META_LINEAGE}: {e}")))?;
+        set_meta(&mut proto, META_LINEAGE, lineage);
         set_meta(&mut proto, META_CONTRACT, CONTRACT_VERSION.to_string());
         Ok(proto.encode_to_vec())
     }

@@ -58,18 +58,18 @@ fn engine_err(e: tract_onnx::prelude::TractError) -> PolicyError {
 impl TractEngine {
     /// Loads and optimises a validated model.
     pub fn new(file: &ModelFile) -> Result<Self, PolicyError> {
-        let graph = file.proto.graph.as_ref().expect("validated");
+        let graph = file.graph()?;
         let position = |name: &str| {
             graph
                 .output
                 .iter()
                 .position(|o| o.name == name)
-                .expect("validated")
+                .ok_or_else(|| PolicyError::Contract(format!("missing output {name:?}")))
         };
         let order = [
-            position(OUT_LOGITS),
-            position(OUT_VALUE),
-            position(OUT_FEATURES),
+            position(OUT_LOGITS)?,
+            position(OUT_VALUE)?,
+            position(OUT_FEATURES)?,
         ];
         let chw = [file.frames, file.height_px, file.width_px];
         // A hostile graph that passes the contract could still trip an assertion inside the
