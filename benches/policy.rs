@@ -22,7 +22,7 @@ fn paper_policy() -> Policy {
     let proto = to_onnx(
         &CnnWeights::random(&CnnSpec::paper(), 0),
         HeadStyle::Gemm,
-        &standard_metadata(&cptrl::sim::ScenarioConfig::default(), &Lineage::default()),
+        &standard_metadata(&cptrl::sim::ScenarioConfig::default(), &Lineage::default()).unwrap(),
     );
     let bytes = proto.encode_to_vec();
     if let Ok(path) = std::env::var("CPTRL_BENCH_WRITE_MODEL") {

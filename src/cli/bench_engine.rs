@@ -29,7 +29,7 @@ fn model_file(model: &str) -> Result<(Vec<u8>, PathBuf)> {
             let proto = to_onnx(
                 &CnnWeights::random(&CnnSpec::paper(), 0),
                 HeadStyle::Gemm,
-                &standard_metadata(&cptrl_sim::ScenarioConfig::default(), &Lineage::default()),
+                &standard_metadata(&cptrl_sim::ScenarioConfig::default(), &Lineage::default())?,
             );
             let path =
                 std::env::temp_dir().join(format!("cptrl-bench-paper-{}.onnx", std::process::id()));

@@ -239,7 +239,7 @@ pub(super) fn policy_random(out: &std::path::Path, size: usize, seed: u64) -> Re
     let proto = build::to_onnx(
         &CnnWeights::random(&spec, seed),
         HeadStyle::Gemm,
-        &standard_metadata(&scenario, &lineage),
+        &standard_metadata(&scenario, &lineage)?,
     );
     fsio::write_atomic(out, &prost::Message::encode_to_vec(&proto))
         .with_context(|| format!("writing {}", out.display()))?;

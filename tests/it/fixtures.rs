@@ -58,7 +58,7 @@ pub fn tiny_model(seed: u64, naming: Naming, head: HeadStyle) -> Vec<u8> {
     let mut proto = to_onnx(
         &tiny_weights(seed),
         head,
-        &standard_metadata(&tiny_scenario(), &Lineage::default()),
+        &standard_metadata(&tiny_scenario(), &Lineage::default()).unwrap(),
     );
     if naming == Naming::PyTorch {
         pytorch_names(&mut proto);
@@ -134,6 +134,6 @@ pub fn tiny_proto(seed: u64) -> tract_onnx::pb::ModelProto {
     to_onnx(
         &tiny_weights(seed),
         HeadStyle::Gemm,
-        &standard_metadata(&tiny_scenario(), &Lineage::default()),
+        &standard_metadata(&tiny_scenario(), &Lineage::default()).unwrap(),
     )
 }

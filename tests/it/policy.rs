@@ -80,7 +80,7 @@ fn paper_model(seed: u64) -> Vec<u8> {
     to_onnx(
         &CnnWeights::random(&CnnSpec::paper(), seed),
         HeadStyle::Gemm,
-        &standard_metadata(&cptrl::sim::ScenarioConfig::default(), &Lineage::default()),
+        &standard_metadata(&cptrl::sim::ScenarioConfig::default(), &Lineage::default()).unwrap(),
     )
     .encode_to_vec()
 }

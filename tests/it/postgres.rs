@@ -7,7 +7,6 @@
 use std::time::Duration;
 
 use serde_json::Value;
-use sqlx::Connection;
 
 use crate::roles::{
     LONG_JOB_EPISODES, Proc, a_policy_deleted_through_one_replica_stops_being_served_by_another,
@@ -18,30 +17,13 @@ use crate::service::{request, scratch};
 
 /// A new, empty database on the test server, or `None` when no server is configured.
 pub fn fresh_postgres(name: &str) -> Option<String> {
-    let admin = match std::env::var("CPTRL_TEST_POSTGRES") {
-        Ok(url) if !url.is_empty() => url,
-        _ if std::env::var_os("CPTRL_REQUIRE_POSTGRES").is_some() => {
-            panic!("CPTRL_REQUIRE_POSTGRES is set but CPTRL_TEST_POSTGRES names no server")
-        }
-        _ => {
-            eprintln!("skipped: CPTRL_TEST_POSTGRES names no PostgreSQL server");
-            return None;
-        }
-    };
-    let unique = format!("cptrl_it_{name}_{}", std::process::id());
-    let rt = tokio::runtime::Runtime::new().unwrap();
-    rt.block_on(async {
-        let mut conn = sqlx::PgConnection::connect(&admin).await.unwrap();
-        for statement in [
-            format!("DROP DATABASE IF EXISTS {unique} WITH (FORCE)"),
-            format!("CREATE DATABASE {unique}"),
-        ] {
-            sqlx::query(&statement).execute(&mut conn).await.unwrap();
-        }
-    });
-    let mut url = url::Url::parse(&admin).unwrap();
-    url.set_path(&unique);
-    Some(url.to_string())
+    let url = tokio::runtime::Runtime::new()
+        .unwrap()
+        .block_on(cptrl::store::testing::fresh_postgres(&format!("it_{name}")));
+    if url.is_none() {
+        eprintln!("skipped: CPTRL_TEST_POSTGRES names no PostgreSQL server");
+    }
+    url
 }
 
 /// The episodes one server on a SQLite file stores for `spec`.

@@ -43,25 +43,24 @@ pub enum ApiError {
     Internal(#[source] Internal),
 }
 
-/// What failed on our side, and why.
+/// What failed on our side, and why; shown (in the log only) with its whole chain of causes.
 #[derive(Debug, thiserror::Error)]
-#[error("{what}")]
 pub struct Internal {
     what: String,
     #[source]
     source: Option<Box<dyn std::error::Error + Send + Sync>>,
 }
 
-/// `e` and its causes, `": "`-separated, for the log.
-fn chain(e: &(dyn std::error::Error + 'static)) -> String {
-    let mut out = e.to_string();
-    let mut next = e.source();
-    while let Some(s) = next {
-        out.push_str(": ");
-        out.push_str(&s.to_string());
-        next = s.source();
+impl std::fmt::Display for Internal {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.what)?;
+        let mut cause = self.source.as_deref().map(|e| e as &dyn std::error::Error);
+        while let Some(e) = cause {
+            write!(f, ": {e}")?;
+            cause = e.source();
+        }
+        Ok(())
     }
-    out
 }
 
 impl ApiError {
@@ -123,7 +122,7 @@ impl ApiError {
     /// Logs a failure on our side (whose cause is never sent).
     pub fn log_internal(&self) {
         if let ApiError::Internal(cause) = self {
-            tracing::error!(cause = %chain(cause), "internal error");
+            tracing::error!(%cause, "internal error");
         }
     }
 }

@@ -512,6 +512,24 @@ mod tests {
         }
     }
 
+    /// An internal error keeps its chain of causes for the log and answers without them.
+    #[tokio::test]
+    async fn an_internal_error_keeps_its_causes_out_of_the_answer() {
+        let disk = std::io::Error::other("disk /dev/sdz gone");
+        let e = ApiError::internal("reading a checkpoint", disk);
+        let ApiError::Internal(cause) = &e else {
+            panic!("{e:?}")
+        };
+        assert_eq!(
+            cause.to_string(),
+            "reading a checkpoint: disk /dev/sdz gone"
+        );
+        let r = e.into_response();
+        assert_eq!(r.status(), StatusCode::INTERNAL_SERVER_ERROR);
+        let body = axum::body::to_bytes(r.into_body(), 1 << 16).await.unwrap();
+        assert!(!String::from_utf8_lossy(&body).contains("sdz"));
+    }
+
     /// Constraint violations are 409 in our words: the driver's text (table and column names)
     /// stays in the log; a job failing on the store shows none either.
     #[tokio::test]

@@ -466,19 +466,25 @@ pub fn set_meta(proto: &mut pb::ModelProto, key: &str, value: String) {
 }
 
 /// The standard metadata of a cptrl model for `scenario`.
-pub fn standard_metadata(scenario: &ScenarioConfig, lineage: &Lineage) -> Vec<(String, String)> {
-    vec![
+pub fn standard_metadata(
+    scenario: &ScenarioConfig,
+    lineage: &Lineage,
+) -> Result<Vec<(String, String)>, PolicyError> {
+    let json = |key: &str, value: Result<String, serde_json::Error>| {
+        value.map_err(|e| bad(format!("metadata {key}: {e}")))
+    };
+    Ok(vec![
         (META_CONTRACT.into(), CONTRACT_VERSION.to_string()),
         (
             META_SCENARIO.into(),
-            serde_json::to_string(scenario).expect("scenario serialises"),
+            json(META_SCENARIO, serde_json::to_string(scenario))?,
         ),
         (META_RENDERER.into(), RENDERER_VERSION.to_string()),
         (
             META_LINEAGE.into(),
-            serde_json::to_string(lineage).expect("lineage serialises"),
+            json(META_LINEAGE, serde_json::to_string(lineage))?,
         ),
-    ]
+    ])
 }
 
 /// Follows `logits` back one node: a Gemm, or an Add of a MatMul, from `features` with

@@ -12,6 +12,8 @@ mod db;
 mod evaluations;
 mod jobs;
 mod policies;
+#[cfg(any(test, feature = "testing"))]
+pub mod testing;
 
 use std::path::Path;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};

@@ -8,7 +8,6 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use cptrl_sim::{EpisodeOutcome, Termination};
-use sqlx::Connection;
 
 use super::*;
 
@@ -16,17 +15,6 @@ use super::*;
 enum Backend {
     Sqlite,
     Postgres,
-}
-
-/// The PostgreSQL server's admin URL, or `None` (the case is skipped) when none is configured.
-fn postgres_admin() -> Option<String> {
-    match std::env::var("CPTRL_TEST_POSTGRES") {
-        Ok(url) if !url.is_empty() => Some(url),
-        _ if std::env::var_os("CPTRL_REQUIRE_POSTGRES").is_some() => {
-            panic!("CPTRL_REQUIRE_POSTGRES is set but CPTRL_TEST_POSTGRES names no server")
-        }
-        _ => None,
-    }
 }
 
 /// A new, empty database of `backend` for the test `name`.
@@ -39,19 +27,11 @@ async fn fresh(backend: Backend, name: &str) -> Location {
             std::fs::create_dir_all(&dir).unwrap();
             Location::Sqlite(dir.join("cptrl.db"))
         }
-        Backend::Postgres => {
-            let admin = postgres_admin().expect("checked by the caller");
-            let mut conn = sqlx::PgConnection::connect(&admin).await.unwrap();
-            for statement in [
-                format!("DROP DATABASE IF EXISTS {unique} WITH (FORCE)"),
-                format!("CREATE DATABASE {unique}"),
-            ] {
-                sqlx::query(&statement).execute(&mut conn).await.unwrap();
-            }
-            let mut url = url::Url::parse(&admin).unwrap();
-            url.set_path(&unique);
-            Location::Postgres(url.to_string())
-        }
+        Backend::Postgres => Location::Postgres(
+            crate::testing::fresh_postgres(&format!("store_{name}"))
+                .await
+                .expect("checked by the caller"),
+        ),
     }
 }
 
@@ -70,7 +50,7 @@ macro_rules! on_both_backends {
 
             #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
             async fn postgres() {
-                if postgres_admin().is_none() {
+                if crate::testing::postgres_admin().is_none() {
                     eprintln!("skipped: CPTRL_TEST_POSTGRES names no PostgreSQL server");
                     return;
                 }

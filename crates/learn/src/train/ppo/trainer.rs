@@ -40,7 +40,7 @@ pub fn export(
     let bytes = to_onnx(
         weights,
         HeadStyle::Gemm,
-        &standard_metadata(scenario, lineage),
+        &standard_metadata(scenario, lineage)?,
     )
     .encode_to_vec();
     let policy = Policy::from_bytes(&bytes)?;
