@@ -448,26 +448,11 @@ pub const MAX_SCENE_PEDS: usize = 256;
 /// Largest pedestrian radius in a posted scene (m): a person, generously.
 pub const MAX_RADIUS_M: f64 = 2.0;
 
-pub async fn act_scene(
-    State(s): State<Arc<AppState>>,
-    Path(id): Path<String>,
-    ApiJson(req): ApiJson<ActSceneRequest>,
-) -> Result<(ServerTiming, Json<ActResponse>), ApiError> {
-    let id = s.library.resolve(&id).await?;
-    let policy = s.library.get(&id).await?;
-    let scenario = &policy.file.scenario;
-    let frames = policy.file.frames;
-    if req.scenes.is_empty() || req.scenes.len() > frames {
-        return Err(ApiError::invalid(
-            "scenes",
-            format!(
-                "give 1 to {frames} scenes (the model stacks {frames} frames), got {}",
-                req.scenes.len()
-            ),
-        ));
-    }
-    let mut states = Vec::with_capacity(req.scenes.len());
-    for (k, sc) in req.scenes.iter().enumerate() {
+/// The posted scenes as simulator states, each field checked: pedestrian count, radii (none,
+/// one, or one per pedestrian; `default_radius_m` where none is given) and finite positions.
+fn scene_states(scenes: &[SceneInput], default_radius_m: f64) -> Result<Vec<SceneState>, ApiError> {
+    let mut states = Vec::with_capacity(scenes.len());
+    for (k, sc) in scenes.iter().enumerate() {
         let field = |f: &str| format!("scenes[{k}].{f}");
         let n = sc.pedestrians.len();
         if n > MAX_SCENE_PEDS {
@@ -503,7 +488,7 @@ pub async fn act_scene(
             ));
         }
         let radius = |i: usize| match sc.radii_m.len() {
-            0 => scenario.ped_radius_m,
+            0 => default_radius_m,
             1 => sc.radii_m[0],
             _ => sc.radii_m[i],
         };
@@ -521,6 +506,28 @@ pub async fn act_scene(
                 .collect(),
         });
     }
+    Ok(states)
+}
+
+pub async fn act_scene(
+    State(s): State<Arc<AppState>>,
+    Path(id): Path<String>,
+    ApiJson(req): ApiJson<ActSceneRequest>,
+) -> Result<(ServerTiming, Json<ActResponse>), ApiError> {
+    let id = s.library.resolve(&id).await?;
+    let policy = s.library.get(&id).await?;
+    let scenario = &policy.file.scenario;
+    let frames = policy.file.frames;
+    if req.scenes.is_empty() || req.scenes.len() > frames {
+        return Err(ApiError::invalid(
+            "scenes",
+            format!(
+                "give 1 to {frames} scenes (the model stacks {frames} frames), got {}",
+                req.scenes.len()
+            ),
+        ));
+    }
+    let states = scene_states(&req.scenes, scenario.ped_radius_m)?;
     let start = req.start.map(|p| Vec2::new(p[0], p[1]));
     if start.is_some_and(|p| {
         !(p.x.is_finite() && p.y.is_finite() && p.x.abs() <= 1e6 && p.y.abs() <= 1e6)

@@ -114,34 +114,8 @@ async fn gather(
                 None => return,
             },
         };
-        let deadline = tokio::time::Instant::now() + cfg.max_delay;
-        let mut total = first.n;
-        let mut batch = vec![first];
-        while total < cfg.max_batch {
-            let next = if cfg.max_delay.is_zero() {
-                // Only what is already waiting.
-                match rx.try_recv() {
-                    Ok(r) => Ok(Some(r)),
-                    Err(_) => break,
-                }
-            } else {
-                tokio::time::timeout_at(deadline, rx.recv()).await
-            };
-            match next {
-                Ok(Some(r)) if total + r.n <= cfg.max_batch => {
-                    total += r.n;
-                    batch.push(r);
-                }
-                // Too big to join: it opens the next batch.
-                Ok(Some(r)) => {
-                    pending = Some(r);
-                    break;
-                }
-                Ok(None) | Err(_) => break,
-            }
-        }
+        let (mut batch, total) = collect(first, &mut rx, &mut pending, cfg).await;
         on_batch(total);
-        let engine = Arc::clone(&engine);
         // A lone request's buffer goes to the engine as it is; a batch is one concatenation.
         let (obs, kept) = match &mut batch[..] {
             [one] => (std::mem::take(&mut one.obs), false),
@@ -154,52 +128,112 @@ async fn gather(
             }
         };
         let called = Instant::now();
-        let ran = tokio::task::spawn_blocking(move || {
-            let t = Instant::now();
-            let result = engine.run(&obs, total);
-            (obs, result, t.elapsed())
-        })
-        .await;
-        let (result, engine_time) = match ran {
-            Ok((obs, result, took)) => {
-                if kept {
-                    joined = obs;
-                }
-                (result.map_err(|e| ServeError::Engine(Arc::new(e))), took)
+        let (obs, result, engine_time) = call(Arc::clone(&engine), obs, total).await;
+        if kept && let Some(obs) = obs {
+            joined = obs;
+        }
+        answer(batch, total, result, called, engine_time);
+    }
+}
+
+/// Gathers the requests that join `first`: what is waiting (or arrives within `max_delay`), up
+/// to `max_batch` observations; one too big to join is left in `pending` to open the next batch.
+async fn collect(
+    first: Request,
+    rx: &mut mpsc::Receiver<Request>,
+    pending: &mut Option<Request>,
+    cfg: BatchConfig,
+) -> (Vec<Request>, usize) {
+    let deadline = tokio::time::Instant::now() + cfg.max_delay;
+    let mut total = first.n;
+    let mut batch = vec![first];
+    while total < cfg.max_batch {
+        let next = if cfg.max_delay.is_zero() {
+            // Only what is already waiting.
+            match rx.try_recv() {
+                Ok(r) => Ok(Some(r)),
+                Err(_) => break,
             }
-            Err(e) => (Err(ServeError::Thread(Arc::new(e))), Duration::ZERO),
+        } else {
+            tokio::time::timeout_at(deadline, rx.recv()).await
         };
-        let served = |r: &Request, outputs| Served {
-            outputs,
-            queue: called.saturating_duration_since(r.arrived),
-            engine: engine_time,
-        };
-        match result {
-            Ok(out) if batch.len() == 1 => {
-                if let Some(one) = batch.pop() {
-                    let answer = served(&one, out);
-                    let _ = one.reply.send(Ok(answer));
-                }
+        match next {
+            Ok(Some(r)) if total + r.n <= cfg.max_batch => {
+                total += r.n;
+                batch.push(r);
             }
-            Ok(out) => {
-                let (a, f) = (out.logits.len() / total, out.features.len() / total);
-                let mut at = 0;
-                for r in batch {
-                    let part = Outputs {
-                        n: r.n,
-                        logits: out.logits[at * a..(at + r.n) * a].to_vec(),
-                        value: out.value[at..at + r.n].to_vec(),
-                        features: out.features[at * f..(at + r.n) * f].to_vec(),
-                    };
-                    at += r.n;
-                    let answer = served(&r, part);
-                    let _ = r.reply.send(Ok(answer));
-                }
+            Ok(Some(r)) => {
+                *pending = Some(r);
+                break;
             }
-            Err(e) => {
-                for r in batch {
-                    let _ = r.reply.send(Err(e.clone()));
-                }
+            Ok(None) | Err(_) => break,
+        }
+    }
+    (batch, total)
+}
+
+/// One engine call on a blocking thread: the buffer back (to be reused), the result, and how
+/// long the engine took.
+async fn call(
+    engine: Arc<dyn InferenceEngine>,
+    obs: Vec<f32>,
+    total: usize,
+) -> (Option<Vec<f32>>, Result<Outputs, ServeError>, Duration) {
+    let ran = tokio::task::spawn_blocking(move || {
+        let t = Instant::now();
+        let result = engine.run(&obs, total);
+        (obs, result, t.elapsed())
+    })
+    .await;
+    match ran {
+        Ok((obs, result, took)) => (
+            Some(obs),
+            result.map_err(|e| ServeError::Engine(Arc::new(e))),
+            took,
+        ),
+        Err(e) => (None, Err(ServeError::Thread(Arc::new(e))), Duration::ZERO),
+    }
+}
+
+/// Answers every request of `batch` with its rows of `result` (or the shared failure), and
+/// its time: waiting until the engine was `called`, and the engine's.
+fn answer(
+    mut batch: Vec<Request>,
+    total: usize,
+    result: Result<Outputs, ServeError>,
+    called: Instant,
+    engine: Duration,
+) {
+    let served = |r: &Request, outputs| Served {
+        outputs,
+        queue: called.saturating_duration_since(r.arrived),
+        engine,
+    };
+    match result {
+        Ok(out) if batch.len() == 1 => {
+            if let Some(one) = batch.pop() {
+                let answer = served(&one, out);
+                let _ = one.reply.send(Ok(answer));
+            }
+        }
+        Ok(out) => {
+            let (a, f) = (out.logits.len() / total, out.features.len() / total);
+            let mut at = 0;
+            for r in batch {
+                let part = Outputs {
+                    n: r.n,
+                    logits: out.logits[at * a..(at + r.n) * a].to_vec(),
+                    value: out.value[at..at + r.n].to_vec(),
+                    features: out.features[at * f..(at + r.n) * f].to_vec(),
+                };
+                at += r.n;
+                let answer = served(&r, part);
+                let _ = r.reply.send(Ok(answer));
+            }
+        }
+        Err(e) => {
+            for r in batch {
+                let _ = r.reply.send(Err(e.clone()));
             }
         }
     }
