@@ -514,8 +514,11 @@ async function replay(id, idx, canvas, view) {
     ctx.fillStyle = colour;
     ctx.fill();
   };
+  // A newer replay on this canvas takes it over: the older animation stops at its next frame.
+  const run = (canvas.replayRun = (canvas.replayRun || 0) + 1);
   let k = 0;
   const frame = () => {
+    if (canvas.replayRun !== run) return;
     const s = t.steps[k];
     ctx.clearRect(0, 0, canvas.width, canvas.height);
     // The arena's wall, the robot's path so far, its start and goal.
