@@ -188,8 +188,17 @@ function jobRow(j) {
     el("td", {}, j.id), el("td", { class: "what" }, describe(j)), el("td", { class: "status" }, j.status),
     el("td", {}, el("span", { class: "bar" }, el("span", { style: `width:${pct}%` })), ` ${pct}%`),
     el("td", {}, detail), el("td", {}, result),
-    el("td", {}, live ? el("button", { onclick: () => api(`/v1/jobs/${j.id}/cancel`, { method: "POST" }).catch(() => {}) }, "cancel") : ""));
+    el("td", {}, live ? jobAction(j, "cancel") : j.status === "failed" || j.status === "cancelled" ? jobAction(j, "retry") : ""));
 }
+
+// Cancel a live job, or retry a failed or cancelled one from what it committed.
+const jobAction = (j, what) => el("button", {
+  class: `job-${what}`,
+  onclick: () => api(`/v1/jobs/${j.id}/${what}`, { method: "POST" }).then((row) => {
+    jobRows.set(row.id, row);
+    renderJobs();
+  }).catch((e) => showError(e.message)),
+}, what);
 
 async function loadJobs() {
   const jobs = (await api("/v1/jobs?limit=100")).items;

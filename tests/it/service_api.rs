@@ -458,6 +458,72 @@ fn a_cancelled_job_stops_and_a_stopped_server_resumes_where_it_was() {
     assert_eq!(stored_outcomes(&app, evaluation), reference_outcomes(&cfg));
 }
 
+/// A cancelled evaluation, retried, resumes from what it had committed: it ends with every
+/// episode of an uninterrupted run, each chunk rolled out once (the process simulated exactly
+/// the evaluation's episodes), on a fresh attempt budget. Only a failed or cancelled job can be
+/// retried; an unknown one is 404, and retrying takes the token.
+#[test]
+fn a_cancelled_job_retried_resumes_from_its_committed_episodes() {
+    let app = App::start(&scratch("svc-retry"));
+    let cfg = eval_cfg(400);
+    let id = submit(
+        &app,
+        json!({ "kind": "evaluate", "policy": tiny_id(), "evaluation": cfg }),
+    );
+    let t = std::time::Instant::now();
+    while app.get(&format!("/v1/jobs/{id}")).json()["progress"]
+        .as_f64()
+        .unwrap()
+        < 0.2
+    {
+        assert!(t.elapsed() < Duration::from_secs(120), "no progress");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert_eq!(
+        app.send("POST", &format!("/v1/jobs/{id}/cancel"), &json!({}))
+            .status,
+        200
+    );
+    assert_eq!(
+        app.wait_job(id, Duration::from_secs(30))["status"],
+        "cancelled"
+    );
+    let evaluations = app.get("/v1/evaluations").json();
+    let stored = evaluations
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|e| e["job_id"] == id)
+        .unwrap()
+        .clone();
+    let committed = stored["episodes_done"].as_i64().unwrap();
+    assert!(committed > 0 && committed < 400, "{stored}");
+
+    let unauthorised = request(app.addr, "POST", &format!("/v1/jobs/{id}/retry"), &[], b"");
+    assert_eq!(unauthorised.status, 401);
+    let r = app.send("POST", &format!("/v1/jobs/{id}/retry"), &json!({}));
+    assert_eq!(r.status, 200, "{}", r.text());
+    assert_eq!(r.json()["status"], "queued");
+    let job = app.wait_job(id, Duration::from_secs(300));
+    assert_eq!(job["status"], "succeeded", "{job}");
+    assert_eq!(job["attempts"], 1, "a fresh budget: {job}");
+    let evaluation = job["result"]["evaluation"].as_i64().unwrap();
+    assert_eq!(evaluation, stored["id"].as_i64().unwrap());
+    assert_eq!(stored_outcomes(&app, evaluation), reference_outcomes(&cfg));
+    let metrics = app.get("/metrics").text();
+    assert!(
+        metrics.contains("cptrl_episodes_simulated_total 400\n"),
+        "each episode rolled out once: {metrics}"
+    );
+
+    let again = app.send("POST", &format!("/v1/jobs/{id}/retry"), &json!({}));
+    assert_eq!(again.status, 409, "{}", again.text());
+    assert_eq!(
+        app.send("POST", "/v1/jobs/999999/retry", &json!({})).status,
+        404
+    );
+}
+
 /// An episode of `scenario` from `seed`, walked a few steps: the env, its start, each world
 /// state as act-scene takes it, and the action the tiny served model picks greedily on the
 /// simulator's own observation of the last of them.

@@ -174,6 +174,14 @@ pub async fn cancel(
     Ok(Json(view(s.queue.cancel(id).await?)))
 }
 
+pub async fn retry(
+    _: Authorized,
+    State(s): State<Arc<AppState>>,
+    Path(id): Path<i64>,
+) -> Result<Json<JobView>, ApiError> {
+    Ok(Json(view(s.queue.retry(id).await?)))
+}
+
 fn sse_event(e: &JobEvent) -> Result<Event, Infallible> {
     // A job event is plain data; should it ever fail to serialise, say so in the stream.
     Ok(Event::default()

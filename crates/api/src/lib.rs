@@ -275,6 +275,7 @@ fn routes() -> Routes {
     )
     .add("/v1/jobs/{id}", &["get"], get(jobs::get_one))
     .add("/v1/jobs/{id}/cancel", &["post"], post(jobs::cancel))
+    .add("/v1/jobs/{id}/retry", &["post"], post(jobs::retry))
     .add("/v1/jobs/{id}/events", &["get"], get(jobs::events))
     .add("/v1/events", &["get"], get(jobs::all_events))
     .add("/v1/evaluations", &["get"], get(evaluations::list))

@@ -324,6 +324,15 @@ impl Queue {
         Ok(row)
     }
 
+    /// Puts a failed or cancelled job back in the queue with a fresh attempt budget; it resumes
+    /// from what it committed.
+    pub async fn retry(&self, id: i64) -> Result<JobRow, JobError> {
+        let row = self.library.store().retry_job(id).await?;
+        self.emit(&row);
+        self.wake.notify_one();
+        Ok(row)
+    }
+
     /// Starts the workers and the change feed. Nothing is requeued: a job found running belongs to whichever worker
     /// holds its lease, and is claimed again only once that lease runs out.
     pub async fn start(self: &Arc<Self>) -> Result<Vec<JoinHandle<()>>, JobError> {

@@ -402,12 +402,40 @@ impl Store {
         .ok_or(StoreError::LeaseLost {
             job_id: lease.job_id,
         })?;
-        sql("DELETE FROM artefacts WHERE job_id = ?")
-            .bind(lease.job_id)
-            .execute(&mut tx)
-            .await?;
+        // A failed or cancelled job keeps its checkpoints: a retry resumes from them.
+        if status == JobStatus::Succeeded {
+            sql("DELETE FROM artefacts WHERE job_id = ?")
+                .bind(lease.job_id)
+                .execute(&mut tx)
+                .await?;
+        }
         tx.commit().await?;
         Ok(finished)
+    }
+
+    /// Puts a failed or cancelled job back in the queue with a fresh attempt budget, keeping
+    /// everything it committed (episode chunks, checkpoints), so its next run resumes there.
+    /// `Conflict` for a job in any other state.
+    pub async fn retry_job(&self, id: i64) -> Result<JobRow> {
+        let retried = sql(format!(
+            "UPDATE jobs SET status = 'queued', attempts = 0, cancel_requested = (1 = 0),
+                 error = NULL, last_error = NULL, finished_ms = NULL, run_after_ms = {NOW_MS},
+                 lease_owner = NULL, lease_until_ms = NULL
+             WHERE id = ? AND status IN ('failed', 'cancelled') RETURNING *"
+        ))
+        .bind(id)
+        .fetch_optional(&self.db)
+        .await?;
+        match retried {
+            Some(row) => Ok(row),
+            None => match self.job(id).await? {
+                None => Err(StoreError::NotFound(format!("no job {id}"))),
+                Some(j) => Err(StoreError::Conflict(format!(
+                    "job {id} is {}: only a failed or cancelled job can be retried",
+                    j.status.as_str()
+                ))),
+            },
+        }
     }
 
     /// Opens a transaction whose first statement proves the lease is still held (and
