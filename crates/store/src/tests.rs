@@ -351,6 +351,49 @@ async fn a_retry_waits_its_backoff_and_a_release_costs_no_attempt(backend: Backe
     );
 }
 
+async fn a_retried_job_keeps_its_checkpoints_and_gets_a_fresh_budget(backend: Backend) {
+    let db = fresh(backend, "retry_job").await;
+    let store = Store::connect(&db).await.unwrap();
+    let ids = enqueue(&store, 2).await;
+    let t = terms(60_000, 2);
+    let lease = |id: i64| Lease {
+        job_id: id,
+        owner: worker("a"),
+    };
+    // One fails with a checkpoint written; retried, it is queued as new, checkpoint kept.
+    store.claim(&worker("a"), &t).await.unwrap().unwrap();
+    store.put_artefact(&lease(ids[0]), "stage2", b"state").await.unwrap();
+    let failed = store
+        .finish_job(&lease(ids[0]), JobStatus::Failed, None, Some("diverged"))
+        .await
+        .unwrap();
+    assert_eq!(failed.status, JobStatus::Failed);
+    let retried = store.retry_job(ids[0]).await.unwrap();
+    assert_eq!(
+        (retried.status, retried.attempts, retried.error, retried.finished_ms),
+        (JobStatus::Queued, 0, None, None)
+    );
+    let again = store.claim(&worker("a"), &t).await.unwrap().unwrap();
+    assert_eq!((again.id, again.attempts), (ids[0], 1));
+    let checkpoint = store.artefact(ids[0], "stage2").await.unwrap();
+    assert_eq!(checkpoint.as_deref(), Some(&b"state"[..]));
+    // Running and succeeded jobs are not retried; success drops the checkpoint.
+    assert!(matches!(store.retry_job(ids[0]).await, Err(StoreError::Conflict(_))));
+    store
+        .finish_job(&lease(ids[0]), JobStatus::Succeeded, Some("{}"), None)
+        .await
+        .unwrap();
+    assert_eq!(store.artefact(ids[0], "stage2").await.unwrap(), None);
+    assert!(matches!(store.retry_job(ids[0]).await, Err(StoreError::Conflict(_))));
+    // A job cancelled while queued is retried without its cancellation.
+    store.request_cancel(ids[1]).await.unwrap();
+    let retried = store.retry_job(ids[1]).await.unwrap();
+    assert_eq!(retried.status, JobStatus::Queued);
+    assert!(!retried.cancel_requested);
+    assert_eq!(store.claim(&worker("b"), &t).await.unwrap().unwrap().id, ids[1]);
+    assert!(matches!(store.retry_job(1 << 40).await, Err(StoreError::NotFound(_))));
+}
+
 async fn episodes_round_trip_through_multi_row_inserts(backend: Backend) {
     let db = fresh(backend, "bulk").await;
     let store = Arc::new(Store::connect(&db).await.unwrap());
