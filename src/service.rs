@@ -163,6 +163,17 @@ async fn warm_up(s: &AppState, models_dir: &Path) -> Result<(), WarmUpError> {
         }
         Err(_) => vec![],
     };
+    let names: Vec<&str> = rows.iter().map(|r| r.name.as_str()).collect();
+    tracing::info!(models = %models_dir.display(), imported = ?names, "shipped policies imported");
+    if !shipped.is_empty() && !rows.is_empty() {
+        let episodes: usize = shipped.iter().map(|c| c.episodes).sum::<usize>() * rows.len();
+        tracing::info!(
+            jobs = shipped.len() * rows.len(),
+            episodes,
+            "evaluations of the shipped policies queued below users' jobs (idempotent: a restart \
+             queues none again; at a few hundred episodes a second a fresh start takes minutes)"
+        );
+    }
     for row in &rows {
         for cfg in &shipped {
             // Idempotent per (model, settings): a restart queues nothing twice.

@@ -722,6 +722,19 @@ fn oversized_scenes_are_refused_naming_the_field() {
             json!({ "robot": [0, -5], "goal": [0, 5], "pedestrians": [[1, 0]], "radii_m": [3.0] }),
             "scenes[0].radii_m",
         ),
+        // Bodies outside the arena by more than their radius.
+        (
+            json!({ "robot": [0, -50], "goal": [0, 5], "pedestrians": [[1, 0]] }),
+            "scenes[0].robot",
+        ),
+        (
+            json!({ "robot": [0, -5], "goal": [50, 0], "pedestrians": [[1, 0]] }),
+            "scenes[0].goal",
+        ),
+        (
+            json!({ "robot": [0, -5], "goal": [0, 5], "pedestrians": [[1, 0], [0, 40]] }),
+            "scenes[0].pedestrians[1]",
+        ),
     ] {
         let r = app.send(
             "POST",
@@ -730,6 +743,11 @@ fn oversized_scenes_are_refused_naming_the_field() {
         );
         assert_eq!(r.status, 422, "{}", r.text());
         assert_eq!(r.json()["field"], field);
+        let detail = r.json()["detail"].as_str().unwrap().to_owned();
+        assert!(
+            !detail.contains('{') && !detail.contains("Some("),
+            "{detail}"
+        );
     }
     let ok = json!({ "scenes": [{ "robot": [0, -5], "goal": [0, 5], "pedestrians": [[1, 0]], "radii_m": [2.0] }],
         "start": [0, -5], "mode": "greedy" });

@@ -20,7 +20,7 @@ use super::{ApiError, ApiJson, ApiPath as Path, ApiQuery as Query, AppState, Aut
 use cptrl_policy::head::{select, softmax};
 use cptrl_policy::{ActionMode, Policy};
 use cptrl_sim::walls::{ObstacleSpec, Walls};
-use cptrl_sim::{Disc, SceneState, Vec2, observe_scenes};
+use cptrl_sim::{Disc, ScenarioConfig, SceneState, Vec2, observe_scenes};
 use cptrl_store::{AliasRow, PolicyQuery, PolicyRow};
 
 /// A policy as the API shows it (the store's row, shaped for the wire here).
@@ -449,8 +449,13 @@ pub const MAX_SCENE_PEDS: usize = 256;
 pub const MAX_RADIUS_M: f64 = 2.0;
 
 /// The posted scenes as simulator states, each field checked: pedestrian count, radii (none,
-/// one, or one per pedestrian; `default_radius_m` where none is given) and finite positions.
-fn scene_states(scenes: &[SceneInput], default_radius_m: f64) -> Result<Vec<SceneState>, ApiError> {
+/// one, or one per pedestrian; the scenario's where none is given), finite positions, and every
+/// body inside the scenario's arena (a centre outside it by more than its radius is refused).
+fn scene_states(
+    scenes: &[SceneInput],
+    scenario: &ScenarioConfig,
+) -> Result<Vec<SceneState>, ApiError> {
+    let default_radius_m = scenario.ped_radius_m;
     let mut states = Vec::with_capacity(scenes.len());
     for (k, sc) in scenes.iter().enumerate() {
         let field = |f: &str| format!("scenes[{k}].{f}");
@@ -492,6 +497,29 @@ fn scene_states(scenes: &[SceneInput], default_radius_m: f64) -> Result<Vec<Scen
             1 => sc.radii_m[0],
             _ => sc.radii_m[i],
         };
+        let outside = |p: &[f64], r: f64| scenario.arena.clearance_m(Vec2::new(p[0], p[1])) < -r;
+        let arena_note = || match scenario.arena {
+            cptrl_sim::Arena::Circle { radius_m } => {
+                format!(
+                    "must lie inside the arena, a circle of radius {radius_m} m about the origin"
+                )
+            }
+            cptrl_sim::Arena::Square { half_side_m } => format!(
+                "must lie inside the arena, a square of half side {half_side_m} m about the origin"
+            ),
+        };
+        if outside(&sc.robot, scenario.robot_radius_m) {
+            return Err(ApiError::invalid(field("robot"), arena_note()));
+        }
+        if outside(&sc.goal, scenario.robot_radius_m) {
+            return Err(ApiError::invalid(field("goal"), arena_note()));
+        }
+        if let Some(i) = (0..n).find(|&i| outside(&sc.pedestrians[i], radius(i))) {
+            return Err(ApiError::invalid(
+                field(&format!("pedestrians[{i}]")),
+                arena_note(),
+            ));
+        }
         states.push(SceneState {
             robot: Vec2::new(sc.robot[0], sc.robot[1]),
             goal: Vec2::new(sc.goal[0], sc.goal[1]),
@@ -527,7 +555,7 @@ pub async fn act_scene(
             ),
         ));
     }
-    let states = scene_states(&req.scenes, scenario.ped_radius_m)?;
+    let states = scene_states(&req.scenes, scenario)?;
     let start = req.start.map(|p| Vec2::new(p[0], p[1]));
     if start.is_some_and(|p| {
         !(p.x.is_finite() && p.y.is_finite() && p.x.abs() <= 1e6 && p.y.abs() <= 1e6)
