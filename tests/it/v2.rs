@@ -167,6 +167,19 @@ fn metadata_health_and_errors_speak_the_protocol() {
     assert!(missing.json()["error"].as_str().unwrap().contains("nobody"));
     let r = app.get(&format!("/v2/models/{id}/versions/{}", "0".repeat(64)));
     assert_eq!(r.status, 404);
+    // Routes and methods the protocol does not have answer in its dialect too; /v1 keeps its own.
+    for (method, path, status) in [
+        ("GET", "/v2/nowhere".to_owned(), 404),
+        ("GET", format!("/v2/models/{id}/config/extra"), 404),
+        ("DELETE", format!("/v2/models/{id}"), 405),
+    ] {
+        let r = request(app.addr, method, &path, &[], b"");
+        assert_eq!(r.status, status, "{method} {path}");
+        assert_eq!(r.header("content-type"), Some("application/json"), "{path}");
+        assert!(r.json()["error"].is_string(), "{path}: {}", r.text());
+    }
+    let v1 = app.get("/v1/nowhere");
+    assert_eq!(v1.header("content-type"), Some("application/problem+json"));
 
     let infer = format!("/v2/models/{id}/infer");
     // An observation of another shape: 400 naming the field and the model's shape.

@@ -375,14 +375,29 @@ pub fn router(state: Arc<AppState>) -> Router {
 /// the request's id (outermost, so even a panic's answer carries it).
 fn defended(routes: Router) -> Router {
     routes
-        .fallback(|| async { ApiError::NotFound("no such route".into()) })
-        .method_not_allowed_fallback(|| async { ApiError::MethodNotAllowed })
+        .fallback(|uri: axum::http::Uri| async move {
+            in_dialect(&uri, ApiError::NotFound("no such route".into()))
+        })
+        .method_not_allowed_fallback(|uri: axum::http::Uri| async move {
+            in_dialect(&uri, ApiError::MethodNotAllowed)
+        })
         .layer(axum::extract::DefaultBodyLimit::max(SMALL_BODY_BYTES))
         .layer(tower_http::catch_panic::CatchPanicLayer::custom(
             panic_response,
         ))
         .layer(trace::layer())
         .layer(axum::middleware::from_fn(trace::request_id))
+}
+
+/// `e` in the dialect of the path's protocol: the Open Inference Protocol's `{"error"}` under
+/// `/v2`, problem+json everywhere else.
+fn in_dialect(uri: &axum::http::Uri, e: ApiError) -> axum::response::Response {
+    let path = uri.path();
+    if path == "/v2" || path.starts_with("/v2/") {
+        v2::error_response(e)
+    } else {
+        e.into_response()
+    }
 }
 
 /// A bound server: its address, and a future that serves until `shutdown` resolves.
