@@ -230,9 +230,10 @@ impl Routes {
     }
 }
 
+/// The service's routes: the API's own, the Open Inference Protocol's, and the UI.
 fn routes() -> Routes {
     let upload = axum::extract::DefaultBodyLimit::max(MAX_BODY_BYTES);
-    Routes {
+    let api = Routes {
         router: Router::new(),
         table: vec![],
     }
@@ -298,48 +299,57 @@ fn routes() -> Routes {
     .add("/v1/compare", &["get"], get(evaluations::compare))
     .add("/v1/frontier", &["get"], get(frontier::of_evaluations))
     .add("/v1/jobs/{id}/frontier", &["get"], get(frontier::of_sweep))
-    .add("/v1/risk", &["post"], post(risk))
-    .add("/v2", &["get"], get(v2::server_metadata))
-    .add("/v2/health/live", &["get"], get(v2::live))
-    .add("/v2/health/ready", &["get"], get(v2::ready))
-    .add("/v2/models/stats", &["get"], get(v2::all_stats))
-    .add("/v2/models/{name}", &["get"], get(v2::model_metadata))
-    .add("/v2/models/{name}/ready", &["get"], get(v2::model_ready))
-    .add("/v2/models/{name}/stats", &["get"], get(v2::model_stats))
-    // Like act, the infer body's limit follows the model's shape.
-    .add(
-        "/v2/models/{name}/infer",
-        &["post"],
-        post(v2::infer).layer(axum::extract::DefaultBodyLimit::disable()),
-    )
-    .add(
-        "/v2/models/{name}/versions/{version}",
-        &["get"],
-        get(v2::model_metadata),
-    )
-    .add(
-        "/v2/models/{name}/versions/{version}/ready",
-        &["get"],
-        get(v2::model_ready),
-    )
-    .add(
-        "/v2/models/{name}/versions/{version}/stats",
-        &["get"],
-        get(v2::model_stats),
-    )
-    .add(
-        "/v2/models/{name}/versions/{version}/infer",
-        &["post"],
-        post(v2::infer).layer(axum::extract::DefaultBodyLimit::disable()),
-    )
-    .add(
-        "/v2/repository/index",
-        &["post"],
-        post(v2::repository_index),
-    )
-    .add("/", &["get"], get(ui::index))
-    .add("/static/app.js", &["get"], get(ui::app_js))
-    .add("/static/style.css", &["get"], get(ui::style_css))
+    .add("/v1/risk", &["post"], post(risk));
+    ui_routes(v2_routes(api))
+}
+
+/// The Open Inference Protocol's routes (`/v2`).
+fn v2_routes(r: Routes) -> Routes {
+    r.add("/v2", &["get"], get(v2::server_metadata))
+        .add("/v2/health/live", &["get"], get(v2::live))
+        .add("/v2/health/ready", &["get"], get(v2::ready))
+        .add("/v2/models/stats", &["get"], get(v2::all_stats))
+        .add("/v2/models/{name}", &["get"], get(v2::model_metadata))
+        .add("/v2/models/{name}/ready", &["get"], get(v2::model_ready))
+        .add("/v2/models/{name}/stats", &["get"], get(v2::model_stats))
+        // Like act, the infer body's limit follows the model's shape.
+        .add(
+            "/v2/models/{name}/infer",
+            &["post"],
+            post(v2::infer).layer(axum::extract::DefaultBodyLimit::disable()),
+        )
+        .add(
+            "/v2/models/{name}/versions/{version}",
+            &["get"],
+            get(v2::model_metadata),
+        )
+        .add(
+            "/v2/models/{name}/versions/{version}/ready",
+            &["get"],
+            get(v2::model_ready),
+        )
+        .add(
+            "/v2/models/{name}/versions/{version}/stats",
+            &["get"],
+            get(v2::model_stats),
+        )
+        .add(
+            "/v2/models/{name}/versions/{version}/infer",
+            &["post"],
+            post(v2::infer).layer(axum::extract::DefaultBodyLimit::disable()),
+        )
+        .add(
+            "/v2/repository/index",
+            &["post"],
+            post(v2::repository_index),
+        )
+}
+
+/// The browser UI and its assets.
+fn ui_routes(r: Routes) -> Routes {
+    r.add("/", &["get"], get(ui::index))
+        .add("/static/app.js", &["get"], get(ui::app_js))
+        .add("/static/style.css", &["get"], get(ui::style_css))
 }
 
 /// Every route the router serves and its methods (lower case), for tests and docs.
