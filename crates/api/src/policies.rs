@@ -448,6 +448,41 @@ pub const MAX_SCENE_PEDS: usize = 256;
 /// Largest pedestrian radius in a posted scene (m): a person, generously.
 pub const MAX_RADIUS_M: f64 = 2.0;
 
+/// Every body of scene `k` within its radius of `scenario`'s arena, else the field of the first
+/// that is not.
+fn check_inside(
+    sc: &SceneInput,
+    k: usize,
+    scenario: &ScenarioConfig,
+    radius: impl Fn(usize) -> f64,
+) -> Result<(), ApiError> {
+    let outside = |p: &[f64], r: f64| scenario.arena.clearance_m(Vec2::new(p[0], p[1])) < -r;
+    let refuse = |field: String| {
+        let arena = match scenario.arena {
+            cptrl_sim::Arena::Circle { radius_m } => {
+                format!("a circle of radius {radius_m} m about the origin")
+            }
+            cptrl_sim::Arena::Square { half_side_m } => {
+                format!("a square of half side {half_side_m} m about the origin")
+            }
+        };
+        Err(ApiError::invalid(
+            format!("scenes[{k}].{field}"),
+            format!("must lie inside the arena, {arena}"),
+        ))
+    };
+    if outside(&sc.robot, scenario.robot_radius_m) {
+        return refuse("robot".into());
+    }
+    if outside(&sc.goal, scenario.robot_radius_m) {
+        return refuse("goal".into());
+    }
+    match (0..sc.pedestrians.len()).find(|&i| outside(&sc.pedestrians[i], radius(i))) {
+        Some(i) => refuse(format!("pedestrians[{i}]")),
+        None => Ok(()),
+    }
+}
+
 /// The posted scenes as simulator states, each field checked: pedestrian count, radii (none,
 /// one, or one per pedestrian; the scenario's where none is given), finite positions, and every
 /// body inside the scenario's arena (a centre outside it by more than its radius is refused).
@@ -497,29 +532,7 @@ fn scene_states(
             1 => sc.radii_m[0],
             _ => sc.radii_m[i],
         };
-        let outside = |p: &[f64], r: f64| scenario.arena.clearance_m(Vec2::new(p[0], p[1])) < -r;
-        let arena_note = || match scenario.arena {
-            cptrl_sim::Arena::Circle { radius_m } => {
-                format!(
-                    "must lie inside the arena, a circle of radius {radius_m} m about the origin"
-                )
-            }
-            cptrl_sim::Arena::Square { half_side_m } => format!(
-                "must lie inside the arena, a square of half side {half_side_m} m about the origin"
-            ),
-        };
-        if outside(&sc.robot, scenario.robot_radius_m) {
-            return Err(ApiError::invalid(field("robot"), arena_note()));
-        }
-        if outside(&sc.goal, scenario.robot_radius_m) {
-            return Err(ApiError::invalid(field("goal"), arena_note()));
-        }
-        if let Some(i) = (0..n).find(|&i| outside(&sc.pedestrians[i], radius(i))) {
-            return Err(ApiError::invalid(
-                field(&format!("pedestrians[{i}]")),
-                arena_note(),
-            ));
-        }
+        check_inside(sc, k, scenario, radius)?;
         states.push(SceneState {
             robot: Vec2::new(sc.robot[0], sc.robot[1]),
             goal: Vec2::new(sc.goal[0], sc.goal[1]),

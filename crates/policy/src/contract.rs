@@ -129,6 +129,64 @@ impl ModelFile {
     }
 }
 
+/// The model's scenario (from its metadata, or the paper's defaults at the input's size),
+/// whether the metadata gave it, and its lineage — each checked against the graph.
+fn read_metadata(
+    proto: &pb::ModelProto,
+    chw: &[usize],
+    actions: usize,
+) -> Result<(ScenarioConfig, bool, Lineage), PolicyError> {
+    let meta: HashMap<&str, &str> = proto
+        .metadata_props
+        .iter()
+        .map(|p| (p.key.as_str(), p.value.as_str()))
+        .collect();
+    let (mut scenario, from_meta) = match meta.get(META_SCENARIO) {
+        Some(json) => (
+            serde_json::from_str::<ScenarioConfig>(json)
+                .map_err(|e| bad(format!("metadata {META_SCENARIO}: {e}")))?,
+            true,
+        ),
+        None => (ScenarioConfig::default(), false),
+    };
+    let o = &mut scenario.observation;
+    if from_meta {
+        if (o.frames, o.height_px, o.width_px) != (chw[0], chw[1], chw[2]) {
+            return Err(bad(format!(
+                "metadata {META_SCENARIO} says observations are {}x{}x{}, the input is {}x{}x{}",
+                o.frames, o.height_px, o.width_px, chw[0], chw[1], chw[2]
+            )));
+        }
+    } else {
+        (o.frames, o.height_px, o.width_px) = (chw[0], chw[1], chw[2]);
+    }
+    scenario
+        .validate()
+        .map_err(|e| bad(format!("metadata {META_SCENARIO}: {e}")))?;
+    if scenario.num_actions() != actions {
+        return Err(bad(format!(
+            "output {OUT_LOGITS:?} has {actions} actions, the scenario's action set has {}",
+            scenario.num_actions()
+        )));
+    }
+    if let Some(v) = meta.get(META_RENDERER)
+        && !v
+            .parse::<u32>()
+            .is_ok_and(|version| renders_like(version, &scenario))
+    {
+        return Err(bad(format!(
+            "metadata {META_RENDERER} is {v}; this cptrl renders version {RENDERER_VERSION}"
+        )));
+    }
+    let lineage = match meta.get(META_LINEAGE) {
+        Some(json) => {
+            serde_json::from_str(json).map_err(|e| bad(format!("metadata {META_LINEAGE}: {e}")))?
+        }
+        None => Lineage::default(),
+    };
+    Ok((scenario, from_meta, lineage))
+}
+
 fn bad(msg: impl Into<String>) -> PolicyError {
     PolicyError::Contract(msg.into())
 }
@@ -315,53 +373,7 @@ impl ModelFile {
         }
         let head = find_head(graph, &inits, actions, features)?;
 
-        let meta: HashMap<&str, &str> = proto
-            .metadata_props
-            .iter()
-            .map(|p| (p.key.as_str(), p.value.as_str()))
-            .collect();
-        let (mut scenario, from_meta) = match meta.get(META_SCENARIO) {
-            Some(json) => (
-                serde_json::from_str::<ScenarioConfig>(json)
-                    .map_err(|e| bad(format!("metadata {META_SCENARIO}: {e}")))?,
-                true,
-            ),
-            None => (ScenarioConfig::default(), false),
-        };
-        let o = &mut scenario.observation;
-        if from_meta {
-            if (o.frames, o.height_px, o.width_px) != (chw[0], chw[1], chw[2]) {
-                return Err(bad(format!(
-                    "metadata {META_SCENARIO} says observations are {}x{}x{}, the input is {}x{}x{}",
-                    o.frames, o.height_px, o.width_px, chw[0], chw[1], chw[2]
-                )));
-            }
-        } else {
-            (o.frames, o.height_px, o.width_px) = (chw[0], chw[1], chw[2]);
-        }
-        scenario
-            .validate()
-            .map_err(|e| bad(format!("metadata {META_SCENARIO}: {e}")))?;
-        if scenario.num_actions() != actions {
-            return Err(bad(format!(
-                "output {OUT_LOGITS:?} has {actions} actions, the scenario's action set has {}",
-                scenario.num_actions()
-            )));
-        }
-        if let Some(v) = meta.get(META_RENDERER)
-            && !v
-                .parse::<u32>()
-                .is_ok_and(|version| renders_like(version, &scenario))
-        {
-            return Err(bad(format!(
-                "metadata {META_RENDERER} is {v}; this cptrl renders version {RENDERER_VERSION}"
-            )));
-        }
-        let lineage = match meta.get(META_LINEAGE) {
-            Some(json) => serde_json::from_str(json)
-                .map_err(|e| bad(format!("metadata {META_LINEAGE}: {e}")))?,
-            None => Lineage::default(),
-        };
+        let (scenario, from_meta, lineage) = read_metadata(&proto, &chw, actions)?;
         let file = Self {
             sha256,
             frames: chw[0],
