@@ -1,6 +1,6 @@
 //! Stage 1's training step: forward + PPO loss + backward + Adam on a minibatch of 256,
 //! for the `cpu` and `paper` presets — the figure to set beside PyTorch's on the same network and
-//! batch (`benches/pytorch_reference.py`, run in the same session for a ratio). Each backend the
+//! batch (`benches/pytorch_reference.py`, run in the same window for a ratio). Each backend the
 //! build has is timed: flex always, libtorch with `--features tch` (ids `…-libtorch`), wgpu
 //! with `--features wgpu` (ids `…-wgpu`).
 

@@ -145,7 +145,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_issues_grid_expands_to_eighteen_cpt_points_in_order() {
+    fn the_default_sweep_grid_expands_to_eighteen_cpt_points_in_order() {
         let grid: ObjectiveGrid = serde_json::from_value(serde_json::json!({
             "lambda": [1, 2.25, 4], "p_ref": [0.3, 0.5, 0.7], "weighting": ["tk", "identity"]
         }))
