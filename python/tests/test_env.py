@@ -20,7 +20,7 @@ def test_gymnasium_env_checker_passes(obs_dtype):
     check_env(env.unwrapped, skip_render_check=False)
 
 
-def test_spaces_are_the_paper_s_at_the_cpu_preset():
+def test_spaces_are_four_stacked_frames_and_33_actions():
     env = gymnasium.make(ENV_ID, peds=10, frame="robot_centred", size=64)
     assert env.observation_space == gymnasium.spaces.Box(0, 1, (4, 64, 64), np.float32)
     assert env.action_space == gymnasium.spaces.Discrete(33)
