@@ -4,6 +4,7 @@
 mod bench_act;
 mod bench_engine;
 mod bench_stage2;
+mod bench_store;
 mod learn;
 pub mod malloc;
 mod ops;

@@ -316,6 +316,22 @@ pub enum BenchCommand {
     /// between independent estimates and to a high-budget likelihood-ratio reference (the
     /// gradient's signal-to-noise), and episodes/s; one JSON line per estimator and objective.
     Stage2(super::bench_stage2::Stage2Bench),
+    /// Episodes per second the store accepts from each count of concurrent WRITERS committing
+    /// evaluation chunks as workers do (claim under a lease, store and mark done in one fenced
+    /// transaction); one JSON line per count. Point `--db` at a scratch database.
+    Store {
+        /// A SQLite file or a `postgres://` URL (a scratch database: the benchmark writes jobs,
+        /// an evaluation and its episodes there).
+        #[arg(long)]
+        db: cptrl_store::Location,
+        /// Comma-separated writer counts.
+        #[arg(long, default_value = "1,2,4,8,16", value_delimiter = ',')]
+        writers: Vec<usize>,
+        #[arg(long, default_value_t = 3.0)]
+        seconds: f64,
+        #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..=10_000))]
+        chunk_episodes: u64,
+    },
 }
 
 pub(super) fn bench(cmd: BenchCommand) -> Result<()> {
@@ -390,6 +406,17 @@ pub(super) fn bench(cmd: BenchCommand) -> Result<()> {
             Ok(())
         }
         BenchCommand::Stage2(b) => super::bench_stage2::run(b),
+        BenchCommand::Store {
+            db,
+            writers,
+            seconds,
+            chunk_episodes,
+        } => super::bench_store::run(super::bench_store::StoreBench {
+            db: &db,
+            writers: &writers,
+            seconds,
+            chunk_episodes: chunk_episodes as usize,
+        }),
     }
 }
 

@@ -337,7 +337,8 @@ fn hosts_that_die_or_are_cut_off_lose_nothing_and_change_no_result() {
     assert!(hosts.kill_all(dead) >= 1);
     kills += 1;
     let done_1 = wait_for(addr, e1, "taken over", |j| j["status"] == "succeeded");
-    assert_eq!(done_1["attempts"], 2, "{done_1}");
+    // The killed host had committed work: its takeover spends no attempt.
+    assert_eq!(done_1["attempts"], 1, "{done_1}");
     let done_s = wait_for(addr, s, "Stage 2 finished", |j| j["status"] == "succeeded");
     // The host comes back (its processes restarted, as a supervisor would).
     let k = workers.iter().position(|w| w.0 == dead).unwrap();
@@ -352,7 +353,10 @@ fn hosts_that_die_or_are_cut_off_lose_nothing_and_change_no_result() {
     let (cut, _, cut_log) = holder(&running, &workers);
     hosts.link(cut, "down");
     partitions += 1;
-    let taken = wait_for(addr, e2, "taken over", |j| j["attempts"] == 2);
+    let cut_pid = worker_pid(&running);
+    let taken = wait_for(addr, e2, "taken over", |j| {
+        j["worker"].is_string() && worker_pid(j) != cut_pid
+    });
     assert_ne!(holder(&taken, &workers).0, *cut, "{taken}");
     std::thread::sleep(Duration::from_secs(3));
     hosts.link(cut, "up");

@@ -68,7 +68,8 @@ fn replicas_and_workers_on_postgres_share_jobs_take_over_a_killed_worker_and_fol
     let second = Proc(worker_process_with(&dir, &on_db).0);
     let done = wait_for(addr_b, id, "taken over", |j| j["status"] == "succeeded");
     assert_eq!(worker_pid(&done), second.id(), "{done}");
-    assert_eq!(done["attempts"], 2, "{done}");
+    // The killed worker had committed work: its takeover spends no attempt.
+    assert_eq!(done["attempts"], 1, "{done}");
     let body = rx
         .recv_timeout(Duration::from_secs(120))
         .expect("b's stream ends when the job does");

@@ -13,6 +13,7 @@ use cptrl::policy::build::HeadStyle;
 use crate::fixtures::{Naming, tiny_model};
 use crate::serve::{
     job, post_json, serve_process, serve_process_with, worker_process, worker_process_logged,
+    worker_process_with,
 };
 use crate::service::{TOKEN, request, scratch};
 
@@ -126,6 +127,30 @@ fn an_api_only_server_queues_jobs_that_a_worker_process_runs() {
     kill(api);
 }
 
+/// A cancel sent to an API-only replica stops the job a worker process runs through the change
+/// feed, not at the worker's next lease renewal (a third of a 90 s lease: after the job would
+/// have finished on its own).
+#[test]
+fn a_cancel_sent_to_one_process_stops_a_job_running_in_another() {
+    let dir = scratch("roles-cancel");
+    let (api, addr) = serve_process_with(&dir, &["--workers", "0"]);
+    let api = Proc(api);
+    let worker = Proc(worker_process_with(&dir, &["--lease-s", "90"]).0);
+    let spec = evaluation(&policy(addr), LONG_JOB_EPISODES);
+    let id = post_json(addr, "/v1/jobs", &spec)["id"].as_i64().unwrap();
+    wait_mid_run(addr, id, 0.1);
+    let sent = Instant::now();
+    post_json(addr, &format!("/v1/jobs/{id}/cancel"), &json!({}));
+    let ended = wait_for(addr, id, "ended", |j| {
+        j["status"] != "running" && j["status"] != "queued"
+    });
+    eprintln!("cancelled across processes in {:?}", sent.elapsed());
+    assert_eq!(ended["status"], "cancelled", "{ended}");
+    assert!(ended["progress"].as_f64().unwrap() < 1.0, "{ended}");
+    kill(worker);
+    kill(api);
+}
+
 #[test]
 fn two_servers_on_one_file_run_each_job_once_and_take_over_a_killed_ones_job() {
     let dir = scratch("roles-two");
@@ -168,7 +193,8 @@ fn two_servers_on_one_file_run_each_job_once_and_take_over_a_killed_ones_job() {
     assert_eq!(victim.id(), holder);
     kill(victim);
     let done = wait_for(addr, id, "taken over", |j| j["status"] == "succeeded");
-    assert_eq!(done["attempts"], 2);
+    // The victim had committed a fifth of the job: the takeover spends no attempt.
+    assert_eq!(done["attempts"], 1);
     assert_eq!(worker_pid(&done), survivor.id());
 
     // The same evaluation again, uninterrupted, is the truth the taken-over one must equal.
@@ -297,7 +323,9 @@ fn a_worker_paused_past_its_lease_comes_back_to_find_every_write_refused() {
     // second worker takes the job over.
     signal(&first, "-STOP");
     let second = Proc(worker_process(&dir));
-    let taken = wait_for(addr, id, "taken over", |j| j["attempts"] == 2);
+    let taken = wait_for(addr, id, "taken over", |j| {
+        j["worker"].is_string() && worker_pid(j) == second.id()
+    });
     assert_eq!(worker_pid(&taken), second.id(), "{taken}");
     // Back while the job still runs: the first worker's renewal and writes are refused.
     signal(&first, "-CONT");

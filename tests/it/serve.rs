@@ -190,7 +190,8 @@ fn a_sigkilled_server_loses_no_committed_episodes() {
         assert!(t.elapsed() < Duration::from_secs(300), "{j}");
         std::thread::sleep(Duration::from_millis(50));
     };
-    assert_eq!(done["attempts"], 2);
+    // The killed server had committed a fifth: taking the job over spends no attempt.
+    assert_eq!(done["attempts"], 1);
     let health = |a: SocketAddr| {
         Command::new(env!("CARGO_BIN_EXE_cptrl"))
             .args(["healthcheck", "--addr", &a.to_string()])

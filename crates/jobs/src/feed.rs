@@ -83,6 +83,11 @@ impl Queue {
                     if row.status == JobStatus::Queued {
                         self.wake.notify_one();
                     }
+                    // A cancel asked through another process: this process's worker (or
+                    // helper) running the job hears it now, not at its next lease renewal.
+                    if row.cancel_requested && row.status == JobStatus::Running {
+                        self.stop_running(row.id);
+                    }
                     self.emit(&row)
                 }
                 Ok(None) => {}

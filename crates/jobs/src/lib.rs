@@ -146,6 +146,9 @@ pub struct Queue {
     /// The last event sent of each job, so the change feed does not repeat what this process
     /// already said.
     sent: Mutex<HashMap<i64, JobEvent>>,
+    /// Infrastructure failures of each job in this process since it last ended, for the
+    /// backoff of the next retry (they spend no attempt, so the attempt count cannot be it).
+    infra_retries: Mutex<HashMap<i64, i64>>,
     stopping: AtomicBool,
     pub metrics: JobMetrics,
 }
@@ -159,6 +162,7 @@ impl Queue {
             wake: Notify::new(),
             events: broadcast::channel(1024).0,
             sent: Mutex::new(HashMap::new()),
+            infra_retries: Mutex::new(HashMap::new()),
             stopping: AtomicBool::new(false),
             metrics: JobMetrics::default(),
         })
@@ -311,17 +315,23 @@ impl Queue {
     }
 
     /// Cancels a queued job at once, or tells a running one to stop: a worker of this process
-    /// hears it at once and stops within about a second; a worker elsewhere hears it at its
-    /// next lease renewal (every third of the lease's term).
+    /// hears it at once, a worker of another process through the change feed (at once on
+    /// PostgreSQL's `NOTIFY`, within 200 ms on SQLite; its lease renewal is the backstop), and
+    /// stops at its next episode step.
     pub async fn cancel(&self, id: i64) -> Result<JobRow, JobError> {
         let row = self.library.store().request_cancel(id).await?;
-        for (job, c) in self.running.lock().values() {
-            if *job == id {
-                c.stop.store(true, Ordering::Relaxed);
-            }
-        }
+        self.stop_running(id);
         self.emit(&row);
         Ok(row)
+    }
+
+    /// Tells this process's workers and helpers running job `id` to stop.
+    fn stop_running(&self, id: i64) {
+        for (job, c) in self.running.lock().values() {
+            if *job == id {
+                c.stop.store(true, Ordering::SeqCst);
+            }
+        }
     }
 
     /// Puts a failed or cancelled job back in the queue with a fresh attempt budget; it resumes

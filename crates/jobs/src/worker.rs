@@ -152,6 +152,9 @@ impl Queue {
         outcome: Result<serde_json::Value, JobError>,
     ) -> Result<JobRow, StoreError> {
         let store = self.library.store();
+        if !outcome.as_ref().is_err_and(JobError::is_retryable) {
+            self.infra_retries.lock().remove(&job.id);
+        }
         match outcome {
             Ok(result) => {
                 let result = serde_json::to_string(&result).unwrap_or_else(|_| "null".into());
@@ -166,10 +169,15 @@ impl Queue {
                     .await
             }
             Err(e) if e.is_retryable() => {
-                tracing::warn!(job = job.id, attempt = job.attempts, error = %e, "job attempt failed; retrying");
-                let (terms, delay) = (self.cfg.lease, backoff(job.attempts));
+                let retries = {
+                    let mut all = self.infra_retries.lock();
+                    let n = all.entry(job.id).or_insert(0);
+                    *n += 1;
+                    *n
+                };
+                tracing::warn!(job = job.id, retries, error = %e, "the infrastructure failed the job; retrying, no attempt spent");
                 store
-                    .retry_later(lease, &terms, delay, &e.public_message())
+                    .retry_later(lease, backoff(retries), &e.public_message())
                     .await
             }
             Err(e) => {

@@ -259,8 +259,9 @@ impl Store {
         Ok((row, false))
     }
 
-    /// Ends running jobs whose lease ran out after their last allowed attempt: `failed` with
-    /// the reason (or `cancelled`, if that was asked). Returns them, for their subscribers.
+    /// Ends running jobs whose lease ran out after their last allowed attempt, and without
+    /// progress since it was claimed: `failed` with the reason (or `cancelled`, if that was
+    /// asked). Returns them, for their subscribers.
     pub async fn reap_expired(&self, terms: &LeaseTerms) -> Result<Vec<JobRow>> {
         sql(format!(
             "UPDATE jobs SET
@@ -270,6 +271,7 @@ impl Store {
                           COALESCE(last_error, 'each worker stopped renewing its lease') END,
                  finished_ms = {NOW_MS}
              WHERE status = 'running' AND lease_until_ms < {NOW_MS} AND attempts >= ?
+                 AND progress <= claim_progress
              RETURNING *"
         ))
         .bind(i64::from(terms.max_attempts))
@@ -278,16 +280,22 @@ impl Store {
     }
 
     /// Atomically takes the oldest job of the highest priority that is queued (and due), or
-    /// running under a lease that ran out, for `owner`: one statement (its row locked and skipped by other claimers on
-    /// PostgreSQL), so two workers never both get it.
+    /// running under a lease that ran out, for `owner`: one statement (its row locked and
+    /// skipped by other claimers on PostgreSQL), so two workers never both get it. A claim
+    /// spends an attempt, except a takeover of a job that progressed under its last claim: the
+    /// worker that vanished was doing the job's work, not failing at it.
     pub async fn claim(&self, owner: &WorkerId, terms: &LeaseTerms) -> Result<Option<JobRow>> {
         sql(format!(
-            "UPDATE jobs SET status = 'running', attempts = attempts + 1,
+            "UPDATE jobs SET status = 'running',
+                 attempts = attempts +
+                     CASE WHEN status = 'running' AND progress > claim_progress THEN 0 ELSE 1 END,
+                 claim_progress = progress,
                  started_ms = COALESCE(started_ms, {NOW_MS}), heartbeat_ms = {NOW_MS},
                  lease_owner = ?, lease_until_ms = {NOW_MS} + ?
              WHERE id = (SELECT id FROM jobs
                          WHERE (status = 'queued' AND NOT cancel_requested AND run_after_ms <= {NOW_MS})
-                            OR (status = 'running' AND lease_until_ms < {NOW_MS} AND attempts < ?)
+                            OR (status = 'running' AND lease_until_ms < {NOW_MS}
+                                AND (attempts < ? OR progress > claim_progress))
                          ORDER BY priority DESC, id LIMIT 1 {SKIP_LOCKED})
              RETURNING *"
         ))
@@ -330,25 +338,17 @@ impl Store {
         })
     }
 
-    /// Puts a job that failed for a reason that may pass (the database, a crash) back in the
-    /// queue, due after `delay`; past its last attempt it fails with `error` instead.
-    pub async fn retry_later(
-        &self,
-        lease: &Lease,
-        terms: &LeaseTerms,
-        delay: Duration,
-        error: &str,
-    ) -> Result<JobRow> {
+    /// Puts a job that failed for a reason not its own (the database, the worker's thread) back
+    /// in the queue, due after `delay`, without spending the attempt: infrastructure faults are
+    /// retried, never counted.
+    pub async fn retry_later(&self, lease: &Lease, delay: Duration, error: &str) -> Result<JobRow> {
         sql(format!(
-            "UPDATE jobs SET
-                 status = CASE WHEN attempts >= ?1 THEN 'failed' ELSE 'queued' END,
-                 error = CASE WHEN attempts >= ?1 THEN 'gave up after ' || attempts || ' attempts: ' || ?2 END,
-                 finished_ms = CASE WHEN attempts >= ?1 THEN {NOW_MS} END,
-                 last_error = ?2, run_after_ms = {NOW_MS} + ?3,
-                 lease_owner = CASE WHEN attempts >= ?1 THEN lease_owner END, lease_until_ms = NULL
-             WHERE id = ?4 AND lease_owner = ?5 AND status = 'running' RETURNING *"
+            "UPDATE jobs SET status = 'queued',
+                 attempts = CASE WHEN attempts > 0 THEN attempts - 1 ELSE 0 END,
+                 last_error = ?1, run_after_ms = {NOW_MS} + ?2,
+                 lease_owner = NULL, lease_until_ms = NULL
+             WHERE id = ?3 AND lease_owner = ?4 AND status = 'running' RETURNING *"
         ))
-        .bind(i64::from(terms.max_attempts))
         .bind(error)
         .bind(delay.as_millis().min(i64::MAX as u128) as i64)
         .bind(lease.job_id)

@@ -310,7 +310,7 @@ async fn a_job_whose_workers_keep_vanishing_fails_after_its_last_attempt(backend
     assert!(store.reap_expired(&t).await.unwrap().is_empty());
 }
 
-async fn a_retry_waits_its_backoff_and_a_release_costs_no_attempt(backend: Backend) {
+async fn a_retry_waits_its_backoff_and_neither_it_nor_a_release_costs_an_attempt(backend: Backend) {
     let db = fresh(backend, "retry").await;
     let store = Store::connect(&db).await.unwrap();
     let id = enqueue(&store, 1).await[0];
@@ -323,32 +323,52 @@ async fn a_retry_waits_its_backoff_and_a_release_costs_no_attempt(backend: Backe
     let released = store.release(&a).await.unwrap();
     assert_eq!((released.status, released.attempts), (JobStatus::Queued, 0));
 
-    store.claim(&a.owner, &t).await.unwrap().unwrap();
-    let queued = store
-        .retry_later(&a, &t, Duration::from_millis(300), "database busy")
-        .await
-        .unwrap();
-    assert_eq!(queued.status, JobStatus::Queued);
-    assert_eq!(queued.last_error.as_deref(), Some("database busy"));
-    assert_eq!(store.claim(&worker("b"), &t).await.unwrap(), None);
-    tokio::time::sleep(Duration::from_millis(350)).await;
-    let b = Lease {
+    // Infrastructure failures, more of them than the job has attempts: each waits its backoff
+    // and spends nothing.
+    for round in 0..3 {
+        let claimed = store.claim(&a.owner, &t).await.unwrap().unwrap();
+        assert_eq!(claimed.attempts, 1, "round {round}");
+        let queued = store
+            .retry_later(&a, Duration::from_millis(300), "database busy")
+            .await
+            .unwrap();
+        assert_eq!((queued.status, queued.attempts), (JobStatus::Queued, 0));
+        assert_eq!(queued.last_error.as_deref(), Some("database busy"));
+        assert_eq!(store.claim(&worker("b"), &t).await.unwrap(), None);
+        tokio::time::sleep(Duration::from_millis(350)).await;
+    }
+    assert_eq!(store.claim(&a.owner, &t).await.unwrap().unwrap().attempts, 1);
+}
+
+async fn a_takeover_of_a_job_that_progressed_spends_no_attempt(backend: Backend) {
+    let db = fresh(backend, "progressed").await;
+    let store = Store::connect(&db).await.unwrap();
+    let id = enqueue(&store, 1).await[0];
+    let t = terms(30, 2);
+    let lease = |w: &str| Lease {
         job_id: id,
-        owner: worker("b"),
+        owner: worker(w),
     };
-    assert_eq!(
-        store.claim(&b.owner, &t).await.unwrap().unwrap().attempts,
-        2
-    );
-    let failed = store
-        .retry_later(&b, &t, Duration::from_millis(1), "database busy")
-        .await
-        .unwrap();
-    assert_eq!(failed.status, JobStatus::Failed);
-    assert_eq!(
-        failed.error.as_deref(),
-        Some("gave up after 2 attempts: database busy")
-    );
+    // Each worker commits a little more, then vanishes: three takeovers on two attempts.
+    for (k, w) in ["a", "b", "c", "d"].into_iter().enumerate() {
+        let claimed = store.claim(&worker(w), &t).await.unwrap().unwrap();
+        assert_eq!(claimed.attempts, 1, "worker {w}");
+        store
+            .set_progress(&lease(w), 0.2 * (k + 1) as f64, "{}")
+            .await
+            .unwrap();
+        tokio::time::sleep(Duration::from_millis(60)).await;
+        assert!(store.reap_expired(&t).await.unwrap().is_empty());
+    }
+    // Then two that commit nothing: the second of them is the last attempt, and then it fails.
+    for w in ["e", "f"] {
+        store.claim(&worker(w), &t).await.unwrap().unwrap();
+        tokio::time::sleep(Duration::from_millis(60)).await;
+    }
+    assert_eq!(store.claim(&worker("g"), &t).await.unwrap(), None);
+    let reaped = store.reap_expired(&t).await.unwrap();
+    assert_eq!(reaped.len(), 1);
+    assert_eq!((reaped[0].status, reaped[0].attempts), (JobStatus::Failed, 2));
 }
 
 async fn a_retried_job_keeps_its_checkpoints_and_gets_a_fresh_budget(backend: Backend) {

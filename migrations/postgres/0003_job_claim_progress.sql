@@ -1,0 +1,3 @@
+-- The job's progress when it was last claimed: a takeover that finds more (the last worker
+-- committed work before it vanished) spends no attempt.
+ALTER TABLE jobs ADD COLUMN claim_progress DOUBLE PRECISION NOT NULL DEFAULT 0;
