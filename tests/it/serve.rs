@@ -96,16 +96,18 @@ pub fn cptrl_process_in(
         }
         None => Command::new(env!("CARGO_BIN_EXE_cptrl")),
     };
-    cmd.arg(command)
-        .args([
-            "--chunk-episodes",
-            "16",
-            "--lease-s",
-            "2",
-            "--poll-ms",
-            "50",
-        ])
-        .args(args);
+    cmd.arg(command);
+    // Test-sized defaults, each unless `args` sets it.
+    for (flag, value) in [
+        ("--chunk-episodes", "16"),
+        ("--lease-s", "2"),
+        ("--poll-ms", "50"),
+    ] {
+        if !args.contains(&flag) {
+            cmd.args([flag, value]);
+        }
+    }
+    cmd.args(args);
     if !args.contains(&"--db") {
         cmd.arg("--db").arg(dir.join("cptrl.db"));
     }
