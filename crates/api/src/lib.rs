@@ -12,6 +12,7 @@ mod jobs;
 mod metrics;
 mod observations;
 mod policies;
+mod scene;
 pub mod trace;
 mod ui;
 mod v2;
@@ -261,7 +262,7 @@ fn routes() -> Routes {
     .add(
         "/v1/policies/{id}/act-scene",
         &["post"],
-        post(policies::act_scene),
+        post(scene::act_scene),
     )
     .add("/v1/aliases", &["get"], get(policies::list_aliases))
     .add(
