@@ -373,11 +373,11 @@ pub(super) fn reproduce(
     Ok(())
 }
 
-pub(super) fn stage2(a: Stage2Args) -> Result<()> {
-    let policy = Policy::load(&a.policy, a.engine)?;
+/// The run `a` asks for: every setting it leaves out at its default.
+fn stage2_config(a: &Stage2Args) -> Stage2Config {
     let defaults = Stage2Config::default();
     let (spsa, lr) = (defaults.spsa, defaults.likelihood_ratio);
-    let cfg = Stage2Config {
+    Stage2Config {
         objective: a.objective,
         updates: a.updates,
         optimizer: a.optimizer,
@@ -412,7 +412,12 @@ pub(super) fn stage2(a: Stage2Args) -> Result<()> {
         mode: a.mode,
         checkpoint_every: a.checkpoint_every,
         ..defaults
-    };
+    }
+}
+
+pub(super) fn stage2(a: Stage2Args) -> Result<()> {
+    let policy = Policy::load(&a.policy, a.engine)?;
+    let cfg = stage2_config(&a);
     let checkpoint = a
         .checkpoint
         .clone()
@@ -441,8 +446,8 @@ pub(super) fn stage2(a: Stage2Args) -> Result<()> {
         let lines: String = run
             .curve
             .iter()
-            .map(|p| serde_json::to_string(p).expect("serialises") + "\n")
-            .collect();
+            .map(|p| serde_json::to_string(p).map(|l| l + "\n"))
+            .collect::<Result<_, _>>()?;
         fsio::write_atomic(path, lines.as_bytes())
             .with_context(|| format!("writing {}", path.display()))?;
     }

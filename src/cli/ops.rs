@@ -284,34 +284,7 @@ pub enum BenchCommand {
     /// Steps ENVS CrowdSim environments in lockstep (rendering included, uniform random
     /// actions, autoreset) in this process: the Rust rate the Python vector env is compared to
     /// (`benches/python_env.py`).
-    Env {
-        #[arg(long, default_value_t = 64)]
-        envs: usize,
-        /// Observation side (pixels).
-        #[arg(long, default_value_t = 64)]
-        size: usize,
-        #[arg(long, default_value = "10")]
-        peds: cptrl_sim::PedCount,
-        /// Observations as `u8` (as SB3's CNN policies take them) rather than `f32`.
-        #[arg(long)]
-        uint8: bool,
-        /// Seconds each scene is stepped in each round.
-        #[arg(long, default_value_t = 2.0)]
-        seconds: f64,
-        /// Rounds, each timing the open arena and then every scene: a scene's rate is its
-        /// median over the rounds, its ratio the median of its ratios to the same round's open
-        /// arena (a busy machine moves a single run's rates by half).
-        #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..=100))]
-        rounds: u32,
-        /// Robot-centred frames (as Stage 1 trains), drawn afresh every step, instead of the
-        /// paper's arena-centred ones.
-        #[arg(long)]
-        robot_centred: bool,
-        /// Comma-separated scenario files whose scenes (arena, route, obstacles) are timed
-        /// beside the open arena in the same rounds, each with its rate relative to it.
-        #[arg(long, value_delimiter = ',')]
-        scenes: Vec<PathBuf>,
-    },
+    Env(EnvBench),
     /// Stage 2's gradient estimators at one head of POLICY: for each objective, the cosine
     /// between independent estimates and to a high-budget likelihood-ratio reference (the
     /// gradient's signal-to-noise), and episodes/s; one JSON line per estimator and objective.
@@ -368,43 +341,7 @@ pub(super) fn bench(cmd: BenchCommand) -> Result<()> {
             seconds,
             reference: (reference != "none").then(|| Path::new(&reference)),
         }),
-        BenchCommand::Env {
-            envs,
-            size,
-            peds,
-            uint8,
-            seconds,
-            rounds,
-            robot_centred,
-            scenes,
-        } => {
-            let mut open = cptrl_sim::ScenarioConfig {
-                peds,
-                ..Default::default()
-            };
-            open.observation.width_px = size;
-            open.observation.height_px = size;
-            if robot_centred {
-                open.observation.frame = cptrl_sim::FrameMode::RobotCentred;
-            }
-            let mut timed = vec![("open".to_string(), open.clone())];
-            for path in &scenes {
-                let scene = super::load_scenario(Some(path))?;
-                let cfg = open.in_scene(Some(scene.arena), Some(&scene.route), &scene.obstacles);
-                timed.push((path.display().to_string(), cfg));
-            }
-            let rates = env_rounds(&timed, rounds, |cfg| bench_env(cfg, envs, uint8, seconds))?;
-            for ((name, _), rate) in timed.iter().zip(rates) {
-                println!(
-                    "{}",
-                    serde_json::json!({"scene": name, "envs": envs, "size": size, "uint8": uint8,
-                        "robot_centred": robot_centred, "rounds": rounds,
-                        "env_steps_per_s": rate.median, "vs_open": rate.vs_open,
-                        "vs_open_min": rate.vs_open_min, "vs_open_max": rate.vs_open_max})
-                );
-            }
-            Ok(())
-        }
+        BenchCommand::Env(b) => bench_envs(&b),
         BenchCommand::Stage2(b) => super::bench_stage2::run(b),
         BenchCommand::Store {
             db,
@@ -418,6 +355,69 @@ pub(super) fn bench(cmd: BenchCommand) -> Result<()> {
             chunk_episodes: chunk_episodes as usize,
         }),
     }
+}
+
+/// `cptrl bench env`'s settings.
+#[derive(Debug, clap::Args)]
+pub(super) struct EnvBench {
+    #[arg(long, default_value_t = 64)]
+    envs: usize,
+    /// Observation side (pixels).
+    #[arg(long, default_value_t = 64)]
+    size: usize,
+    #[arg(long, default_value = "10")]
+    peds: cptrl_sim::PedCount,
+    /// Observations as `u8` (as SB3's CNN policies take them) rather than `f32`.
+    #[arg(long)]
+    uint8: bool,
+    /// Seconds each scene is stepped in each round.
+    #[arg(long, default_value_t = 2.0)]
+    seconds: f64,
+    /// Rounds, each timing the open arena and then every scene: a scene's rate is its
+    /// median over the rounds, its ratio the median of its ratios to the same round's open
+    /// arena (a busy machine moves a single run's rates by half).
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..=100))]
+    rounds: u32,
+    /// Robot-centred frames (as Stage 1 trains), drawn afresh every step, instead of the
+    /// paper's arena-centred ones.
+    #[arg(long)]
+    robot_centred: bool,
+    /// Comma-separated scenario files whose scenes (arena, route, obstacles) are timed
+    /// beside the open arena in the same rounds, each with its rate relative to it.
+    #[arg(long, value_delimiter = ',')]
+    scenes: Vec<PathBuf>,
+}
+
+/// `cptrl bench env`: the open arena and every scene in the same rounds, one JSON line each.
+fn bench_envs(b: &EnvBench) -> Result<()> {
+    let mut open = cptrl_sim::ScenarioConfig {
+        peds: b.peds,
+        ..Default::default()
+    };
+    open.observation.width_px = b.size;
+    open.observation.height_px = b.size;
+    if b.robot_centred {
+        open.observation.frame = cptrl_sim::FrameMode::RobotCentred;
+    }
+    let mut timed = vec![("open".to_string(), open.clone())];
+    for path in &b.scenes {
+        let scene = super::load_scenario(Some(path))?;
+        let cfg = open.in_scene(Some(scene.arena), Some(&scene.route), &scene.obstacles);
+        timed.push((path.display().to_string(), cfg));
+    }
+    let rates = env_rounds(&timed, b.rounds, |cfg| {
+        bench_env(cfg, b.envs, b.uint8, b.seconds)
+    })?;
+    for ((name, _), rate) in timed.iter().zip(rates) {
+        println!(
+            "{}",
+            serde_json::json!({"scene": name, "envs": b.envs, "size": b.size, "uint8": b.uint8,
+                "robot_centred": b.robot_centred, "rounds": b.rounds,
+                "env_steps_per_s": rate.median, "vs_open": rate.vs_open,
+                "vs_open_min": rate.vs_open_min, "vs_open_max": rate.vs_open_max})
+        );
+    }
+    Ok(())
 }
 
 /// One scene's rates over the rounds of `cptrl bench env`.

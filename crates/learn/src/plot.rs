@@ -59,10 +59,42 @@ pub fn steps(title: &str, x_label: &str, y_label: &str, series: &[Series<'_>]) -
 
 fn chart(title: &str, x_label: &str, y_label: &str, series: &[Series<'_>], step: bool) -> String {
     let (x0, x1, y0, y1) = bounds(series);
-    let (y0, y1) = if step { (0.0, y1) } else { (y0, y1) };
-    let sx = |x: f64| PAD + (x - x0) / (x1 - x0) * (W - 2.0 * PAD);
-    let sy = |y: f64| H - PAD - (y - y0) / (y1 - y0) * (H - 2.0 * PAD);
+    let axes = Axes {
+        x0,
+        x1,
+        y0: if step { 0.0 } else { y0 },
+        y1,
+    };
     let mut s = String::new();
+    frame(&mut s, &axes, title, (x_label, y_label));
+    for (i, ser) in series.iter().enumerate() {
+        line(&mut s, &axes, i, ser, step);
+    }
+    s.push_str("</svg>\n");
+    s
+}
+
+/// The data ranges the plot area spans.
+struct Axes {
+    x0: f64,
+    x1: f64,
+    y0: f64,
+    y1: f64,
+}
+
+impl Axes {
+    fn sx(&self, x: f64) -> f64 {
+        PAD + (x - self.x0) / (self.x1 - self.x0) * (W - 2.0 * PAD)
+    }
+
+    fn sy(&self, y: f64) -> f64 {
+        H - PAD - (y - self.y0) / (self.y1 - self.y0) * (H - 2.0 * PAD)
+    }
+}
+
+/// The SVG's opening, the title, both axes with five ticks each, and the axis labels.
+fn frame(s: &mut String, axes: &Axes, title: &str, (x_label, y_label): (&str, &str)) {
+    let Axes { x0, x1, y0, y1 } = *axes;
     let _ = write!(
         s,
         r#"<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" font-family="sans-serif" font-size="12">"#
@@ -89,7 +121,7 @@ fn chart(title: &str, x_label: &str, y_label: &str, series: &[Series<'_>], step:
         let _ = write!(
             s,
             r#"<text x="{:.1}" y="{}" text-anchor="middle">{}</text>"#,
-            sx(fx),
+            axes.sx(fx),
             H - PAD + 16.0,
             tick(fx)
         );
@@ -97,7 +129,7 @@ fn chart(title: &str, x_label: &str, y_label: &str, series: &[Series<'_>], step:
             s,
             r#"<text x="{}" y="{:.1}" text-anchor="end">{}</text>"#,
             PAD - 4.0,
-            sy(fy) + 4.0,
+            axes.sy(fy) + 4.0,
             tick(fy)
         );
     }
@@ -115,40 +147,40 @@ fn chart(title: &str, x_label: &str, y_label: &str, series: &[Series<'_>], step:
         H / 2.0,
         escape(y_label)
     );
-    for (i, ser) in series.iter().enumerate() {
-        let colour = COLOURS[ser.colour % COLOURS.len()];
-        let mut d = String::new();
-        let mut last_y = None;
-        for (k, &(x, y)) in ser
-            .points
-            .iter()
-            .filter(|(x, y)| x.is_finite() && y.is_finite())
-            .enumerate()
-        {
-            let cmd = if k == 0 { 'M' } else { 'L' };
-            if step && let Some(ly) = last_y {
-                let _ = write!(d, "L{:.1},{:.1} ", sx(x), sy(ly));
-            }
-            let _ = write!(d, "{cmd}{:.1},{:.1} ", sx(x), sy(y));
-            last_y = Some(y);
+}
+
+/// Series `i`'s path (straight segments, or steps) and its legend entry.
+fn line(s: &mut String, axes: &Axes, i: usize, ser: &Series<'_>, step: bool) {
+    let colour = COLOURS[ser.colour % COLOURS.len()];
+    let mut d = String::new();
+    let mut last_y = None;
+    for (k, &(x, y)) in ser
+        .points
+        .iter()
+        .filter(|(x, y)| x.is_finite() && y.is_finite())
+        .enumerate()
+    {
+        let cmd = if k == 0 { 'M' } else { 'L' };
+        if step && let Some(ly) = last_y {
+            let _ = write!(d, "L{:.1},{:.1} ", axes.sx(x), axes.sy(ly));
         }
-        let _ = write!(
-            s,
-            r#"<path d="{}" fill="none" stroke="{colour}" stroke-width="1.5"/>"#,
-            d.trim_end()
-        );
-        let _ = write!(
-            s,
-            r#"<rect x="{}" y="{}" width="12" height="3" fill="{colour}"/><text x="{}" y="{}">{}</text>"#,
-            W - PAD - 110.0,
-            PAD + 16.0 * i as f64,
-            W - PAD - 94.0,
-            PAD + 16.0 * i as f64 + 5.0,
-            escape(ser.name)
-        );
+        let _ = write!(d, "{cmd}{:.1},{:.1} ", axes.sx(x), axes.sy(y));
+        last_y = Some(y);
     }
-    s.push_str("</svg>\n");
-    s
+    let _ = write!(
+        s,
+        r#"<path d="{}" fill="none" stroke="{colour}" stroke-width="1.5"/>"#,
+        d.trim_end()
+    );
+    let _ = write!(
+        s,
+        r#"<rect x="{}" y="{}" width="12" height="3" fill="{colour}"/><text x="{}" y="{}">{}</text>"#,
+        W - PAD - 110.0,
+        PAD + 16.0 * i as f64,
+        W - PAD - 94.0,
+        PAD + 16.0 * i as f64 + 5.0,
+        escape(ser.name)
+    );
 }
 
 fn tick(v: f64) -> String {

@@ -303,100 +303,11 @@ pub fn to_onnx(
     metadata: &[(String, String)],
 ) -> pb::ModelProto {
     let s = &weights.spec;
-    let (mut nodes, mut inits) = (vec![], vec![]);
-    let mut x = INPUT.to_string();
-    for (i, ((wt, b), conv)) in weights.convs.iter().zip(&s.convs).enumerate() {
-        let (wn, bn) = (format!("conv{i}.weight"), format!("conv{i}.bias"));
-        inits.push(tensor(&wn, wt));
-        inits.push(tensor(&bn, b));
-        let (conv_out, relu_out) = (format!("conv{i}"), format!("relu{i}"));
-        let k = conv.kernel as i64;
-        let st = conv.stride as i64;
-        nodes.push(node(
-            conv_out.clone(),
-            "Conv",
-            &[&x, &wn, &bn],
-            &[&conv_out],
-            vec![
-                ints("kernel_shape", &[k, k]),
-                ints("strides", &[st, st]),
-                ints("pads", &[0, 0, 0, 0]),
-                ints("dilations", &[1, 1]),
-                int("group", 1),
-            ],
-        ));
-        nodes.push(node(
-            relu_out.clone(),
-            "Relu",
-            &[&conv_out],
-            &[&relu_out],
-            vec![],
-        ));
-        x = relu_out;
-    }
-    nodes.push(node(
-        "flatten".into(),
-        "Flatten",
-        &[&x],
-        &["flat"],
-        vec![int("axis", 1)],
-    ));
-    inits.push(tensor("fc.weight", &weights.fc.0));
-    inits.push(tensor("fc.bias", &weights.fc.1));
-    nodes.push(node(
-        "fc".into(),
-        "Gemm",
-        &["flat", "fc.weight", "fc.bias"],
-        &["fc"],
-        vec![int("transB", 1)],
-    ));
-    nodes.push(node(
-        "fc_relu".into(),
-        "Relu",
-        &["fc"],
-        &[OUT_FEATURES],
-        vec![],
-    ));
-    match head {
-        HeadStyle::Gemm => {
-            inits.push(tensor("head.weight", &weights.policy.0));
-            inits.push(tensor("head.bias", &weights.policy.1));
-            nodes.push(node(
-                "head".into(),
-                "Gemm",
-                &[OUT_FEATURES, "head.weight", "head.bias"],
-                &[OUT_LOGITS],
-                vec![int("transB", 1)],
-            ));
-        }
-        HeadStyle::MatMulAdd => {
-            inits.push(tensor("head.weight", &weights.policy.0.transposed()));
-            inits.push(tensor("head.bias", &weights.policy.1));
-            nodes.push(node(
-                "head_mm".into(),
-                "MatMul",
-                &[OUT_FEATURES, "head.weight"],
-                &["head_mm"],
-                vec![],
-            ));
-            nodes.push(node(
-                "head_add".into(),
-                "Add",
-                &["head_mm", "head.bias"],
-                &[OUT_LOGITS],
-                vec![],
-            ));
-        }
-    }
-    inits.push(tensor("value.weight", &weights.value.0));
-    inits.push(tensor("value.bias", &weights.value.1));
-    nodes.push(node(
-        "value".into(),
-        "Gemm",
-        &[OUT_FEATURES, "value.weight", "value.bias"],
-        &[OUT_VALUE],
-        vec![int("transB", 1)],
-    ));
+    let mut parts = Parts::default();
+    let x = parts.convs(weights);
+    parts.dense(weights, &x);
+    parts.policy_head(weights, head);
+    parts.value_head(weights);
     pb::ModelProto {
         ir_version: 8,
         producer_name: "cptrl".into(),
@@ -414,8 +325,8 @@ pub fn to_onnx(
             .collect(),
         graph: Some(pb::GraphProto {
             name: "cptrl_cnn".into(),
-            node: nodes,
-            initializer: inits,
+            node: parts.nodes,
+            initializer: parts.inits,
             input: vec![value_info(INPUT, &[s.frames, s.height_px, s.width_px])],
             output: vec![
                 value_info(OUT_LOGITS, &[s.actions]),
@@ -425,5 +336,124 @@ pub fn to_onnx(
             ..Default::default()
         }),
         ..Default::default()
+    }
+}
+
+/// A graph's nodes and initializers, in the order `to_onnx` writes them.
+#[derive(Default)]
+struct Parts {
+    nodes: Vec<pb::NodeProto>,
+    inits: Vec<pb::TensorProto>,
+}
+
+impl Parts {
+    /// Each convolution and its ReLU from the input on; the last ReLU's output name.
+    fn convs(&mut self, weights: &CnnWeights) -> String {
+        let mut x = INPUT.to_string();
+        for (i, ((wt, b), conv)) in weights.convs.iter().zip(&weights.spec.convs).enumerate() {
+            let (wn, bn) = (format!("conv{i}.weight"), format!("conv{i}.bias"));
+            self.inits.push(tensor(&wn, wt));
+            self.inits.push(tensor(&bn, b));
+            let (conv_out, relu_out) = (format!("conv{i}"), format!("relu{i}"));
+            let k = conv.kernel as i64;
+            let st = conv.stride as i64;
+            self.nodes.push(node(
+                conv_out.clone(),
+                "Conv",
+                &[&x, &wn, &bn],
+                &[&conv_out],
+                vec![
+                    ints("kernel_shape", &[k, k]),
+                    ints("strides", &[st, st]),
+                    ints("pads", &[0, 0, 0, 0]),
+                    ints("dilations", &[1, 1]),
+                    int("group", 1),
+                ],
+            ));
+            self.nodes.push(node(
+                relu_out.clone(),
+                "Relu",
+                &[&conv_out],
+                &[&relu_out],
+                vec![],
+            ));
+            x = relu_out;
+        }
+        x
+    }
+
+    /// Flatten `x`, then the fully connected layer and its ReLU: the features.
+    fn dense(&mut self, weights: &CnnWeights, x: &str) {
+        self.nodes.push(node(
+            "flatten".into(),
+            "Flatten",
+            &[x],
+            &["flat"],
+            vec![int("axis", 1)],
+        ));
+        self.inits.push(tensor("fc.weight", &weights.fc.0));
+        self.inits.push(tensor("fc.bias", &weights.fc.1));
+        self.nodes.push(node(
+            "fc".into(),
+            "Gemm",
+            &["flat", "fc.weight", "fc.bias"],
+            &["fc"],
+            vec![int("transB", 1)],
+        ));
+        self.nodes.push(node(
+            "fc_relu".into(),
+            "Relu",
+            &["fc"],
+            &[OUT_FEATURES],
+            vec![],
+        ));
+    }
+
+    /// The logits from the features, as one `Gemm` or as `MatMul` + `Add`.
+    fn policy_head(&mut self, weights: &CnnWeights, head: HeadStyle) {
+        match head {
+            HeadStyle::Gemm => {
+                self.inits.push(tensor("head.weight", &weights.policy.0));
+                self.inits.push(tensor("head.bias", &weights.policy.1));
+                self.nodes.push(node(
+                    "head".into(),
+                    "Gemm",
+                    &[OUT_FEATURES, "head.weight", "head.bias"],
+                    &[OUT_LOGITS],
+                    vec![int("transB", 1)],
+                ));
+            }
+            HeadStyle::MatMulAdd => {
+                self.inits
+                    .push(tensor("head.weight", &weights.policy.0.transposed()));
+                self.inits.push(tensor("head.bias", &weights.policy.1));
+                self.nodes.push(node(
+                    "head_mm".into(),
+                    "MatMul",
+                    &[OUT_FEATURES, "head.weight"],
+                    &["head_mm"],
+                    vec![],
+                ));
+                self.nodes.push(node(
+                    "head_add".into(),
+                    "Add",
+                    &["head_mm", "head.bias"],
+                    &[OUT_LOGITS],
+                    vec![],
+                ));
+            }
+        }
+    }
+
+    fn value_head(&mut self, weights: &CnnWeights) {
+        self.inits.push(tensor("value.weight", &weights.value.0));
+        self.inits.push(tensor("value.bias", &weights.value.1));
+        self.nodes.push(node(
+            "value".into(),
+            "Gemm",
+            &[OUT_FEATURES, "value.weight", "value.bias"],
+            &[OUT_VALUE],
+            vec![int("transB", 1)],
+        ));
     }
 }

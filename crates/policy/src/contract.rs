@@ -12,6 +12,9 @@ use super::PolicyError;
 use super::build::transpose;
 use cptrl_risk::Objective;
 use cptrl_sim::{RENDERER_VERSION, ScenarioConfig, renders_like};
+use locate::find_head;
+
+mod locate;
 
 pub const INPUT: &str = "obs";
 pub const OUT_LOGITS: &str = "logits";
@@ -143,8 +146,12 @@ fn read_metadata(
         .collect();
     let (mut scenario, from_meta) = match meta.get(META_SCENARIO) {
         Some(json) => (
-            serde_json::from_str::<ScenarioConfig>(json)
-                .map_err(|e| bad(format!("metadata {META_SCENARIO}: {e}")))?,
+            serde_json::from_str::<ScenarioConfig>(json).map_err(|source| {
+                PolicyError::Metadata {
+                    key: META_SCENARIO,
+                    source,
+                }
+            })?,
             true,
         ),
         None => (ScenarioConfig::default(), false),
@@ -162,7 +169,10 @@ fn read_metadata(
     }
     scenario
         .validate()
-        .map_err(|e| bad(format!("metadata {META_SCENARIO}: {e}")))?;
+        .map_err(|source| PolicyError::Scenario {
+            key: META_SCENARIO,
+            source,
+        })?;
     if scenario.num_actions() != actions {
         return Err(bad(format!(
             "output {OUT_LOGITS:?} has {actions} actions, the scenario's action set has {}",
@@ -179,9 +189,10 @@ fn read_metadata(
         )));
     }
     let lineage = match meta.get(META_LINEAGE) {
-        Some(json) => {
-            serde_json::from_str(json).map_err(|e| bad(format!("metadata {META_LINEAGE}: {e}")))?
-        }
+        Some(json) => serde_json::from_str(json).map_err(|source| PolicyError::Metadata {
+            key: META_LINEAGE,
+            source,
+        })?,
         None => Lineage::default(),
     };
     Ok((scenario, from_meta, lineage))
@@ -319,8 +330,7 @@ impl ModelFile {
                 limit: max_bytes,
             });
         }
-        let proto =
-            pb::ModelProto::decode(bytes).map_err(|e| bad(format!("not an ONNX model: {e}")))?;
+        let proto = pb::ModelProto::decode(bytes).map_err(PolicyError::NotOnnx)?;
         let sha256 = hex(&Sha256::digest(bytes));
         Self::from_proto(proto, sha256)
     }
@@ -458,8 +468,10 @@ impl ModelFile {
             t.float_data.clear();
             t.raw_data = values.iter().flat_map(|v| v.to_le_bytes()).collect();
         }
-        let lineage = serde_json::to_string(lineage)
-            .map_err(|e| bad(format!("metadata {META_LINEAGE}: {e}")))?;
+        let lineage = serde_json::to_string(lineage).map_err(|source| PolicyError::Metadata {
+            key: META_LINEAGE,
+            source,
+        })?;
         set_meta(&mut proto, META_LINEAGE, lineage);
         set_meta(&mut proto, META_CONTRACT, CONTRACT_VERSION.to_string());
         Ok(proto.encode_to_vec())
@@ -482,8 +494,8 @@ pub fn standard_metadata(
     scenario: &ScenarioConfig,
     lineage: &Lineage,
 ) -> Result<Vec<(String, String)>, PolicyError> {
-    let json = |key: &str, value: Result<String, serde_json::Error>| {
-        value.map_err(|e| bad(format!("metadata {key}: {e}")))
+    let json = |key: &'static str, value: Result<String, serde_json::Error>| {
+        value.map_err(|source| PolicyError::Metadata { key, source })
     };
     Ok(vec![
         (META_CONTRACT.into(), CONTRACT_VERSION.to_string()),
@@ -497,116 +509,6 @@ pub fn standard_metadata(
             json(META_LINEAGE, serde_json::to_string(lineage))?,
         ),
     ])
-}
-
-/// Follows `logits` back one node: a Gemm, or an Add of a MatMul, from `features` with
-/// initializer parameters.
-fn find_head(
-    graph: &pb::GraphProto,
-    inits: &HashMap<&str, &pb::TensorProto>,
-    actions: usize,
-    features: usize,
-) -> Result<HeadLocation, PolicyError> {
-    let producer = |name: &str| {
-        graph
-            .node
-            .iter()
-            .find(|n| n.output.iter().any(|o| o == name))
-    };
-    let node =
-        producer(OUT_LOGITS).ok_or_else(|| bad(format!("no node produces {OUT_LOGITS:?}")))?;
-    let shape_of = |name: &str| -> Result<Vec<i64>, PolicyError> {
-        inits
-            .get(name)
-            .map(|t| t.dims.clone())
-            .ok_or_else(|| bad(format!("head parameter {name:?} is not an initializer")))
-    };
-    let (weight, bias, transposed) = match node.op_type.as_str() {
-        "Gemm" => {
-            if node.input.len() != 3 || node.input[0] != OUT_FEATURES {
-                return Err(bad(format!(
-                    "the head Gemm {:?} must take ({OUT_FEATURES}, weight, bias)",
-                    node.name
-                )));
-            }
-            if attr_int(node, "transA", 0) != 0
-                || attr_float(node, "alpha", 1.0) != 1.0
-                || attr_float(node, "beta", 1.0) != 1.0
-            {
-                return Err(bad(format!(
-                    "the head Gemm {:?} must have transA = 0, alpha = beta = 1",
-                    node.name
-                )));
-            }
-            (
-                node.input[1].clone(),
-                node.input[2].clone(),
-                attr_int(node, "transB", 0) == 1,
-            )
-        }
-        "Add" => {
-            let mm = node
-                .input
-                .iter()
-                .find_map(|i| producer(i).filter(|n| n.op_type == "MatMul"))
-                .ok_or_else(|| {
-                    bad(format!(
-                        "the head Add {:?} must add a bias to a MatMul of {OUT_FEATURES}",
-                        node.name
-                    ))
-                })?;
-            if mm.input.len() != 2 || mm.input[0] != OUT_FEATURES {
-                return Err(bad(format!(
-                    "the head MatMul {:?} must take ({OUT_FEATURES}, weight)",
-                    mm.name
-                )));
-            }
-            let bias = node
-                .input
-                .iter()
-                .find(|i| **i != mm.output[0])
-                .cloned()
-                .ok_or_else(|| bad("the head Add has no bias"))?;
-            (mm.input[1].clone(), bias, false)
-        }
-        op => {
-            return Err(bad(format!(
-                "the head (the node producing {OUT_LOGITS:?}) must be Gemm or MatMul+Add, found {op}"
-            )));
-        }
-    };
-    let w_shape = shape_of(&weight)?;
-    let expect: Vec<i64> = if transposed {
-        vec![actions as i64, features as i64]
-    } else {
-        vec![features as i64, actions as i64]
-    };
-    if w_shape != expect {
-        return Err(bad(format!(
-            "head weight {weight:?} has shape {w_shape:?}, expected {expect:?}"
-        )));
-    }
-    if shape_of(&bias)?.iter().product::<i64>() != actions as i64 {
-        return Err(bad(format!(
-            "head bias {bias:?} must hold {actions} values"
-        )));
-    }
-    // The head's parameters must be its own: Stage 2 rewrites them in place.
-    let users = |name: &str| {
-        graph
-            .node
-            .iter()
-            .filter(|n| n.input.iter().any(|i| i == name))
-            .count()
-    };
-    if users(&weight) != 1 || users(&bias) != 1 {
-        return Err(bad("the head's parameters are shared with another node"));
-    }
-    Ok(HeadLocation {
-        weight,
-        bias,
-        transposed,
-    })
 }
 
 pub fn hex(bytes: &[u8]) -> String {

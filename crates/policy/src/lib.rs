@@ -42,9 +42,28 @@ pub enum PolicyError {
         engine: &'static str,
         cause: Box<dyn std::error::Error + Send + Sync>,
     },
-    /// The engine could not be reached or gave unusable output.
+    /// The engine gave unusable output, or could not be built.
     #[error("inference engine: {0}")]
     Engine(String),
+    #[error("inference engine: onnxruntime: {0}")]
+    OrtUnavailable(#[source] ort_engine::OrtUnavailable),
+    /// A metadata entry that is not the JSON its key calls for.
+    #[error("not a conforming cptrl policy: metadata {key}: {source}")]
+    Metadata {
+        key: &'static str,
+        source: serde_json::Error,
+    },
+    /// The scenario a model declares is not one the simulator accepts.
+    #[error("not a conforming cptrl policy: metadata {key}: {source}")]
+    Scenario {
+        key: &'static str,
+        source: cptrl_sim::SimError,
+    },
+    #[error("not a conforming cptrl policy: not an ONNX model: {0}")]
+    NotOnnx(#[source] prost::DecodeError),
+    /// The model fails on an observation of the shape it declares.
+    #[error("not a conforming cptrl policy: the model does not run on its declared input: {0}")]
+    DoesNotRun(#[source] Box<PolicyError>),
     #[error("invalid input: {0}")]
     Input(String),
     #[error("{path}: {source}")]
@@ -205,9 +224,10 @@ impl Policy {
     fn check_runs(&self) -> Result<(), PolicyError> {
         let f = &self.file;
         let obs = vec![0.0f32; f.frames * f.height_px * f.width_px];
-        let out = self.engine.run(&obs, 1).map_err(|e| {
-            PolicyError::Contract(format!("the model does not run on its declared input: {e}"))
-        })?;
+        let out = self
+            .engine
+            .run(&obs, 1)
+            .map_err(|e| PolicyError::DoesNotRun(Box::new(e)))?;
         let shapes = (out.logits.len(), out.value.len(), out.features.len());
         if shapes != (f.actions, 1, f.features) {
             return Err(PolicyError::Contract(format!(

@@ -89,20 +89,35 @@ fn wheel_library(prefixes: &[PathBuf]) -> Option<PathBuf> {
     None
 }
 
+/// Why onnxruntime is not available in this process; kept for every later call to see.
+#[derive(Clone, Debug, thiserror::Error)]
+pub enum OrtUnavailable {
+    #[error("no libonnxruntime found: set ORT_DYLIB_PATH, or pip install onnxruntime")]
+    NoLibrary,
+    #[error("loading {}: {source}", path.display())]
+    Load {
+        path: PathBuf,
+        source: std::sync::Arc<dyn std::error::Error + Send + Sync>,
+    },
+}
+
 /// The process-wide onnxruntime environment, created on first use from [`find_library`].
 pub fn environment() -> Result<&'static Environment, PolicyError> {
-    static ENV: OnceLock<Result<Environment, String>> = OnceLock::new();
+    static ENV: OnceLock<Result<Environment, OrtUnavailable>> = OnceLock::new();
     ENV.get_or_init(|| {
-        let path = find_library().ok_or_else(|| {
-            "no libonnxruntime found: set ORT_DYLIB_PATH, or pip install onnxruntime".to_string()
-        })?;
+        let path = find_library().ok_or(OrtUnavailable::NoLibrary)?;
+        let load =
+            |source: std::sync::Arc<dyn std::error::Error + Send + Sync>| OrtUnavailable::Load {
+                path: path.clone(),
+                source,
+            };
         ort::init_from(&path)
-            .map_err(|e| format!("loading {}: {e}", path.display()))?
+            .map_err(|e| load(std::sync::Arc::new(e)))?
             .build()
-            .map_err(|e| e.to_string())
+            .map_err(|e| load(std::sync::Arc::new(e)))
     })
     .as_ref()
-    .map_err(|e| PolicyError::Engine(format!("onnxruntime: {e}")))
+    .map_err(|e| PolicyError::OrtUnavailable(e.clone()))
 }
 
 /// A model in onnxruntime.

@@ -55,6 +55,40 @@ impl GridPoint {
     }
 }
 
+/// The paper's CPT (TK92's power utility, `t_ref,max = −0.3`) at one point of the CPT axes.
+fn cpt_measure(lambda: f64, p_ref: f64, w: WeightingName) -> Measure {
+    let (gains, losses) = match w {
+        WeightingName::Tk => (Weighting::TK92_GAINS, Weighting::TK92_LOSSES),
+        WeightingName::Identity => (Weighting::Identity, Weighting::Identity),
+    };
+    Measure::Cpt {
+        params: CptParams {
+            utility: Utility::Power {
+                alpha: 0.88,
+                beta: 0.88,
+                lambda,
+            },
+            gains,
+            losses,
+        },
+        reference: Reference::Progress {
+            p_ref,
+            t_ref_max: -0.3,
+        },
+    }
+}
+
+/// The point of measure `m` with its axis values `params`; an invalid measure names `axis`.
+fn point(params: serde_json::Value, m: Measure, axis: &str) -> Result<GridPoint, RiskError> {
+    let objective = Objective::try_from(m).map_err(|e| RiskError::Axis {
+        axis: format!("grid.{axis}"),
+        source: Box::new(e),
+    })?;
+    // Every caller passes a `json!({…})` object.
+    let params = params.as_object().cloned().unwrap_or_default();
+    Ok(GridPoint { params, objective })
+}
+
 impl ObjectiveGrid {
     /// Every point, CPT's crossed axes first (λ outermost), then CVaR's, then the exponential
     /// utility's; refused when empty, over [`MAX_POINTS`], or when a value is out of its range
@@ -81,36 +115,10 @@ impl ObjectiveGrid {
             )));
         }
         let mut out = Vec::with_capacity(total);
-        let point =
-            |params: serde_json::Value, m: Measure, axis: &str| -> Result<GridPoint, RiskError> {
-                let objective = Objective::try_from(m)
-                    .map_err(|e| RiskError::Param(format!("grid.{axis}: {e}")))?;
-                // Every caller passes a `json!({…})` object.
-                let params = params.as_object().cloned().unwrap_or_default();
-                Ok(GridPoint { params, objective })
-            };
         for &lambda in if cpt_axes { &lambdas[..] } else { &[] } {
             for &p_ref in &refs {
                 for &w in &weights {
-                    let (gains, losses) = match w {
-                        WeightingName::Tk => (Weighting::TK92_GAINS, Weighting::TK92_LOSSES),
-                        WeightingName::Identity => (Weighting::Identity, Weighting::Identity),
-                    };
-                    let m = Measure::Cpt {
-                        params: CptParams {
-                            utility: Utility::Power {
-                                alpha: 0.88,
-                                beta: 0.88,
-                                lambda,
-                            },
-                            gains,
-                            losses,
-                        },
-                        reference: Reference::Progress {
-                            p_ref,
-                            t_ref_max: -0.3,
-                        },
-                    };
+                    let m = cpt_measure(lambda, p_ref, w);
                     let params =
                         serde_json::json!({ "lambda": lambda, "p_ref": p_ref, "weighting": w });
                     if !(0.0..=1.0).contains(&p_ref) {

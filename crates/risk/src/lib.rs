@@ -31,4 +31,10 @@ pub enum RiskError {
     NotFinite { index: usize, value: f64 },
     #[error("invalid parameter: {0}")]
     Param(String),
+    /// A parameter grid's axis whose values make no valid measure.
+    #[error("{axis}: {source}")]
+    Axis {
+        axis: String,
+        source: Box<RiskError>,
+    },
 }

@@ -26,6 +26,8 @@ pub enum LibraryError {
     Io { path: String, cause: std::io::Error },
     #[error("policy worker: {0}")]
     Join(#[from] tokio::task::JoinError),
+    #[error("describing the policy: {0}")]
+    Describe(#[source] serde_json::Error),
 }
 
 /// What a loaded policy is taken to hold in memory, per byte of its ONNX file: the weights as
@@ -171,8 +173,7 @@ impl Library {
         .await
         .map_err(LibraryError::Join)??;
         let f = &policy.file;
-        let info = serde_json::to_string(&f.describe())
-            .map_err(|e| LibraryError::Policy(PolicyError::Contract(e.to_string())))?;
+        let info = serde_json::to_string(&f.describe()).map_err(LibraryError::Describe)?;
         let objective = f.lineage.objective.map(|o| o.label());
         let stage = if f.lineage.stage.is_empty() {
             "unknown"

@@ -255,9 +255,35 @@ impl World {
             return Err(SimError::EpisodeOver);
         }
         let cfg = Arc::clone(&self.cfg);
-        let dt = cfg.dt_s;
         let robot_vel = self.frame().dir_to_world(self.action_velocity(action)?);
+        self.plan_pedestrians(&cfg);
+        // Events are found from everyone's positions before anyone moves.
+        let event = self.first_event(&cfg, robot_vel);
+        self.move_pedestrians(&cfg);
+        let (elapsed, termination) = self.move_robot(&cfg, robot_vel, event);
+        self.time_s += elapsed;
+        self.steps += 1;
+        let dist = if termination == Some(Termination::Goal) {
+            0.0
+        } else {
+            (self.goal - self.robot).norm()
+        };
+        let reward = -cfg.c_time_per_s * elapsed + cfg.c_progress_per_m * (self.dist_m - dist);
+        self.dist_m = dist;
+        self.reward += reward;
+        let termination =
+            termination.or_else(|| (self.steps >= cfg.max_steps()).then_some(Termination::Timeout));
+        self.done = termination;
+        self.record_step(Some(action));
+        Ok(StepResult {
+            reward,
+            termination,
+        })
+    }
 
+    /// ORCA's new velocity for every pedestrian, toward its route's next waypoint, into
+    /// `self.new_velocities`.
+    fn plan_pedestrians(&mut self, cfg: &ScenarioConfig) {
         self.orca_agents.clear();
         let (roadmap, obstacles) = (&self.roadmap, &self.orca_obstacles);
         let scratch = &mut self.heading_scratch;
@@ -284,11 +310,16 @@ impl World {
             &self.orca_agents,
             &self.orca_obstacles,
             &cfg.orca,
-            dt,
+            cfg.dt_s,
             &mut self.new_velocities,
         );
+    }
 
-        // Events during the step, from the straight-line motion of every agent.
+    /// The step's first event, from the straight-line motion of every agent: the time into
+    /// the step and what it is. A collision at the same instant as arrival counts: contact is
+    /// the worse reading.
+    fn first_event(&self, cfg: &ScenarioConfig, robot_vel: Vec2) -> Option<(f64, Termination)> {
+        let dt = cfg.dt_s;
         let reach = cfg.robot_radius_m + cfg.ped_radius_m;
         let t_goal = first_contact_s(self.robot - self.goal, robot_vel, cfg.goal_tolerance_m, dt);
         let t_hit = self
@@ -301,7 +332,17 @@ impl World {
                     .first_contact_s(self.robot, robot_vel, cfg.robot_radius_m, dt),
             )
             .min_by(f64::total_cmp);
+        match (t_goal, t_hit) {
+            (Some(g), Some(h)) if g < h => Some((g, Termination::Goal)),
+            (_, Some(h)) => Some((h, Termination::Collision)),
+            (Some(g), None) => Some((g, Termination::Goal)),
+            (None, None) => None,
+        }
+    }
 
+    /// Pedestrians take their new velocities for a whole step; one at its goal gets a new one.
+    fn move_pedestrians(&mut self, cfg: &ScenarioConfig) {
+        let dt = cfg.dt_s;
         for (p, &v) in self.peds.iter_mut().zip(&self.new_velocities) {
             p.velocity = v;
             p.position += v * dt;
@@ -315,15 +356,17 @@ impl World {
                 self.routes[i] = None;
             }
         }
+    }
 
-        // A collision at the same instant as arrival counts: contact is the worse reading.
-        let event = match (t_goal, t_hit) {
-            (Some(g), Some(h)) if g < h => Some((g, Termination::Goal)),
-            (_, Some(h)) => Some((h, Termination::Collision)),
-            (Some(g), None) => Some((g, Termination::Goal)),
-            (None, None) => None,
-        };
-        let (elapsed, termination) = match event {
+    /// The robot moves to the event, or for the whole step: the time it moved and how the
+    /// episode ended, if it did.
+    fn move_robot(
+        &mut self,
+        cfg: &ScenarioConfig,
+        robot_vel: Vec2,
+        event: Option<(f64, Termination)>,
+    ) -> (f64, Option<Termination>) {
+        match event {
             Some((t, kind)) => {
                 self.robot += robot_vel * t;
                 // The straight path may have crossed the wall before the contact instant.
@@ -333,37 +376,20 @@ impl World {
             }
             None => {
                 let mut vel = robot_vel;
-                self.robot += robot_vel * dt;
+                self.robot += robot_vel * cfg.dt_s;
                 cfg.arena
                     .reflect(&mut self.robot, &mut vel, cfg.robot_radius_m);
                 // Wall bounces bend the straight paths the swept test assumed; end-state overlap
                 // is the backstop for that rare case.
+                let reach = cfg.robot_radius_m + cfg.ped_radius_m;
                 let overlap = self
                     .peds
                     .iter()
                     .any(|p| (p.position - self.robot).norm() < reach)
                     || self.walls.clearance_m(self.robot) < cfg.robot_radius_m;
-                (dt, overlap.then_some(Termination::Collision))
+                (cfg.dt_s, overlap.then_some(Termination::Collision))
             }
-        };
-        self.time_s += elapsed;
-        self.steps += 1;
-        let dist = if termination == Some(Termination::Goal) {
-            0.0
-        } else {
-            (self.goal - self.robot).norm()
-        };
-        let reward = -cfg.c_time_per_s * elapsed + cfg.c_progress_per_m * (self.dist_m - dist);
-        self.dist_m = dist;
-        self.reward += reward;
-        let termination =
-            termination.or_else(|| (self.steps >= cfg.max_steps()).then_some(Termination::Timeout));
-        self.done = termination;
-        self.record_step(Some(action));
-        Ok(StepResult {
-            reward,
-            termination,
-        })
+        }
     }
 
     fn record_step(&mut self, action: Option<usize>) {

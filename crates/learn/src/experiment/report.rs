@@ -198,32 +198,13 @@ pub(super) fn figures(
     stage2_curves: &[(String, Vec<(f64, f64)>)],
     stage2_validation: &[(String, Vec<(f64, f64)>)],
 ) -> Result<(), ExperimentError> {
-    // Each arm keeps one colour across the figures: its place in the tables (a model of one
-    // seed takes its arm's).
-    let labels: Vec<String> = std::iter::once(STAGE1.to_string())
-        .chain(r.config.arms().iter().map(|a| a.label()))
-        .collect();
-    let colour = |name: &str| {
-        let arm = arm_label_of(models, name);
-        labels.iter().position(|l| *l == arm).unwrap_or(0)
+    let palette = Palette {
+        labels: std::iter::once(STAGE1.to_string())
+            .chain(r.config.arms().iter().map(|a| a.label()))
+            .collect(),
+        models,
     };
-    if !stage1_curve.is_empty() {
-        let points: Vec<(f64, f64)> = stage1_curve
-            .iter()
-            .filter_map(|p| p.mean_reward.map(|m| (p.env_steps as f64, m)))
-            .collect();
-        let svg = plot::lines(
-            "Stage 1 (PPO)",
-            "environment steps",
-            "mean episode reward",
-            &[plot::Series {
-                name: "PPO",
-                points,
-                colour: colour(STAGE1),
-            }],
-        );
-        write(&out.join("fig2-stage1.svg"), svg.as_bytes())?;
-    }
+    stage1_figure(&palette, out, stage1_curve)?;
     let optimiser = match r.config.stage2.optimizer {
         Optimizer::Spsa => "SPSA + Adam",
         Optimizer::LikelihoodRatio => "likelihood ratio + Adam",
@@ -249,48 +230,101 @@ pub(super) fn figures(
             .map(|(n, p)| plot::Series {
                 name: n,
                 points: p.clone(),
-                colour: colour(n),
+                colour: palette.colour(n),
             })
             .collect();
         let title = format!("Stage 2 ({optimiser})");
         let svg = plot::lines(&title, "update", y_label, &series);
         write(&out.join(file), svg.as_bytes())?;
     }
-    for Figure {
+    for figure in &r.histograms {
+        histogram_figure(&palette, out, figure)?;
+    }
+    Ok(())
+}
+
+/// Each arm keeps one colour across the figures: its place in the tables (a model of one seed
+/// takes its arm's).
+struct Palette<'a> {
+    labels: Vec<String>,
+    models: &'a [Model],
+}
+
+impl Palette<'_> {
+    fn colour(&self, name: &str) -> usize {
+        let arm = arm_label_of(self.models, name);
+        self.labels.iter().position(|l| *l == arm).unwrap_or(0)
+    }
+}
+
+/// Figure 2: Stage 1's mean episode reward over environment steps (none without a curve).
+fn stage1_figure(
+    palette: &Palette<'_>,
+    out: &Path,
+    curve: &[ppo::CurvePoint],
+) -> Result<(), ExperimentError> {
+    if curve.is_empty() {
+        return Ok(());
+    }
+    let points: Vec<(f64, f64)> = curve
+        .iter()
+        .filter_map(|p| p.mean_reward.map(|m| (p.env_steps as f64, m)))
+        .collect();
+    let svg = plot::lines(
+        "Stage 1 (PPO)",
+        "environment steps",
+        "mean episode reward",
+        &[plot::Series {
+            name: "PPO",
+            points,
+            colour: palette.colour(STAGE1),
+        }],
+    );
+    write(&out.join("fig2-stage1.svg"), svg.as_bytes())
+}
+
+/// Figures 4 (reward) and 5 (another metric): each model's histogram on shared bins, as
+/// fractions of its episodes.
+fn histogram_figure(
+    palette: &Palette<'_>,
+    out: &Path,
+    figure: &Figure,
+) -> Result<(), ExperimentError> {
+    let Figure {
         condition: cond,
         metric,
         models,
-    } in &r.histograms
-    {
-        let series: Vec<plot::Series<'_>> = models
-            .iter()
-            .map(|(m, h)| {
-                let total = h.counts.iter().sum::<u64>().max(1) as f64;
-                let mut points: Vec<(f64, f64)> = h
-                    .edges
-                    .iter()
-                    .zip(&h.counts)
-                    .map(|(e, c)| (*e, *c as f64 / total))
-                    .collect();
-                points.push((*h.edges.last().expect("edges"), 0.0));
-                plot::Series {
-                    name: m,
-                    points,
-                    colour: colour(m),
-                }
-            })
-            .collect();
-        let fig = if metric == "reward" { 4 } else { 5 };
-        let svg = plot::steps(
-            &format!("{metric}, {cond} pedestrians"),
-            metric,
-            "fraction of episodes",
-            &series,
-        );
-        write(
-            &out.join(format!("fig{fig}-{metric}-{cond}.svg")),
-            svg.as_bytes(),
-        )?;
-    }
-    Ok(())
+    } = figure;
+    let series: Vec<plot::Series<'_>> = models
+        .iter()
+        .map(|(m, h)| {
+            let total = h.counts.iter().sum::<u64>().max(1) as f64;
+            let mut points: Vec<(f64, f64)> = h
+                .edges
+                .iter()
+                .zip(&h.counts)
+                .map(|(e, c)| (*e, *c as f64 / total))
+                .collect();
+            // The last bin closes at the last edge.
+            if let Some(&last) = h.edges.last() {
+                points.push((last, 0.0));
+            }
+            plot::Series {
+                name: m,
+                points,
+                colour: palette.colour(m),
+            }
+        })
+        .collect();
+    let fig = if metric == "reward" { 4 } else { 5 };
+    let svg = plot::steps(
+        &format!("{metric}, {cond} pedestrians"),
+        metric,
+        "fraction of episodes",
+        &series,
+    );
+    write(
+        &out.join(format!("fig{fig}-{metric}-{cond}.svg")),
+        svg.as_bytes(),
+    )
 }

@@ -220,87 +220,123 @@ pub fn contrasts(
     rows: &[Row],
     outcomes: &Outcomes,
 ) -> Result<Vec<Contrast>, RiskError> {
-    let arms = cfg.arms();
-    let mut pairs: Vec<(Arm, Option<Arm>)> = vec![];
-    for arm in &arms {
-        if matches!(arm.objective.measure(), Measure::Mean) {
-            continue;
-        }
-        if let Some(avg) = arms
-            .iter()
-            .find(|b| b.init == arm.init && matches!(b.objective.measure(), Measure::Mean))
-        {
-            pairs.push((*arm, Some(*avg)));
+    let pairs = contrast_pairs(&cfg.arms());
+    let run = Runs {
+        cfg,
+        models,
+        rows,
+        outcomes,
+    };
+    let mut out = vec![];
+    for condition in cfg.conditions.iter().map(|c| c.to_string()) {
+        for &(a, b) in &pairs {
+            out.extend(run.contrast(a, b, &condition)?);
         }
     }
+    Ok(out)
+}
+
+/// Every non-mean arm against the AVG arm of its init, then every warm arm against Stage 1
+/// (`None`).
+fn contrast_pairs(arms: &[Arm]) -> Vec<(Arm, Option<Arm>)> {
+    let is_mean = |a: &Arm| matches!(a.objective.measure(), Measure::Mean);
+    let mut pairs: Vec<(Arm, Option<Arm>)> = arms
+        .iter()
+        .filter(|a| !is_mean(a))
+        .filter_map(|a| {
+            arms.iter()
+                .find(|b| b.init == a.init && is_mean(b))
+                .map(|avg| (*a, Some(*avg)))
+        })
+        .collect();
     pairs.extend(
         arms.iter()
             .filter(|a| a.init == HeadInit::Stage1)
             .map(|a| (*a, None)),
     );
-    let rewards = |label: &str, condition: &str| {
-        outcomes
+    pairs
+}
+
+/// An experiment's models with their scores and test episodes.
+struct Runs<'a> {
+    cfg: &'a ReproduceConfig,
+    models: &'a [Model],
+    rows: &'a [Row],
+    outcomes: &'a Outcomes,
+}
+
+impl Runs<'_> {
+    fn rewards(&self, label: &str, condition: &str) -> Option<Vec<f64>> {
+        self.outcomes
             .iter()
             .find(|(m, c, _)| m == label && c == condition)
-            .map(|(_, _, e)| e.iter().map(|o| o.reward).collect::<Vec<f64>>())
-    };
-    let model_of = |arm: Option<Arm>, seed: u64| {
-        models
+            .map(|(_, _, e)| e.iter().map(|o| o.reward).collect())
+    }
+
+    /// Arm `arm`'s model of `seed`; Stage 1's (one for every seed) for `None`.
+    fn model(&self, arm: Option<Arm>, seed: u64) -> Option<&Model> {
+        self.models
             .iter()
             .find(|m| m.arm == arm && (arm.is_none() || m.seed == Some(seed)))
-    };
-    let mut out = vec![];
-    for condition in cfg.conditions.iter().map(|c| c.to_string()) {
-        for (a, b) in &pairs {
-            let mut seeds = vec![];
-            let mut per_seed = vec![];
-            let mut cpt = vec![];
-            let cpt_of = |label: &str| {
-                rows.iter()
-                    .find(|r| r.model == label && r.condition == condition)
-                    .map(|r| r.summary.scores.cpt)
-            };
-            for seed in cfg.stage2_seeds() {
-                let (Some(ma), Some(mb)) = (model_of(Some(*a), seed), model_of(*b, seed)) else {
-                    continue;
-                };
-                let (Some(ra), Some(rb)) = (
-                    rewards(&ma.label, &condition),
-                    rewards(&mb.label, &condition),
-                ) else {
-                    continue;
-                };
-                per_seed.push(paired_difference(&ra, &rb, &Bootstrap::default())?);
-                seeds.push(seed);
-                if let (Some(x), Some(y)) = (cpt_of(&ma.label), cpt_of(&mb.label)) {
-                    cpt.push(x - y);
-                }
-            }
-            if per_seed.is_empty() {
-                continue;
-            }
-            let of = |f: fn(&PairedDifference) -> f64| {
-                spread(&per_seed.iter().map(f).collect::<Vec<_>>())
-            };
-            out.push(Contrast {
-                a: a.label(),
-                b: b.map_or_else(|| STAGE1.to_string(), |b| b.label()),
-                condition: condition.clone(),
-                mean: of(|d| d.mean.mean)?,
-                median: of(|d| d.median)?,
-                q01: of(|d| d.q01)?,
-                cvar_25: of(|d| d.cvar_25)?,
-                cpt: (cpt.len() == per_seed.len())
-                    .then(|| spread(&cpt))
-                    .transpose()?,
-                q01_above: per_seed.iter().filter(|d| d.q01_ci.lo > 0.0).count(),
-                q01_below: per_seed.iter().filter(|d| d.q01_ci.hi < 0.0).count(),
-                seeds,
-                per_seed,
-            });
-        }
     }
-    Ok(out)
+
+    fn cpt(&self, label: &str, condition: &str) -> Option<f64> {
+        self.rows
+            .iter()
+            .find(|r| r.model == label && r.condition == condition)
+            .map(|r| r.summary.scores.cpt)
+    }
+
+    /// `a − b` in `condition`, paired on the test seeds within each Stage 2 seed and spread
+    /// across the seeds both arms have; `None` when they share none.
+    fn contrast(
+        &self,
+        a: Arm,
+        b: Option<Arm>,
+        condition: &str,
+    ) -> Result<Option<Contrast>, RiskError> {
+        let (mut seeds, mut per_seed, mut cpt) = (vec![], vec![], vec![]);
+        for seed in self.cfg.stage2_seeds() {
+            let (Some(ma), Some(mb)) = (self.model(Some(a), seed), self.model(b, seed)) else {
+                continue;
+            };
+            let (Some(ra), Some(rb)) = (
+                self.rewards(&ma.label, condition),
+                self.rewards(&mb.label, condition),
+            ) else {
+                continue;
+            };
+            per_seed.push(paired_difference(&ra, &rb, &Bootstrap::default())?);
+            seeds.push(seed);
+            if let (Some(x), Some(y)) = (
+                self.cpt(&ma.label, condition),
+                self.cpt(&mb.label, condition),
+            ) {
+                cpt.push(x - y);
+            }
+        }
+        if per_seed.is_empty() {
+            return Ok(None);
+        }
+        let of =
+            |f: fn(&PairedDifference) -> f64| spread(&per_seed.iter().map(f).collect::<Vec<_>>());
+        Ok(Some(Contrast {
+            a: a.label(),
+            b: b.map_or_else(|| STAGE1.to_string(), |b| b.label()),
+            condition: condition.to_string(),
+            mean: of(|d| d.mean.mean)?,
+            median: of(|d| d.median)?,
+            q01: of(|d| d.q01)?,
+            cvar_25: of(|d| d.cvar_25)?,
+            cpt: (cpt.len() == per_seed.len())
+                .then(|| spread(&cpt))
+                .transpose()?,
+            q01_above: per_seed.iter().filter(|d| d.q01_ci.lo > 0.0).count(),
+            q01_below: per_seed.iter().filter(|d| d.q01_ci.hi < 0.0).count(),
+            seeds,
+            per_seed,
+        }))
+    }
 }
 
 /// A learning curve: `(update, objective estimate)` per update.

@@ -375,34 +375,7 @@ pub fn run(
     mut on_update: impl FnMut(&Progress<'_>),
 ) -> Result<Checkpoint, TrainError> {
     cfg.validate()?;
-    let f = policy.file.features;
-    let stored: Option<Checkpoint> = checkpoint.map(checkpoint::read).transpose()?.flatten();
-    let mut run = match stored {
-        Some(c) => {
-            if c.parent_sha256 != policy.file.sha256 || !c.config.same_run(cfg) {
-                return Err(TrainError::CheckpointMismatch(
-                    "the checkpoint belongs to another policy or other settings; remove it or choose another path",
-                ));
-            }
-            Checkpoint {
-                config: cfg.clone(),
-                ..c
-            }
-        }
-        None => {
-            let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
-            rng.set_stream(1);
-            let theta = initial_head(policy.head.theta(), f, cfg.init, &mut rng);
-            Checkpoint {
-                parent_sha256: policy.file.sha256.clone(),
-                config: cfg.clone(),
-                state: SpsaState::new(theta, cfg.bounds(), cfg.seed),
-                curve: vec![],
-                start_validation: None,
-                best: None,
-            }
-        }
-    };
+    let mut run = open_run(policy, cfg, checkpoint)?;
     let resumed_from = run.state.iteration;
     let objective = HeadObjective::new(policy, cfg, cancel);
     let validation_seeds = cfg.validation.seeds();
@@ -421,17 +394,7 @@ pub fn run(
         if run.state.iteration >= cfg.updates {
             break;
         }
-        let record = match cfg.optimizer {
-            Optimizer::Spsa => spsa::update(&cfg.spsa, &mut run.state, &objective),
-            Optimizer::LikelihoodRatio => score::update(
-                &cfg.likelihood_ratio,
-                &cfg.objective,
-                (objective.actions, objective.features),
-                &mut run.state,
-                &objective,
-            ),
-        };
-        let record = match record {
+        let record = match update(cfg, &mut run.state, &objective) {
             Ok(r) => r,
             Err(e) => return stop(&run, e),
         };
@@ -449,14 +412,71 @@ pub fn run(
         {
             checkpoint::write(p, &run)?;
         }
-        on_update(&Progress {
-            update: i,
-            updates: cfg.updates,
-            point: run.curve.last().expect("pushed"),
-            resumed_from,
-        });
+        if let Some(point) = run.curve.last() {
+            on_update(&Progress {
+                update: i,
+                updates: cfg.updates,
+                point,
+                resumed_from,
+            });
+        }
     }
     Ok(run)
+}
+
+/// The run `checkpoint` holds for this policy and these settings, or a fresh one with its
+/// initial head; a checkpoint of another policy or other settings is refused.
+fn open_run(
+    policy: &Policy,
+    cfg: &Stage2Config,
+    checkpoint: Option<&dyn CheckpointStore>,
+) -> Result<Checkpoint, TrainError> {
+    let stored: Option<Checkpoint> = checkpoint.map(checkpoint::read).transpose()?.flatten();
+    if let Some(c) = stored {
+        if c.parent_sha256 != policy.file.sha256 || !c.config.same_run(cfg) {
+            return Err(TrainError::CheckpointMismatch(
+                "the checkpoint belongs to another policy or other settings; remove it or choose another path",
+            ));
+        }
+        return Ok(Checkpoint {
+            config: cfg.clone(),
+            ..c
+        });
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+    rng.set_stream(1);
+    let theta = initial_head(
+        policy.head.theta(),
+        policy.file.features,
+        cfg.init,
+        &mut rng,
+    );
+    Ok(Checkpoint {
+        parent_sha256: policy.file.sha256.clone(),
+        config: cfg.clone(),
+        state: SpsaState::new(theta, cfg.bounds(), cfg.seed),
+        curve: vec![],
+        start_validation: None,
+        best: None,
+    })
+}
+
+/// One update by the run's optimiser.
+fn update(
+    cfg: &Stage2Config,
+    state: &mut SpsaState,
+    objective: &HeadObjective<'_>,
+) -> Result<UpdateRecord, TrainError> {
+    match cfg.optimizer {
+        Optimizer::Spsa => spsa::update(&cfg.spsa, state, objective),
+        Optimizer::LikelihoodRatio => score::update(
+            &cfg.likelihood_ratio,
+            &cfg.objective,
+            (objective.actions, objective.features),
+            state,
+            objective,
+        ),
+    }
 }
 
 /// Scores the current head on the validation seeds if it is due and not scored yet.

@@ -141,28 +141,40 @@ pub fn gradient_study(
                 Optimizer::LikelihoodRatio => lr_wall_s,
                 Optimizer::Spsa => started.elapsed().as_secs_f64(),
             };
-            let reference: Vec<f64> = refs[0]
-                .iter()
-                .zip(&refs[1])
-                .map(|(a, b)| 0.5 * (a + b))
-                .collect();
-            let row = StudyRow {
-                objective: objective.label(),
-                estimator: estimator.label(),
-                episodes_per_estimate: estimator.cost(),
-                estimates: grads.len(),
-                cosine_between: mean_pairwise_cosine(&grads),
-                cosine_to_reference: grads.iter().map(|g| cosine(g, &reference)).sum::<f64>()
-                    / grads.len() as f64,
-                reference_self_cosine: cosine(&refs[0], &refs[1]),
-                episodes_per_s: (estimator.cost() * grads.len()) as f64 / wall_s.max(1e-9),
-                updates_per_s: grads.len() as f64 / wall_s.max(1e-9),
-            };
+            let row = study_row(objective, estimator, &grads, &refs, wall_s);
             on_row(&row);
             rows.push(row);
         }
     }
     Ok(rows)
+}
+
+/// The row of `grads`, an estimator's estimates of `objective`'s gradient, against the mean of
+/// the reference's two halves `refs`.
+fn study_row(
+    objective: &Objective,
+    estimator: &Estimator,
+    grads: &[Vec<f64>],
+    refs: &[Vec<f64>; 2],
+    wall_s: f64,
+) -> StudyRow {
+    let reference: Vec<f64> = refs[0]
+        .iter()
+        .zip(&refs[1])
+        .map(|(a, b)| 0.5 * (a + b))
+        .collect();
+    StudyRow {
+        objective: objective.label(),
+        estimator: estimator.label(),
+        episodes_per_estimate: estimator.cost(),
+        estimates: grads.len(),
+        cosine_between: mean_pairwise_cosine(grads),
+        cosine_to_reference: grads.iter().map(|g| cosine(g, &reference)).sum::<f64>()
+            / grads.len() as f64,
+        reference_self_cosine: cosine(&refs[0], &refs[1]),
+        episodes_per_s: (estimator.cost() * grads.len()) as f64 / wall_s.max(1e-9),
+        updates_per_s: grads.len() as f64 / wall_s.max(1e-9),
+    }
 }
 
 fn lr_gradient(

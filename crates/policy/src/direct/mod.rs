@@ -50,7 +50,7 @@ pub struct DirectEngine {
 impl DirectEngine {
     /// Reads `file`'s graph into a plan, or says why it is not one this engine runs.
     pub fn plan(file: &ModelFile) -> Result<Self, Unsupported> {
-        let graph = file.graph().map_err(|e| Unsupported(e.to_string()))?;
+        let graph = file.graph()?;
         let plan = plan::read(graph, [file.frames, file.height_px, file.width_px])?;
         Ok(Self {
             plan,

@@ -11,11 +11,17 @@ use cptrl_kernels::{Conv, ConvShape, Packed};
 
 /// Why a graph is not one the direct engine runs (tract runs it instead).
 #[derive(Debug, thiserror::Error)]
-#[error("{0}")]
-pub struct Unsupported(pub String);
+pub enum Unsupported {
+    /// A node, shape or value outside the engine's family.
+    #[error("{0}")]
+    Graph(String),
+    /// The model itself could not be read.
+    #[error(transparent)]
+    Model(#[from] crate::PolicyError),
+}
 
 fn unsupported(msg: impl Into<String>) -> Unsupported {
-    Unsupported(msg.into())
+    Unsupported::Graph(msg.into())
 }
 
 /// `y = x · W (+ b) (then ReLU)` over a batch of rows.
@@ -179,7 +185,7 @@ impl<'a> Reader<'a> {
             .iter()
             .map(|&d| usize::try_from(d).map_err(|_| unsupported("negative dimension")))
             .collect::<Result<_, _>>()?;
-        let values = initializer_values(t).map_err(|e| unsupported(e.to_string()))?;
+        let values = initializer_values(t)?;
         Ok((dims, values))
     }
 

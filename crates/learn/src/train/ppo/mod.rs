@@ -13,6 +13,8 @@ mod config;
 #[cfg(feature = "stage1")]
 mod loss;
 #[cfg(feature = "stage1")]
+mod rollout;
+#[cfg(feature = "stage1")]
 mod trainer;
 
 pub use config::{

@@ -8,7 +8,6 @@ use base64::Engine as _;
 use burn::grad_clipping::GradientClippingConfig;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
-use burn::tensor::activation::log_softmax;
 use burn::tensor::{Bytes, TensorData};
 use prost::Message;
 use rand::seq::SliceRandom;
@@ -16,6 +15,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::loss::{gae, normalise, ppo_loss};
+use super::rollout::{Rollout, collect_rollout};
 use crate::eval::{EvalConfig, evaluate};
 use crate::train::TrainError;
 use crate::train::checkpoint::{self, CheckpointStore};
@@ -23,7 +23,7 @@ use crate::train::net::Net;
 use cptrl_policy::build::{CnnSpec, CnnWeights, HeadStyle, to_onnx};
 use cptrl_policy::contract::standard_metadata;
 use cptrl_policy::{ActionMode, Lineage, Policy};
-use cptrl_sim::{EnvBatch, EpisodeOutcome, ObsBuf, ScenarioConfig, StepBufs};
+use cptrl_sim::{EnvBatch, EpisodeOutcome, ObsBuf, ScenarioConfig};
 
 use super::config::{
     Backend, Checkpoint, CurvePoint, EpisodeTrail, HELD_OUT_SEED_BASE, PpoConfig, Progress,
@@ -88,105 +88,47 @@ pub fn train(
     let mut run = open_run(cfg, checkpoint, &spec)?;
     let device = training_device(cfg.backend)?.autodiff();
     let mut net = Net::from_weights(&run.weights, &device);
-    let mut optim = AdamConfig::new()
-        .with_epsilon(1e-5)
-        .with_grad_clipping(Some(GradientClippingConfig::Norm(cfg.max_grad_norm as f32)))
-        .init();
-    if let Some(state) = &run.adam {
-        optim = load_adam(optim, state)?;
-    }
+    let mut optim = open_optimiser(cfg, run.adam.as_deref())?;
+    let setup = Setup {
+        cfg,
+        spec: &spec,
+        device: &device,
+    };
     let obs_len = scenario.observation.len();
     let mut envs = EnvBatch::new(Arc::clone(&scenario), cfg.envs, false).map_err(sim_err)?;
     start_episodes(&mut envs, &mut run, obs_len)?;
-    let (updates, run_updates) = (cfg.updates(), cfg.run_updates());
+    let run_updates = cfg.run_updates();
     let batch_n = cfg.envs * cfg.window;
     while run.update < run_updates {
         if cancel.load(Ordering::Relaxed) {
             break;
         }
         let started = Instant::now();
-        let frac = if cfg.anneal {
-            1.0 - run.update as f64 / updates as f64
-        } else {
-            1.0
-        };
-        let (lr, clip) = (cfg.lr * frac, (cfg.clip * frac) as f32);
+        let (lr, clip) = step_sizes(cfg, run.update);
         let rollout = collect_rollout(&net.valid(), &mut envs, &mut run, cfg, &spec)?;
-        let (advantages, returns) = gae(
-            &rollout.rewards,
-            &rollout.values,
-            &rollout.dones,
-            &rollout.last_values,
-            cfg.gamma as f32,
-            cfg.lambda as f32,
-        );
-
-        let mut order: Vec<usize> = (0..batch_n).collect();
-        let (mut sums, mut count) = ([0.0f64; 5], 0.0);
         let t0 = Instant::now();
-        for _ in 0..cfg.epochs {
-            order.shuffle(&mut run.rng);
-            for mb in order.chunks(cfg.minibatch) {
-                let n = mb.len();
-                let mut x = Vec::with_capacity(n * obs_len);
-                for &k in mb {
-                    x.extend_from_slice(&rollout.obs[k * obs_len..(k + 1) * obs_len]);
-                }
-                let pick = |v: &[f32]| mb.iter().map(|&k| v[k]).collect::<Vec<f32>>();
-                let mut adv = pick(&advantages);
-                normalise(&mut adv);
-                let acts: Vec<i64> = mb.iter().map(|&k| rollout.actions[k]).collect();
-                let (logits, value, _) = net.forward(Tensor::from_data(
-                    TensorData::new(x, [n, spec.frames, spec.height_px, spec.width_px]),
-                    &device,
-                ));
-                let loss = ppo_loss(
-                    logits,
-                    value,
-                    &acts,
-                    &pick(&rollout.logps),
-                    &adv,
-                    &pick(&returns),
-                    clip,
-                    cfg.vf_coef as f32,
-                    cfg.ent_coef as f32,
-                );
-                let grads = GradientsParams::from_grads(loss.total.backward(), &net);
-                net = optim.step(lr, net, grads);
-                for (s, v) in sums.iter_mut().zip([
-                    loss.policy,
-                    loss.value,
-                    loss.entropy,
-                    loss.approx_kl,
-                    loss.clip_fraction,
-                ]) {
-                    *s += f64::from(v);
-                }
-                count += 1.0;
-            }
-        }
+        let (trained, losses) = learn(net, &mut optim, &rollout, (lr, clip), &setup, &mut run.rng);
+        net = trained;
         let net_time_s = rollout.net_time_s + t0.elapsed().as_secs_f64();
         run.update += 1;
         let wall_s = started.elapsed().as_secs_f64();
-        let losses = sums.map(|s| s / count);
         let mut point = curve_point(&run, &rollout, batch_n, losses, lr, wall_s, net_time_s);
         let last_update = run.update == run_updates || cancel.load(Ordering::Relaxed);
-        if (cfg.eval_every > 0 && run.update % cfg.eval_every == 0)
-            || last_update
-            || run.update % checkpoint_every.max(1) == 0
-        {
+        let evaluate_now = cfg.eval_every > 0 && (run.update % cfg.eval_every == 0 || last_update);
+        if evaluate_now || last_update || run.update % checkpoint_every.max(1) == 0 {
             run.weights = net.to_weights(&spec);
         }
         // A cancelled run skips the evaluation (it would stop at once) and goes straight to its
         // checkpoint.
-        if cfg.eval_every > 0
-            && (run.update % cfg.eval_every == 0 || last_update)
-            && cfg.eval_episodes > 0
-            && !cancel.load(Ordering::Relaxed)
-        {
+        if evaluate_now && cfg.eval_episodes > 0 && !cancel.load(Ordering::Relaxed) {
             let bytes = export(&net, &run.weights, &scenario, &Lineage::default(), &device)?;
             held_out_evaluation(&Policy::from_bytes(&bytes)?, cfg, cancel, &mut point)?;
         }
+        on_update(&Progress {
+            update: run.update,
+            updates: run_updates,
+            point: &point,
+        });
         run.curve.push(point);
         if let Some(p) = checkpoint
             && (run.update % checkpoint_every.max(1) == 0 || last_update)
@@ -194,15 +136,130 @@ pub fn train(
             run.adam = Some(save_adam(&optim)?);
             checkpoint::write(p, &run)?;
         }
-        on_update(&Progress {
-            update: run.update,
-            updates: run_updates,
-            point: run.curve.last().expect("pushed"),
-        });
     }
     run.weights = net.to_weights(&spec);
     run.adam = Some(save_adam(&optim)?);
     Ok(run)
+}
+
+/// Adam as PPO runs it (ε = 1e-5, the gradient's norm clipped), with `state`'s moments when
+/// the run resumes.
+fn open_optimiser(cfg: &PpoConfig, state: Option<&str>) -> Result<ModuleOptimizer, TrainError> {
+    let optim = AdamConfig::new()
+        .with_epsilon(1e-5)
+        .with_grad_clipping(Some(GradientClippingConfig::Norm(cfg.max_grad_norm as f32)))
+        .init();
+    match state {
+        Some(state) => load_adam(optim, state),
+        None => Ok(optim),
+    }
+}
+
+/// The learning rate and clip range of update `update`: annealed linearly to 0 over the run's
+/// full budget when the run anneals.
+fn step_sizes(cfg: &PpoConfig, update: u64) -> (f64, f32) {
+    let frac = if cfg.anneal {
+        1.0 - update as f64 / cfg.updates() as f64
+    } else {
+        1.0
+    };
+    (cfg.lr * frac, (cfg.clip * frac) as f32)
+}
+
+/// GAE's advantages and returns of `rollout`, then PPO's epochs over it ([`optimise`]).
+fn learn(
+    net: Net,
+    optim: &mut ModuleOptimizer,
+    rollout: &Rollout,
+    step: (f64, f32),
+    setup: &Setup<'_>,
+    rng: &mut ChaCha8Rng,
+) -> (Net, [f64; 5]) {
+    let cfg = setup.cfg;
+    let (advantages, returns) = gae(
+        &rollout.rewards,
+        &rollout.values,
+        &rollout.dones,
+        &rollout.last_values,
+        cfg.gamma as f32,
+        cfg.lambda as f32,
+    );
+    optimise(
+        net,
+        optim,
+        rollout,
+        (&advantages, &returns),
+        step,
+        setup,
+        rng,
+    )
+}
+
+/// What every minibatch of a run reads: its settings, the network's shape, the device.
+struct Setup<'a> {
+    cfg: &'a PpoConfig,
+    spec: &'a CnnSpec,
+    device: &'a Device,
+}
+
+/// PPO's epochs over one rollout: its steps in a fresh shuffled order each epoch, one Adam
+/// step per minibatch (advantages normalised within it). Returns the network and the mean
+/// over minibatches of the loss's parts: policy, value, entropy, approximate KL, clip fraction.
+fn optimise(
+    mut net: Net,
+    optim: &mut ModuleOptimizer,
+    rollout: &Rollout,
+    (advantages, returns): (&[f32], &[f32]),
+    (lr, clip): (f64, f32),
+    setup: &Setup<'_>,
+    rng: &mut ChaCha8Rng,
+) -> (Net, [f64; 5]) {
+    let Setup { cfg, spec, device } = *setup;
+    let obs_len = spec.frames * spec.height_px * spec.width_px;
+    let mut order: Vec<usize> = (0..rollout.actions.len()).collect();
+    let (mut sums, mut count) = ([0.0f64; 5], 0.0);
+    for _ in 0..cfg.epochs {
+        order.shuffle(rng);
+        for mb in order.chunks(cfg.minibatch) {
+            let n = mb.len();
+            let mut x = Vec::with_capacity(n * obs_len);
+            for &k in mb {
+                x.extend_from_slice(&rollout.obs[k * obs_len..(k + 1) * obs_len]);
+            }
+            let pick = |v: &[f32]| mb.iter().map(|&k| v[k]).collect::<Vec<f32>>();
+            let mut adv = pick(advantages);
+            normalise(&mut adv);
+            let acts: Vec<i64> = mb.iter().map(|&k| rollout.actions[k]).collect();
+            let (logits, value, _) = net.forward(Tensor::from_data(
+                TensorData::new(x, [n, spec.frames, spec.height_px, spec.width_px]),
+                device,
+            ));
+            let loss = ppo_loss(
+                logits,
+                value,
+                &acts,
+                &pick(&rollout.logps),
+                &adv,
+                &pick(returns),
+                clip,
+                cfg.vf_coef as f32,
+                cfg.ent_coef as f32,
+            );
+            let grads = GradientsParams::from_grads(loss.total.backward(), &net);
+            net = optim.step(lr, net, grads);
+            for (s, v) in sums.iter_mut().zip([
+                loss.policy,
+                loss.value,
+                loss.entropy,
+                loss.approx_kl,
+                loss.clip_fraction,
+            ]) {
+                *s += f64::from(v);
+            }
+            count += 1.0;
+        }
+    }
+    (net, sums.map(|s| s / count))
 }
 
 /// The device of `backend`, or why this build has none.
@@ -333,131 +390,8 @@ fn open_run(
     })
 }
 
-/// One update's experience, `envs × window` steps flattened step-major (`k = t·envs + i`).
-struct Rollout {
-    obs: Vec<f32>,
-    actions: Vec<i64>,
-    logps: Vec<f32>,
-    values: Vec<f32>,
-    rewards: Vec<f32>,
-    dones: Vec<bool>,
-    /// The critic's values of the observations after the last step (GAE's bootstrap).
-    last_values: Vec<f32>,
-    /// Episodes that ended during the rollout.
-    finished: Vec<EpisodeOutcome>,
-    /// Seconds spent in the network's forward passes.
-    net_time_s: f64,
-}
-
-fn sim_err(e: cptrl_sim::SimError) -> TrainError {
+pub(super) fn sim_err(e: cptrl_sim::SimError) -> TrainError {
     crate::eval::EvalError::from(e).into()
-}
-
-/// Steps every environment `cfg.window` times with actions sampled from `policy_net` (one
-/// batched forward per step, the draws from `run.rng`), resetting ended episodes on the run's
-/// next seeds (in environment order) before the next step.
-fn collect_rollout(
-    policy_net: &Net,
-    envs: &mut EnvBatch,
-    run: &mut Checkpoint,
-    cfg: &PpoConfig,
-    spec: &CnnSpec,
-) -> Result<Rollout, TrainError> {
-    let (e, t_len, a_n) = (envs.len(), cfg.window, spec.actions);
-    let obs_len = spec.frames * spec.height_px * spec.width_px;
-    let batch_n = e * t_len;
-    let mut r = Rollout {
-        obs: vec![0.0; batch_n * obs_len],
-        actions: vec![0; batch_n],
-        logps: vec![0.0; batch_n],
-        values: vec![0.0; batch_n],
-        rewards: vec![0.0; batch_n],
-        dones: vec![false; batch_n],
-        last_values: vec![],
-        finished: vec![],
-        net_time_s: 0.0,
-    };
-    let plain = policy_net.devices()[0].clone();
-    // The current observations: written here once, then kept current by each step (and by the
-    // resets of ended episodes), so no step reads them twice.
-    let mut step_obs = vec![0.0f32; e * obs_len];
-    envs.observe(None, ObsBuf::F32(&mut step_obs))
-        .map_err(sim_err)?;
-    let (mut rewards, mut terminated, mut truncated) =
-        (vec![0.0; e], vec![false; e], vec![false; e]);
-    let forward = |step_obs: &[f32], net_time_s: &mut f64| {
-        let t0 = Instant::now();
-        let input = Tensor::<4>::from_data(
-            TensorData::new(
-                step_obs.to_vec(),
-                [e, spec.frames, spec.height_px, spec.width_px],
-            ),
-            &plain,
-        );
-        let out = policy_net.forward(input);
-        *net_time_s += t0.elapsed().as_secs_f64();
-        out
-    };
-    for t in 0..t_len {
-        let (logits, value, _) = forward(&step_obs, &mut r.net_time_s);
-        r.obs[t * e * obs_len..(t + 1) * e * obs_len].copy_from_slice(&step_obs);
-        let t0 = Instant::now();
-        let logp_all = log_softmax(logits, 1)
-            .into_data()
-            .try_to_vec::<f32>()
-            .expect("float");
-        let value = value.into_data().try_to_vec::<f32>().expect("float");
-        r.net_time_s += t0.elapsed().as_secs_f64();
-        let picks: Vec<usize> = (0..e)
-            .map(|i| sample(&logp_all[i * a_n..(i + 1) * a_n], run.rng.random()))
-            .collect();
-        let bufs = StepBufs {
-            obs: ObsBuf::F32(&mut step_obs),
-            rewards: &mut rewards,
-            terminated: &mut terminated,
-            truncated: &mut truncated,
-        };
-        let outcomes = envs.step(&picks, bufs).map_err(sim_err)?;
-        let mut seeds = vec![0; e];
-        for (i, outcome) in outcomes.into_iter().enumerate() {
-            let k = t * e + i;
-            r.actions[k] = picks[i] as i64;
-            // Below the network's action count, which `train` checked fits.
-            run.episodes[i].actions.push(picks[i] as u16);
-            r.logps[k] = logp_all[i * a_n + picks[i]];
-            r.values[k] = value[i];
-            r.rewards[k] = rewards[i] as f32;
-            r.dones[k] = terminated[i] || truncated[i];
-            if let Some(o) = outcome {
-                r.finished.push(o);
-                seeds[i] = run.next_seed;
-                run.episodes[i] = EpisodeTrail {
-                    seed: run.next_seed,
-                    actions: vec![],
-                };
-                run.next_seed += 1;
-            }
-        }
-        let ended: Vec<bool> = r.dones[t * e..(t + 1) * e].to_vec();
-        if ended.contains(&true) {
-            envs.reset(&seeds, Some(&ended), ObsBuf::F32(&mut step_obs))
-                .map_err(sim_err)?;
-        }
-    }
-    let (_, last, _) = forward(&step_obs, &mut r.net_time_s);
-    r.last_values = last.into_data().try_to_vec::<f32>().expect("float");
-    Ok(r)
-}
-
-/// The action whose cumulative probability first exceeds `u` (uniform in [0, 1)).
-fn sample(logp: &[f32], u: f32) -> usize {
-    let mut acc = 0.0;
-    logp.iter()
-        .position(|lp| {
-            acc += lp.exp();
-            u < acc
-        })
-        .unwrap_or(logp.len() - 1)
 }
 
 /// The learning curve's point of the update just made (losses averaged over its minibatches).
