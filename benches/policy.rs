@@ -50,7 +50,7 @@ impl InferenceEngine for Timed<'_> {
 fn policy(c: &mut Criterion) {
     let policy = paper_policy();
     let mut group = c.benchmark_group("paper_net");
-    let bytes = prost::Message::encode_to_vec(&policy.file.proto);
+    let bytes = prost::Message::encode_to_vec(policy.file.proto());
     use cptrl::policy::EngineKind;
     for kind in [EngineKind::Direct, EngineKind::Tract, EngineKind::Ort] {
         // onnxruntime only where its library loads (ORT_DYLIB_PATH or a pip wheel).
@@ -76,7 +76,7 @@ fn policy(c: &mut Criterion) {
     let timed = Timed(policy.engine.as_ref(), Default::default());
     let roll = Rollout {
         engine: &timed,
-        scenario: Arc::new(policy.file.scenario.clone()),
+        scenario: Arc::new(policy.file.scenario().clone()),
         mode: ActionMode::Sample,
         max_envs: 64,
     };

@@ -199,7 +199,7 @@ async fn warm_up(s: &AppState, models_dir: &Path) -> Result<(), WarmUpError> {
         let id = row.id;
         let warmed = tokio::task::spawn_blocking(move || {
             let f = &policy.file;
-            let obs = vec![0.0f32; f.frames * f.height_px * f.width_px];
+            let obs = vec![0.0f32; f.observation_len()];
             policy.engine.run(&obs, 1).map(|_| ())
         })
         .await;

@@ -87,14 +87,14 @@ fn request(protocol: &str, id: &str, obs: &[f32], chw: [usize; 3]) -> Result<Req
 pub fn run(b: ActBench<'_>) -> Result<()> {
     let p = Policy::load(b.policy, b.engine)?;
     let f = &p.file;
-    let chw = [f.frames, f.height_px, f.width_px];
-    let obs: Vec<f32> = (0..f.frames * f.height_px * f.width_px)
+    let chw = f.chw();
+    let obs: Vec<f32> = (0..f.observation_len())
         .map(|i| ((i * 7) % 13) as f32 / 13.0)
         .collect();
     let window = Duration::from_secs_f64(b.seconds);
     let mut rows = vec![];
     for protocol in b.protocols.split(',').map(str::trim) {
-        let mut req = request(protocol, &f.sha256, &obs, chw)?;
+        let mut req = request(protocol, f.sha256(), &obs, chw)?;
         if let Some(path) = b.path {
             path.clone_into(&mut req.path);
         }
@@ -128,7 +128,7 @@ pub fn run(b: ActBench<'_>) -> Result<()> {
     let (rate_1, p50_1) = engine_rate(1)?;
     let (rate_64, _) = engine_rate(64)?;
     let report = serde_json::json!({
-        "policy": f.sha256,
+        "policy": f.sha256(),
         "engine": p.engine.name(),
         "observation": chw,
         "server": rows,

@@ -88,7 +88,12 @@ pub(super) fn run(b: Stage2Bench) -> Result<()> {
     }
     let policy = Policy::load(&b.policy, b.engine)?;
     let mut rng = ChaCha8Rng::seed_from_u64(b.seed);
-    let theta = initial_head(policy.head.theta(), policy.file.features, b.init, &mut rng);
+    let theta = initial_head(
+        policy.head.theta(),
+        policy.file.features(),
+        b.init,
+        &mut rng,
+    );
     let study = Study {
         theta: &theta,
         objectives: &b.objectives,

@@ -204,15 +204,15 @@ pub(super) fn policy_inspect(path: &std::path::Path) -> Result<()> {
     println!(
         "{}",
         serde_json::to_string_pretty(&serde_json::json!({
-            "sha256": f.sha256,
+            "sha256": f.sha256(),
             "bytes": bytes.len(),
-            "observation": [f.frames, f.height_px, f.width_px],
-            "actions": f.actions,
-            "features": f.features,
-            "head": f.head,
-            "scenario_from_metadata": f.scenario_from_metadata,
-            "scenario": f.scenario,
-            "lineage": f.lineage,
+            "observation": f.chw(),
+            "actions": f.actions(),
+            "features": f.features(),
+            "head": f.head(),
+            "scenario_from_metadata": f.scenario_from_metadata(),
+            "scenario": f.scenario(),
+            "lineage": f.lineage(),
             "engine": engine,
             "engines": engines,
         }))?
@@ -473,9 +473,9 @@ pub(super) fn evaluate(a: EvaluateArgs) -> Result<()> {
         ..EvalConfig::default()
     };
     if let Some(p) = &a.scene_from {
-        cfg = cfg.in_scene_of(&super::load_scenario(Some(p))?, &policy.file.scenario);
+        cfg = cfg.in_scene_of(&super::load_scenario(Some(p))?, policy.file.scenario());
     }
-    cfg.scenario(&policy.file.scenario)
+    cfg.scenario(policy.file.scenario())
         .validate()
         .context("--scene-from: the scene does not fit the policy's scenario")?;
     let mut sink = match &a.episodes_out {
@@ -509,7 +509,7 @@ pub(super) fn evaluate(a: EvaluateArgs) -> Result<()> {
     println!(
         "{}",
         serde_json::to_string_pretty(
-            &serde_json::json!({ "policy": policy.file.sha256, "config": cfg, "summary": summary })
+            &serde_json::json!({ "policy": policy.file.sha256(), "config": cfg, "summary": summary })
         )?
     );
     Ok(())

@@ -194,13 +194,19 @@ fn the_contract_reads_shapes_head_and_scenario() {
     )
     .unwrap();
     assert_eq!(
-        (f.frames, f.height_px, f.width_px, f.actions, f.features),
+        (
+            f.frames(),
+            f.height_px(),
+            f.width_px(),
+            f.actions(),
+            f.features()
+        ),
         (4, 32, 32, 33, 32)
     );
-    assert!(f.head.transposed && f.head.weight.starts_with("onnx::Gemm"));
-    assert!(f.scenario_from_metadata);
-    assert_eq!(f.scenario, tiny_scenario());
-    assert_eq!(f.sha256.len(), 64);
+    assert!(f.head().transposed && f.head().weight.starts_with("onnx::Gemm"));
+    assert!(f.scenario_from_metadata());
+    assert_eq!(f.scenario(), &tiny_scenario());
+    assert_eq!(f.sha256().len(), 64);
     let (w, b) = f.head_params().unwrap();
     assert_eq!(w, tiny_weights(1).policy.0.data);
     assert_eq!(b, tiny_weights(1).policy.1.data);
@@ -209,7 +215,7 @@ fn the_contract_reads_shapes_head_and_scenario() {
         DEFAULT_MAX_BYTES,
     )
     .unwrap();
-    assert!(!f.head.transposed);
+    assert!(!f.head().transposed);
     assert_eq!(
         f.head_params().unwrap().0,
         tiny_weights(1).policy.0.data,
@@ -225,7 +231,7 @@ fn a_new_head_round_trips_through_the_file() {
         let w: Vec<f32> = (0..33 * 32).map(|_| rng.random_range(-1.0..1.0)).collect();
         let b: Vec<f32> = (0..33).map(|_| rng.random_range(-1.0..1.0)).collect();
         let lineage = Lineage {
-            parent_sha256: Some(parent.file.sha256.clone()),
+            parent_sha256: Some(parent.file.sha256().to_string()),
             objective: Some(Objective::paper_cpt()),
             stage: "stage2".into(),
             settings: None,
@@ -233,7 +239,7 @@ fn a_new_head_round_trips_through_the_file() {
         let bytes = parent.file.with_head(&w, &b, &lineage).unwrap();
         let child = Policy::from_bytes(&bytes).unwrap();
         assert_eq!(child.file.head_params().unwrap(), (w.clone(), b.clone()));
-        assert_eq!(child.file.lineage, lineage);
+        assert_eq!(child.file.lineage(), &lineage);
         let obs = random_obs(3, 9);
         let out = child.engine.run(&obs, 3).unwrap();
         assert!(close(&child.head.logits(&out.features), &out.logits, 1e-5));
@@ -352,7 +358,7 @@ fn every_engine_agrees_with_tract_on_the_shipped_models() {
         let tract = Policy::from_bytes_with(&bytes, EngineKind::Tract).unwrap();
         let len: usize = tract.file.describe().observation.iter().product();
         let mut obs = vec![0.0f32; 16 * len];
-        let scenario = std::sync::Arc::new(tract.file.scenario.clone());
+        let scenario = std::sync::Arc::new(tract.file.scenario().clone());
         let mut envs = cptrl::sim::EnvBatch::new(scenario, 8, false).unwrap();
         let seeds: Vec<u64> = (0..8).collect();
         let rendered = cptrl::sim::ObsBuf::F32(&mut obs[..8 * len]);
@@ -385,9 +391,9 @@ fn the_shipped_models_meet_the_contract_and_their_lineage_holds() {
             .unwrap_or_else(|e| panic!("{name}: {e}"))
     };
     let stage1 = load("stage1-cpu.onnx");
-    assert_eq!(stage1.file.lineage.stage, "stage1");
+    assert_eq!(stage1.file.lineage().stage, "stage1");
     assert_eq!(
-        stage1.file.lineage.settings,
+        stage1.file.lineage().settings,
         Some(serde_json::to_value(&preset.stage1).unwrap())
     );
     for (label, objective) in ["AVG", "CPT", "CVaR_0.25"]
@@ -395,17 +401,17 @@ fn the_shipped_models_meet_the_contract_and_their_lineage_holds() {
         .zip(&preset.objectives)
     {
         let child = load(&format!("stage2-cpu-{label}.onnx"));
-        assert_eq!(child.file.lineage.stage, "stage2");
+        assert_eq!(child.file.lineage().stage, "stage2");
         assert_eq!(
-            child.file.lineage.parent_sha256.as_deref(),
-            Some(stage1.file.sha256.as_str())
+            child.file.lineage().parent_sha256.as_deref(),
+            Some(stage1.file.sha256())
         );
-        assert_eq!(child.file.lineage.objective.unwrap().label(), label);
-        assert_eq!(child.file.scenario, stage1.file.scenario);
+        assert_eq!(child.file.lineage().objective.unwrap().label(), label);
+        assert_eq!(child.file.scenario(), stage1.file.scenario());
         // Read back as a config, so settings added since (with their defaults) compare equal;
         // the run's init and seed are the child's own, from among the preset's.
         let recorded: cptrl::train::stage2::Stage2Config =
-            serde_json::from_value(child.file.lineage.settings.clone().unwrap()).unwrap();
+            serde_json::from_value(child.file.lineage().settings.clone().unwrap()).unwrap();
         let inits = if preset.inits.is_empty() {
             vec![preset.stage2.init]
         } else {

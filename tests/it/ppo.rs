@@ -43,8 +43,8 @@ fn ppo_improves_on_an_empty_arena_and_exports_a_conforming_policy() {
         "mean episode reward {early:.3} -> {late:.3}"
     );
     let policy = Policy::from_bytes(&ppo::export_run(&run).unwrap()).unwrap();
-    assert_eq!(policy.file.lineage.stage, "stage1");
-    assert_eq!((policy.file.height_px, policy.file.features), (32, 32));
+    assert_eq!(policy.file.lineage().stage, "stage1");
+    assert_eq!((policy.file.height_px(), policy.file.features()), (32, 32));
 }
 
 /// Six updates of the tiny network on 8 environments × 8 steps, two pedestrians.

@@ -24,7 +24,7 @@ fn rollouts_do_not_depend_on_batching() {
     let run = |max_envs| {
         let r = Rollout {
             engine: policy.engine.as_ref(),
-            scenario: Arc::new(policy.file.scenario.clone()),
+            scenario: Arc::new(policy.file.scenario().clone()),
             mode: ActionMode::Sample,
             max_envs,
         };
@@ -123,7 +123,7 @@ fn stage2_improves_the_mean_on_an_empty_arena() {
             engine: policy.engine.as_ref(),
             scenario: Arc::new(cptrl::sim::ScenarioConfig {
                 peds: PedCount::Fixed(0),
-                ..policy.file.scenario.clone()
+                ..policy.file.scenario().clone()
             }),
             mode: ActionMode::Sample,
             max_envs: 32,
@@ -194,10 +194,10 @@ fn stage2_resumes_bit_identically_and_exports_a_conforming_child() {
 
     let child = Policy::from_bytes(&stage2::export(&policy, &resumed).unwrap()).unwrap();
     assert_eq!(
-        child.file.lineage.parent_sha256.as_deref(),
-        Some(policy.file.sha256.as_str())
+        child.file.lineage().parent_sha256.as_deref(),
+        Some(policy.file.sha256())
     );
-    assert_eq!(child.file.lineage.objective, Some(Objective::paper_cpt()));
+    assert_eq!(child.file.lineage().objective, Some(Objective::paper_cpt()));
     assert_eq!(child.head, Head::from_theta(33, 32, &resumed.state.theta));
     // A checkpoint of another run is refused, not silently mixed in.
     let other = Stage2Config {

@@ -375,8 +375,8 @@ pub async fn trajectory(
     let cfg: EvalConfig = serde_json::from_str(&r.config)
         .map_err(|e| ApiError::internal("a stored evaluation's settings", e))?;
     let policy = s.library.get(&r.policy_id).await?;
-    let shape = [policy.file.height_px, policy.file.width_px];
-    let arena = policy.file.scenario.arena;
+    let shape = [policy.file.height_px(), policy.file.width_px()];
+    let arena = policy.file.scenario().arena;
     let replayed = s
         .compute
         .run(move || replay(&policy, &cfg, stored.seed, q.frames))

@@ -329,7 +329,7 @@ pub(super) async fn decide(
         .with("engine", served.engine);
     let out = served.outputs;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let f = policy.file.features;
+    let f = policy.file.features();
     let actions = (0..n)
         .map(|k| {
             // The head runs in nalgebra, like Stage 2's rollouts, so served actions equal them.
@@ -337,7 +337,7 @@ pub(super) async fn decide(
             let action = select(&logits, mode, &mut rng);
             let v = policy
                 .file
-                .scenario
+                .scenario()
                 .actions
                 .velocity_mps(action)
                 .unwrap_or_default();
@@ -351,7 +351,7 @@ pub(super) async fn decide(
         })
         .collect();
     let response = ActResponse {
-        policy: policy.file.sha256.clone(),
+        policy: policy.file.sha256().to_string(),
         mode,
         seed,
         actions,
@@ -371,7 +371,7 @@ pub async fn act(
     let id = s.library.resolve(&id).await?;
     let policy = s.library.get(&id).await?;
     let f = &policy.file;
-    let chw = [f.frames, f.height_px, f.width_px];
+    let chw = f.chw();
     let limit = checked_limit(chw, &headers)?;
     let permit = s
         .act_decodes

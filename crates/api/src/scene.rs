@@ -179,8 +179,8 @@ pub async fn act_scene(
 ) -> Result<(ServerTiming, Json<ActResponse>), ApiError> {
     let id = s.library.resolve(&id).await?;
     let policy = s.library.get(&id).await?;
-    let scenario = &policy.file.scenario;
-    let frames = policy.file.frames;
+    let scenario = &policy.file.scenario();
+    let frames = policy.file.frames();
     if req.scenes.is_empty() || req.scenes.len() > frames {
         return Err(ApiError::invalid(
             "scenes",
@@ -200,7 +200,7 @@ pub async fn act_scene(
             "positions must be finite metres within ±1e6",
         ));
     }
-    let mut scenario = policy.file.scenario.clone();
+    let mut scenario = policy.file.scenario().clone();
     if let Some(spec) = req.obstacles {
         scenario.obstacles = checked_obstacles(spec)?;
     }

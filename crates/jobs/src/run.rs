@@ -198,7 +198,7 @@ fn evaluate_into(
         serde_json::to_string(cfg).map_err(JobError::params("the evaluation's settings"))?;
     let total = cfg.episodes as i64;
     let row =
-        ctx.block(store.evaluation_for_job(ctx.job.id, &policy.file.sha256, &config, total))?;
+        ctx.block(store.evaluation_for_job(ctx.job.id, policy.file.sha256(), &config, total))?;
     let chunk = ctx.queue.cfg.chunk_episodes.max(1) as i64;
     ctx.block(store.plan_chunks(&ctx.lease, row.id, row.episodes_done, total, chunk))?;
     let roll = rollout(policy, cfg);
@@ -340,7 +340,7 @@ fn retrain(ctx: &mut Ctx, s: &Stage2Spec) -> Result<Value, JobError> {
         Some(name) => name.clone(),
         None => format!(
             "{} · {}",
-            policy_name(ctx, &parent.file.sha256)?,
+            policy_name(ctx, parent.file.sha256())?,
             s.stage2.objective.label()
         ),
     };

@@ -93,20 +93,81 @@ pub struct Lineage {
 /// A validated policy file: its protobuf, identity and everything a caller needs to know.
 #[derive(Clone, Debug)]
 pub struct ModelFile {
-    pub proto: pb::ModelProto,
+    proto: pb::ModelProto,
     /// Hex SHA-256 of the bytes.
-    pub sha256: String,
-    pub frames: usize,
-    pub height_px: usize,
-    pub width_px: usize,
-    pub actions: usize,
-    pub features: usize,
-    pub head: HeadLocation,
+    sha256: String,
+    frames: usize,
+    height_px: usize,
+    width_px: usize,
+    actions: usize,
+    features: usize,
+    head: HeadLocation,
     /// The scenario the model was trained for (metadata), or the paper's defaults with the
     /// model's observation size when the file does not say.
-    pub scenario: ScenarioConfig,
-    pub scenario_from_metadata: bool,
-    pub lineage: Lineage,
+    scenario: ScenarioConfig,
+    scenario_from_metadata: bool,
+    lineage: Lineage,
+}
+
+/// Read access only: every field was checked together when the file was parsed, and stays
+/// as checked.
+impl ModelFile {
+    pub fn proto(&self) -> &pb::ModelProto {
+        &self.proto
+    }
+
+    /// Hex SHA-256 of the file's bytes.
+    pub fn sha256(&self) -> &str {
+        &self.sha256
+    }
+
+    /// The observation's shape, `[frames, height_px, width_px]`.
+    pub fn chw(&self) -> [usize; 3] {
+        [self.frames, self.height_px, self.width_px]
+    }
+
+    pub fn frames(&self) -> usize {
+        self.frames
+    }
+
+    pub fn height_px(&self) -> usize {
+        self.height_px
+    }
+
+    pub fn width_px(&self) -> usize {
+        self.width_px
+    }
+
+    /// Values in one observation: `frames · height_px · width_px`.
+    pub fn observation_len(&self) -> usize {
+        self.frames * self.height_px * self.width_px
+    }
+
+    pub fn actions(&self) -> usize {
+        self.actions
+    }
+
+    pub fn features(&self) -> usize {
+        self.features
+    }
+
+    pub fn head(&self) -> &HeadLocation {
+        &self.head
+    }
+
+    /// The scenario the model was trained for (metadata), or the paper's defaults with the
+    /// model's observation size when the file does not say.
+    pub fn scenario(&self) -> &ScenarioConfig {
+        &self.scenario
+    }
+
+    pub fn scenario_from_metadata(&self) -> bool {
+        self.scenario_from_metadata
+    }
+
+    pub fn lineage(&self) -> &Lineage {
+        &self.lineage
+    }
 }
 
 /// What a caller of a policy needs to know, without the model itself.

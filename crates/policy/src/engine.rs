@@ -71,12 +71,12 @@ impl TractEngine {
             position(OUT_VALUE)?,
             position(OUT_FEATURES)?,
         ];
-        let chw = [file.frames, file.height_px, file.width_px];
+        let chw = file.chw();
         // A hostile graph that passes the contract could still trip an assertion inside the
         // optimiser: that is a refusal of the file, not a crash of the process.
         let plan = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
             tract_onnx::onnx()
-                .model_for_proto_model(&file.proto)
+                .model_for_proto_model(file.proto())
                 .and_then(|m| m.with_input_fact(0, f32::fact([1, chw[0], chw[1], chw[2]]).into()))
                 .and_then(|m| m.into_optimized())
                 .and_then(|m| m.into_runnable())
@@ -89,8 +89,8 @@ impl TractEngine {
             plan,
             states: Default::default(),
             chw,
-            actions: file.actions,
-            features: file.features,
+            actions: file.actions(),
+            features: file.features(),
             order,
         })
     }

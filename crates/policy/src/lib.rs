@@ -151,7 +151,7 @@ fn direct_checked(file: &ModelFile) -> Result<direct::DirectEngine, PolicyError>
         cause: Box::new(e),
     })?;
     let tract = TractEngine::new(file)?;
-    let len = file.frames * file.height_px * file.width_px;
+    let len = file.observation_len();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5eed);
     let obs: Vec<f32> = (0..3 * len).map(|_| rng.random::<f32>()).collect();
     let (a, b) = (direct.run(&obs, 3)?, tract.run(&obs, 3)?);
@@ -214,7 +214,7 @@ impl Policy {
     pub fn from_bytes_with(bytes: &[u8], kind: EngineKind) -> Result<Self, PolicyError> {
         let file = ModelFile::parse(bytes, contract::DEFAULT_MAX_BYTES)?;
         let (w, b) = file.head_params()?;
-        let head = Head::from_rows(file.actions, file.features, &w, &b);
+        let head = Head::from_rows(file.actions(), file.features(), &w, &b);
         let engine = engine(kind, &file, bytes)?;
         let policy = Self { file, engine, head };
         policy.check_runs()?;
@@ -223,16 +223,20 @@ impl Policy {
 
     fn check_runs(&self) -> Result<(), PolicyError> {
         let f = &self.file;
-        let obs = vec![0.0f32; f.frames * f.height_px * f.width_px];
+        let obs = vec![0.0f32; f.observation_len()];
         let out = self
             .engine
             .run(&obs, 1)
             .map_err(|e| PolicyError::DoesNotRun(Box::new(e)))?;
         let shapes = (out.logits.len(), out.value.len(), out.features.len());
-        if shapes != (f.actions, 1, f.features) {
+        if shapes != (f.actions(), 1, f.features()) {
             return Err(PolicyError::Contract(format!(
                 "on one observation the model gave {} logits, {} values and {} features; its declaration says {}, 1 and {}",
-                shapes.0, shapes.1, shapes.2, f.actions, f.features
+                shapes.0,
+                shapes.1,
+                shapes.2,
+                f.actions(),
+                f.features()
             )));
         }
         Ok(())

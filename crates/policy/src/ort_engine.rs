@@ -147,9 +147,9 @@ impl OrtEngine {
             .map_err(err)?;
         Ok(Self {
             session: Mutex::new(session),
-            chw: [file.frames, file.height_px, file.width_px],
-            actions: file.actions,
-            features: file.features,
+            chw: file.chw(),
+            actions: file.actions(),
+            features: file.features(),
         })
     }
 }

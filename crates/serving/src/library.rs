@@ -66,7 +66,7 @@ impl Registry {
     /// Adds (or keeps) `policy`, then evicts the least recently used others until the bound
     /// holds; a policy alone above the bound is still kept (it is in use).
     fn insert(&mut self, policy: Arc<Policy>, file_bytes: usize, cap_bytes: usize) -> Arc<Policy> {
-        let id = policy.file.sha256.clone();
+        let id = policy.file.sha256().to_string();
         if let Some(e) = self.touch(&id) {
             return Arc::clone(&e.policy);
         }
@@ -78,7 +78,7 @@ impl Registry {
             bytes,
             used: self.clock,
         };
-        self.entries.insert(id.clone(), entry);
+        self.entries.insert(id.to_string(), entry);
         while self.bytes > cap_bytes {
             let Some(oldest) = self
                 .entries
@@ -133,7 +133,7 @@ impl Library {
     /// registry no longer holds gets a batcher of its own for this call.
     pub fn batcher(&self, policy: &Arc<Policy>, make: impl FnOnce() -> Batcher) -> Arc<Batcher> {
         let mut registry = self.registry.lock();
-        match registry.touch(&policy.file.sha256) {
+        match registry.touch(policy.file.sha256()) {
             Some(e) if Arc::ptr_eq(&e.policy, policy) => {
                 Arc::clone(e.batcher.get_or_init(|| Arc::new(make())))
             }
@@ -174,21 +174,21 @@ impl Library {
         .map_err(LibraryError::Join)??;
         let f = &policy.file;
         let info = serde_json::to_string(&f.describe()).map_err(LibraryError::Describe)?;
-        let objective = f.lineage.objective.map(|o| o.label());
-        let stage = if f.lineage.stage.is_empty() {
+        let objective = f.lineage().objective.map(|o| o.label());
+        let stage = if f.lineage().stage.is_empty() {
             "unknown"
         } else {
-            f.lineage.stage.as_str()
+            f.lineage().stage.as_str()
         };
         let row = self
             .store
             .insert_policy(&NewPolicy {
-                id: &f.sha256,
+                id: f.sha256(),
                 name,
                 onnx: &onnx,
                 stage,
                 objective: objective.as_deref(),
-                parent_id: f.lineage.parent_sha256.as_deref(),
+                parent_id: f.lineage().parent_sha256.as_deref(),
                 job_id,
                 info: &info,
             })

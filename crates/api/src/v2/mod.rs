@@ -206,7 +206,12 @@ async fn metadata(s: &AppState, name: &str, version: Option<&str>) -> Result<Res
     let obs = TensorMetadata {
         name: "obs",
         datatype: "FP32",
-        shape: vec![-1, f.frames as i64, f.height_px as i64, f.width_px as i64],
+        shape: vec![
+            -1,
+            f.frames() as i64,
+            f.height_px() as i64,
+            f.width_px() as i64,
+        ],
     };
     let out = |name, width: usize| TensorMetadata {
         name,
@@ -218,7 +223,7 @@ async fn metadata(s: &AppState, name: &str, version: Option<&str>) -> Result<Res
         "versions": versions,
         "platform": "onnx",
         "inputs": [obs],
-        "outputs": [out("logits", f.actions), out("value", 1), out("features", f.features)],
+        "outputs": [out("logits", f.actions()), out("value", 1), out("features", f.features())],
         "parameters": { "engine": m.policy.engine.name(), "uint8_scale": "1/255" },
     }))
     .into_response())
@@ -332,7 +337,7 @@ async fn infer_on(
 ) -> Result<(Response, usize, std::time::Duration), ApiError> {
     check_media_type(headers)?;
     let f = &m.policy.file;
-    let chw = [f.frames, f.height_px, f.width_px];
+    let chw = f.chw();
     let limit = checked_limit(chw, headers)?;
     let header_len = header_length(headers, limit)?;
     let permit = s
@@ -403,9 +408,11 @@ fn encode_outputs(
         .iter()
         .map(|&(name, binary)| {
             let (width, values) = match name {
-                OutputName::Logits => (policy.file.actions, head_logits(policy, &out.features, n)),
+                OutputName::Logits => {
+                    (policy.file.actions(), head_logits(policy, &out.features, n))
+                }
                 OutputName::Value => (1, out.value.clone()),
-                OutputName::Features => (policy.file.features, out.features.clone()),
+                OutputName::Features => (policy.file.features(), out.features.clone()),
             };
             response::Tensor {
                 name,
@@ -444,7 +451,7 @@ fn check_named(
 
 /// The logits `/v1` act computes: the policy's head on the engine's features.
 fn head_logits(policy: &Policy, features: &[f32], n: usize) -> Vec<f32> {
-    let f = policy.file.features;
+    let f = policy.file.features();
     (0..n)
         .flat_map(|k| policy.head.logits(&features[k * f..(k + 1) * f]))
         .collect()

@@ -369,7 +369,7 @@ pub fn evaluate(
 pub fn rollout<'a>(policy: &'a Policy, cfg: &EvalConfig) -> Rollout<'a> {
     Rollout {
         engine: policy.engine.as_ref(),
-        scenario: Arc::new(cfg.scenario(&policy.file.scenario)),
+        scenario: Arc::new(cfg.scenario(policy.file.scenario())),
         mode: cfg.mode,
         max_envs: cfg.max_envs,
     }

@@ -485,7 +485,7 @@ fn evaluate_all<F: FnMut(&StageProgress<'_>)>(
             let stats: Vec<_> = eps.iter().map(crate::eval::stats_row).collect();
             let summary = cptrl_risk::stats::summarize(
                 &stats,
-                policy.file.scenario.full_progress_m(),
+                policy.file.scenario().full_progress_m(),
                 &Bootstrap::default(),
             )?;
             rows.push(Row {

@@ -325,7 +325,7 @@ impl ScoredRollout for HeadObjective<'_> {
 
 impl<'a> HeadObjective<'a> {
     pub(crate) fn new(policy: &'a Policy, cfg: &Stage2Config, cancel: &'a AtomicBool) -> Self {
-        let mut scenario = policy.file.scenario.clone();
+        let mut scenario = policy.file.scenario().clone();
         scenario.peds = cfg.peds;
         Self {
             full_progress_m: scenario.full_progress_m(),
@@ -336,8 +336,8 @@ impl<'a> HeadObjective<'a> {
                 max_envs: cfg.max_envs,
             },
             objective: cfg.objective,
-            actions: policy.file.actions,
-            features: policy.file.features,
+            actions: policy.file.actions(),
+            features: policy.file.features(),
             cancel,
         }
     }
@@ -433,7 +433,7 @@ fn open_run(
 ) -> Result<Checkpoint, TrainError> {
     let stored: Option<Checkpoint> = checkpoint.map(checkpoint::read).transpose()?.flatten();
     if let Some(c) = stored {
-        if c.parent_sha256 != policy.file.sha256 || !c.config.same_run(cfg) {
+        if c.parent_sha256 != policy.file.sha256() || !c.config.same_run(cfg) {
             return Err(TrainError::CheckpointMismatch(
                 "the checkpoint belongs to another policy or other settings; remove it or choose another path",
             ));
@@ -447,12 +447,12 @@ fn open_run(
     rng.set_stream(1);
     let theta = initial_head(
         policy.head.theta(),
-        policy.file.features,
+        policy.file.features(),
         cfg.init,
         &mut rng,
     );
     Ok(Checkpoint {
-        parent_sha256: policy.file.sha256.clone(),
+        parent_sha256: policy.file.sha256().to_string(),
         config: cfg.clone(),
         state: SpsaState::new(theta, cfg.bounds(), cfg.seed),
         curve: vec![],
@@ -509,8 +509,8 @@ fn validate_pending(
 /// The retrained policy file: the parent with the optimised head and Stage 2 lineage.
 pub fn export(policy: &Policy, run: &Checkpoint) -> Result<Vec<u8>, TrainError> {
     let head = Head::from_theta(
-        policy.file.actions,
-        policy.file.features,
+        policy.file.actions(),
+        policy.file.features(),
         run.selected_theta(),
     );
     let (w, b) = head.rows();

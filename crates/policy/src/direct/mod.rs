@@ -51,7 +51,7 @@ impl DirectEngine {
     /// Reads `file`'s graph into a plan, or says why it is not one this engine runs.
     pub fn plan(file: &ModelFile) -> Result<Self, Unsupported> {
         let graph = file.graph()?;
-        let plan = plan::read(graph, [file.frames, file.height_px, file.width_px])?;
+        let plan = plan::read(graph, file.chw())?;
         Ok(Self {
             plan,
             threads: rayon::current_num_threads().max(1),
