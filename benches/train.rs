@@ -58,7 +58,8 @@ fn train_step(c: &mut Criterion) {
                     &device,
                 );
                 let (logits, value, _) = net.forward(x);
-                let loss = ppo_loss(logits, value, &actions, &old, &adv, &ret, 0.1, 1.0, 0.01);
+                let loss = ppo_loss(logits, value, &actions, &old, &adv, &ret, 0.1, 1.0, 0.01)
+                    .expect("float tensors");
                 let grads = GradientsParams::from_grads(loss.total.backward(), &net);
                 net = optim.step(2.5e-4, net.clone(), grads);
                 // A GPU backend only queues the step: time it to the end.

@@ -166,6 +166,9 @@ impl From<Objective> for Measure {
 impl Objective {
     pub const MEAN: Objective = Objective(Measure::Mean);
 
+    /// CVaR at α = 0.25, the paper's tail measure.
+    pub const CVAR_25: Objective = Objective(Measure::Cvar { alpha: 0.25 });
+
     /// The paper's CPT objective: Tversky–Kahneman (1992) utility and weights, dynamic reference.
     pub fn paper_cpt() -> Self {
         Objective(Measure::Cpt {
@@ -256,6 +259,11 @@ mod tests {
     #[test]
     fn objectives_parse_from_the_command_line() {
         assert_eq!("mean".parse::<Objective>().unwrap(), Objective::MEAN);
+        // The constant is the validated measure it names.
+        assert_eq!(
+            "cvar:0.25".parse::<Objective>().unwrap(),
+            Objective::CVAR_25
+        );
         assert_eq!(
             "cvar:0.25".parse::<Objective>().unwrap(),
             Objective::cvar(0.25).unwrap()

@@ -37,6 +37,17 @@ pub enum EvalError {
     Cancelled,
     #[error("invalid evaluation settings: {0}")]
     Config(String),
+    /// An environment the rollout counted on is missing or its episode has not ended: a
+    /// broken invariant of the rollout, reported instead of taking the worker down.
+    #[error("environment {slot} of the batch has no finished episode")]
+    Unfinished { slot: usize },
+}
+
+/// The outcome of the episode environment `slot` of `envs` has finished.
+fn finished(envs: &EnvBatch, slot: usize) -> Result<EpisodeOutcome, EvalError> {
+    envs.env(slot)
+        .and_then(|e| e.world().outcome())
+        .ok_or(EvalError::Unfinished { slot })
 }
 
 /// One episode to run: which head, which seed.
@@ -138,13 +149,8 @@ impl Rollout<'_> {
                     .collect();
             }
             let done: Vec<EpisodeOutcome> = (0..chunk.len())
-                .map(|i| {
-                    let env = envs.env(i).expect("a slot of the batch");
-                    env.world()
-                        .outcome()
-                        .expect("every episode in the chunk ended")
-                })
-                .collect();
+                .map(|slot| finished(&envs, slot))
+                .collect::<Result<_, _>>()?;
             on_done(&done);
             outcomes.extend(done);
             if scored {
@@ -398,24 +404,31 @@ pub fn replay(
     let mut obs = vec![0.0f32; roll.scenario.observation.len()];
     envs.reset(&[seed], None, ObsBuf::F32(&mut obs))?;
     let mut lanes = [Lane::new(seed, false)];
-    let newest = |envs: &EnvBatch| envs.env(0).expect("one env").newest_frame().to_vec();
+    let newest = |envs: &EnvBatch| {
+        envs.env(0)
+            .map(|e| e.newest_frame().to_vec())
+            .ok_or(EvalError::Unfinished { slot: 0 })
+    };
     let mut frames = vec![];
     loop {
         if with_frames {
-            frames.push(newest(&envs));
+            frames.push(newest(&envs)?);
         }
         if roll.step(&mut envs, &[0], &mut lanes, &mut obs, |_| &policy.head)?[0] {
             break;
         }
     }
     if with_frames {
-        frames.push(newest(&envs));
+        frames.push(newest(&envs)?);
     }
-    let env = envs.env(0).expect("one env");
-    let world = env.world();
+    let outcome = finished(&envs, 0)?;
+    let trajectory = envs
+        .env(0)
+        .map(|e| e.world().trajectory().clone())
+        .ok_or(EvalError::Unfinished { slot: 0 })?;
     Ok(Replay {
-        outcome: world.outcome().expect("the episode ended"),
-        trajectory: world.trajectory().clone(),
+        outcome,
+        trajectory,
         frames,
     })
 }

@@ -58,11 +58,7 @@ impl Default for ReproduceConfig {
         Self {
             stage1: PpoConfig::default(),
             stage2: Stage2Config::default(),
-            objectives: vec![
-                Objective::MEAN,
-                Objective::paper_cpt(),
-                Objective::cvar(0.25).expect("valid"),
-            ],
+            objectives: vec![Objective::MEAN, Objective::paper_cpt(), Objective::CVAR_25],
             test_episodes: 5000,
             test_seed_base: 1_000_000,
             conditions: vec![PedCount::Fixed(10), PedCount::Range { min: 11, max: 15 }],
@@ -167,6 +163,16 @@ pub enum ExperimentError {
     Policy(#[from] cptrl_policy::PolicyError),
     #[error("{0}: {1}")]
     Io(PathBuf, std::io::Error),
+    #[error("writing the results as JSON: {0}")]
+    Json(#[from] serde_json::Error),
+}
+
+/// One JSON document per line.
+fn json_lines<T: Serialize>(items: &[T]) -> Result<String, serde_json::Error> {
+    items
+        .iter()
+        .map(|item| serde_json::to_string(item).map(|l| l + "\n"))
+        .collect()
 }
 
 /// One evaluated model under one condition.
@@ -282,10 +288,7 @@ fn evaluated<F: FnMut(&StageProgress<'_>)>(
         rows.extend_from_slice(chunk);
         tracker.report(label, rows.len() as u64, total, "episodes");
     })?;
-    let lines: String = rows
-        .iter()
-        .map(|o| serde_json::to_string(o).expect("serialises") + "\n")
-        .collect();
+    let lines = json_lines(&rows)?;
     write(path, lines.as_bytes())?;
     Ok(rows)
 }
@@ -324,7 +327,7 @@ pub fn reproduce(
     };
     write(
         &out.join("results.json"),
-        &serde_json::to_vec_pretty(&results).expect("serialises"),
+        &serde_json::to_vec_pretty(&results)?,
     )?;
     write(&out.join("tables.md"), tables(&results).as_bytes())?;
     report::figures(
@@ -364,11 +367,7 @@ fn stage_one<F: FnMut(&StageProgress<'_>)>(
             cancel,
             |p| tracker.report("stage 1: PPO", p.update, p.updates, "updates"),
         )?;
-        let curve: String = run
-            .curve
-            .iter()
-            .map(|p| serde_json::to_string(p).expect("serialises") + "\n")
-            .collect();
+        let curve = json_lines(&run.curve)?;
         write(&out.join("stage1.curve.jsonl"), curve.as_bytes())?;
         write(&stage1_path, &ppo::export_run(&run)?)?;
     }

@@ -48,6 +48,13 @@ pub enum TrainError {
     CheckpointMismatch(&'static str),
     #[error(transparent)]
     Eval(#[from] crate::eval::EvalError),
+    /// A tensor of the training network could not be read back as `f32`s.
+    #[cfg(feature = "stage1")]
+    #[error("reading the network's output: {0}")]
+    Tensor(#[from] burn::tensor::DataError),
+    /// The run's settings could not be written as JSON into the model's lineage.
+    #[error("the run's settings as JSON: {0}")]
+    Settings(#[source] serde_json::Error),
     #[error(transparent)]
     Policy(#[from] cptrl_policy::PolicyError),
 }

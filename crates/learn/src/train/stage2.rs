@@ -517,7 +517,7 @@ pub fn export(policy: &Policy, run: &Checkpoint) -> Result<Vec<u8>, TrainError> 
     let lineage = Lineage {
         parent_sha256: Some(run.parent_sha256.clone()),
         objective: Some(run.config.objective),
-        settings: Some(serde_json::to_value(&run.config).expect("config serialises")),
+        settings: Some(serde_json::to_value(&run.config).map_err(TrainError::Settings)?),
         stage: "stage2".into(),
     };
     Ok(policy.file.with_head(&w, &b, &lineage)?)

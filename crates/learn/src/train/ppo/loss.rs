@@ -2,8 +2,8 @@
 //! surrogate loss with its value and entropy terms.
 
 use burn::prelude::*;
-use burn::tensor::TensorData;
 use burn::tensor::activation::{log_softmax, softmax};
+use burn::tensor::{DataError, TensorData};
 
 /// Generalised advantage estimation over one window of `T` steps for `E` environments, stored
 /// step-major (`[t·E + e]`). `dones[t·E + e]` marks that step `t` ended the episode (no
@@ -67,7 +67,7 @@ pub fn ppo_loss(
     clip: f32,
     vf_coef: f32,
     ent_coef: f32,
-) -> Loss {
+) -> Result<Loss, DataError> {
     let device = logits.device();
     let n = actions.len();
     let logp_all = log_softmax(logits.clone(), 1);
@@ -84,19 +84,26 @@ pub fn ppo_loss(
     let value_loss = (values.reshape([n]) - ret).powf_scalar(2.0).mean();
     let entropy = -(softmax(logits, 1) * logp_all).sum_dim(1).mean();
     let total = policy_loss.clone() + value_loss.clone() * vf_coef - entropy.clone() * ent_coef;
-    let scalar = |t: Tensor<1>| t.into_data().try_to_vec::<f32>().expect("float")[0];
+    // Each is a mean: one element.
+    let scalar = |t: Tensor<1>| -> Result<f32, DataError> {
+        Ok(t.into_data()
+            .try_to_vec::<f32>()?
+            .first()
+            .copied()
+            .unwrap_or(f32::NAN))
+    };
     let lr = log_ratio.detach();
     // The "k3" estimator of KL(old‖new): mean((r − 1) − log r), always ≥ 0.
-    let approx_kl = scalar((lr.clone().exp() - 1.0 - lr.clone()).mean());
-    let clip_fraction = scalar(((lr.exp() - 1.0).abs().greater_elem(clip)).float().mean());
-    Loss {
-        policy: scalar(policy_loss.detach()),
-        value: scalar(value_loss.detach()),
-        entropy: scalar(entropy.detach()),
+    let approx_kl = scalar((lr.clone().exp() - 1.0 - lr.clone()).mean())?;
+    let clip_fraction = scalar(((lr.exp() - 1.0).abs().greater_elem(clip)).float().mean())?;
+    Ok(Loss {
+        policy: scalar(policy_loss.detach())?,
+        value: scalar(value_loss.detach())?,
+        entropy: scalar(entropy.detach())?,
         approx_kl,
         clip_fraction,
         total,
-    }
+    })
 }
 
 #[cfg(test)]
@@ -166,7 +173,8 @@ mod tests {
             0.2,
             0.5,
             0.01,
-        );
+        )
+        .unwrap();
         assert!((l.policy + 0.2).abs() < 1e-6, "{}", l.policy);
         // Value loss: mean((0.5 − 1.5)², 0²) = 0.5; entropy ln 2.
         assert!((l.value - 0.5).abs() < 1e-6);

@@ -86,11 +86,8 @@ pub(super) fn collect_rollout(
         let (logits, value, _) = forward(&step_obs, &mut r.net_time_s);
         r.obs[t * e * obs_len..(t + 1) * e * obs_len].copy_from_slice(&step_obs);
         let t0 = Instant::now();
-        let logp_all = log_softmax(logits, 1)
-            .into_data()
-            .try_to_vec::<f32>()
-            .expect("float");
-        let value = value.into_data().try_to_vec::<f32>().expect("float");
+        let logp_all = log_softmax(logits, 1).into_data().try_to_vec::<f32>()?;
+        let value = value.into_data().try_to_vec::<f32>()?;
         r.net_time_s += t0.elapsed().as_secs_f64();
         let picks: Vec<usize> = (0..e)
             .map(|i| sample(&logp_all[i * a_n..(i + 1) * a_n], run.rng.random()))
@@ -124,7 +121,7 @@ pub(super) fn collect_rollout(
         }
     }
     let (_, last, _) = forward(&step_obs, &mut r.net_time_s);
-    r.last_values = last.into_data().try_to_vec::<f32>().expect("float");
+    r.last_values = last.into_data().try_to_vec::<f32>()?;
     Ok(r)
 }
 

@@ -53,11 +53,12 @@ pub fn export(
         TensorData::new(obs, [3, s.frames, s.height_px, s.width_px]),
         device,
     ));
-    let get = |t: Tensor<2>| t.into_data().try_to_vec::<f32>().expect("float");
-    let worst = get(logits)
+    let get = |t: Tensor<2>| t.into_data().try_to_vec::<f32>();
+    let (logits, value) = (get(logits)?, get(value)?);
+    let worst = logits
         .iter()
         .zip(&out.logits)
-        .chain(get(value).iter().zip(&out.value))
+        .chain(value.iter().zip(&out.value))
         .map(|(a, b)| (a - b).abs())
         .fold(0.0f32, f32::max);
     if worst > 1e-4 {
@@ -107,7 +108,7 @@ pub fn train(
         let (lr, clip) = step_sizes(cfg, run.update);
         let rollout = collect_rollout(&net.valid(), &mut envs, &mut run, cfg, &spec)?;
         let t0 = Instant::now();
-        let (trained, losses) = learn(net, &mut optim, &rollout, (lr, clip), &setup, &mut run.rng);
+        let (trained, losses) = learn(net, &mut optim, &rollout, (lr, clip), &setup, &mut run.rng)?;
         net = trained;
         let net_time_s = rollout.net_time_s + t0.elapsed().as_secs_f64();
         run.update += 1;
@@ -174,7 +175,7 @@ fn learn(
     step: (f64, f32),
     setup: &Setup<'_>,
     rng: &mut ChaCha8Rng,
-) -> (Net, [f64; 5]) {
+) -> Result<(Net, [f64; 5]), TrainError> {
     let cfg = setup.cfg;
     let (advantages, returns) = gae(
         &rollout.rewards,
@@ -213,7 +214,7 @@ fn optimise(
     (lr, clip): (f64, f32),
     setup: &Setup<'_>,
     rng: &mut ChaCha8Rng,
-) -> (Net, [f64; 5]) {
+) -> Result<(Net, [f64; 5]), TrainError> {
     let Setup { cfg, spec, device } = *setup;
     let obs_len = spec.frames * spec.height_px * spec.width_px;
     let mut order: Vec<usize> = (0..rollout.actions.len()).collect();
@@ -244,7 +245,7 @@ fn optimise(
                 clip,
                 cfg.vf_coef as f32,
                 cfg.ent_coef as f32,
-            );
+            )?;
             let grads = GradientsParams::from_grads(loss.total.backward(), &net);
             net = optim.step(lr, net, grads);
             for (s, v) in sums.iter_mut().zip([
@@ -259,7 +260,7 @@ fn optimise(
             count += 1.0;
         }
     }
-    (net, sums.map(|s| s / count))
+    Ok((net, sums.map(|s| s / count)))
 }
 
 /// The device of `backend`, or why this build has none.
@@ -455,7 +456,7 @@ pub fn export_run(run: &Checkpoint) -> Result<Vec<u8>, TrainError> {
     let net = Net::from_weights(&run.weights, &device);
     let lineage = Lineage {
         stage: "stage1".into(),
-        settings: Some(serde_json::to_value(&run.config).expect("serialises")),
+        settings: Some(serde_json::to_value(&run.config).map_err(TrainError::Settings)?),
         ..Lineage::default()
     };
     export(
