@@ -169,6 +169,22 @@ def test_infer_equals_v1_act_and_onnxruntime(server, client, n, binary, datatype
     np.testing.assert_allclose(features, ref["features"], atol=1e-4, rtol=0)
 
 
+def test_model_config_is_tritons_model_configuration(client):
+    assert "model_configuration" in client.get_server_metadata()["extensions"]
+    model = sha256(STAGE1)
+    config = client.get_model_config(model)
+    assert config["name"] == model and config["platform"] == "onnxruntime_onnx"
+    assert config["max_batch_size"] == 256, "the most observations one infer takes"
+    # With a positive max_batch_size, dims leave the batch dimension out.
+    assert config["input"] == [{"name": "obs", "data_type": "TYPE_FP32", "dims": [4, 64, 64]}]
+    dims = {o["name"]: o["dims"] for o in config["output"]}
+    assert dims == {"logits": [33], "value": [1], "features": [256]}
+    assert client.get_model_config(model, model_version=model)["input"] == config["input"]
+    with pytest.raises(InferenceServerException) as e:
+        client.get_model_config("no-such-model")
+    assert e.value.status() == "404"
+
+
 def test_requested_outputs_only_are_sent(client):
     model = sha256(STAGE1)
     _, floats = observations(3, seed=7)

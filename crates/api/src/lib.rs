@@ -312,6 +312,7 @@ fn v2_routes(r: Routes) -> Routes {
         .add("/v2/models/stats", &["get"], get(v2::all_stats))
         .add("/v2/models/{name}", &["get"], get(v2::model_metadata))
         .add("/v2/models/{name}/ready", &["get"], get(v2::model_ready))
+        .add("/v2/models/{name}/config", &["get"], get(v2::model_config))
         .add("/v2/models/{name}/stats", &["get"], get(v2::model_stats))
         // Like act, the infer body's limit follows the model's shape.
         .add(
@@ -328,6 +329,11 @@ fn v2_routes(r: Routes) -> Routes {
             "/v2/models/{name}/versions/{version}/ready",
             &["get"],
             get(v2::model_ready),
+        )
+        .add(
+            "/v2/models/{name}/versions/{version}/config",
+            &["get"],
+            get(v2::model_config),
         )
         .add(
             "/v2/models/{name}/versions/{version}/stats",

@@ -44,7 +44,12 @@ const MAX_LINEAGE: usize = 64;
 /// Policies read per store query when listing the repository.
 const INDEX_PAGE: i64 = 500;
 /// The extensions this server implements, as `GET /v2` lists them.
-const EXTENSIONS: &[&str] = &["binary_tensor_data", "model_repository", "statistics"];
+const EXTENSIONS: &[&str] = &[
+    "binary_tensor_data",
+    "model_configuration",
+    "model_repository",
+    "statistics",
+];
 
 /// An input tensor's element type.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -227,6 +232,44 @@ async fn metadata(s: &AppState, name: &str, version: Option<&str>) -> Result<Res
         "parameters": { "engine": m.policy.engine.name(), "uint8_scale": "1/255" },
     }))
     .into_response())
+}
+
+/// The model configuration extension's answer, in Triton's `ModelConfig` JSON: the batch
+/// dimension left out of `dims` because `max_batch_size` is positive, the batch `/v2` infer
+/// takes at most.
+async fn config(s: &AppState, name: &str, version: Option<&str>) -> Result<Response, ApiError> {
+    let m = model(s, name, version).await?;
+    let f = &m.policy.file;
+    let tensor = |name: &str, dims: &[usize]| json!({ "name": name, "data_type": "TYPE_FP32", "dims": dims });
+    Ok(Json(json!({
+        "name": name,
+        "platform": "onnxruntime_onnx",
+        "max_batch_size": crate::observations::MAX_BATCH,
+        "input": [tensor("obs", &f.chw())],
+        "output": [
+            tensor("logits", &[f.actions()]),
+            tensor("value", &[1]),
+            tensor("features", &[f.features()]),
+        ],
+        "dynamic_batching": {},
+        "parameters": { "engine": { "string_value": m.policy.engine.name() } },
+    }))
+    .into_response())
+}
+
+/// `GET /v2/models/{name}[/versions/{version}]/config`: the model configuration extension
+/// (tritonclient's `get_model_config`).
+pub async fn model_config(
+    State(s): State<Arc<AppState>>,
+    p: Result<ApiPath<ModelPath>, ApiError>,
+) -> Response {
+    answer(
+        async {
+            let p = p?.0;
+            config(&s, &p.name, p.version.as_deref()).await
+        }
+        .await,
+    )
 }
 
 /// `GET /v2/models/{name}[/versions/{version}]`.
