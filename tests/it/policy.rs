@@ -379,12 +379,12 @@ fn every_engine_agrees_with_tract_on_the_shipped_models() {
 
 /// The models shipped in `models/` load under the contract, each Stage 2 model names the
 /// shipped Stage 1 file (by its SHA-256) as its parent, and all four were made with the settings
-/// docs/RESULTS.md says: the `cpu` preset's Stage 1 and the likelihood-ratio run's Stage 2
-/// (`configs/reproduce-cpu-lr.json`, one of its seeds and starts).
+/// docs/RESULTS.md says: the `cpu` preset's Stage 1 and the 1,500-update warm-started Stage 2
+/// (`configs/reproduce-cpu-lr-warm-1500.json`, one of its seeds).
 #[test]
 fn the_shipped_models_meet_the_contract_and_their_lineage_holds() {
     let preset: cptrl::experiment::ReproduceConfig =
-        serde_json::from_str(include_str!("../../configs/reproduce-cpu-lr.json")).unwrap();
+        serde_json::from_str(include_str!("../../configs/reproduce-cpu-lr-warm-1500.json")).unwrap();
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
     let load = |name: &str| {
         cptrl::policy::Policy::load(&dir.join(name), Default::default())
