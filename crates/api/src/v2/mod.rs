@@ -237,7 +237,12 @@ async fn metadata(s: &AppState, name: &str, version: Option<&str>) -> Result<Res
 /// The model configuration extension's answer, in Triton's `ModelConfig` JSON: the batch
 /// dimension left out of `dims` because `max_batch_size` is positive, the batch `/v2` infer
 /// takes at most.
-async fn config(s: &AppState, name: &str, version: Option<&str>) -> Result<Response, ApiError> {
+async fn config(
+    s: &AppState,
+    p: Result<ApiPath<ModelPath>, ApiError>,
+) -> Result<Response, ApiError> {
+    let p = p?.0;
+    let (name, version) = (p.name.as_str(), p.version.as_deref());
     let m = model(s, name, version).await?;
     let f = &m.policy.file;
     let tensor = |name: &str, dims: &[usize]| json!({ "name": name, "data_type": "TYPE_FP32", "dims": dims });
@@ -263,13 +268,7 @@ pub async fn model_config(
     State(s): State<Arc<AppState>>,
     p: Result<ApiPath<ModelPath>, ApiError>,
 ) -> Response {
-    answer(
-        async {
-            let p = p?.0;
-            config(&s, &p.name, p.version.as_deref()).await
-        }
-        .await,
-    )
+    answer(config(&s, p).await)
 }
 
 /// `GET /v2/models/{name}[/versions/{version}]`.
