@@ -383,8 +383,10 @@ fn every_engine_agrees_with_tract_on_the_shipped_models() {
 /// (`configs/reproduce-cpu-lr-warm-1500.json`, one of its seeds).
 #[test]
 fn the_shipped_models_meet_the_contract_and_their_lineage_holds() {
-    let preset: cptrl::experiment::ReproduceConfig =
-        serde_json::from_str(include_str!("../../configs/reproduce-cpu-lr-warm-1500.json")).unwrap();
+    let preset: cptrl::experiment::ReproduceConfig = serde_json::from_str(include_str!(
+        "../../configs/reproduce-cpu-lr-warm-1500.json"
+    ))
+    .unwrap();
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
     let load = |name: &str| {
         cptrl::policy::Policy::load(&dir.join(name), Default::default())
