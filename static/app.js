@@ -71,7 +71,7 @@ async function showTab(route) {
     if (arg && tab === "evaluations") await openEvaluation(Number(arg));
     if (tab === "compare") {
       const ids = arg ? arg.split(",") : latestExperiment();
-      document.querySelectorAll("#compare-picks input").forEach((c) => (c.checked = ids.includes(c.value)));
+      tick(ids);
       if (ids.length) await runCompare(ids, !arg);
     }
     if (tab === "frontier" && arg === "job") await showFrontier(`/v1/jobs/${Number(more)}/frontier`, `sweep job ${more}`);
@@ -207,6 +207,7 @@ async function loadJobs() {
   jobs.forEach((j) => jobRows.set(j.id, j));
   renderJobs();
   subscribeJobs();
+  estimateSoon();
 }
 
 function renderJobs() {
@@ -232,6 +233,10 @@ async function onJobEvent(ev) {
   } else {
     Object.assign(known, { status: e.status, progress: e.progress, detail: e.detail });
   }
+  // A sweep's state is its jobs': read it again when one of them changes.
+  const sweeps = [...jobRows.values()].filter((j) => j.kind === "sweep" && j.result &&
+    (j.result.stage1_job === e.id || j.result.children.some((c) => c.job === e.id)));
+  for (const sweep of sweeps) jobRows.set(sweep.id, await api(`/v1/jobs/${sweep.id}`));
   renderJobs();
 }
 
@@ -266,6 +271,12 @@ function jobSpec() {
     init: $("#job-init").value,
     optimizer: $("#job-optimizer").value,
   };
+  // Left empty, M and m are the service's defaults (the estimate shows them as placeholders).
+  const [bigM, m] = [$("#job-spsa-m").value, $("#job-estimate-m").value];
+  if (stage2.optimizer === "spsa" && (bigM || m)) {
+    stage2.spsa = Object.assign(bigM ? { perturbations: Number(bigM) } : {}, m ? { episodes: Number(m) } : {});
+  }
+  if (stage2.optimizer === "likelihood_ratio" && m) stage2.likelihood_ratio = { episodes: Number(m) };
   if (kind === "evaluate") return { kind, policy: $("#job-policy").value, evaluation };
   if (kind === "stage2") return { kind, policy: $("#job-policy").value, stage2, evaluation };
   delete stage2.objective;
@@ -275,6 +286,48 @@ function jobSpec() {
   if (w) grid.weighting = w.split(",");
   return { kind, stage1: $("#job-policy").value, grid, stage2, evaluation };
 }
+
+// What the form's job would cost, asked of the service (its defaults, its measured pace) as the
+// form changes: episodes, an ETA, and warnings before anything is queued.
+let estimateTimer = null;
+function estimateSoon() {
+  clearTimeout(estimateTimer);
+  estimateTimer = setTimeout(() => estimateJob().catch(() => {}), 300);
+}
+
+async function estimateJob() {
+  let spec;
+  try {
+    spec = jobSpec();
+  } catch (e) {
+    $("#job-estimate").textContent = e.message;
+    return;
+  }
+  const r = await fetch("/v1/jobs/estimate", { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(spec) });
+  const est = await r.json();
+  if (!r.ok) {
+    $("#job-estimate").textContent = `${est.detail}${est.field ? ` (field ${est.field})` : ""}`;
+    $("#job-warnings").replaceChildren();
+    return;
+  }
+  const b = est.budget;
+  const total = b.training_episodes + b.evaluation_episodes;
+  const parts = b.ppo_steps ? [`${b.ppo_steps.toLocaleString("en-US")} PPO steps`]
+    : [`${total.toLocaleString("en-US")} episodes${b.training_episodes ? ` (${b.training_episodes.toLocaleString("en-US")} training and validation, ${b.evaluation_episodes.toLocaleString("en-US")} test)` : ""}`];
+  if (est.eta_s != null) parts.push(`about ${seconds(1000 * est.eta_s)} at the ${Math.round(est.rate_eps)} episodes/s recent evaluations ran`);
+  else if (!b.ppo_steps) parts.push("no evaluation has finished yet to measure the pace");
+  $("#job-estimate").textContent = `This job: ${parts.join(", ")}.`;
+  $("#job-estimate").dataset.episodes = total;
+  $("#job-warnings").replaceChildren(...est.warnings.map((w) => el("li", {}, w)));
+  const s2 = est.spec.stage2;
+  if (s2) {
+    $("#job-spsa-m").placeholder = String(s2.spsa.perturbations);
+    $("#job-estimate-m").placeholder = String(s2.optimizer === "spsa" ? s2.spsa.episodes : s2.likelihood_ratio.episodes);
+  }
+}
+
+$("#job-form").addEventListener("input", estimateSoon);
+$("#job-form").addEventListener("change", estimateSoon);
 
 $("#job-form").addEventListener("submit", async (ev) => {
   ev.preventDefault();
@@ -442,8 +495,20 @@ function tables(rows) {
 // ---- evaluations ----
 let evaluations = [];
 
+// Every evaluation, newest first: the list's pages of 200 followed to the end (at most 5,000).
+async function everyEvaluation() {
+  let all = [], before = "";
+  for (let page = 0; page < 25; page++) {
+    const p = await api(`/v1/evaluations?limit=200${before}`);
+    all = all.concat(p.items);
+    if (p.next == null) break;
+    before = `&before=${p.next}`;
+  }
+  return all;
+}
+
 async function loadEvaluations() {
-  evaluations = await api("/v1/evaluations");
+  evaluations = await everyEvaluation();
   $("#evaluation-table tbody").replaceChildren(...evaluations.map((e) => el("tr", { "data-evaluation": e.id },
     el("td", {}, e.id), el("td", {}, e.policy_name || short(e.policy_id)), el("td", {}, e.objective || "–"),
     el("td", {}, pedsText(e.config.peds)), el("td", { class: "num" }, `${e.episodes_done}/${e.episodes_total}`),
@@ -562,29 +627,59 @@ async function replay(id, idx, canvas, view) {
 }
 
 // ---- compare ----
+// The ticked evaluations in the order they were ticked: the first is the baseline.
+let ticked = [];
+
 async function loadCompare() {
-  evaluations = await api("/v1/evaluations");
+  evaluations = await everyEvaluation();
   $("#compare-picks").replaceChildren(...evaluations.filter((e) => e.episodes_done > 0).map((e) =>
     el("label", { style: "display:block" }, el("input", { type: "checkbox", value: e.id }),
-      ` ${e.id}: ${e.policy_name || short(e.policy_id)} ${e.objective ? `(${e.objective})` : ""} · ${pedsText(e.config.peds)} pedestrians · ${e.episodes_done} episodes`)));
+      ` ${e.id}: ${e.policy_name || short(e.policy_id)} ${e.objective ? `(${e.objective})` : ""} · ${pedsText(e.config.peds)} pedestrians · ${e.episodes_done} episodes`,
+      el("span", { class: "baseline-mark note" }))));
+  document.querySelectorAll("#compare-picks input").forEach((c) => c.addEventListener("change", () => {
+    ticked = ticked.filter((id) => id !== c.value);
+    if (c.checked) ticked.push(c.value);
+    markBaseline();
+  }));
 }
 
-// The newest experiment: the complete evaluations that share the newest one's settings (so the
-// same seeds), AVG first as the baseline, then Stage 1, then the rest; at most 8.
+// Ticks `ids` (in their order) and marks the first as the baseline.
+function tick(ids) {
+  ticked = ids.map(String);
+  document.querySelectorAll("#compare-picks input").forEach((c) => (c.checked = ticked.includes(c.value)));
+  markBaseline();
+}
+
+function markBaseline() {
+  document.querySelectorAll("#compare-picks label").forEach((l) => {
+    const first = l.querySelector("input").value === ticked[0];
+    l.querySelector(".baseline-mark").textContent = first ? " · the baseline" : "";
+  });
+}
+
+// The latest experiment: evaluations with one set of settings (so the same seeds). Of the
+// settings shared by two or more complete evaluations, the newest that includes an AVG head,
+// else the newest; AVG first as the baseline, then Stage 1, then the rest; at most 8.
 function latestExperiment() {
-  const done = evaluations.filter((e) => e.complete);
-  if (!done.length) return [];
-  const newest = done.reduce((a, b) => (b.id > a.id ? b : a));
-  const same = done.filter((e) => JSON.stringify(e.config) === JSON.stringify(newest.config));
+  const groups = new Map();
+  for (const e of evaluations.filter((e) => e.complete)) {
+    const key = JSON.stringify(e.config);
+    groups.set(key, [...(groups.get(key) || []), e]);
+  }
+  const newestId = (g) => Math.max(...g.map((e) => e.id));
+  const all = [...groups.values()].sort((a, b) => newestId(b) - newestId(a));
+  const several = all.filter((g) => g.length > 1);
+  const pick = several.find((g) => g.some((e) => e.objective === "AVG")) || several[0] || all[0];
+  if (!pick) return [];
   const rank = (e) => (e.objective === "AVG" ? 0 : e.objective ? 2 : 1);
-  return same.sort((a, b) => rank(a) - rank(b) || a.id - b.id).slice(0, 8).map((e) => String(e.id));
+  return pick.sort((a, b) => rank(a) - rank(b) || a.id - b.id).slice(0, 8).map((e) => String(e.id));
 }
 
 $("#compare-go").addEventListener("click", () => runCompare().catch((e) => showError(e.message)));
 
-// Compares `order` (the route's order) or the checked evaluations in list order.
+// Compares `order` (the route's order) or the ticked evaluations in the order they were ticked.
 async function runCompare(order, latest = false) {
-  const ids = order || [...document.querySelectorAll("#compare-picks input:checked")].map((c) => c.value);
+  const ids = order || ticked;
   if (!ids.length) return showError("pick at least one evaluation");
   const c = await api(`/v1/compare?evaluations=${ids.join(",")}&bins=30`);
   // By objective where that names one model, else by policy name (a sweep's children share one).
@@ -608,9 +703,10 @@ async function runCompare(order, latest = false) {
           return el("tr", {}, el("td", {}, label(it)), el("td", { class: "num" }, pm(p.mean)), el("td", {}, ci(p.mean_ci)),
             ...cell(p.median, p.median_ci), ...cell(p.q01, p.q01_ci), ...cell(p.cvar_25, p.cvar_25_ci));
         }))));
-  } else if (!c.same_seeds) {
+  } else if (!c.same_seeds && !c.notes.length) {
     parts.push(el("p", {}, "These evaluations ran different seeds: no paired differences."));
   }
+  if (c.notes.length) parts.push(el("ul", { class: "notes" }, ...c.notes.map((n) => el("li", { class: "note" }, n))));
   const legend = el("div", { class: "legend" }, ...c.items.map((it, i) =>
     el("span", {}, el("span", { class: "swatch", style: `background:${COLOURS[i % COLOURS.length]}` }), label(it))));
   const cdf = (key) => c.items.map((it) => ({ label: label(it), quantiles: it[key] }));

@@ -152,6 +152,16 @@ impl Browser {
             .to_owned()
     }
 
+    /// Runs `script` in the page (a user's clicks, say).
+    pub fn run(&mut self, session: &str, script: &str) {
+        let r = self.call(
+            "Runtime.evaluate",
+            json!({ "expression": script, "returnByValue": true }),
+            Some(session),
+        );
+        assert!(r.get("exceptionDetails").is_none(), "{script}: {r}");
+    }
+
     /// Polls the page until `until` holds for its DOM, or `limit` passes; returns the last DOM.
     pub fn wait_for(
         &mut self,

@@ -514,12 +514,12 @@ fn job_settings_are_validated_when_queued() {
         ),
         (
             json!({ "kind": "train", "ppo": { "total_steps": 0 } }),
-            "ppo",
+            "ppo.total_steps",
         ),
         (json!({ "kind": "evaluate", "policy": "nope" }), "policy"),
         (
             json!({ "kind": "evaluate", "policy": policy, "evaluation": { "episodes": 0 } }),
-            "evaluation",
+            "evaluation.episodes",
         ),
         (json!({ "kind": "evaluate" }), "policy"),
         (

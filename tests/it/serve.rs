@@ -302,6 +302,11 @@ fn the_ui_shows_policies_evaluations_and_comparisons_in_a_real_browser() {
 
     let dom = rendered(&browser, &format!("{base}/#policies"), "policies");
     assert!(dom.contains("data-ready=\"policies\""), "{dom}");
+    // An icon of its own, so the browser asks for no /favicon.ico (a 404 in its console).
+    assert!(
+        dom.contains("rel=\"icon\" href=\"data:image/svg+xml"),
+        "{dom}"
+    );
     assert!(dom.contains(&format!("data-policy=\"{}\"", policy.as_str().unwrap())));
 
     let dom = rendered(
@@ -428,4 +433,42 @@ fn the_ui_shows_policies_evaluations_and_comparisons_in_a_real_browser() {
     let done = format!("data-job=\"{late}\" data-status=\"succeeded\"");
     let dom = live.wait_for(&page, Duration::from_secs(60), |d| d.contains(&done));
     assert!(dom.contains(&done), "job {late} is shown finished: {dom}");
+
+    // Before submitting, the Jobs form says what a job costs and warns of a short run from a
+    // re-initialised head.
+    live.run(&page, "const k = document.querySelector('#job-kind'); k.value = 'stage2'; k.dispatchEvent(new Event('change', { bubbles: true }));");
+    let dom = live.wait_for(&page, Duration::from_secs(30), |d| {
+        d.contains("training and validation")
+    });
+    assert!(
+        dom.contains("26,880 training and validation, 500 test")
+            && dom.contains("<li>the head is re-initialised"),
+        "{dom}"
+    );
+
+    // The baseline is the evaluation ticked first, not the first in the (newest first) list.
+    let page = live.open(&format!("{base}/#compare/{}", ids[0]));
+    live.wait_for(&page, Duration::from_secs(30), |d| {
+        d.contains("data-ready=\"compare/")
+    });
+    let click = |id: i64| {
+        format!("document.querySelector('#compare-picks input[value=\"{id}\"]').click();")
+    };
+    live.run(
+        &page,
+        &format!(
+            "{}{}{}document.querySelector('#compare-go').click();",
+            click(ids[0]),
+            click(ids[1]),
+            click(ids[0])
+        ),
+    );
+    let vs_second = format!("#{} (95 % bootstrap CI)", ids[1]);
+    let dom = live.wait_for(&page, Duration::from_secs(30), |d| d.contains(&vs_second));
+    assert!(
+        dom.contains(&vs_second),
+        "ticked first, {} is the baseline: {dom}",
+        ids[1]
+    );
+    assert!(dom.contains("· the baseline"), "{dom}");
 }

@@ -140,6 +140,145 @@ fn uploads_are_validated_deduplicated_downloadable_and_deletable() {
 }
 
 #[test]
+fn a_policy_is_named_by_its_name_or_an_id_prefix_and_a_shared_one_is_refused() {
+    let app = App::start(&scratch("svc-names"));
+    let auth = format!("Bearer {TOKEN}");
+    let upload = |seed: u64, name: &str| {
+        let r = request(
+            app.addr,
+            "POST",
+            &format!("/v1/policies?name={name}"),
+            &[
+                ("Authorization", &auth),
+                ("Content-Type", "application/octet-stream"),
+            ],
+            &tiny_model(seed, Naming::Cptrl, HeadStyle::Gemm),
+        );
+        assert_eq!(r.status, 201, "{}", r.text());
+        r.json()["id"].as_str().unwrap().to_owned()
+    };
+    let solo = upload(90, "solo");
+    let (older, newer) = (upload(91, "twin"), upload(92, "twin"));
+
+    assert_eq!(app.get("/v1/policies/solo").json()["id"], solo.as_str());
+    assert_eq!(
+        app.get(&format!("/v1/policies/{}", &solo[..8])).json()["id"],
+        solo.as_str()
+    );
+    let prefix7 = app.get(&format!("/v1/policies/{}", &solo[..7]));
+    assert_eq!(prefix7.status, 404, "{}", prefix7.text());
+    assert!(
+        prefix7.json()["detail"]
+            .as_str()
+            .unwrap()
+            .contains("8 hex digits")
+    );
+    let listed = app.get("/v1/policies?name=twin").json();
+    let ids: Vec<&str> = listed["items"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["id"].as_str().unwrap())
+        .collect();
+    assert_eq!(ids, [older.as_str(), newer.as_str()]);
+
+    // A shared name names neither: the answer lists both, newest first.
+    let shared = app.get("/v1/policies/twin");
+    assert_eq!(shared.status, 409, "{}", shared.text());
+    let detail = shared.json()["detail"].as_str().unwrap().to_owned();
+    let (at_newer, at_older) = (detail.find(&newer[..12]), detail.find(&older[..12]));
+    assert!(at_newer.is_some() && at_newer < at_older, "{detail}");
+    for (path, body) in [
+        ("/v1/aliases/production", json!({ "policy": "twin" })),
+        (
+            "/v1/jobs",
+            json!({ "kind": "evaluate", "policy": "twin", "evaluation": { "episodes": 1 } }),
+        ),
+    ] {
+        let r = app.send(
+            if path.ends_with("jobs") {
+                "POST"
+            } else {
+                "PUT"
+            },
+            path,
+            &body,
+        );
+        assert_eq!(
+            (r.status, r.json()["field"].as_str()),
+            (422, Some("policy")),
+            "{}",
+            r.text()
+        );
+        assert!(
+            r.json()["detail"]
+                .as_str()
+                .unwrap()
+                .contains("is the name of 2 policies")
+        );
+    }
+
+    // Names reach every route that takes a policy, and the answer says which matched.
+    let r = app.send(
+        "PUT",
+        "/v1/aliases/production",
+        &json!({ "policy": "solo" }),
+    );
+    assert_eq!(r.json()["policy_id"], solo.as_str());
+    assert_eq!(
+        app.get("/v1/aliases/production").json()["policy_id"],
+        solo.as_str()
+    );
+    assert_eq!(app.get("/v1/aliases/staging").status, 404);
+    let v2 = app.get(&format!("/v2/models/{}", &newer[..10])).json();
+    assert_eq!(v2["versions"][0], newer.as_str());
+    let job = submit(
+        &app,
+        json!({ "kind": "evaluate", "policy": &older[..9], "evaluation": { "episodes": 1 } }),
+    );
+    let job = app.wait_job(job, Duration::from_secs(120));
+    assert_eq!(job["policy_id"], older.as_str());
+
+    // A policy with evaluations is deleted (with them) only when the deletion says so.
+    let evaluation = job["result"]["evaluation"].as_i64().unwrap();
+    let delete = |query: &str| {
+        app.send(
+            "DELETE",
+            &format!("/v1/policies/{older}{query}"),
+            &json!({}),
+        )
+    };
+    let kept = delete("");
+    assert_eq!(kept.status, 409, "{}", kept.text());
+    assert!(
+        kept.json()["detail"]
+            .as_str()
+            .unwrap()
+            .contains("1 evaluation(s) of 1 episodes")
+    );
+    assert_eq!(delete("?cascade=everything").json()["field"], "cascade");
+    assert_eq!(
+        app.get(&format!("/v1/evaluations/{evaluation}")).status,
+        200
+    );
+    let by_prefix = app.send(
+        "DELETE",
+        &format!("/v1/policies/{}?cascade=evaluations", &older[..12]),
+        &json!({}),
+    );
+    assert_eq!(by_prefix.status, 404, "a deletion takes the whole id");
+    assert_eq!(delete("?cascade=evaluations").status, 204);
+    assert_eq!(
+        app.get(&format!("/v1/evaluations/{evaluation}")).status,
+        404
+    );
+    assert_eq!(
+        app.get("/v1/policies?name=twin").json()["items"][0]["id"],
+        newer.as_str()
+    );
+}
+
+#[test]
 fn an_evaluation_job_stores_exactly_the_in_process_episodes() {
     let app = App::start(&scratch("svc-eval"));
     let cfg = eval_cfg(40);
@@ -258,10 +397,138 @@ fn an_evaluation_job_stores_exactly_the_in_process_episodes() {
         cmp["items"][0]["reward_histogram"]["edges"],
         cmp["items"][1]["reward_histogram"]["edges"]
     );
+    assert_eq!(cmp["notes"], json!([]));
+
+    // Ten episodes on the first ten of those seeds with 11 pedestrians: paired on the ten shared
+    // seeds (the mean difference computed here from the stored episodes), and both facts said.
+    let few = EvalConfig {
+        episodes: 10,
+        peds: PedCount::Fixed(11),
+        ..cfg.clone()
+    };
+    let third = submit(
+        &app,
+        json!({ "kind": "evaluate", "policy": tiny_id(), "evaluation": few }),
+    );
+    let e3 = app.wait_job(third, Duration::from_secs(120))["result"]["evaluation"]
+        .as_i64()
+        .unwrap();
+    let cmp = app
+        .get(&format!("/v1/compare?evaluations={evaluation},{e3}"))
+        .json();
+    assert_eq!(
+        (
+            cmp["same_seeds"].as_bool(),
+            cmp["items"][1]["shared_seeds"].as_u64()
+        ),
+        (Some(false), Some(10))
+    );
+    let crowded = stored_outcomes(&app, e3);
+    let by_hand = crowded
+        .iter()
+        .zip(&stored)
+        .map(|(c, s)| {
+            assert_eq!(c.seed, s.seed);
+            c.reward - s.reward
+        })
+        .sum::<f64>()
+        / 10.0;
+    let paired = cmp["items"][1]["paired_vs_first"]["mean"]["mean"]
+        .as_f64()
+        .unwrap();
+    assert!(
+        (paired - by_hand).abs() < 1e-12,
+        "{paired} against {by_hand}"
+    );
+    let notes: Vec<&str> = cmp["notes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| n.as_str().unwrap())
+        .collect();
+    assert!(
+        notes[0].contains("shares 10 of its 10 seeds")
+            && notes[0].contains("paired on those 10 alone"),
+        "{notes:?}"
+    );
+    assert!(notes[1].contains("peds 11 against 10"), "{notes:?}");
+
+    // What a job would cost, before it is queued: the spec as it would run, its episodes (by
+    // hand: 100 updates × 2·4·32 SPSA episodes, 5 validations of 256, 500 test episodes) and
+    // an ETA at the pace the evaluations above ran. Nothing is queued.
+    let queued_before = app.get("/v1/jobs?limit=200").json()["items"]
+        .as_array()
+        .unwrap()
+        .len();
+    let est = |stage2: Value| {
+        let r = request(app.addr, "POST", "/v1/jobs/estimate", &[("Content-Type", "application/json")],
+            json!({ "kind": "stage2", "policy": &tiny_id()[..8], "stage2": stage2, "evaluation": { "episodes": 500 } }).to_string().as_bytes());
+        (r.status, r.json())
+    };
+    let (status, e) = est(json!({ "updates": 100 }));
+    assert_eq!(status, 200, "{e}");
+    assert_eq!(
+        (
+            e["budget"]["training_episodes"].as_u64(),
+            e["budget"]["evaluation_episodes"].as_u64()
+        ),
+        (Some(25_600 + 5 * 256), Some(500))
+    );
+    assert_eq!(e["spec"]["policy"], tiny_id().as_str());
+    assert_eq!(e["spec"]["stage2"]["spsa"]["perturbations"], 4);
+    let rate = e["rate_eps"].as_f64().unwrap();
+    assert!(
+        (e["eta_s"].as_f64().unwrap() - 27_380.0 / rate).abs() < 1e-6 * 27_380.0 / rate,
+        "{e}"
+    );
+    assert!(
+        e["warnings"][0]
+            .as_str()
+            .unwrap()
+            .contains("re-initialised"),
+        "{e}"
+    );
+    let (_, warm) = est(json!({ "updates": 100, "init": "stage1" }));
+    assert_eq!(warm["warnings"], json!([]));
+    let (status, bad) = est(json!({ "spsa": { "episodes": 0 } }));
+    assert_eq!(
+        (status, bad["field"].as_str()),
+        (422, Some("stage2.spsa.episodes")),
+        "{bad}"
+    );
+    assert_eq!(
+        app.get("/v1/jobs?limit=200").json()["items"]
+            .as_array()
+            .unwrap()
+            .len(),
+        queued_before
+    );
+
+    // The evaluations list pages as every list does, newest first.
+    let first_page = app.get("/v1/evaluations?limit=2").json();
+    let ids = |page: &Value| -> Vec<i64> {
+        page["items"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| e["id"].as_i64().unwrap())
+            .collect()
+    };
+    assert_eq!(
+        (ids(&first_page), first_page["next"].as_i64()),
+        (vec![e3, e2], Some(e2))
+    );
+    let rest = app
+        .get(&format!("/v1/evaluations?limit=2&before={e2}"))
+        .json();
+    assert_eq!(
+        (ids(&rest), rest["next"].as_i64()),
+        (vec![evaluation], None)
+    );
 
     let metrics = app.get("/metrics").text();
     assert!(
-        metrics.contains("cptrl_episodes_simulated_total 80"),
+        metrics.contains("cptrl_episodes_simulated_total 90"),
         "{metrics}"
     );
     assert!(metrics.contains("route=\"/v1/jobs/{id}\""), "{metrics}");
@@ -396,8 +663,75 @@ fn bad_jobs_are_refused_naming_the_field() {
     );
     assert_eq!(
         (r.status, r.json()["field"].as_str()),
-        (422, Some("evaluation"))
+        (422, Some("evaluation.episodes"))
     );
+    // Every refusal names the whole path and says in words what the field takes: no Rust type
+    // names, whether serde, a standard parser or our own range check refused it.
+    let stage2 =
+        |spsa: Value| json!({ "kind": "stage2", "policy": tiny_id(), "stage2": { "spsa": spsa } });
+    let bodies = [
+        (
+            json!({ "kind": "evaluate", "policy": tiny_id(), "evaluation": { "episodes": -5 } }),
+            "evaluation.episodes",
+            "episodes must be a whole number ≥ 0, got -5",
+        ),
+        (
+            json!({ "kind": "evaluate", "policy": tiny_id(), "evaluation": { "episodes": "abc" } }),
+            "evaluation.episodes",
+            r#"episodes must be a whole number ≥ 0, got the string "abc""#,
+        ),
+        (
+            stage2(json!({ "episodes": 0 })),
+            "stage2.spsa.episodes",
+            "spsa.episodes must be in 1..=100000, got 0",
+        ),
+        (
+            stage2(json!({ "perturbations": 5000 })),
+            "stage2.spsa.perturbations",
+            "spsa.perturbations must be in 1..=4096, got 5000",
+        ),
+        (
+            json!({ "kind": "stage2", "policy": tiny_id(), "stage2": { "objective": "cpt" } }),
+            "stage2.objective",
+            r#"objective must be an object, got the string "cpt""#,
+        ),
+    ];
+    for (body, field, words) in bodies {
+        let r = app.send("POST", "/v1/jobs", &body);
+        let detail = r.json()["detail"].as_str().unwrap_or_default().to_owned();
+        assert_eq!(
+            (r.status, r.json()["field"].as_str()),
+            (422, Some(field)),
+            "{body}: {detail}"
+        );
+        assert!(detail.contains(words), "{body}: {detail}");
+    }
+    for (path, field, words) in [
+        (
+            "/v1/evaluations/abc",
+            "id",
+            r#"id must be a whole number, got "abc""#,
+        ),
+        (
+            "/v1/policies?limit=abc",
+            "limit",
+            r#"limit must be a whole number, got "abc""#,
+        ),
+        (
+            "/v1/jobs?limit=1.5",
+            "limit",
+            r#"limit must be a whole number, got "1.5""#,
+        ),
+    ] {
+        let r = app.get(path);
+        assert_eq!(
+            (r.status, r.json()["field"].as_str()),
+            (422, Some(field)),
+            "{path}: {}",
+            r.text()
+        );
+        assert_eq!(r.json()["detail"], words, "{path}");
+    }
     let r = app.send(
         "POST",
         "/v1/jobs",
@@ -489,7 +823,7 @@ fn a_cancelled_job_retried_resumes_from_its_committed_episodes() {
         "cancelled"
     );
     let evaluations = app.get("/v1/evaluations").json();
-    let stored = evaluations
+    let stored = evaluations["items"]
         .as_array()
         .unwrap()
         .iter()
@@ -729,8 +1063,38 @@ fn a_sweep_queues_a_stage2_per_point_and_its_frontier_marks_the_non_dominated() 
         "evaluation": eval_cfg(8)
     });
     let id = submit(&app, spec);
-    let job = app.wait_job(id, Duration::from_secs(120));
-    assert_eq!(job["status"], "succeeded", "{job}");
+    // A sweep is done when its jobs are: while any runs it is running, its progress theirs.
+    let (started, mut seen_running) = (std::time::Instant::now(), false);
+    let job = loop {
+        let j = app.get(&format!("/v1/jobs/{id}")).json();
+        if let Some(c) = j.get("children") {
+            let unfinished = c["queued"].as_u64().unwrap() + c["running"].as_u64().unwrap();
+            let expected = if unfinished > 0 {
+                "running"
+            } else {
+                "succeeded"
+            };
+            assert_eq!(j["status"], expected, "{j}");
+            assert_eq!(j["detail"]["done"].as_u64().unwrap(), 4 - unfinished, "{j}");
+            seen_running |= unfinished > 0;
+        }
+        if j["status"] == "succeeded" {
+            break j;
+        }
+        assert!(started.elapsed() < Duration::from_secs(300), "{j}");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(
+        seen_running,
+        "the sweep was seen running with its jobs: {job}"
+    );
+    assert_eq!(
+        (
+            job["progress"].as_f64(),
+            job["children"]["succeeded"].as_u64()
+        ),
+        (Some(1.0), Some(4))
+    );
     let children = job["result"]["children"].as_array().unwrap().clone();
     let labels: Vec<&str> = children
         .iter()
@@ -745,6 +1109,10 @@ fn a_sweep_queues_a_stage2_per_point_and_its_frontier_marks_the_non_dominated() 
     for &child in &jobs {
         let j = app.wait_job(child, Duration::from_secs(300));
         assert_eq!(j["status"], "succeeded", "{j}");
+        assert!(
+            j["finished_ms"].as_i64() <= job["finished_ms"].as_i64(),
+            "it ends with the last: {job}"
+        );
     }
     let second = app.get(&format!("/v1/jobs/{}", jobs[2])).json();
     let policy = app

@@ -364,5 +364,5 @@ fn likelihood_ratio_needs_sampled_actions() {
     let e = stage2::run(&policy, &cfg, None, &AtomicBool::new(false), |_| {})
         .unwrap_err()
         .to_string();
-    assert!(e.contains("mode sample"), "{e}");
+    assert!(e.contains("mode must be sample"), "{e}");
 }

@@ -13,11 +13,7 @@ import hashlib
 import json
 import os
 import pathlib
-import shutil
-import socket
-import subprocess
-import time
-import urllib.error
+import sys
 import urllib.request
 
 import numpy as np
@@ -26,6 +22,8 @@ import tritonclient.http as httpclient
 from tritonclient.utils import InferenceServerException
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO / "tests" / "pylib"))  # not tests/: tests/kserve would shadow kserve
+from live_server import serve  # noqa: E402
 TOKEN = "kserve-test"
 STAGE1 = REPO / "models" / "stage1-cpu.onnx"
 CPT = REPO / "models" / "stage2-cpu-CPT.onnx"
@@ -35,42 +33,13 @@ def sha256(path):
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    binary = os.environ.get("CPTRL_BIN", str(REPO / "target" / "debug" / "cptrl"))
-    if not os.access(binary, os.X_OK):
-        pytest.fail(f"no cptrl binary at {binary}: run `cargo build` or set CPTRL_BIN")
-    work = tmp_path_factory.mktemp("kserve")
-    models = work / "models"
-    models.mkdir()
-    for m in (STAGE1, CPT):  # no evaluations.json: nothing is queued
-        shutil.copy(m, models)
-    port = free_port()
-    proc = subprocess.Popen(
-        [binary, "serve", "--addr", f"127.0.0.1:{port}", "--db", str(work / "cptrl.db"),
-         "--models", str(models), "--workers", "0"],
-        env={**os.environ, "CPTRL_TOKEN": TOKEN},
-        stdout=subprocess.DEVNULL, stderr=open(work / "serve.log", "w"))
-    base = f"http://127.0.0.1:{port}"
-    deadline = time.time() + 120
-    while True:
-        try:
-            urllib.request.urlopen(base + "/readyz", timeout=5)
-            break
-        except (urllib.error.URLError, ConnectionError):
-            if time.time() > deadline or proc.poll() is not None:
-                proc.kill()
-                pytest.fail("cptrl serve did not become ready: " + (work / "serve.log").read_text())
-            time.sleep(0.3)
-    yield {"base": base, "url": f"127.0.0.1:{port}"}
-    proc.terminate()
-    proc.wait(timeout=30)
+    try:
+        with serve(tmp_path_factory.mktemp("kserve"), [STAGE1, CPT], TOKEN, workers=0) as (base, url):
+            yield {"base": base, "url": url}
+    except RuntimeError as e:
+        pytest.fail(str(e))
 
 
 @pytest.fixture(scope="module")

@@ -202,6 +202,7 @@ impl From<cptrl_jobs::LibraryError> for ApiError {
         match e {
             LibraryError::Store(s) => s.into(),
             LibraryError::NotFound(m) => ApiError::NotFound(m),
+            e @ LibraryError::Ambiguous { .. } => ApiError::Conflict(e.to_string()),
             LibraryError::Policy(p) => ApiError::invalid("onnx", p.to_string()),
             other => ApiError::internal("the policy library", other),
         }

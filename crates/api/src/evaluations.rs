@@ -1,5 +1,5 @@
-//! Evaluations: Table 1/2 statistics, histograms, every episode (JSON or CSV), one episode's
-//! replay, and the comparison of several evaluations side by side.
+//! Evaluations: Table 1/2 statistics, histograms, every episode (JSON or CSV) and one episode's
+//! replay; the summaries cache that `compare` shares.
 
 use std::sync::Arc;
 
@@ -14,12 +14,13 @@ use serde::{Deserialize, Serialize};
 
 use parking_lot::Mutex;
 
+use super::policies::{Page, page_limit};
 use super::{ApiError, ApiPath as Path, ApiQuery as Query, AppState};
 use cptrl_learn::eval::{EvalConfig, replay, stats_row};
 use cptrl_policy::Description;
-use cptrl_risk::compare::{Compared as Input, ComparedStats, RewardQuantiles, linspace};
+use cptrl_risk::compare::linspace;
 use cptrl_risk::stats::{
-    Bins, Bootstrap, Episode, Histogram, PairedDifference, Summary, histogram as bin, summarize,
+    Bins, Bootstrap, Histogram, PairedDifference, Summary, histogram as bin, summarize,
 };
 use cptrl_sim::{EpisodeOutcome, Trajectory};
 use cptrl_store::EvaluationRow;
@@ -49,7 +50,7 @@ pub(super) async fn row(s: &AppState, id: i64) -> Result<EvaluationRow, ApiError
         .ok_or_else(|| ApiError::NotFound(format!("no evaluation {id}")))
 }
 
-async fn view(s: &AppState, row: EvaluationRow) -> Result<EvaluationView, ApiError> {
+pub(super) async fn view(s: &AppState, row: EvaluationRow) -> Result<EvaluationView, ApiError> {
     let policy = s.library.store().policy(&row.policy_id).await?;
     let workers = s.library.store().evaluation_workers(row.id).await?;
     Ok(EvaluationView {
@@ -71,12 +72,17 @@ async fn view(s: &AppState, row: EvaluationRow) -> Result<EvaluationView, ApiErr
 #[serde(deny_unknown_fields)]
 pub struct ListQuery {
     policy: Option<String>,
+    /// Cursor from the previous page's `next`.
+    before: Option<i64>,
+    limit: Option<i64>,
 }
 
+/// `GET /v1/evaluations`: newest first, a page at a time as every list.
 pub async fn list(
     State(s): State<Arc<AppState>>,
     Query(q): Query<ListQuery>,
-) -> Result<Json<Vec<EvaluationView>>, ApiError> {
+) -> Result<Json<Page<EvaluationView>>, ApiError> {
+    let limit = page_limit(q.limit)?;
     let policy = match q.policy {
         Some(p) => Some(s.library.resolve(&p).await?),
         None => None,
@@ -84,17 +90,21 @@ pub async fn list(
     let rows = s
         .library
         .store()
-        .list_evaluations(policy.as_deref())
+        .list_evaluations(policy.as_deref(), q.before.unwrap_or(0), limit + 1)
         .await?;
-    let mut out = Vec::with_capacity(rows.len());
-    for r in rows {
-        out.push(view(&s, r).await?);
+    let more = rows.len() as i64 > limit;
+    let mut items = Vec::with_capacity(rows.len());
+    for r in rows.into_iter().take(limit as usize) {
+        items.push(view(&s, r).await?);
     }
-    Ok(Json(out))
+    let next = more
+        .then(|| items.last().map(|e: &EvaluationView| e.id))
+        .flatten();
+    Ok(Json(Page { items, next }))
 }
 
 /// The start–goal distance the evaluated policy was trained for (m).
-async fn full_progress_m(s: &AppState, row: &EvaluationRow) -> Result<f64, ApiError> {
+pub(super) async fn full_progress_m(s: &AppState, row: &EvaluationRow) -> Result<f64, ApiError> {
     let p = s
         .library
         .store()
@@ -115,8 +125,8 @@ const CACHE_CAP: usize = 1024;
 /// comparison.
 #[derive(Default)]
 pub struct SummaryCache {
-    summaries: Mutex<HashMap<i64, Summary>>,
-    paired: Mutex<HashMap<(i64, i64), PairedDifference>>,
+    pub(super) summaries: Mutex<HashMap<i64, Summary>>,
+    pub(super) paired: Mutex<HashMap<(i64, i64), PairedDifference>>,
     /// The risk frontier's statistics per evaluation.
     pub(super) frontier: Mutex<HashMap<i64, super::frontier::PointStats>>,
 }
@@ -215,7 +225,7 @@ pub struct HistogramQuery {
     hi: Option<f64>,
 }
 
-const MAX_BINS: usize = 1000;
+pub(super) const MAX_BINS: usize = 1000;
 
 fn parse_bins(q: &HistogramQuery) -> Result<Bins, ApiError> {
     let count = match q.bins.as_deref() {
@@ -401,177 +411,4 @@ pub async fn trajectory(
             })
             .collect(),
     }))
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct CompareQuery {
-    /// Comma-separated evaluation ids; the first is the baseline of the paired differences.
-    evaluations: String,
-    bins: Option<usize>,
-}
-
-const MAX_COMPARED: usize = 8;
-
-#[derive(Serialize)]
-pub struct Compared {
-    evaluation: EvaluationView,
-    summary: Summary,
-    /// Reward minus the baseline's, episode by episode, when both ran the same seeds.
-    paired_vs_first: Option<PairedDifference>,
-    reward_histogram: Histogram,
-    velocity_histogram: Histogram,
-    #[serde(flatten)]
-    quantiles: RewardQuantiles,
-}
-
-#[derive(Serialize)]
-pub struct Comparison {
-    same_seeds: bool,
-    items: Vec<Compared>,
-}
-
-/// Most episodes one comparison may bootstrap (at 2,000 resamples) that the cache does not
-/// already hold, summaries and paired differences counted apiece: eight evaluations of 25,000
-/// episodes fit (375,000). Cached results cost nothing and do not count.
-pub const MAX_UNCACHED_EPISODES: usize = 400_000;
-
-fn check_bootstrap_budget(
-    s: &AppState,
-    ids: &[i64],
-    rows: &[EvaluationRow],
-) -> Result<(), ApiError> {
-    let uncached: usize = rows
-        .iter()
-        .enumerate()
-        .map(|(k, r)| {
-            let n = usize::try_from(r.episodes_done).unwrap_or(0);
-            let summary = if s.summaries.summaries.lock().contains_key(&r.id) {
-                0
-            } else {
-                n
-            };
-            let paired = if k > 0 && !s.summaries.paired.lock().contains_key(&(ids[0], r.id)) {
-                n
-            } else {
-                0
-            };
-            summary + paired
-        })
-        .sum();
-    if uncached > MAX_UNCACHED_EPISODES {
-        return Err(ApiError::invalid(
-            "evaluations",
-            format!(
-                "this comparison would bootstrap {uncached} episodes not yet summarised; at most {MAX_UNCACHED_EPISODES} at once: compare fewer evaluations, or open each first (complete evaluations' summaries are kept)"
-            ),
-        ));
-    }
-    Ok(())
-}
-
-/// One compared evaluation's data, with what the cache already knew.
-struct Loaded {
-    row: EvaluationRow,
-    seeds: Vec<u64>,
-    episodes: Vec<Episode>,
-    full_m: f64,
-    summary: Option<Summary>,
-    paired: Option<PairedDifference>,
-}
-
-/// The comparison's statistics (CPU work: bootstraps and histograms over every episode).
-fn compare_stats(
-    loaded: &[Loaded],
-    bins: usize,
-) -> Result<(bool, Vec<ComparedStats>), cptrl_risk::RiskError> {
-    let items: Vec<Input> = loaded
-        .iter()
-        .map(|l| Input {
-            seeds: &l.seeds,
-            episodes: &l.episodes,
-            full_progress_m: l.full_m,
-            summary: l.summary,
-            paired_vs_first: l.paired,
-        })
-        .collect();
-    cptrl_risk::compare::compare(&items, bins)
-}
-
-pub async fn compare(
-    State(s): State<Arc<AppState>>,
-    Query(q): Query<CompareQuery>,
-) -> Result<Json<Comparison>, ApiError> {
-    let ids: Vec<i64> = q
-        .evaluations
-        .split(',')
-        .map(|t| t.trim().parse::<i64>())
-        .collect::<Result<_, _>>()
-        .map_err(|_| {
-            ApiError::invalid("evaluations", "a comma-separated list of evaluation ids")
-        })?;
-    if ids.is_empty() || ids.len() > MAX_COMPARED {
-        return Err(ApiError::invalid(
-            "evaluations",
-            format!("compare 1 to {MAX_COMPARED} evaluations, got {}", ids.len()),
-        ));
-    }
-    let bins = q.bins.unwrap_or(30);
-    if !(1..=MAX_BINS).contains(&bins) {
-        return Err(ApiError::invalid(
-            "bins",
-            format!("bins must be in 1..={MAX_BINS}"),
-        ));
-    }
-    let mut rows = Vec::with_capacity(ids.len());
-    for &id in &ids {
-        rows.push(row(&s, id).await?);
-    }
-    // Counted from the rows, before any episode is read.
-    check_bootstrap_budget(&s, &ids, &rows)?;
-    let mut loaded = Vec::with_capacity(ids.len());
-    for (row, &id) in rows.into_iter().zip(&ids) {
-        let episodes = s.library.store().episodes(id).await?;
-        if episodes.is_empty() {
-            return Err(ApiError::invalid(
-                "evaluations",
-                format!("evaluation {id} has no episodes yet"),
-            ));
-        }
-        let full_m = full_progress_m(&s, &row).await?;
-        let summary = s.summaries.summaries.lock().get(&id).copied();
-        let paired = s.summaries.paired.lock().get(&(ids[0], id)).copied();
-        loaded.push(Loaded {
-            row,
-            seeds: episodes.iter().map(|e| e.seed).collect(),
-            episodes: episodes.iter().map(stats_row).collect(),
-            full_m,
-            summary,
-            paired,
-        });
-    }
-    let (same_seeds, stats, loaded) = s
-        .compute
-        .run(move || compare_stats(&loaded, bins).map(|(same, st)| (same, st, loaded)))
-        .await?
-        .map_err(|e| ApiError::invalid("evaluations", e.to_string()))?;
-    let base_complete = loaded[0].row.complete;
-    let mut items = Vec::with_capacity(loaded.len());
-    for (l, st) in loaded.into_iter().zip(stats) {
-        if l.row.complete {
-            remember(&s.summaries.summaries, l.row.id, st.summary);
-            if let (Some(p), true) = (st.paired_vs_first, base_complete) {
-                remember(&s.summaries.paired, (ids[0], l.row.id), p);
-            }
-        }
-        items.push(Compared {
-            summary: st.summary,
-            evaluation: view(&s, l.row).await?,
-            paired_vs_first: st.paired_vs_first,
-            reward_histogram: st.reward_histogram,
-            velocity_histogram: st.velocity_histogram,
-            quantiles: st.quantiles,
-        });
-    }
-    Ok(Json(Comparison { same_seeds, items }))
 }

@@ -9,6 +9,7 @@ use axum::http::{HeaderMap, StatusCode, header};
 use serde::de::DeserializeOwned;
 
 use super::ApiError;
+use super::words::{parse_message, serde_message};
 
 /// A JSON body (`Content-Type: application/json` required), parsed with the failing field's
 /// path in the error.
@@ -40,7 +41,19 @@ impl<S: Send + Sync, T: DeserializeOwned> FromRequestParts<S> for ApiQuery<T> {
             .map_err(|e| {
                 let path = e.path().to_string();
                 let msg = e.into_inner().to_string();
-                ApiError::invalid(field_of(&path, &msg, "query"), msg)
+                let field = field_of(&path, &msg, "query");
+                let detail = match number_form(&msg) {
+                    // The standard parsers' messages name neither the field nor the value.
+                    Some(form) => {
+                        let given = form_urlencoded::parse(query.as_bytes())
+                            .find(|(k, _)| *k == field)
+                            .map(|(_, v)| v.into_owned())
+                            .unwrap_or_default();
+                        parse_message(&field, &given, form)
+                    }
+                    None => serde_message(&field, &msg),
+                };
+                ApiError::invalid(field, detail)
             })
     }
 }
@@ -79,9 +92,41 @@ fn path_error(r: PathRejection, only: Option<String>) -> ApiError {
                 | ErrorKind::DeserializeError { key, .. } => key.clone(),
                 _ => only.unwrap_or_else(|| "path".to_owned()),
             };
-            ApiError::invalid(field, e.body_text())
+            let detail = match e.kind() {
+                ErrorKind::ParseErrorAtKey {
+                    value,
+                    expected_type,
+                    ..
+                }
+                | ErrorKind::ParseErrorAtIndex {
+                    value,
+                    expected_type,
+                    ..
+                }
+                | ErrorKind::ParseError {
+                    value,
+                    expected_type,
+                } => parse_message(&field, value, expected_type),
+                ErrorKind::DeserializeError { message, .. } | ErrorKind::Message(message) => {
+                    serde_message(&field, message)
+                }
+                _ => e.body_text(),
+            };
+            ApiError::invalid(field, detail)
         }
         other => ApiError::invalid("path", other.body_text()),
+    }
+}
+
+/// The number type a standard parser's message (as serde_urlencoded passes it on) was about.
+fn number_form(msg: &str) -> Option<&'static str> {
+    match msg {
+        "invalid digit found in string"
+        | "cannot parse integer from empty string"
+        | "number too large to fit in target type"
+        | "number too small to fit in target type" => Some("i64"),
+        "invalid float literal" => Some("f64"),
+        _ => None,
     }
 }
 
@@ -143,7 +188,9 @@ fn json_error(path: &str, e: serde_json::Error) -> ApiError {
     match e.classify() {
         Category::Data => {
             let msg = e.to_string();
-            ApiError::invalid(field_of(path, &msg, "body"), msg)
+            let field = field_of(path, &msg, "body");
+            let detail = serde_message(&field, &msg);
+            ApiError::invalid(field, detail)
         }
         Category::Io | Category::Syntax | Category::Eof => ApiError::Body(e.to_string()),
     }

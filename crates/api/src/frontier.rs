@@ -171,17 +171,18 @@ async fn frontier_of(
 }
 
 #[derive(Deserialize)]
-struct Child {
-    job: i64,
+pub(super) struct Child {
+    pub(super) job: i64,
     label: String,
     #[serde(default)]
     params: Option<serde_json::Value>,
 }
 
+/// What a sweep job leaves as its result: the jobs it queued.
 #[derive(Deserialize)]
-struct SweepResult {
-    stage1_job: i64,
-    children: Vec<Child>,
+pub(super) struct SweepResult {
+    pub(super) stage1_job: i64,
+    pub(super) children: Vec<Child>,
 }
 
 /// `GET /v1/jobs/{id}/frontier`: a sweep's frontier, its finished children as points and the

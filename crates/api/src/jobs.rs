@@ -15,7 +15,8 @@ use tokio_stream::{Stream, StreamExt};
 use super::extract::from_value;
 use super::policies::{Page, page_limit};
 use super::{ApiError, ApiJson, ApiPath as Path, ApiQuery as Query, AppState, Authorized};
-use cptrl_jobs::{JobEvent, JobSpec, ProgressDetail, event};
+use cptrl_jobs::{Budget, JobEvent, JobSpec, ProgressDetail, event};
+use cptrl_learn::train::spsa::HeadInit;
 use cptrl_store::{JobRow, JobStatus};
 
 #[derive(Serialize)]
@@ -40,6 +41,72 @@ pub struct JobView {
     last_error: Option<String>,
     /// Higher runs first: 0 for submitted jobs, −1 for the shipped models' evaluations.
     priority: i64,
+    /// A sweep's jobs (its Stage 1 and a Stage 2 per point) by status, once it has queued them.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    children: Option<Children>,
+}
+
+/// How many of a sweep's jobs are in each state.
+#[derive(Default, Serialize)]
+struct Children {
+    queued: u32,
+    running: u32,
+    succeeded: u32,
+    failed: u32,
+    cancelled: u32,
+}
+
+/// A sweep is done when its jobs are: a sweep that has queued them (and so succeeded as a job)
+/// shows their state instead — running while any is unfinished, with their progress averaged,
+/// then failed where any failed, cancelled where any was cancelled, and finished with the last.
+async fn as_sweep(s: &AppState, mut v: JobView) -> Result<JobView, ApiError> {
+    let Some(result) = v.result.clone().filter(|_| v.kind == "sweep") else {
+        return Ok(v);
+    };
+    let Ok(sweep) = serde_json::from_value::<super::frontier::SweepResult>(result) else {
+        return Ok(v);
+    };
+    let ids = std::iter::once(sweep.stage1_job).chain(sweep.children.iter().map(|c| c.job));
+    let (mut counts, mut progress, mut last_ms, mut total) = (Children::default(), 0.0, None, 0);
+    for id in ids {
+        let Some(child) = s.library.store().job(id).await? else {
+            continue;
+        };
+        total += 1;
+        progress += child.progress;
+        last_ms = last_ms.max(child.finished_ms);
+        *match child.status {
+            JobStatus::Queued => &mut counts.queued,
+            JobStatus::Running => &mut counts.running,
+            JobStatus::Succeeded => &mut counts.succeeded,
+            JobStatus::Failed => &mut counts.failed,
+            JobStatus::Cancelled => &mut counts.cancelled,
+        } += 1;
+    }
+    let unfinished = counts.queued + counts.running;
+    v.progress = if total > 0 {
+        progress / f64::from(total)
+    } else {
+        1.0
+    };
+    v.detail = Some(ProgressDetail {
+        phase: "children".into(),
+        done: u64::from(total - unfinished),
+        total: u64::from(total),
+        eta_s: None,
+        metric: None,
+    });
+    (v.status, v.finished_ms) = match counts {
+        _ if unfinished > 0 => (JobStatus::Running, None),
+        Children { failed: 1.., .. } => (JobStatus::Failed, last_ms),
+        Children { cancelled: 1.., .. } => (JobStatus::Cancelled, last_ms),
+        _ => (JobStatus::Succeeded, last_ms.max(v.finished_ms)),
+    };
+    if counts.failed > 0 && unfinished == 0 {
+        v.error = Some(format!("{} of its {total} jobs failed", counts.failed));
+    }
+    v.children = Some(counts);
+    Ok(v)
 }
 
 fn view(j: JobRow) -> JobView {
@@ -69,6 +136,7 @@ fn view(j: JobRow) -> JobView {
         lease_until_ms: j.lease_until_ms,
         last_error: j.last_error,
         priority: j.priority,
+        children: None,
     }
 }
 
@@ -101,6 +169,69 @@ pub async fn submit(
     };
     let location = format!("/v1/jobs/{}", row.id);
     Ok((status, [(header::LOCATION, location)], Json(view(row))).into_response())
+}
+
+/// What a job would cost, answered before it is queued.
+#[derive(Serialize)]
+pub struct Estimate {
+    kind: &'static str,
+    /// The spec as it would be queued: defaults filled in, the policy resolved to its id.
+    spec: JobSpec,
+    budget: Budget,
+    /// Episodes a second of the latest finished evaluations (absent before any has run).
+    rate_eps: Option<f64>,
+    /// The job's episodes at that pace on one worker (absent without a rate or for PPO).
+    eta_s: Option<f64>,
+    /// Settings that give what a user rarely wants, said before the time is spent.
+    warnings: Vec<String>,
+}
+
+/// Below this many updates a re-initialised head stays far below the Stage 1 head it replaces
+/// (a few hundred updates leave it near random; the paper runs 1,500).
+const SHORT_REINIT_UPDATES: u64 = 1000;
+
+fn warnings(spec: &JobSpec) -> Vec<String> {
+    let stage2 = match spec {
+        JobSpec::Stage2(s) => &s.stage2,
+        JobSpec::Sweep(s) => &s.stage2,
+        _ => return vec![],
+    };
+    let mut out = vec![];
+    let init = match stage2.init {
+        HeadInit::FanIn => "fan_in",
+        HeadInit::ParamCount => "param_count",
+        HeadInit::Stage1 => return out,
+    };
+    if stage2.updates < SHORT_REINIT_UPDATES {
+        out.push(format!(
+            "the head is re-initialised (init {init}, as in the paper): after {} updates it is still far below the Stage 1 head it replaces (the paper runs 1,500); \"init\": \"stage1\" starts from the Stage 1 head instead",
+            stage2.updates
+        ));
+    }
+    out
+}
+
+/// `POST /v1/jobs/estimate`: the body of `POST /v1/jobs`, checked as a submission is, and what
+/// it would roll out and for how long; nothing is queued.
+pub async fn estimate(
+    State(s): State<Arc<AppState>>,
+    ApiJson(body): ApiJson<serde_json::Value>,
+) -> Result<Json<Estimate>, ApiError> {
+    let spec = s.queue.prepare(parse_spec(body)?).await?;
+    let budget = spec.budget();
+    let rate_eps = s.queue.measured_rate_eps().await?;
+    let episodes = budget.training_episodes + budget.evaluation_episodes;
+    let eta_s = rate_eps
+        .filter(|_| episodes > 0)
+        .map(|r| episodes as f64 / r);
+    Ok(Json(Estimate {
+        kind: spec.kind(),
+        warnings: warnings(&spec),
+        spec,
+        budget,
+        rate_eps,
+        eta_s,
+    }))
 }
 
 /// A job spec, read variant by variant so an error names its field's whole path (serde loses
@@ -146,8 +277,11 @@ pub async fn list(
         .list_jobs(q.before.unwrap_or(0), limit + 1, status)
         .await?;
     let more = rows.len() as i64 > limit;
-    let items: Vec<JobView> = rows.into_iter().take(limit as usize).map(view).collect();
-    let next = more.then(|| items.last().map(|j| j.id)).flatten();
+    let mut items = Vec::with_capacity(rows.len());
+    for row in rows.into_iter().take(limit as usize) {
+        items.push(as_sweep(&s, view(row)).await?);
+    }
+    let next = more.then(|| items.last().map(|j: &JobView| j.id)).flatten();
     Ok(Json(Page { items, next }))
 }
 
@@ -163,7 +297,7 @@ pub async fn get_one(
     State(s): State<Arc<AppState>>,
     Path(id): Path<i64>,
 ) -> Result<Json<JobView>, ApiError> {
-    Ok(Json(view(job(&s, id).await?)))
+    Ok(Json(as_sweep(&s, view(job(&s, id).await?)).await?))
 }
 
 pub async fn cancel(

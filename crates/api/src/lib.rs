@@ -2,6 +2,7 @@
 //! module that knows HTTP and JSON shapes. Handlers are thin: they validate, call the library,
 //! the queue or the risk maths, and shape the answer. See `docs/API.md`.
 
+mod compare;
 mod compute;
 mod error;
 mod evaluations;
@@ -16,6 +17,7 @@ mod scene;
 pub mod trace;
 mod ui;
 mod v2;
+mod words;
 
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -26,12 +28,12 @@ use axum::extract::{FromRequestParts, State};
 use axum::http::request::Parts;
 use axum::http::{StatusCode, header};
 use axum::response::IntoResponse;
-use axum::routing::{MethodRouter, get, post, put};
+use axum::routing::{MethodRouter, get, post};
 use axum::{Json, Router};
 use tokio_util::sync::CancellationToken;
 
+pub use compare::MAX_UNCACHED_EPISODES;
 pub use error::ApiError;
-pub use evaluations::MAX_UNCACHED_EPISODES;
 pub use extract::{ApiJson, ApiPath, ApiQuery};
 pub use observations::MAX_BATCH;
 
@@ -267,14 +269,17 @@ fn routes() -> Routes {
     .add("/v1/aliases", &["get"], get(policies::list_aliases))
     .add(
         "/v1/aliases/{name}",
-        &["put", "delete"],
-        put(policies::put_alias).delete(policies::delete_alias),
+        &["get", "put", "delete"],
+        get(policies::get_alias)
+            .put(policies::put_alias)
+            .delete(policies::delete_alias),
     )
     .add(
         "/v1/jobs",
         &["get", "post"],
         get(jobs::list).post(jobs::submit),
     )
+    .add("/v1/jobs/estimate", &["post"], post(jobs::estimate))
     .add("/v1/jobs/{id}", &["get"], get(jobs::get_one))
     .add("/v1/jobs/{id}/cancel", &["post"], post(jobs::cancel))
     .add("/v1/jobs/{id}/retry", &["post"], post(jobs::retry))
@@ -297,7 +302,7 @@ fn routes() -> Routes {
         &["get"],
         get(evaluations::trajectory),
     )
-    .add("/v1/compare", &["get"], get(evaluations::compare))
+    .add("/v1/compare", &["get"], get(compare::compare))
     .add("/v1/frontier", &["get"], get(frontier::of_evaluations))
     .add("/v1/jobs/{id}/frontier", &["get"], get(frontier::of_sweep))
     .add("/v1/risk", &["post"], post(risk));

@@ -20,7 +20,7 @@ use super::{ApiError, ApiJson, ApiPath as Path, ApiQuery as Query, AppState, Aut
 use cptrl_policy::head::{select, softmax};
 use cptrl_policy::{ActionMode, Policy};
 use cptrl_sim::Vec2;
-use cptrl_store::{AliasRow, PolicyQuery, PolicyRow};
+use cptrl_store::{AliasRow, Cascade, PolicyQuery, PolicyRow};
 
 /// A policy as the API shows it (the store's row, shaped for the wire here).
 #[derive(Serialize)]
@@ -89,6 +89,8 @@ pub struct ListQuery {
     objective: Option<String>,
     /// Parent policy id.
     parent: Option<String>,
+    /// The policies of this name (names need not be unique).
+    name: Option<String>,
 }
 
 pub const MAX_PAGE: i64 = 200;
@@ -125,6 +127,7 @@ pub async fn list(
             limit: limit + 1,
             objective: q.objective,
             parent_id: q.parent,
+            name: q.name,
         })
         .await?;
     let more = rows.len() as i64 > limit;
@@ -206,12 +209,31 @@ pub async fn download(
         .into_response())
 }
 
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DeleteQuery {
+    /// `evaluations`: the policy's evaluations go with it (refused without).
+    cascade: Option<String>,
+}
+
+/// `DELETE /v1/policies/{id}`: by whole id only, and its evaluations only when asked.
 pub async fn delete(
     _: Authorized,
     State(s): State<Arc<AppState>>,
     Path(id): Path<String>,
+    Query(q): Query<DeleteQuery>,
 ) -> Result<StatusCode, ApiError> {
-    s.library.store().delete_policy(&id).await?;
+    let cascade = match q.cascade.as_deref() {
+        None => Cascade::None,
+        Some("evaluations") => Cascade::Evaluations,
+        Some(other) => {
+            return Err(ApiError::invalid(
+                "cascade",
+                format!("cascade may only be \"evaluations\", got {other:?}"),
+            ));
+        }
+    };
+    s.library.store().delete_policy(&id, cascade).await?;
     s.library.forget(&id);
     Ok(StatusCode::NO_CONTENT)
 }
@@ -239,6 +261,15 @@ pub async fn list_aliases(
 ) -> Result<Json<Vec<AliasView>>, ApiError> {
     let rows = s.library.store().aliases().await?;
     Ok(Json(rows.into_iter().map(AliasView::from).collect()))
+}
+
+pub async fn get_alias(
+    State(s): State<Arc<AppState>>,
+    Path(name): Path<String>,
+) -> Result<Json<AliasView>, ApiError> {
+    let row = s.library.store().alias(&name).await?;
+    let row = row.ok_or_else(|| ApiError::NotFound(format!("no alias {name:?}")))?;
+    Ok(Json(row.into()))
 }
 
 #[derive(Deserialize)]

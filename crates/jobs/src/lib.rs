@@ -30,7 +30,7 @@ use tokio::task::JoinHandle;
 
 pub use cptrl_serving::{Library, LibraryError, library};
 pub use error::JobError;
-pub use spec::{EvaluateSpec, JobSpec, ReproduceSpec, Stage2Spec, SweepSpec, TrainSpec};
+pub use spec::{Budget, EvaluateSpec, JobSpec, ReproduceSpec, Stage2Spec, SweepSpec, TrainSpec};
 
 use cptrl_learn::eval::EvalConfig;
 use cptrl_sim::ScenarioConfig;
@@ -203,27 +203,11 @@ impl Queue {
     /// Validates and queues a job at `priority`.
     pub async fn submit_at(
         &self,
-        mut spec: JobSpec,
+        spec: JobSpec,
         idempotency_key: Option<&str>,
         priority: Priority,
     ) -> Result<(JobRow, bool), JobError> {
-        spec.validate()?;
-        let field = if matches!(spec, JobSpec::Reproduce(_) | JobSpec::Sweep(_)) {
-            "stage1"
-        } else {
-            "policy"
-        };
-        if let Some(p) = spec.policy_mut() {
-            *p = self
-                .library
-                .resolve(p)
-                .await
-                .map_err(|e| JobError::Invalid {
-                    field: field.into(),
-                    detail: e.to_string(),
-                })?;
-        }
-        self.check_pedestrians(&spec).await?;
+        let spec = self.prepare(spec).await?;
         let params = serde_json::to_string(&spec).map_err(JobError::params("the job's spec"))?;
         // The request's identity for Idempotency-Key reuse: the normalised spec (aliases
         // resolved, defaults filled), so the same request spelled differently is the same.
@@ -247,6 +231,50 @@ impl Queue {
             self.wake.notify_one();
         }
         Ok((row, created))
+    }
+
+    /// A submitted spec as it would be queued: every setting checked, the policy resolved to
+    /// its id, and each scenario it runs checked against the policy's arena.
+    pub async fn prepare(&self, mut spec: JobSpec) -> Result<JobSpec, JobError> {
+        spec.validate()?;
+        let field = if matches!(spec, JobSpec::Reproduce(_) | JobSpec::Sweep(_)) {
+            "stage1"
+        } else {
+            "policy"
+        };
+        if let Some(p) = spec.policy_mut() {
+            *p = self
+                .library
+                .resolve(p)
+                .await
+                .map_err(|e| JobError::Invalid {
+                    field: field.into(),
+                    detail: e.to_string(),
+                })?;
+        }
+        self.check_pedestrians(&spec).await?;
+        Ok(spec)
+    }
+
+    /// Episodes a second of the latest finished evaluations (up to 50 of them) together: the
+    /// pace a new job's episodes may be expected at. `None` before any has run.
+    pub async fn measured_rate_eps(&self) -> Result<Option<f64>, JobError> {
+        let done = self
+            .library
+            .store()
+            .list_jobs(0, 50, Some(cptrl_store::JobStatus::Succeeded))
+            .await?;
+        let (mut episodes, mut seconds) = (0.0, 0.0);
+        for job in &done {
+            let Ok(JobSpec::Evaluate(e)) = serde_json::from_str::<JobSpec>(&job.params) else {
+                continue;
+            };
+            if let (Some(start), Some(end)) = (job.started_ms, job.finished_ms) {
+                episodes += e.evaluation.episodes as f64;
+                seconds += (end - start).max(1) as f64 / 1000.0;
+            }
+        }
+        Ok((seconds > 0.0).then(|| episodes / seconds))
     }
 
     /// Checks each scenario `spec` runs (the policy's, with the job's pedestrian count and

@@ -82,7 +82,46 @@ pub struct ReproduceSpec {
     pub stage1: Option<String>,
 }
 
+/// What a job will roll out: Stage 2's training and validation episodes, the test episodes of
+/// its evaluations, and PPO's environment steps.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct Budget {
+    pub training_episodes: u64,
+    pub evaluation_episodes: u64,
+    pub ppo_steps: u64,
+}
+
 impl JobSpec {
+    /// The work this (validated) spec asks for. A reproduction's is left at zero: its parts are
+    /// a whole experiment's, described by its config.
+    pub fn budget(&self) -> Budget {
+        match self {
+            JobSpec::Evaluate(e) => Budget {
+                evaluation_episodes: e.evaluation.episodes as u64,
+                ..Budget::default()
+            },
+            JobSpec::Stage2(s) => Budget {
+                training_episodes: s.stage2.episode_budget(),
+                evaluation_episodes: s.evaluation.episodes as u64,
+                ..Budget::default()
+            },
+            JobSpec::Sweep(s) => {
+                let points = s.grid.points().map_or(0, |p| p.len()) as u64;
+                Budget {
+                    training_episodes: points * s.stage2.episode_budget(),
+                    // Every point's child and the Stage 1 model, on the same seeds.
+                    evaluation_episodes: (points + 1) * s.evaluation.episodes as u64,
+                    ..Budget::default()
+                }
+            }
+            JobSpec::Train(t) => Budget {
+                ppo_steps: t.ppo.total_steps,
+                ..Budget::default()
+            },
+            JobSpec::Reproduce(_) => Budget::default(),
+        }
+    }
+
     pub fn kind(&self) -> &'static str {
         match self {
             JobSpec::Evaluate(_) => "evaluate",
@@ -114,10 +153,13 @@ impl JobSpec {
         }
     }
 
-    /// Checks every setting; the error names the field.
+    /// Checks every setting; the error names the field by its whole path (`stage2.spsa.episodes`).
     pub fn validate(&self) -> Result<(), JobError> {
-        let invalid = |field: &str, e: &dyn std::fmt::Display| JobError::Invalid {
-            field: field.into(),
+        let invalid = |parent: &str, e: &dyn SettingError| JobError::Invalid {
+            field: match e.field() {
+                Some(f) => format!("{parent}.{f}"),
+                None => parent.into(),
+            },
             detail: e.to_string(),
         };
         match self {
@@ -152,5 +194,41 @@ impl JobSpec {
                     .map_err(|x| invalid("evaluation", &x))
             }
         }
+    }
+}
+
+/// A settings error that may name the one setting it refuses (its path below the settings).
+trait SettingError: std::fmt::Display {
+    fn field(&self) -> Option<&str>;
+}
+
+impl SettingError for TrainError {
+    fn field(&self) -> Option<&str> {
+        match self {
+            TrainError::Setting { field, .. } => Some(field.as_str()),
+            TrainError::Eval(e) => e.field(),
+            _ => None,
+        }
+    }
+}
+
+impl SettingError for cptrl_learn::eval::EvalError {
+    fn field(&self) -> Option<&str> {
+        match self {
+            cptrl_learn::eval::EvalError::Setting { field, .. } => Some(field.as_str()),
+            _ => None,
+        }
+    }
+}
+
+impl SettingError for &str {
+    fn field(&self) -> Option<&str> {
+        None
+    }
+}
+
+impl SettingError for cptrl_risk::RiskError {
+    fn field(&self) -> Option<&str> {
+        None
     }
 }

@@ -1,6 +1,6 @@
 //! Comparing evaluations side by side: histograms over one shared set of edges, paired
-//! differences against the first where every evaluation ran the same seeds, and reward quantile
-//! curves for CDF plots.
+//! differences against the first on the seeds each shares with it, and reward quantile curves
+//! for CDF plots.
 
 use serde::{Deserialize, Serialize};
 
@@ -59,17 +59,62 @@ pub struct Compared<'a> {
 #[derive(Clone, Debug, PartialEq)]
 pub struct ComparedStats {
     pub summary: Summary,
-    /// Its reward less the first evaluation's, paired by seed; `None` for the first, and for
-    /// all when the evaluations did not run the same seeds.
+    /// Its reward less the first evaluation's, paired on the seeds both ran; `None` for the
+    /// first, and where fewer than [`MIN_PAIRED`] seeds are shared.
     pub paired_vs_first: Option<PairedDifference>,
+    /// How many seeds it shares with the first (`None` for the first itself).
+    pub shared_seeds: Option<usize>,
     pub reward_histogram: Histogram,
     pub velocity_histogram: Histogram,
     pub quantiles: RewardQuantiles,
 }
 
+/// The fewest shared seeds a paired difference is computed on.
+pub const MIN_PAIRED: usize = 2;
+
+/// The positions in `a` and in `b` (each in ascending seed order) of the seeds both hold.
+fn shared_positions(a: &[u64], b: &[u64]) -> (Vec<usize>, Vec<usize>) {
+    let (mut i, mut j) = (0, 0);
+    let (mut at_a, mut at_b) = (vec![], vec![]);
+    while i < a.len() && j < b.len() {
+        match a[i].cmp(&b[j]) {
+            std::cmp::Ordering::Less => i += 1,
+            std::cmp::Ordering::Greater => j += 1,
+            std::cmp::Ordering::Equal => {
+                at_a.push(i);
+                at_b.push(j);
+                (i, j) = (i + 1, j + 1);
+            }
+        }
+    }
+    (at_a, at_b)
+}
+
+/// `rewards` less `base_rewards` on the seeds the two share, if they share enough.
+fn paired_on_shared_seeds(
+    (seeds, rewards): (&[u64], &[f64]),
+    (base_seeds, base_rewards): (&[u64], &[f64]),
+) -> Result<(usize, Option<PairedDifference>), RiskError> {
+    if seeds == base_seeds {
+        let p = paired_difference(rewards, base_rewards, &Bootstrap::default())?;
+        return Ok((seeds.len(), Some(p)));
+    }
+    let (at, at_base) = shared_positions(seeds, base_seeds);
+    if at.len() < MIN_PAIRED {
+        return Ok((at.len(), None));
+    }
+    let pick = |values: &[f64], at: &[usize]| at.iter().map(|&i| values[i]).collect::<Vec<f64>>();
+    let p = paired_difference(
+        &pick(rewards, &at),
+        &pick(base_rewards, &at_base),
+        &Bootstrap::default(),
+    )?;
+    Ok((at.len(), Some(p)))
+}
+
 /// The comparison of `items` (the first is the base) with `bins` histogram bins over the range
-/// of all of them, and whether they all ran the same seeds. CPU work: bootstraps over every
-/// episode.
+/// of all of them, and whether they all ran the same seeds. Each is paired with the first on
+/// the seeds they share. CPU work: bootstraps over every episode.
 pub fn compare(items: &[Compared], bins: usize) -> Result<(bool, Vec<ComparedStats>), RiskError> {
     let Some(base) = items.first() else {
         return Ok((true, vec![]));
@@ -91,14 +136,14 @@ pub fn compare(items: &[Compared], bins: usize) -> Result<(bool, Vec<ComparedSta
     for (k, c) in items.iter().enumerate() {
         let rewards: Vec<f64> = c.episodes.iter().map(reward).collect();
         let velocities: Vec<f64> = c.episodes.iter().map(velocity).collect();
-        let paired_vs_first = match c.paired_vs_first {
-            Some(p) => Some(p),
-            None if same_seeds && k > 0 => Some(paired_difference(
-                &rewards,
-                &base_rewards,
-                &Bootstrap::default(),
-            )?),
-            None => None,
+        let (shared_seeds, paired_vs_first) = match (k, c.paired_vs_first) {
+            (0, _) => (None, None),
+            (_, Some(p)) => (Some(shared_positions(c.seeds, base.seeds).0.len()), Some(p)),
+            _ => {
+                let (n, p) =
+                    paired_on_shared_seeds((c.seeds, &rewards), (base.seeds, &base_rewards))?;
+                (Some(n), p)
+            }
         };
         let summary = match c.summary {
             Some(s) => s,
@@ -107,6 +152,7 @@ pub fn compare(items: &[Compared], bins: usize) -> Result<(bool, Vec<ComparedSta
         out.push(ComparedStats {
             summary,
             paired_vs_first,
+            shared_seeds,
             reward_histogram: histogram(&rewards, &reward_bins)?,
             velocity_histogram: histogram(&velocities, &velocity_bins)?,
             quantiles: reward_quantiles(&rewards)?,
@@ -180,5 +226,54 @@ mod tests {
         let (same, stats) = compare(&[item(&a), shifted], 5).unwrap();
         assert!(!same);
         assert!(stats.iter().all(|s| s.paired_vs_first.is_none()));
+        assert_eq!(stats[1].shared_seeds, Some(0));
+    }
+
+    /// A shorter evaluation on part of the base's seeds is paired on those alone: worked by
+    /// hand, `b` is 1.0 better than `a` on seeds 110..120 and nothing pairs seeds 140..150.
+    #[test]
+    fn overlapping_seeds_pair_on_the_shared_ones_only() {
+        let a: Vec<Episode> = (0..40).map(|i| episode(f64::from(i), 1.0)).collect();
+        let seeds_a: Vec<u64> = (100..140).collect();
+        // Seeds 110..150: the first ten shared with `a` (at its positions 10..20), 1.0 above it.
+        let seeds_b: Vec<u64> = (110..120).chain(140..150).collect();
+        let b: Vec<Episode> = (0..20)
+            .map(|i| {
+                episode(
+                    if i < 10 {
+                        f64::from(i + 10) + 1.0
+                    } else {
+                        -100.0
+                    },
+                    1.0,
+                )
+            })
+            .collect();
+        let item = |seeds, episodes| Compared {
+            seeds,
+            episodes,
+            full_progress_m: 1.0,
+            summary: None,
+            paired_vs_first: None,
+        };
+        let (same, stats) = compare(&[item(&seeds_a, &a), item(&seeds_b, &b)], 5).unwrap();
+        assert!(!same);
+        assert_eq!(
+            (stats[0].shared_seeds, stats[1].shared_seeds),
+            (None, Some(10))
+        );
+        let p = stats[1].paired_vs_first.unwrap();
+        assert!(
+            (p.mean.mean - 1.0).abs() < 1e-12 && p.mean.se.abs() < 1e-12,
+            "{p:?}"
+        );
+        assert_eq!(
+            shared_positions(&seeds_b, &seeds_a),
+            ((0..10).collect(), (10..20).collect())
+        );
+        // One shared seed is too few to pair.
+        let (one_a, one_b) = ([5u64, 7, 9], [1u64, 7]);
+        let (n, p) = paired_on_shared_seeds((&one_b, &[0.0, 1.0]), (&one_a, &[0.0; 3])).unwrap();
+        assert_eq!((n, p), (1, None));
     }
 }

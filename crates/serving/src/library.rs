@@ -11,7 +11,9 @@ use parking_lot::Mutex;
 
 use crate::batch::Batcher;
 use cptrl_policy::{EngineKind, Policy, PolicyError};
-use cptrl_store::{NewPolicy, PolicyRow, Store, StoreError};
+use cptrl_store::{
+    AMBIGUOUS_SHOWN, MIN_ID_PREFIX, Match, NewPolicy, PolicyRow, Resolved, Store, StoreError,
+};
 
 #[derive(Debug, thiserror::Error)]
 pub enum LibraryError {
@@ -22,12 +24,37 @@ pub enum LibraryError {
     Policy(#[from] PolicyError),
     #[error("{0}")]
     NotFound(String),
+    /// A name or an id prefix that several policies share.
+    #[error("{}", ambiguity(reference, *by, ids))]
+    Ambiguous {
+        reference: String,
+        by: Match,
+        ids: Vec<String>,
+    },
     #[error("reading {path}: {cause}")]
     Io { path: String, cause: std::io::Error },
     #[error("policy worker: {0}")]
     Join(#[from] tokio::task::JoinError),
     #[error("describing the policy: {0}")]
     Describe(#[source] serde_json::Error),
+}
+
+/// Why a reference names no policy when it names several, and which they are.
+fn ambiguity(reference: &str, by: Match, ids: &[String]) -> String {
+    let what = match by {
+        Match::Name => "name",
+        Match::Prefix => "id prefix",
+    };
+    let count = if ids.len() < AMBIGUOUS_SHOWN {
+        ids.len().to_string()
+    } else {
+        format!("{} or more", ids.len())
+    };
+    let shown: Vec<&str> = ids.iter().map(|id| &id[..id.len().min(12)]).collect();
+    format!(
+        "{reference:?} is the {what} of {count} policies (newest first: {}); name one by its id, a longer id prefix or an alias",
+        shown.join(", ")
+    )
 }
 
 /// What a loaded policy is taken to hold in memory, per byte of its ONNX file: the weights as
@@ -241,16 +268,24 @@ impl Library {
         Ok(self.remember(Arc::new(policy), file_bytes))
     }
 
-    /// Resolves an id or alias to a policy id. A loaded policy's id answers without the
-    /// database (aliases can never look like ids, so none can shadow it).
-    pub async fn resolve(&self, id_or_alias: &str) -> Result<String, LibraryError> {
-        if self.registry.lock().entries.contains_key(id_or_alias) {
-            return Ok(id_or_alias.to_owned());
+    /// The policy id that `reference` names: an id, an alias, a unique name or an unambiguous id
+    /// prefix ([`Store::resolve`]). A loaded policy's id answers without the database (aliases
+    /// can never look like whole ids, so none can shadow one).
+    pub async fn resolve(&self, reference: &str) -> Result<String, LibraryError> {
+        if self.registry.lock().entries.contains_key(reference) {
+            return Ok(reference.to_owned());
         }
-        self.store
-            .resolve(id_or_alias)
-            .await?
-            .ok_or_else(|| LibraryError::NotFound(format!("no policy or alias {id_or_alias:?}")))
+        match self.store.resolve(reference).await? {
+            Resolved::One(id) => Ok(id),
+            Resolved::Many { by, ids } => Err(LibraryError::Ambiguous {
+                reference: reference.to_owned(),
+                by,
+                ids,
+            }),
+            Resolved::None => Err(LibraryError::NotFound(format!(
+                "no policy has the id, alias, name or id prefix (≥ {MIN_ID_PREFIX} hex digits) {reference:?}"
+            ))),
+        }
     }
 
     /// Drops a policy (deleted, here or by another process) and its batcher.

@@ -206,11 +206,22 @@ impl Store {
     }
 
     /// Evaluations, newest first, optionally of one policy.
-    pub async fn list_evaluations(&self, policy_id: Option<&str>) -> Result<Vec<EvaluationRow>> {
+    /// Evaluations newest first, of one policy or all: those with ids below `before` (0: from the
+    /// newest), at most `limit`.
+    pub async fn list_evaluations(
+        &self,
+        policy_id: Option<&str>,
+        before: i64,
+        limit: i64,
+    ) -> Result<Vec<EvaluationRow>> {
         sql(format!(
-            "SELECT {EVALUATION_COLUMNS} FROM evaluations WHERE (?1 IS NULL OR policy_id = ?1) ORDER BY id DESC"
+            "SELECT {EVALUATION_COLUMNS} FROM evaluations
+             WHERE (?1 IS NULL OR policy_id = ?1) AND (?2 = 0 OR id < ?2)
+             ORDER BY id DESC LIMIT ?3"
         ))
         .bind(policy_id)
+        .bind(before)
+        .bind(limit)
         .fetch_all(&self.db)
         .await
     }

@@ -26,7 +26,10 @@ use db::Db;
 pub use db::Location;
 pub use evaluations::{ChunkClaim, ChunkLease, EvaluationRow};
 pub use jobs::{JobRow, JobStatus, Lease, LeaseTerms, NewJob, Priority, WorkerId};
-pub use policies::{AliasRow, NewPolicy, PolicyQuery, PolicyRow};
+pub use policies::{
+    AMBIGUOUS_SHOWN, AliasRow, Cascade, MIN_ID_PREFIX, Match, NewPolicy, PolicyQuery, PolicyRow,
+    Resolved,
+};
 
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {

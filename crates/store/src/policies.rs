@@ -39,6 +39,54 @@ pub struct PolicyQuery {
     pub limit: i64,
     pub objective: Option<String>,
     pub parent_id: Option<String>,
+    pub name: Option<String>,
+}
+
+/// What else a policy's deletion may delete.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Cascade {
+    /// Nothing: a policy with evaluations is kept.
+    None,
+    /// Its evaluations and their episodes.
+    Evaluations,
+}
+
+/// The fewest hex digits of an id that name a policy by prefix.
+pub const MIN_ID_PREFIX: usize = 8;
+
+/// How many of the policies an ambiguous reference matched are named in the answer.
+pub const AMBIGUOUS_SHOWN: usize = 5;
+
+/// What a policy reference named (see [`Store::resolve`]).
+#[derive(Clone, Debug, PartialEq)]
+pub enum Resolved {
+    One(String),
+    /// Several policies share the name or the id prefix: the newest few of them.
+    Many {
+        by: Match,
+        ids: Vec<String>,
+    },
+    None,
+}
+
+/// Which kind of reference matched several policies.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Match {
+    Name,
+    Prefix,
+}
+
+impl Resolved {
+    fn of(mut ids: Vec<String>, by: Match) -> Self {
+        match ids.len() {
+            0 => Resolved::None,
+            1 => Resolved::One(ids.remove(0)),
+            _ => {
+                ids.truncate(AMBIGUOUS_SHOWN);
+                Resolved::Many { by, ids }
+            }
+        }
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, FromRow)]
@@ -98,18 +146,21 @@ impl Store {
         sql(format!(
             "SELECT {POLICY_COLUMNS} FROM policies WHERE seq > ?1
                AND (?2 IS NULL OR objective = ?2) AND (?3 IS NULL OR parent_id = ?3)
-             ORDER BY seq LIMIT ?4"
+               AND (?4 IS NULL OR name = ?4)
+             ORDER BY seq LIMIT ?5"
         ))
         .bind(q.after)
         .bind(&q.objective)
         .bind(&q.parent_id)
+        .bind(&q.name)
         .bind(q.limit)
         .fetch_all(&self.db)
         .await
     }
 
-    /// Deletes a policy, refusing while an unfinished job reads it or an alias names it.
-    pub async fn delete_policy(&self, id: &str) -> Result<()> {
+    /// Deletes a policy, refusing while an unfinished job reads it or an alias names it, and
+    /// while it has evaluations unless `cascade` says they go too.
+    pub async fn delete_policy(&self, id: &str, cascade: Cascade) -> Result<()> {
         let mut tx = self.db.begin().await?;
         let jobs: i64 = sql(
             "SELECT COUNT(*) FROM jobs WHERE policy_id = ? AND status IN ('queued', 'running')",
@@ -133,7 +184,20 @@ impl Store {
                 aliases.join(", ")
             )));
         }
-        // A policy's evaluations and their episodes go with it (they describe a model that no
+        let (evaluations, episodes): (i64, i64) = sql(
+            "SELECT COUNT(*), CAST(COALESCE(SUM(episodes_total), 0) AS BIGINT)
+             FROM evaluations WHERE policy_id = ?",
+        )
+        .bind(id)
+        .fetch_one(&mut tx)
+        .await?;
+        if evaluations > 0 && cascade == Cascade::None {
+            return Err(StoreError::Conflict(format!(
+                "policy {id} has {evaluations} evaluation(s) of {episodes} episodes in all, which \
+                 would be deleted with it: ask again with ?cascade=evaluations"
+            )));
+        }
+        // The evaluations and their episodes go with the policy (they describe a model that no
         // longer exists); jobs keep their history, their policy id cleared.
         for statement in [
             "DELETE FROM episodes WHERE evaluation_id IN (SELECT id FROM evaluations WHERE policy_id = ?)",
@@ -152,13 +216,42 @@ impl Store {
         tx.commit().await
     }
 
-    /// The policy id an id or an alias names.
-    pub async fn resolve(&self, id_or_alias: &str) -> Result<Option<String>> {
-        sql("SELECT id FROM policies WHERE id = ?1
+    /// What `reference` names, tried in this order: a whole id, an alias, a policy's name, an id
+    /// prefix of at least [`MIN_ID_PREFIX`] hex digits. The first step that matches decides; a
+    /// name or a prefix that several policies share names none of them.
+    pub async fn resolve(&self, reference: &str) -> Result<Resolved> {
+        let exact: Option<String> = sql("SELECT id FROM policies WHERE id = ?1
              UNION ALL SELECT policy_id FROM aliases WHERE name = ?1 LIMIT 1")
-        .bind(id_or_alias)
+        .bind(reference)
         .scalar_optional(&self.db)
-        .await
+        .await?;
+        if let Some(id) = exact {
+            return Ok(Resolved::One(id));
+        }
+        let named: Vec<String> =
+            sql("SELECT id FROM policies WHERE name = ? ORDER BY seq DESC LIMIT ?")
+                .bind(reference)
+                .bind(AMBIGUOUS_SHOWN as i64 + 1)
+                .scalars(&self.db)
+                .await?;
+        if !named.is_empty() {
+            return Ok(Resolved::of(named, Match::Name));
+        }
+        let is_prefix = (MIN_ID_PREFIX..64).contains(&reference.len())
+            && reference
+                .bytes()
+                .all(|b| matches!(b, b'0'..=b'9' | b'a'..=b'f'));
+        if !is_prefix {
+            return Ok(Resolved::None);
+        }
+        // Ids are lowercase hex, so the prefix holds no LIKE wildcard.
+        let prefixed: Vec<String> =
+            sql("SELECT id FROM policies WHERE id LIKE ? ORDER BY seq DESC LIMIT ?")
+                .bind(format!("{reference}%"))
+                .bind(AMBIGUOUS_SHOWN as i64 + 1)
+                .scalars(&self.db)
+                .await?;
+        Ok(Resolved::of(prefixed, Match::Prefix))
     }
 
     pub async fn set_alias(&self, name: &str, policy_id: &str) -> Result<AliasRow> {
@@ -178,6 +271,13 @@ impl Store {
     pub async fn aliases(&self) -> Result<Vec<AliasRow>> {
         sql("SELECT name, policy_id, updated_ms FROM aliases ORDER BY name")
             .fetch_all(&self.db)
+            .await
+    }
+
+    pub async fn alias(&self, name: &str) -> Result<Option<AliasRow>> {
+        sql("SELECT name, policy_id, updated_ms FROM aliases WHERE name = ?")
+            .bind(name)
+            .fetch_optional(&self.db)
             .await
     }
 

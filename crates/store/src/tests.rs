@@ -118,9 +118,13 @@ async fn policy(store: &Store) -> String {
 
 /// Inserts the one test policy under `name`: the stored row, and whether it is new.
 async fn insert_policy_named(store: &Store, name: &str) -> (PolicyRow, bool) {
+    insert_policy_as(store, &"ab".repeat(32), name).await
+}
+
+async fn insert_policy_as(store: &Store, id: &str, name: &str) -> (PolicyRow, bool) {
     store
         .insert_policy(&NewPolicy {
-            id: &"ab".repeat(32),
+            id,
             name,
             onnx: b"onnx",
             stage: "stage1",
@@ -134,6 +138,43 @@ async fn insert_policy_named(store: &Store, name: &str) -> (PolicyRow, bool) {
 }
 
 on_both_backends! {
+async fn a_reference_is_an_id_an_alias_a_name_or_an_id_prefix_in_that_order(backend: Backend) {
+    let db = fresh(backend, "resolve").await;
+    let store = Store::connect(&db).await.unwrap();
+    let first = policy(&store).await; // "abab…ab", named "test"
+    let second = format!("abababab{}", "cd".repeat(28));
+    let third = "ef".repeat(32);
+    insert_policy_as(&store, &second, "twin").await;
+    insert_policy_as(&store, &third, "twin").await;
+    let one = |id: &str| Resolved::One(id.to_owned());
+    assert_eq!(store.resolve("test").await.unwrap(), one(&first));
+    assert_eq!(store.resolve("ababababcd").await.unwrap(), one(&second));
+    assert_eq!(store.resolve(&third[..8]).await.unwrap(), one(&third));
+    // Newest first, none chosen.
+    let many = |by, ids: [&str; 2]| Resolved::Many { by, ids: ids.map(str::to_owned).to_vec() };
+    assert_eq!(store.resolve("twin").await.unwrap(), many(Match::Name, [&third, &second]));
+    assert_eq!(store.resolve("abababab").await.unwrap(), many(Match::Prefix, [&second, &first]));
+    // Too short, not lowercase hex, or nothing of that name: no match at all.
+    for nothing in ["abababa", "ABABABAB", "twins", "%", "ab%"] {
+        assert_eq!(store.resolve(nothing).await.unwrap(), Resolved::None, "{nothing}");
+    }
+    // An alias is asked before a prefix, a whole id before everything.
+    store.set_alias("abababab", &third).await.unwrap();
+    assert_eq!(store.resolve("abababab").await.unwrap(), one(&third));
+    store.set_alias("twin", &first).await.unwrap();
+    assert_eq!(store.resolve("twin").await.unwrap(), one(&first));
+    let twins = store
+        .list_policies(&PolicyQuery {
+            limit: 10,
+            name: Some("twin".into()),
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    let ids: Vec<&str> = twins.iter().map(|p| p.id.as_str()).collect();
+    assert_eq!(ids, [second.as_str(), third.as_str()]);
+}
+
 async fn racing_workers_on_two_pools_claim_each_job_exactly_once(backend: Backend) {
     let db = fresh(backend, "race").await;
     let a = Store::connect(&db).await.unwrap();
@@ -429,6 +470,15 @@ async fn episodes_round_trip_through_multi_row_inserts(backend: Backend) {
     assert!(store.episodes(ids[1]).await.unwrap().is_empty());
     let row = store.evaluation(ids[0]).await.unwrap().unwrap();
     assert_eq!((row.episodes_done, row.complete), (1300, true));
+    // Evaluations are deleted with their policy only when the deletion says so.
+    match store.delete_policy(&policy, Cascade::None).await {
+        Err(StoreError::Conflict(m)) => assert!(m.contains("2 evaluation(s) of 1300 episodes"), "{m}"),
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(store.episodes(ids[0]).await.unwrap().len(), 1300);
+    store.delete_policy(&policy, Cascade::Evaluations).await.unwrap();
+    assert_eq!(store.evaluation(ids[0]).await.unwrap(), None);
+    assert!(store.episodes(ids[0]).await.unwrap().is_empty());
 }
 
 async fn the_change_feed_records_state_and_progress_but_not_renewals(backend: Backend) {
@@ -447,7 +497,7 @@ async fn the_change_feed_records_state_and_progress_but_not_renewals(backend: Ba
     store.set_progress(&a, 0.5, "{}").await.unwrap();
     store.set_alias("prod", &policy).await.unwrap();
     store.delete_alias("prod").await.unwrap();
-    store.delete_policy(&policy).await.unwrap();
+    store.delete_policy(&policy, Cascade::None).await.unwrap();
     let kinds: Vec<ChangeKind> = store
         .changes_since(start, 100)
         .await
@@ -494,8 +544,8 @@ async fn policies_aliases_and_idempotency_keys_behave_alike(backend: Backend) {
         .list_policies(&PolicyQuery {
             after: 0,
             limit: 10,
-            objective: None,
             parent_id: Some("nobody".into()),
+            ..Default::default()
         })
         .await
         .unwrap();
@@ -506,9 +556,9 @@ async fn policies_aliases_and_idempotency_keys_behave_alike(backend: Backend) {
     }
     let names: Vec<String> = store.aliases().await.unwrap().into_iter().map(|a| a.name).collect();
     assert_eq!(names, ["B", "a", "b"]);
-    assert_eq!(store.resolve("a").await.unwrap().as_deref(), Some(id.as_str()));
-    assert_eq!(store.resolve(&id).await.unwrap().as_deref(), Some(id.as_str()));
-    assert!(matches!(store.delete_policy(&id).await, Err(StoreError::Conflict(_))));
+    assert_eq!(store.resolve("a").await.unwrap(), Resolved::One(id.clone()));
+    assert_eq!(store.resolve(&id).await.unwrap(), Resolved::One(id.clone()));
+    assert!(matches!(store.delete_policy(&id, Cascade::Evaluations).await, Err(StoreError::Conflict(_))));
     for name in ["a", "b", "B"] {
         assert!(store.delete_alias(name).await.unwrap());
     }
@@ -535,9 +585,9 @@ async fn policies_aliases_and_idempotency_keys_behave_alike(backend: Backend) {
     let page = store.list_jobs(0, 10, Some(JobStatus::Cancelled)).await.unwrap();
     assert_eq!(page.iter().map(|j| j.id).collect::<Vec<_>>(), [first.id]);
     assert!(store.list_jobs(first.id, 10, None).await.unwrap().is_empty());
-    store.delete_policy(&id).await.unwrap();
+    store.delete_policy(&id, Cascade::None).await.unwrap();
     assert_eq!(store.policy(&id).await.unwrap(), None);
-    assert!(matches!(store.delete_policy(&id).await, Err(StoreError::NotFound(_))));
+    assert!(matches!(store.delete_policy(&id, Cascade::None).await, Err(StoreError::NotFound(_))));
 }
 
 async fn a_change_made_by_another_pool_wakes_the_feed(backend: Backend) {

@@ -484,9 +484,12 @@ fn check_named(
     if let Some(v) = req.model_version.as_deref().filter(|v| Some(*v) != version) {
         return Err(ApiError::invalid(
             "model_version",
-            format!(
-                "the body names version {v:?} and the path {version:?}: pin a version in the path (/versions/{{version}})"
-            ),
+            match version {
+                Some(p) => format!("the body names version {v:?} and the path {p:?}"),
+                None => format!(
+                    "the body names version {v:?} and the path none: pin a version in the path (/versions/{{version}})"
+                ),
+            },
         ));
     }
     Ok(())

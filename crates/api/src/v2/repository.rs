@@ -57,8 +57,7 @@ async fn index(s: &AppState, body: &[u8]) -> Result<Json<Vec<serde_json::Value>>
             .list_policies(&cptrl_store::PolicyQuery {
                 after,
                 limit: INDEX_PAGE,
-                objective: None,
-                parent_id: None,
+                ..Default::default()
             })
             .await?;
         out.extend(

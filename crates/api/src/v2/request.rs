@@ -114,7 +114,10 @@ fn input_values(
     if input.name.as_deref() != Some("obs") {
         return Err(ApiError::invalid(
             "inputs[0].name",
-            format!("the model's one input is `obs`, got {:?}", input.name),
+            match &input.name {
+                Some(name) => format!("the model's one input is `obs`, got {name:?}"),
+                None => "the model's one input is `obs`: give its name".into(),
+            },
         ));
     }
     let datatype = match input.datatype.as_deref() {
@@ -123,7 +126,15 @@ fn input_values(
         other => {
             return Err(ApiError::invalid(
                 "inputs[0].datatype",
-                format!("`obs` takes FP32 in [0, 1], or UINT8 scaled by 1/255; got {other:?}"),
+                match other {
+                    Some(d) => {
+                        format!("`obs` takes FP32 in [0, 1], or UINT8 scaled by 1/255; got {d:?}")
+                    }
+                    None => {
+                        "`obs` takes FP32 in [0, 1], or UINT8 scaled by 1/255: give its datatype"
+                            .into()
+                    }
+                },
             ));
         }
     };

@@ -37,6 +37,9 @@ pub enum EvalError {
     Cancelled,
     #[error("invalid evaluation settings: {0}")]
     Config(String),
+    /// One setting is refused; `field` is its name in the settings.
+    #[error("invalid evaluation settings: {field} {detail}")]
+    Setting { field: String, detail: String },
     /// An environment the rollout counted on is missing or its episode has not ended: a
     /// broken invariant of the rollout, reported instead of taking the worker down.
     #[error("environment {slot} of the batch has no finished episode")]
@@ -304,16 +307,16 @@ pub const MAX_EPISODES: usize = 1_000_000;
 impl EvalConfig {
     pub fn validate(&self) -> Result<(), EvalError> {
         if !(1..=MAX_EPISODES).contains(&self.episodes) {
-            return Err(EvalError::Config(format!(
-                "episodes must be in 1..={MAX_EPISODES}, got {}",
-                self.episodes
-            )));
+            return Err(EvalError::Setting {
+                field: "episodes".into(),
+                detail: format!("must be in 1..={MAX_EPISODES}, got {}", self.episodes),
+            });
         }
         if !(1..=4096).contains(&self.max_envs) {
-            return Err(EvalError::Config(format!(
-                "max_envs must be in 1..=4096, got {}",
-                self.max_envs
-            )));
+            return Err(EvalError::Setting {
+                field: "max_envs".into(),
+                detail: format!("must be in 1..=4096, got {}", self.max_envs),
+            });
         }
         Ok(())
     }

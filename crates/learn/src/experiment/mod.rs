@@ -115,8 +115,8 @@ impl ReproduceConfig {
 
     /// Checks what the parts check, and that there is something to run.
     pub fn validate(&self) -> Result<(), TrainError> {
-        self.stage1.validate()?;
-        self.stage2.validate()?;
+        self.stage1.validate().map_err(|e| e.within("stage1"))?;
+        self.stage2.validate().map_err(|e| e.within("stage2"))?;
         if self.objectives.is_empty() || self.conditions.is_empty() {
             return Err(TrainError::Config(
                 "objectives and conditions must not be empty".into(),

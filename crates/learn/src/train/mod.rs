@@ -11,11 +11,36 @@ pub mod spsa;
 pub mod stage2;
 pub mod study;
 
+impl TrainError {
+    /// Setting `field` (its path within the settings) is refused, `detail` saying why.
+    pub(crate) fn setting(field: &str, detail: impl Into<String>) -> Self {
+        TrainError::Setting {
+            field: field.to_owned(),
+            detail: detail.into(),
+        }
+    }
+
+    /// This error as one of the settings found at `parent` (`stage2`): its field's path
+    /// extended in front.
+    pub fn within(self, parent: &str) -> Self {
+        match self {
+            TrainError::Setting { field, detail } => TrainError::Setting {
+                field: format!("{parent}.{field}"),
+                detail,
+            },
+            other => other,
+        }
+    }
+}
+
 /// What can go wrong while training.
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
     #[error("invalid training settings: {0}")]
     Config(String),
+    /// One setting is refused; `field` is its path within the settings (`spsa.episodes`).
+    #[error("invalid training settings: {field} {detail}")]
+    Setting { field: String, detail: String },
     #[error("the objective could not be evaluated: {0}")]
     Objective(String),
     #[error("the objective could not be evaluated: {0}")]

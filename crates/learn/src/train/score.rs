@@ -73,18 +73,15 @@ impl Default for LikelihoodRatioConfig {
 impl LikelihoodRatioConfig {
     pub fn validate(&self) -> Result<(), TrainError> {
         if !(2..=100_000).contains(&self.episodes) {
-            return Err(TrainError::Config(format!(
-                "likelihood_ratio.episodes must be in 2..=100000, got {}",
-                self.episodes
-            )));
+            let got = format!("must be in 2..=100000, got {}", self.episodes);
+            return Err(TrainError::setting("likelihood_ratio.episodes", got));
         }
         let (lo, hi) = self.bounds;
         if !(lo.is_finite() && hi.is_finite() && lo < hi) {
-            return Err(TrainError::Config(format!(
-                "likelihood_ratio.bounds must be finite with lo < hi, got ({lo}, {hi})"
-            )));
+            let got = format!("must be finite with lo < hi, got ({lo}, {hi})");
+            return Err(TrainError::setting("likelihood_ratio.bounds", got));
         }
-        self.adam.validate()
+        self.adam.validate("likelihood_ratio.adam")
     }
 }
 

@@ -75,28 +75,50 @@ impl Default for Stage2Config {
 }
 
 impl Stage2Config {
+    /// Episodes the run rolls out, validation included: each update's (SPSA's 2·M·m, the
+    /// likelihood ratio's m) and each validation's (at the start, every `every` updates and
+    /// after the last).
+    pub fn episode_budget(&self) -> u64 {
+        let per_update = match self.optimizer {
+            Optimizer::Spsa => 2 * self.spsa.perturbations as u64 * self.spsa.episodes as u64,
+            Optimizer::LikelihoodRatio => self.likelihood_ratio.episodes as u64,
+        };
+        let v = &self.validation;
+        let validations = if v.episodes == 0 {
+            0
+        } else {
+            let every = v.every.max(1);
+            1 + self.updates / every + u64::from(!self.updates.is_multiple_of(every))
+        };
+        self.updates * per_update + validations * v.episodes as u64
+    }
+
     pub fn validate(&self) -> Result<(), TrainError> {
         match self.optimizer {
             Optimizer::Spsa => self.spsa.validate()?,
             Optimizer::LikelihoodRatio => {
                 self.likelihood_ratio.validate()?;
                 if self.mode != ActionMode::Sample {
-                    return Err(TrainError::Config(
-                        "optimizer likelihood_ratio needs mode sample: it differentiates the sampled policy".into(),
+                    return Err(TrainError::setting(
+                        "mode",
+                        "must be sample with optimizer likelihood_ratio: it differentiates the sampled policy",
                     ));
                 }
             }
         }
         self.validation.validate()?;
         if !(1..=1_000_000).contains(&self.updates) {
-            return Err(TrainError::Config(format!(
-                "updates must be in 1..=1000000, got {}",
-                self.updates
-            )));
+            let got = format!("must be in 1..=1000000, got {}", self.updates);
+            return Err(TrainError::setting("updates", got));
         }
-        if !(1..=4096).contains(&self.max_envs) || self.checkpoint_every == 0 {
-            return Err(TrainError::Config(
-                "max_envs must be in 1..=4096 and checkpoint_every positive".into(),
+        if !(1..=4096).contains(&self.max_envs) {
+            let got = format!("must be in 1..=4096, got {}", self.max_envs);
+            return Err(TrainError::setting("max_envs", got));
+        }
+        if self.checkpoint_every == 0 {
+            return Err(TrainError::setting(
+                "checkpoint_every",
+                "must be ≥ 1, got 0",
             ));
         }
         Ok(())
@@ -185,11 +207,13 @@ impl Default for ValidationConfig {
 
 impl ValidationConfig {
     fn validate(&self) -> Result<(), TrainError> {
-        if self.episodes > 100_000 || (self.episodes > 0 && self.every == 0) {
-            return Err(TrainError::Config(format!(
-                "validation.episodes must be at most 100000 and validation.every positive, got {} and {}",
-                self.episodes, self.every
-            )));
+        if self.episodes > 100_000 {
+            let got = format!("must be at most 100000, got {}", self.episodes);
+            return Err(TrainError::setting("validation.episodes", got));
+        }
+        if self.episodes > 0 && self.every == 0 {
+            let why = "must be ≥ 1 where validation.episodes is, got 0";
+            return Err(TrainError::setting("validation.every", why));
         }
         Ok(())
     }
@@ -521,4 +545,33 @@ pub fn export(policy: &Policy, run: &Checkpoint) -> Result<Vec<u8>, TrainError> 
         stage: "stage2".into(),
     };
     Ok(policy.file.with_head(&w, &b, &lineage)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Worked by hand. SPSA's defaults, 100 updates, 256 validation episodes every 25: 100 ×
+    /// (2 × 4 × 32) = 25,600 training episodes and 5 validations (start, 25, 50, 75, 100) of
+    /// 256. Every 30 of 100 scores at the start, 30, 60, 90 and after the last: 5 again. The
+    /// likelihood ratio at m = 128 without validation: 100 × 128.
+    #[test]
+    fn the_episode_budget_counts_updates_and_validations() {
+        let mut cfg = Stage2Config {
+            updates: 100,
+            validation: ValidationConfig {
+                every: 25,
+                episodes: 256,
+                ..ValidationConfig::default()
+            },
+            ..Stage2Config::default()
+        };
+        assert_eq!(cfg.episode_budget(), 25_600 + 5 * 256);
+        cfg.validation.every = 30;
+        assert_eq!(cfg.episode_budget(), 25_600 + 5 * 256);
+        cfg.validation.episodes = 0;
+        cfg.optimizer = Optimizer::LikelihoodRatio;
+        cfg.likelihood_ratio.episodes = 128;
+        assert_eq!(cfg.episode_budget(), 12_800);
+    }
 }

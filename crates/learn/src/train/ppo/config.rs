@@ -232,32 +232,45 @@ pub const HELD_OUT_SEED_BASE: u64 = 1 << 40;
 
 impl PpoConfig {
     pub fn validate(&self) -> Result<(), TrainError> {
-        let bad = |m: &str| Err(TrainError::Config(m.into()));
+        let bad = |field, why: &str| Err(TrainError::setting(field, why));
         if !self.backend.available() {
             return Err(self.backend.missing());
         }
-        if !(1..=4096).contains(&self.envs)
-            || !(1..=4096).contains(&self.window)
-            || self.epochs == 0
-            || self.minibatch == 0
-        {
-            return bad("envs and window must be in 1..=4096, epochs and minibatch positive");
+        for (field, n) in [("envs", self.envs), ("window", self.window)] {
+            if !(1..=4096).contains(&n) {
+                return bad(field, &format!("must be in 1..=4096, got {n}"));
+            }
+        }
+        for (field, n) in [("epochs", self.epochs), ("minibatch", self.minibatch)] {
+            if n == 0 {
+                return bad(field, "must be ≥ 1, got 0");
+            }
         }
         if self.minibatch > self.envs * self.window {
-            return bad("minibatch must not exceed envs × window");
+            return bad("minibatch", "must not exceed envs × window");
         }
-        if !(self.lr > 0.0
-            && self.clip > 0.0
-            && (0.0..=1.0).contains(&self.gamma)
-            && (0.0..=1.0).contains(&self.lambda))
-        {
-            return bad("lr and clip must be positive, gamma and lambda in [0, 1]");
+        for (field, x) in [("lr", self.lr), ("clip", self.clip)] {
+            if x.is_nan() || x <= 0.0 {
+                return bad(field, &format!("must be positive, got {x}"));
+            }
+        }
+        for (field, x) in [("gamma", self.gamma), ("lambda", self.lambda)] {
+            if !(0.0..=1.0).contains(&x) {
+                return bad(field, &format!("must be in [0, 1], got {x}"));
+            }
         }
         // A run of no update would store an untrained network as a Stage 1 policy (any positive
         // count runs at least one update of envs × window steps).
-        if self.total_steps == 0 || self.stop_at_steps == Some(0) {
+        if self.total_steps == 0 {
             return bad(
-                "total_steps and stop_at_steps must be positive: a run needs at least one update",
+                "total_steps",
+                "must be ≥ 1: a run needs at least one update",
+            );
+        }
+        if self.stop_at_steps == Some(0) {
+            return bad(
+                "stop_at_steps",
+                "must be ≥ 1: a run needs at least one update",
             );
         }
         self.scenario().validate().map_err(TrainError::Scenario)

@@ -111,23 +111,35 @@ impl Default for SpsaConfig {
 
 impl SpsaConfig {
     pub fn validate(&self) -> Result<(), TrainError> {
-        let bad = |what: String| Err(TrainError::Config(what));
+        let bad = |field, detail: String| Err(TrainError::setting(field, detail));
         if !(self.delta0.is_finite() && self.delta0 > 0.0) {
-            return bad(format!("spsa.delta0 must be positive, got {}", self.delta0));
+            return bad(
+                "spsa.delta0",
+                format!("must be positive, got {}", self.delta0),
+            );
         }
         if !(0.0..=1.0).contains(&self.gamma) {
-            return bad(format!("spsa.gamma must be in [0, 1], got {}", self.gamma));
-        }
-        if !(1..=4096).contains(&self.perturbations) || !(1..=100_000).contains(&self.episodes) {
             return bad(
-                "spsa.perturbations must be in 1..=4096 and spsa.episodes in 1..=100000".into(),
+                "spsa.gamma",
+                format!("must be in [0, 1], got {}", self.gamma),
+            );
+        }
+        if !(1..=4096).contains(&self.perturbations) {
+            let got = format!("must be in 1..=4096, got {}", self.perturbations);
+            return bad("spsa.perturbations", got);
+        }
+        if !(1..=100_000).contains(&self.episodes) {
+            return bad(
+                "spsa.episodes",
+                format!("must be in 1..=100000, got {}", self.episodes),
             );
         }
         let (lo, hi) = self.bounds;
         if !(lo.is_finite() && hi.is_finite() && lo < hi) {
-            return bad(format!(
-                "spsa.bounds must be finite with lo < hi, got ({lo}, {hi})"
-            ));
+            return bad(
+                "spsa.bounds",
+                format!("must be finite with lo < hi, got ({lo}, {hi})"),
+            );
         }
         if let SpsaStep::Spall {
             stability,
@@ -141,11 +153,14 @@ impl SpsaConfig {
                 && first_step > 0.0
                 && first_step.is_finite())
         {
-            return bad(format!(
-                "spsa.step (spall) needs stability ≥ 0, alpha in (0, 1] and first_step > 0, got {stability}, {alpha}, {first_step}"
-            ));
+            return bad(
+                "spsa.step",
+                format!(
+                    "(spall) needs stability ≥ 0, alpha in (0, 1] and first_step > 0, got {stability}, {alpha}, {first_step}"
+                ),
+            );
         }
-        self.adam.validate()
+        self.adam.validate("spsa.adam")
     }
 
     /// `δₙ`.
@@ -376,16 +391,16 @@ fn gain_step(gain: f64, bounds: (f64, f64), state: &mut SpsaState, grad: &[f64])
 }
 
 impl AdamConfig {
-    pub(super) fn validate(&self) -> Result<(), TrainError> {
+    /// Checks the settings found at `at` (`spsa.adam`, `likelihood_ratio.adam`).
+    pub(super) fn validate(&self, at: &str) -> Result<(), TrainError> {
         if !(self.lr > 0.0
             && self.lr.is_finite()
             && (0.0..1.0).contains(&self.beta1)
             && (0.0..1.0).contains(&self.beta2)
             && self.eps > 0.0)
         {
-            return Err(TrainError::Config(
-                "adam needs lr > 0, beta1 and beta2 in [0, 1), eps > 0".into(),
-            ));
+            let why = "needs lr > 0, beta1 and beta2 in [0, 1), eps > 0";
+            return Err(TrainError::setting(at, why));
         }
         Ok(())
     }
