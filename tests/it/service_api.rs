@@ -1181,7 +1181,7 @@ fn a_sweep_queues_a_stage2_per_point_and_its_frontier_marks_the_non_dominated() 
     assert_eq!(r.status, 422, "{}", r.text());
     assert!(r.text().contains("same seeds"), "{}", r.text());
     let r = app.get(&format!("/v1/jobs/{}/frontier", jobs[1]));
-    assert_eq!(r.status, 404);
+    assert_eq!((r.status, r.json()["field"].as_str()), (422, Some("id")));
     assert!(r.text().contains("only sweeps"), "{}", r.text());
     let r = app.send(
         "POST",

@@ -196,11 +196,15 @@ pub async fn of_sweep(
         .job(id)
         .await?
         .ok_or_else(|| ApiError::NotFound(format!("no job {id}")))?;
+    // The job exists: naming one that is no sweep is a wrong request, not a missing resource.
     if job.kind != "sweep" {
-        return Err(ApiError::NotFound(format!(
-            "job {id} is a {} job: only sweeps have a frontier (GET /v1/frontier takes evaluations)",
-            job.kind
-        )));
+        return Err(ApiError::invalid(
+            "id",
+            format!(
+                "job {id} is a {} job: only sweeps have a frontier (GET /v1/frontier takes evaluations)",
+                job.kind
+            ),
+        ));
     }
     let Some(result) = job.result.as_deref() else {
         let pending = vec![Pending {
