@@ -449,13 +449,16 @@ function scatterChart(title, points, fx, fy, on, xlabel, ylabel, w = 460, h = 30
     t.textContent = `${p.label}: ${xlabel} ${fmt(fx(p))}, ${ylabel} ${fmt(fy(p))}`;
     c.append(t);
     root.append(c);
-    if (on(p)) {
-      const right = x(fx(p)) > w / 2;
-      const label = svg("text", { x: x(fx(p)) + (right ? -6 : 6), y: y(fy(p)) - 6, "font-size": 9, "text-anchor": right ? "end" : "start" });
-      label.textContent = p.label;
-      root.append(label);
-    }
+    // Every point is labelled; the dominated ones (hollow) in grey, below their point.
+    const right = x(fx(p)) > w / 2;
+    const label = svg("text", { x: x(fx(p)) + (right ? -6 : 6), y: y(fy(p)) + (on(p) ? -6 : 12), "font-size": on(p) ? 9 : 8,
+      "text-anchor": right ? "end" : "start", fill: on(p) ? "#000" : "#6b7280", "data-label": p.label });
+    label.textContent = p.label;
+    root.append(label);
   });
+  const key = svg("text", { x: w - 8, y: 14, "font-size": 10, "text-anchor": "end", fill: "#6b7280" });
+  key.textContent = "● on the frontier  ○ dominated";
+  root.append(key);
   return root;
 }
 
@@ -549,8 +552,12 @@ async function openEvaluation(id) {
       showError(e.message);
     }
   };
+  const key = (colour, what) => el("span", {}, el("span", { class: "swatch", style: `background:${colour}` }), what);
+  const legend = el("div", { class: "legend", "data-legend": "replay" },
+    ...Object.entries(REPLAY_COLOURS).map(([what, colour]) => key(colour, what)),
+    el("span", {}, "right: the robot's newest observation frame"));
   parts.push(el("h3", {}, "Episode replay"), el("div", {}, "Episode ", idx, " ", el("button", { onclick: play }, "play")),
-    el("div", { class: "charts replay" }, canvas, view));
+    legend, el("div", { class: "charts replay" }, canvas, view));
   out.replaceChildren(...parts);
   if (d.episodes_done > 0) await replay(id, 0, canvas, view);
 }
@@ -569,6 +576,9 @@ function drawFrame(canvas, shape, b64) {
   ctx.imageSmoothingEnabled = false;
   ctx.drawImage(off, 0, 0, canvas.width, canvas.height);
 }
+
+// What the replay draws, in its legend's words.
+const REPLAY_COLOURS = { robot: "#3b82f6", "robot's path": "#3b82f6", pedestrians: "#6b7280", goal: "#10b981", start: "#1d2330", obstacles: "#9ca3af" };
 
 async function replay(id, idx, canvas, view) {
   const r = await api(`/v1/evaluations/${id}/episodes/${idx}/trajectory?frames=true`);
@@ -602,22 +612,22 @@ async function replay(id, idx, canvas, view) {
     if (arena.shape === "circle") ctx.arc(canvas.width / 2, canvas.height / 2, wall * scale, 0, 2 * Math.PI);
     else if (arena.shape === "square") ctx.rect(canvas.width / 2 - wall * scale, canvas.height / 2 - wall * scale, 2 * wall * scale, 2 * wall * scale);
     ctx.stroke();
-    ctx.strokeStyle = "#3b82f6";
+    ctx.strokeStyle = REPLAY_COLOURS["robot's path"];
     ctx.lineWidth = 1.5;
     ctx.beginPath();
     t.steps.slice(0, k + 1).forEach((st, i) => (i ? ctx.lineTo : ctx.moveTo).apply(ctx, px(st.robot)));
     ctx.stroke();
-    ctx.fillStyle = "#9ca3af";
+    ctx.fillStyle = REPLAY_COLOURS.obstacles;
     obstacles.forEach((ring) => {
       ctx.beginPath();
       ring.forEach((p, i) => (i ? ctx.lineTo : ctx.moveTo).apply(ctx, px(p)));
       ctx.closePath();
       ctx.fill();
     });
-    disc(t.start, 0.08, "#1d2330");
-    disc(t.goal, t.robot_radius_m, "#10b981");
-    s.peds.forEach((p) => disc(p, t.ped_radius_m, "#6b7280"));
-    disc(s.robot, t.robot_radius_m, "#3b82f6");
+    disc(t.start, 0.08, REPLAY_COLOURS.start);
+    disc(t.goal, t.robot_radius_m, REPLAY_COLOURS.goal);
+    s.peds.forEach((p) => disc(p, t.ped_radius_m, REPLAY_COLOURS.pedestrians));
+    disc(s.robot, t.robot_radius_m, REPLAY_COLOURS.robot);
     ctx.fillStyle = "#000";
     ctx.fillText(`t = ${fmt(s.time_s, 2)} s · ${r.outcome.outcome}`, 8, 14);
     if (r.frames_u8_base64) drawFrame(view, r.frame_shape, r.frames_u8_base64[k]);

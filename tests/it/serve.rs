@@ -153,6 +153,47 @@ pub fn job(addr: SocketAddr, id: i64) -> serde_json::Value {
     request(addr, "GET", &format!("/v1/jobs/{id}"), &[], b"").json()
 }
 
+/// A fresh server says what it imported and what it queued for the shipped models, and at
+/// which priority, so a user's first job waiting behind them is no mystery.
+#[test]
+fn a_fresh_server_says_what_it_imported_and_queued() {
+    let dir = scratch("serve-startup");
+    let manifest =
+        r#"{"evaluations": [{"episodes": 8, "max_envs": 8}, {"episodes": 4, "max_envs": 8}]}"#;
+    std::fs::write(dir.join("models").join("evaluations.json"), manifest).unwrap();
+    let (mut child, _, log) = cptrl_process(
+        &dir,
+        "serve",
+        &["--addr", "127.0.0.1:0", "--workers", "0"],
+        "http://",
+    );
+    let t = Instant::now();
+    let said = |what: &str| {
+        log.lock()
+            .unwrap()
+            .iter()
+            .find(|l| l.contains(what))
+            .cloned()
+    };
+    while said("queued below users' jobs").is_none() {
+        assert!(
+            t.elapsed() < Duration::from_secs(60),
+            "{:?}",
+            log.lock().unwrap()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let imported = said("shipped policies imported").unwrap();
+    assert!(imported.contains(r#"imported=["tiny"]"#), "{imported}");
+    let queued = said("queued below users' jobs").unwrap();
+    assert!(
+        queued.contains("jobs=2") && queued.contains("episodes=12"),
+        "{queued}"
+    );
+    child.kill().unwrap();
+    child.wait().unwrap();
+}
+
 #[test]
 fn serve_refuses_a_public_address_without_a_token() {
     let out = Command::new(env!("CARGO_BIN_EXE_cptrl"))
@@ -315,6 +356,10 @@ fn the_ui_shows_policies_evaluations_and_comparisons_in_a_real_browser() {
         "evaluation",
     );
     assert!(dom.contains(&format!("Evaluation {}", ids[0])), "{dom}");
+    assert!(
+        dom.contains("data-legend=\"replay\"") && dom.contains("pedestrians</span>"),
+        "the replay says what it draws: {dom}"
+    );
     let mean = app.get(&format!("/v1/evaluations/{}", ids[0])).json()["summary"]["rewards"]["mean"]
         .clone();
     let shown = format!(
@@ -398,6 +443,12 @@ fn the_ui_shows_policies_evaluations_and_comparisons_in_a_real_browser() {
         "frontier",
     );
     assert_eq!(dom.matches("data-point=").count(), 9, "{dom}");
+    assert_eq!(
+        dom.matches("data-label=").count(),
+        9,
+        "every point is labelled, hollow ones too: {dom}"
+    );
+    assert!(dom.contains("○ dominated"), "{dom}");
     assert!(dom.contains("data-frontier=\"true\""), "{dom}");
     assert!(dom.contains("CPT λ=4 p_ref=0.5 tk"), "{dom}");
     let dom = rendered(&browser, &format!("{base}/?live=0#jobs"), "jobs");
