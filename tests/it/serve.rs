@@ -413,6 +413,29 @@ fn the_ui_shows_policies_evaluations_and_comparisons_in_a_real_browser() {
     let dom = rendered(&browser, &format!("{base}/#compare"), "compare-latest");
     assert!(dom.contains("The latest experiment"), "{dom}");
     assert_eq!(dom.matches("data-cdf=").count(), 4);
+    // An AVG head evaluated on those seeds joins them as the baseline, and a newer evaluation
+    // on other settings (a quick check, say) does not take the page over.
+    let avg = json!({ "kind": "stage2", "policy": policy, "evaluation": spec["evaluation"],
+        "stage2": { "objective": { "measure": "mean" }, "updates": 1, "init": "stage1",
+            "spsa": { "perturbations": 1, "episodes": 2 }, "max_envs": 8 } });
+    let quick = json!({ "kind": "evaluate", "policy": policy, "evaluation": { "episodes": 4, "max_envs": 4 } });
+    let mut made = vec![];
+    for job in [avg, quick] {
+        let id = app.send("POST", "/v1/jobs", &job).json()["id"]
+            .as_i64()
+            .unwrap();
+        let done = app.wait_job(id, Duration::from_secs(120));
+        assert_eq!(done["status"], "succeeded", "{done}");
+        made.push(done["result"]["evaluation"].as_i64().unwrap());
+    }
+    let dom = rendered(&browser, &format!("{base}/#compare"), "compare-latest");
+    let baseline = format!("AVG #{} as the baseline", made[0]);
+    assert!(dom.contains(&baseline), "{baseline}: {dom}");
+    assert_eq!(
+        dom.matches("data-cdf=").count(),
+        6,
+        "the AVG head and the two evaluations"
+    );
 
     // A sweep's frontier: Stage 1 and two CPT points in each of three charts, the
     // non-dominated ones marked; its jobs say what they do and how long they took.
