@@ -24,11 +24,13 @@ use tokio_stream::StreamExt;
 
 mod encoded;
 mod nested;
+mod numbers;
 #[cfg(test)]
 mod tests;
 
 use encoded::decode_encoded;
-use nested::{Level, Nested};
+use nested::Nested;
+pub(crate) use numbers::{Numbers, Rules};
 
 use super::ApiError;
 use cptrl_policy::ActionMode;
@@ -378,18 +380,8 @@ impl<'de> Visitor<'de> for ObsSeed<'_> {
     }
 
     fn visit_seq<A: SeqAccess<'de>>(self, seq: A) -> Result<Self::Value, A::Error> {
-        let mut nested = Nested {
-            chw: self.chw,
-            rank: None,
-            n: 0,
-            out: Vec::new(),
-            slot: self.slot,
-        };
-        Level {
-            st: &mut nested,
-            depth: 0,
-        }
-        .visit_seq(seq)?;
+        let mut nested = Nested::new(self.chw);
+        Numbers::new(&mut nested, self.slot).visit_seq(seq)?;
         let n = if nested.rank == Some(4) { nested.n } else { 1 };
         Ok((nested.out, n))
     }

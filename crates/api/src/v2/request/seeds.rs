@@ -7,7 +7,7 @@ use serde::Deserialize;
 use serde::de::{self, DeserializeSeed, IgnoredAny, MapAccess, SeqAccess, Visitor};
 
 use super::{MAX_DATA_DEPTH, MAX_ID_BYTES, MAX_OUTPUTS, MAX_RANK};
-use crate::observations::{MAX_BATCH, Slot, fail};
+use crate::observations::{MAX_BATCH, Numbers, Rules, Slot, fail};
 
 /// The request as sent, before the model's checks.
 #[derive(Default)]
@@ -198,14 +198,12 @@ impl<'de> Visitor<'de> for InputSeed<'_> {
                     input.binary_data_size = p.binary_data_size;
                 }
                 "data" => {
-                    let mut out = Vec::new();
-                    map.next_value_seed(DataSeed {
+                    let mut data = Data {
                         cap: self.cap,
-                        depth: 0,
-                        out: &mut out,
-                        slot,
-                    })?;
-                    input.data = Some(out);
+                        out: Vec::new(),
+                    };
+                    map.next_value_seed(Numbers::new(&mut data, slot))?;
+                    input.data = Some(data.out);
                 }
                 other => {
                     return Err(fail(
@@ -312,74 +310,36 @@ impl<'de> Visitor<'de> for OutputsSeed<'_> {
 }
 
 /// `data`: numbers, flat or nested row-major, appended to `out` up to `cap` of them.
-struct DataSeed<'s, 'a> {
+struct Data {
     cap: usize,
-    depth: usize,
-    out: &'s mut Vec<f32>,
-    slot: Slot<'a>,
+    out: Vec<f32>,
 }
 
-const DATA: &str = "inputs[0].data";
+impl Rules for Data {
+    const FIELD: &'static str = "inputs[0].data";
+    const EXPECTING: &'static str = "an array of numbers (flat, or nested in row-major order)";
 
-impl<'de> DeserializeSeed<'de> for DataSeed<'_, '_> {
-    type Value = ();
-    fn deserialize<D: de::Deserializer<'de>>(self, d: D) -> Result<(), D::Error> {
-        d.deserialize_any(self)
+    fn open(&mut self, depth: usize) -> Result<(), String> {
+        if depth == MAX_DATA_DEPTH {
+            return Err(format!("arrays nest deeper than {MAX_DATA_DEPTH}"));
+        }
+        Ok(())
     }
-}
 
-impl DataSeed<'_, '_> {
-    fn leaf<E: de::Error>(self, v: f64) -> Result<(), E> {
-        if self.depth == 0 {
-            return Err(fail(self.slot, DATA, "must be an array of numbers"));
+    fn number(&mut self, depth: usize, v: f64) -> Result<(), String> {
+        if depth == 0 {
+            return Err("must be an array of numbers".into());
         }
         if self.out.len() == self.cap {
-            return Err(fail(
-                self.slot,
-                DATA,
-                format!("more values than a batch of {MAX_BATCH} observations holds"),
+            return Err(format!(
+                "more values than a batch of {MAX_BATCH} observations holds"
             ));
         }
         self.out.push(v as f32);
         Ok(())
     }
-}
 
-impl<'de> Visitor<'de> for DataSeed<'_, '_> {
-    type Value = ();
-
-    fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
-        f.write_str("an array of numbers (flat, or nested in row-major order)")
-    }
-
-    fn visit_f64<E: de::Error>(self, v: f64) -> Result<(), E> {
-        self.leaf(v)
-    }
-    fn visit_u64<E: de::Error>(self, v: u64) -> Result<(), E> {
-        self.leaf(v as f64)
-    }
-    fn visit_i64<E: de::Error>(self, v: i64) -> Result<(), E> {
-        self.leaf(v as f64)
-    }
-
-    fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<(), A::Error> {
-        if self.depth == MAX_DATA_DEPTH {
-            return Err(fail(
-                self.slot,
-                DATA,
-                format!("arrays nest deeper than {MAX_DATA_DEPTH}"),
-            ));
-        }
-        let (cap, depth, slot, out) = (self.cap, self.depth, self.slot, self.out);
-        while seq
-            .next_element_seed(DataSeed {
-                cap,
-                depth: depth + 1,
-                out: &mut *out,
-                slot,
-            })?
-            .is_some()
-        {}
+    fn count(&mut self, _depth: usize, _count: usize, _closed: bool) -> Result<(), String> {
         Ok(())
     }
 }
