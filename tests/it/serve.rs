@@ -9,6 +9,9 @@ use std::time::{Duration, Instant};
 
 use serde_json::json;
 
+use cptrl_learn::eval::EvalConfig;
+use cptrl_learn::train::stage2::Stage2Config;
+
 use crate::service::{TOKEN, request, scratch};
 
 /// Starts `cptrl serve` on a free loopback port over `dir` (one worker, 2 s leases); returns
@@ -508,9 +511,22 @@ fn the_ui_shows_policies_evaluations_and_comparisons_in_a_real_browser() {
     let dom = live.wait_for(&page, Duration::from_secs(60), |d| d.contains(&done));
     assert!(dom.contains(&done), "job {late} is shown finished: {dom}");
 
-    // Before submitting, the Jobs form says what a job costs and warns of a short run from a
+    // The form starts from the service's defaults, the configs' own.
+    live.run(&page, "document.body.dataset.form = ['#job-episodes', '#job-peds', '#job-updates', '#job-optimizer', '#job-init'].map((s) => document.querySelector(s).value).join(' ');");
+    let (evaluation, stage2) = (EvalConfig::default(), Stage2Config::default());
+    let form = format!(
+        "data-form=\"{} {} {} {} {}\"",
+        evaluation.episodes,
+        json!(evaluation.peds),
+        stage2.updates,
+        stage2.optimizer.name(),
+        json!(stage2.init).as_str().unwrap()
+    );
+    let dom = live.wait_for(&page, Duration::from_secs(30), |d| d.contains("data-form="));
+    assert!(dom.contains(&form), "{form}: {dom}");
+    // Before submitting, it says what a job costs and warns of a short run from a
     // re-initialised head.
-    live.run(&page, "const k = document.querySelector('#job-kind'); k.value = 'stage2'; k.dispatchEvent(new Event('change', { bubbles: true }));");
+    live.run(&page, "document.querySelector('#job-episodes').value = 500; document.querySelector('#job-updates').value = 100; const k = document.querySelector('#job-kind'); k.value = 'stage2'; k.dispatchEvent(new Event('change', { bubbles: true }));");
     let dom = live.wait_for(&page, Duration::from_secs(30), |d| {
         d.contains("training and validation")
     });

@@ -16,7 +16,10 @@ use super::extract::from_value;
 use super::policies::{Page, page_limit};
 use super::{ApiError, ApiJson, ApiPath as Path, ApiQuery as Query, AppState, Authorized};
 use cptrl_jobs::{Budget, JobEvent, JobSpec, ProgressDetail, event};
+use cptrl_learn::eval::EvalConfig;
+use cptrl_learn::train::ppo::PpoConfig;
 use cptrl_learn::train::spsa::HeadInit;
+use cptrl_learn::train::stage2::Stage2Config;
 use cptrl_store::{JobRow, JobStatus};
 
 #[derive(Serialize)]
@@ -209,6 +212,23 @@ fn warnings(spec: &JobSpec) -> Vec<String> {
         ));
     }
     out
+}
+
+/// The settings a job's spec takes where it leaves them out, part by part.
+#[derive(Serialize)]
+pub struct Defaults {
+    evaluation: EvalConfig,
+    stage2: Stage2Config,
+    ppo: PpoConfig,
+}
+
+/// `GET /v1/jobs/defaults`: the configs' own defaults, what the UI's form starts from.
+pub async fn defaults() -> Json<Defaults> {
+    Json(Defaults {
+        evaluation: EvalConfig::default(),
+        stage2: Stage2Config::default(),
+        ppo: PpoConfig::default(),
+    })
 }
 
 /// `POST /v1/jobs/estimate`: the body of `POST /v1/jobs`, checked as a submission is, and what

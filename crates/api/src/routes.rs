@@ -78,6 +78,7 @@ pub(super) fn routes() -> Routes {
         get(jobs::list).post(jobs::submit),
     )
     .add("/v1/jobs/estimate", &["post"], post(jobs::estimate))
+    .add("/v1/jobs/defaults", &["get"], get(jobs::defaults))
     .add("/v1/jobs/{id}", &["get"], get(jobs::get_one))
     .add("/v1/jobs/{id}/cancel", &["post"], post(jobs::cancel))
     .add("/v1/jobs/{id}/retry", &["post"], post(jobs::retry))
@@ -158,8 +159,7 @@ fn v2_routes(r: Routes) -> Routes {
 /// The browser UI and its assets.
 fn ui_routes(r: Routes) -> Routes {
     r.add("/", &["get"], get(ui::index))
-        .add("/static/app.js", &["get"], get(ui::app_js))
-        .add("/static/style.css", &["get"], get(ui::style_css))
+        .add("/static/{file}", &["get"], get(ui::asset))
 }
 
 /// Every route the router serves and its methods (lower case), for tests and docs.
