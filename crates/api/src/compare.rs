@@ -117,39 +117,43 @@ fn compare_stats(
     cptrl_risk::compare::compare(&items, bins)
 }
 
-pub async fn compare(
-    State(s): State<Arc<AppState>>,
-    Query(q): Query<CompareQuery>,
-) -> Result<Json<Comparison>, ApiError> {
-    let ids: Vec<i64> = q
-        .evaluations
-        .split(',')
-        .map(|t| t.trim().parse::<i64>())
-        .collect::<Result<_, _>>()
-        .map_err(|_| {
-            ApiError::invalid("evaluations", "a comma-separated list of evaluation ids")
-        })?;
-    if ids.is_empty() || ids.len() > MAX_COMPARED {
-        return Err(ApiError::invalid(
-            "evaluations",
-            format!("compare 1 to {MAX_COMPARED} evaluations, got {}", ids.len()),
-        ));
+impl CompareQuery {
+    /// The evaluation ids, baseline first, and the histograms' bins.
+    fn checked(&self) -> Result<(Vec<i64>, usize), ApiError> {
+        let ids: Vec<i64> = self
+            .evaluations
+            .split(',')
+            .map(|t| t.trim().parse::<i64>())
+            .collect::<Result<_, _>>()
+            .map_err(|_| {
+                ApiError::invalid("evaluations", "a comma-separated list of evaluation ids")
+            })?;
+        if ids.is_empty() || ids.len() > MAX_COMPARED {
+            return Err(ApiError::invalid(
+                "evaluations",
+                format!("compare 1 to {MAX_COMPARED} evaluations, got {}", ids.len()),
+            ));
+        }
+        let bins = self.bins.unwrap_or(30);
+        if !(1..=MAX_BINS).contains(&bins) {
+            return Err(ApiError::invalid(
+                "bins",
+                format!("bins must be in 1..={MAX_BINS}"),
+            ));
+        }
+        Ok((ids, bins))
     }
-    let bins = q.bins.unwrap_or(30);
-    if !(1..=MAX_BINS).contains(&bins) {
-        return Err(ApiError::invalid(
-            "bins",
-            format!("bins must be in 1..={MAX_BINS}"),
-        ));
-    }
-    let mut rows = Vec::with_capacity(ids.len());
-    for &id in &ids {
-        rows.push(row(&s, id).await?);
-    }
-    // Counted from the rows, before any episode is read.
-    check_bootstrap_budget(&s, &ids, &rows)?;
+}
+
+/// Each evaluation's episodes, with the summaries and paired differences already computed for
+/// it against this baseline (`ids[0]`).
+async fn load(
+    s: &AppState,
+    ids: &[i64],
+    rows: Vec<EvaluationRow>,
+) -> Result<Vec<Loaded>, ApiError> {
     let mut loaded = Vec::with_capacity(ids.len());
-    for (row, &id) in rows.into_iter().zip(&ids) {
+    for (row, &id) in rows.into_iter().zip(ids) {
         let episodes = s.library.store().episodes(id).await?;
         if episodes.is_empty() {
             return Err(ApiError::invalid(
@@ -157,7 +161,7 @@ pub async fn compare(
                 format!("evaluation {id} has no episodes yet"),
             ));
         }
-        let full_m = full_progress_m(&s, &row).await?;
+        let full_m = full_progress_m(s, &row).await?;
         let summary = s.summaries.summaries.lock().get(&id).copied();
         let paired = s.summaries.paired.lock().get(&(ids[0], id)).copied();
         loaded.push(Loaded {
@@ -169,6 +173,21 @@ pub async fn compare(
             paired,
         });
     }
+    Ok(loaded)
+}
+
+pub async fn compare(
+    State(s): State<Arc<AppState>>,
+    Query(q): Query<CompareQuery>,
+) -> Result<Json<Comparison>, ApiError> {
+    let (ids, bins) = q.checked()?;
+    let mut rows = Vec::with_capacity(ids.len());
+    for &id in &ids {
+        rows.push(row(&s, id).await?);
+    }
+    // Counted from the rows, before any episode is read.
+    check_bootstrap_budget(&s, &ids, &rows)?;
+    let loaded = load(&s, &ids, rows).await?;
     let (same_seeds, stats, loaded) = s
         .compute
         .run(move || compare_stats(&loaded, bins).map(|(same, st)| (same, st, loaded)))

@@ -83,13 +83,14 @@ impl Controller for BaselineController {
                 let angle = dir.y.atan2(dir.x).rem_euclid(std::f64::consts::TAU);
                 let heading =
                     (angle / std::f64::consts::TAU * headings as f64).round() as usize % headings;
-                let (fastest, _) = cfg
+                // A validated config has at least one speed, so the fallback is never taken.
+                let fastest = cfg
                     .actions
                     .speeds_mps
                     .iter()
                     .enumerate()
                     .max_by(|a, b| a.1.total_cmp(b.1))
-                    .expect("validated: at least one speed");
+                    .map_or(0, |(i, _)| i);
                 1 + heading * cfg.actions.speeds_mps.len() + fastest
             }
         }
