@@ -2,6 +2,7 @@
 
 mod api;
 mod cdp;
+mod chaos;
 mod cli;
 mod edge;
 mod fixtures;

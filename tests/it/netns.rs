@@ -9,38 +9,18 @@
 //! `CPTRL_NETNS_TEST` is set (CI sets it) and is skipped elsewhere.
 
 use std::net::SocketAddr;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use serde_json::{Value, json};
 use sqlx::Connection;
 
+use crate::postgres::{init_cluster, postgres_bin, reference, run};
 use crate::roles::{Proc, episodes, evaluation, policy, wait_for, worker_pid};
-use crate::serve::{Log, cptrl_process_in, post_json, serve_in, serve_process};
+use crate::serve::{Log, cptrl_process_in, post_json, serve_in};
 use crate::service::scratch;
 use crate::service_api::without_wall_times;
-
-fn run(program: &str, args: &[&str]) {
-    let status = Command::new(program)
-        .args(args)
-        .stdout(Stdio::null())
-        .status()
-        .unwrap_or_else(|e| panic!("{program}: {e}"));
-    assert!(status.success(), "{program} {args:?}: {status}");
-}
-
-/// The newest PostgreSQL installed from Debian's packages: its `bin` folder.
-fn postgres_bin() -> PathBuf {
-    let mut dirs: Vec<PathBuf> = std::fs::read_dir("/usr/lib/postgresql")
-        .expect("PostgreSQL's server binaries (Debian's postgresql)")
-        .filter_map(|e| Some(e.ok()?.path().join("bin")))
-        .filter(|p| p.join("postgres").exists())
-        .collect();
-    dirs.sort();
-    dirs.pop()
-        .expect("a PostgreSQL version with a server binary")
-}
 
 /// The hosts of one test: namespaces `<prefix><host>`, each with `eth0` at `10.213.<net>.<k>`
 /// on a bridge that the test's own namespace joins at `.254`. Dropped, it kills what runs in
@@ -142,25 +122,8 @@ impl Hosts {
 
     /// A fresh PostgreSQL server on host `name`, reachable from the others; returns its URL.
     fn start_postgres(&mut self, name: &str, dir: &Path) -> String {
-        let bin = postgres_bin();
-        let data = dir.join("pgdata");
-        std::fs::create_dir_all(dir).unwrap();
-        run("chown", &["postgres", dir.to_str().unwrap()]);
-        run(
-            "runuser",
-            &[
-                "-u",
-                "postgres",
-                "--",
-                bin.join("initdb").to_str().unwrap(),
-                "-D",
-                data.to_str().unwrap(),
-                "-A",
-                "trust",
-                "-U",
-                "postgres",
-            ],
-        );
+        let bin = postgres_bin().expect("PostgreSQL's server binaries (Debian's postgresql)");
+        let data = init_cluster(&bin, dir);
         let hba = data.join("pg_hba.conf");
         let mut rules = std::fs::read_to_string(&hba).unwrap();
         rules.push_str(&format!("host all all 10.213.{}.0/24 trust\n", self.net));
@@ -247,7 +210,7 @@ fn worker_on(hosts: &Hosts, name: &str, dir: &Path, db: &str) -> (Proc, Log) {
     (Proc(child), log)
 }
 
-fn stage2_spec(policy: &Value) -> Value {
+pub(crate) fn stage2_spec(policy: &Value) -> Value {
     json!({
         "kind": "stage2",
         "policy": policy,
@@ -263,24 +226,6 @@ fn stage2_spec(policy: &Value) -> Value {
 }
 
 /// What one server on a SQLite file stores for each spec: (episodes, Stage 2 result).
-fn reference(specs: &[&Value]) -> Vec<(Value, Value)> {
-    let dir = scratch("netns-reference");
-    let (server, addr) = serve_process(&dir);
-    let server = Proc(server);
-    let out = specs
-        .iter()
-        .map(|spec| {
-            let id = post_json(addr, "/v1/jobs", spec)["id"].as_i64().unwrap();
-            let job = wait_for(addr, id, "the reference run", |j| {
-                j["status"] == "succeeded"
-            });
-            (episodes(addr, id), job["result"].clone())
-        })
-        .collect();
-    drop(server);
-    out
-}
-
 /// Which worker host's process holds a job's lease.
 fn holder<'a>(
     job: &Value,

@@ -4,6 +4,8 @@
 //! `CPTRL_REQUIRE_POSTGRES` is set (CI sets both). The truth for every stored episode is the
 //! same job run by one server on a SQLite file.
 
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use serde_json::Value;
@@ -26,18 +28,69 @@ pub fn fresh_postgres(name: &str) -> Option<String> {
     url
 }
 
-/// The episodes one server on a SQLite file stores for `spec`.
-fn reference_episodes(spec: &Value) -> Value {
+/// What one server on a SQLite file stores for each of `specs`, run one after another: each
+/// job's episodes and its result.
+pub fn reference(specs: &[&Value]) -> Vec<(Value, Value)> {
     let dir = scratch("pg-reference");
     let (server, addr) = serve_process(&dir);
     let server = Proc(server);
-    let id = post_json(addr, "/v1/jobs", spec)["id"].as_i64().unwrap();
-    wait_for(addr, id, "the reference run", |j| {
-        j["status"] == "succeeded"
-    });
-    let e = episodes(addr, id);
+    let out = specs
+        .iter()
+        .map(|spec| {
+            let id = post_json(addr, "/v1/jobs", spec)["id"].as_i64().unwrap();
+            let job = wait_for(addr, id, "the reference run", |j| {
+                j["status"] == "succeeded"
+            });
+            (episodes(addr, id), job["result"].clone())
+        })
+        .collect();
     kill(server);
-    e
+    out
+}
+
+/// Runs `program args` and asserts it succeeded.
+pub fn run(program: &str, args: &[&str]) {
+    let status = Command::new(program)
+        .args(args)
+        .stdout(Stdio::null())
+        .status()
+        .unwrap_or_else(|e| panic!("{program}: {e}"));
+    assert!(status.success(), "{program} {args:?}: {status}");
+}
+
+/// The newest PostgreSQL installed from Debian's packages: its `bin` folder, if there is one.
+pub fn postgres_bin() -> Option<PathBuf> {
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir("/usr/lib/postgresql")
+        .ok()?
+        .filter_map(|e| Some(e.ok()?.path().join("bin")))
+        .filter(|p| p.join("postgres").exists())
+        .collect();
+    dirs.sort();
+    dirs.pop()
+}
+
+/// A new database cluster in `dir/pgdata` with trust authentication, owned by `postgres` (the
+/// server refuses to run as root): its data folder.
+pub fn init_cluster(bin: &Path, dir: &Path) -> PathBuf {
+    let data = dir.join("pgdata");
+    std::fs::create_dir_all(dir).unwrap();
+    run("chown", &["postgres", dir.to_str().unwrap()]);
+    run(
+        "runuser",
+        &[
+            "-u",
+            "postgres",
+            "--",
+            bin.join("initdb").to_str().unwrap(),
+            "-D",
+            data.to_str().unwrap(),
+            "-A",
+            "trust",
+            "-U",
+            "postgres",
+        ],
+    );
+    data
 }
 
 #[test]
@@ -77,7 +130,7 @@ fn replicas_and_workers_on_postgres_share_jobs_take_over_a_killed_worker_and_fol
     assert_eq!(events.last().unwrap()["status"], "succeeded", "{body}");
     assert!(events.iter().any(|e| e["status"] == "running"), "{body}");
     // Nothing lost, nothing twice: the episodes one SQLite server stores, bit for bit.
-    assert_eq!(episodes(addr_a, id), reference_episodes(&spec));
+    assert_eq!(episodes(addr_a, id), reference(&[&spec])[0].0);
 
     // A policy acted on through b and deleted through a: b stops serving it (the deletion is
     // announced to b's feed by NOTIFY).

@@ -299,7 +299,7 @@ fn replicas_follow_jobs_run_elsewhere_and_forget_policies_deleted_elsewhere() {
 }
 
 /// Sends `signal` (`-STOP`, `-CONT`) to a process.
-fn signal(p: &Proc, signal: &str) {
+pub(crate) fn signal(p: &Proc, signal: &str) {
     let ok = std::process::Command::new("kill")
         .args([signal, &p.id().to_string()])
         .status()
