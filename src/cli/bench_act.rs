@@ -24,15 +24,15 @@ pub struct ActBench<'a> {
 }
 
 /// One request, ready to send again and again.
-struct Request {
-    path: String,
+pub(super) struct Request {
+    pub(super) path: String,
     /// Extra header lines, each ending in CRLF.
-    headers: String,
-    body: Vec<u8>,
+    pub(super) headers: String,
+    pub(super) body: Vec<u8>,
 }
 
 /// The request body of `protocol` for one observation `obs` of shape `chw`.
-fn request(protocol: &str, id: &str, obs: &[f32], chw: [usize; 3]) -> Result<Request> {
+pub(super) fn request(protocol: &str, id: &str, obs: &[f32], chw: [usize; 3]) -> Result<Request> {
     let b64 = base64::engine::general_purpose::STANDARD;
     let f32_bytes: Vec<u8> = obs.iter().flat_map(|v| v.to_le_bytes()).collect();
     // Pixels: the observations are multiples of 1/13, so these are their u8 form's nearest.
@@ -141,16 +141,26 @@ pub fn run(b: ActBench<'_>) -> Result<()> {
 
 /// One keep-alive request; returns the status.
 fn post(conn: &mut BufReader<TcpStream>, req: &Request) -> Result<u16> {
+    Ok(exchange(conn, "POST", &req.path, &req.headers, &req.body)?.0)
+}
+
+/// One request on a keep-alive connection (`headers`: extra lines, each ending in CRLF);
+/// returns the status and the body.
+pub(super) fn exchange(
+    conn: &mut BufReader<TcpStream>,
+    method: &str,
+    path: &str,
+    headers: &str,
+    body: &[u8],
+) -> Result<(u16, Vec<u8>)> {
     let host = conn.get_ref().peer_addr()?;
     let head = format!(
-        "POST {} HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\n{}Content-Length: {}\r\n\r\n",
-        req.path,
-        req.headers,
-        req.body.len()
+        "{method} {path} HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\n{headers}Content-Length: {}\r\n\r\n",
+        body.len()
     );
     let out = conn.get_mut();
     out.write_all(head.as_bytes())?;
-    out.write_all(&req.body)?;
+    out.write_all(body)?;
     let mut status = 0;
     let mut length = 0usize;
     let mut line = String::new();
@@ -173,13 +183,13 @@ fn post(conn: &mut BufReader<TcpStream>, req: &Request) -> Result<u16> {
             length = v.parse()?;
         }
     }
-    let mut sink = vec![0u8; length];
-    conn.read_exact(&mut sink)?;
-    Ok(status)
+    let mut answer = vec![0u8; length];
+    conn.read_exact(&mut answer)?;
+    Ok((status, answer))
 }
 
 /// A process's resident set (MiB), from `/proc/PID/status`; `None` where it cannot be read.
-fn rss_mb(pid: u32) -> Option<f64> {
+pub(super) fn rss_mb(pid: u32) -> Option<f64> {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
     let kb: f64 = status
         .lines()

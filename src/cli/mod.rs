@@ -3,6 +3,7 @@
 
 mod bench_act;
 mod bench_engine;
+mod bench_soak;
 mod bench_stage2;
 mod bench_store;
 mod learn;

@@ -261,6 +261,30 @@ pub enum BenchCommand {
         #[arg(long)]
         server_pid: Option<u32>,
     },
+    /// Runs a service under mixed load for MINUTES — act requests from CLIENTS keep-alive
+    /// connections and evaluation jobs one after another — and prints a JSON line a minute:
+    /// the server's resident memory, open file descriptors and database connections, and the
+    /// minute's act latency; then the slope of each, so a leak shows.
+    Soak {
+        #[arg(long, default_value = "127.0.0.1:8080")]
+        addr: SocketAddr,
+        /// The served policy's ONNX file (its id is its SHA-256): acted with and evaluated.
+        #[arg(long)]
+        policy: PathBuf,
+        /// The server's process id (its memory and files are read from `/proc`).
+        #[arg(long)]
+        server_pid: u32,
+        #[arg(long, default_value_t = 30)]
+        minutes: u32,
+        #[arg(long, default_value_t = 8)]
+        clients: usize,
+        /// Episodes in each evaluation job.
+        #[arg(long, default_value_t = 500)]
+        job_episodes: u32,
+        /// The server's token, for queueing the jobs.
+        #[arg(long, env = "CPTRL_TOKEN")]
+        token: Option<String>,
+    },
     /// Times each inference engine on one model at each batch size, beside PyPI onnxruntime
     /// run from Python on the same file in the same run (`benches/onnxruntime_reference.py`),
     /// one JSON line per engine and batch with its ratio to that reference.
@@ -327,6 +351,23 @@ pub(super) fn bench(cmd: BenchCommand) -> Result<()> {
             seconds,
             engine,
             server_pid,
+        }),
+        BenchCommand::Soak {
+            addr,
+            policy,
+            server_pid,
+            minutes,
+            clients,
+            job_episodes,
+            token,
+        } => super::bench_soak::run(super::bench_soak::SoakBench {
+            addr,
+            policy: &policy,
+            server_pid,
+            minutes,
+            clients,
+            job_episodes,
+            token: token.as_deref(),
         }),
         BenchCommand::Engine {
             model,

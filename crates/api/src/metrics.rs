@@ -151,6 +151,12 @@ pub async fn render(State(s): State<Arc<AppState>>) -> Response {
         let n = store.count_jobs(st).await.unwrap_or(0);
         let _ = writeln!(out, "cptrl_jobs{{status=\"{}\"}} {n}", st.as_str());
     }
+    let pool = store.pool_stats();
+    let _ = writeln!(
+        out,
+        "# TYPE cptrl_db_connections gauge\ncptrl_db_connections{{state=\"open\"}} {}\ncptrl_db_connections{{state=\"idle\"}} {}",
+        pool.open, pool.idle
+    );
     let m = &s.queue.metrics;
     let _ = writeln!(
         out,

@@ -82,7 +82,23 @@ pub struct Store {
     db: Db,
 }
 
+/// The connection pool's state: what a leak would show as a climb.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct PoolStats {
+    /// Connections open, in use or idle.
+    pub open: u32,
+    pub idle: usize,
+}
+
 impl Store {
+    pub fn pool_stats(&self) -> PoolStats {
+        let (open, idle) = match &self.db {
+            Db::Sqlite(p) => (p.size(), p.num_idle()),
+            Db::Postgres(p) => (p.size(), p.num_idle()),
+        };
+        PoolStats { open, idle }
+    }
+
     /// Opens (creating if needed) the SQLite file and applies the embedded migrations.
     pub async fn open(path: &Path) -> Result<Self> {
         Self::connect(&Location::Sqlite(path.to_owned())).await
