@@ -261,7 +261,7 @@ fn defended(routes: Router) -> Router {
 fn in_dialect(uri: &axum::http::Uri, e: ApiError) -> axum::response::Response {
     let path = uri.path();
     if path == "/v2" || path.starts_with("/v2/") {
-        v2::error_response(e)
+        v2::V2Error(e).into_response()
     } else {
         e.into_response()
     }

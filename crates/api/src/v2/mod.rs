@@ -97,23 +97,27 @@ impl OutputName {
 
 /// An error as the protocol answers it: `{"error": "…"}` with the status `/v1` would give,
 /// except that an invalid request is the protocol's 400 rather than 422.
-pub fn error_response(e: ApiError) -> Response {
-    e.log_internal();
-    let status = match &e {
-        ApiError::Invalid { .. } => StatusCode::BAD_REQUEST,
-        other => other.status(),
-    };
-    let message = match &e {
-        ApiError::Invalid { field, detail } => format!("{field}: {detail}"),
-        other => other.to_string(),
-    };
-    (status, Json(json!({ "error": message }))).into_response()
+pub struct V2Error(pub ApiError);
+
+impl From<ApiError> for V2Error {
+    fn from(e: ApiError) -> Self {
+        V2Error(e)
+    }
 }
 
-fn answer<T: IntoResponse>(r: Result<T, ApiError>) -> Response {
-    match r {
-        Ok(v) => v.into_response(),
-        Err(e) => error_response(e),
+impl IntoResponse for V2Error {
+    fn into_response(self) -> Response {
+        let e = self.0;
+        e.log_internal();
+        let status = match &e {
+            ApiError::Invalid { .. } => StatusCode::BAD_REQUEST,
+            other => other.status(),
+        };
+        let message = match &e {
+            ApiError::Invalid { field, detail } => format!("{field}: {detail}"),
+            other => other.to_string(),
+        };
+        (status, Json(json!({ "error": message }))).into_response()
     }
 }
 
@@ -238,11 +242,7 @@ async fn metadata(s: &AppState, name: &str, version: Option<&str>) -> Result<Res
 /// The model configuration extension's answer, in Triton's `ModelConfig` JSON: the batch
 /// dimension left out of `dims` because `max_batch_size` is positive, the batch `/v2` infer
 /// takes at most.
-async fn config(
-    s: &AppState,
-    p: Result<ApiPath<ModelPath>, ApiError>,
-) -> Result<Response, ApiError> {
-    let p = p?.0;
+async fn config(s: &AppState, p: ModelPath) -> Result<Response, ApiError> {
     let (name, version) = (p.name.as_str(), p.version.as_deref());
     let m = model(s, name, version).await?;
     let f = &m.policy.file;
@@ -268,22 +268,17 @@ async fn config(
 pub async fn model_config(
     State(s): State<Arc<AppState>>,
     p: Result<ApiPath<ModelPath>, ApiError>,
-) -> Response {
-    answer(config(&s, p).await)
+) -> Result<Response, V2Error> {
+    Ok(config(&s, p?.0).await?)
 }
 
 /// `GET /v2/models/{name}[/versions/{version}]`.
 pub async fn model_metadata(
     State(s): State<Arc<AppState>>,
     p: Result<ApiPath<ModelPath>, ApiError>,
-) -> Response {
-    answer(
-        async {
-            let p = p?.0;
-            metadata(&s, &p.name, p.version.as_deref()).await
-        }
-        .await,
-    )
+) -> Result<Response, V2Error> {
+    let p = p?.0;
+    Ok(metadata(&s, &p.name, p.version.as_deref()).await?)
 }
 
 /// `GET /v2/models/{name}[/versions/{version}]/ready`: 200 when the model loads, 404 when
@@ -291,15 +286,10 @@ pub async fn model_metadata(
 pub async fn model_ready(
     State(s): State<Arc<AppState>>,
     p: Result<ApiPath<ModelPath>, ApiError>,
-) -> Response {
-    answer(
-        async {
-            let p = p?.0;
-            model(&s, &p.name, p.version.as_deref()).await?;
-            Ok(Json(json!({ "name": p.name, "ready": true })))
-        }
-        .await,
-    )
+) -> Result<Json<serde_json::Value>, V2Error> {
+    let p = p?.0;
+    model(&s, &p.name, p.version.as_deref()).await?;
+    Ok(Json(json!({ "name": p.name, "ready": true })))
 }
 
 /// `POST /v2/models/{name}[/versions/{version}]/infer`.
@@ -308,11 +298,9 @@ pub async fn infer(
     p: Result<ApiPath<ModelPath>, ApiError>,
     headers: HeaderMap,
     body: Body,
-) -> Response {
-    match p {
-        Ok(ApiPath(p)) => run_infer(&s, &p.name, p.version.as_deref(), &headers, body).await,
-        Err(e) => error_response(e),
-    }
+) -> Result<Response, V2Error> {
+    let ApiPath(p) = p?;
+    Ok(run_infer(&s, &p.name, p.version.as_deref(), &headers, body).await)
 }
 
 async fn run_infer(
@@ -325,7 +313,7 @@ async fn run_infer(
     let start = Instant::now();
     let m = match model(s, name, version).await {
         Ok(m) => m,
-        Err(e) => return error_response(e),
+        Err(e) => return V2Error(e).into_response(),
     };
     match infer_on(s, name, version, &m, headers, body).await {
         Ok((response, n, compute)) => {
@@ -334,7 +322,7 @@ async fn run_infer(
         }
         Err(e) => {
             s.v2_stats.failure(&m.id, start.elapsed());
-            error_response(e)
+            V2Error(e).into_response()
         }
     }
 }
@@ -533,18 +521,13 @@ pub async fn all_stats(State(s): State<Arc<AppState>>) -> Response {
 pub async fn model_stats(
     State(s): State<Arc<AppState>>,
     p: Result<ApiPath<ModelPath>, ApiError>,
-) -> Response {
-    answer(
-        async {
-            let p = p?.0;
-            let id = match p.version.as_deref() {
-                None => s.library.resolve(&p.name).await?,
-                version => model(&s, &p.name, version).await?.id,
-            };
-            Ok(Json(
-                json!({ "model_stats": [s.v2_stats.of(&p.name, &id)] }),
-            ))
-        }
-        .await,
-    )
+) -> Result<Json<serde_json::Value>, V2Error> {
+    let p = p?.0;
+    let id = match p.version.as_deref() {
+        None => s.library.resolve(&p.name).await.map_err(ApiError::from)?,
+        version => model(&s, &p.name, version).await?.id,
+    };
+    Ok(Json(
+        json!({ "model_stats": [s.v2_stats.of(&p.name, &id)] }),
+    ))
 }

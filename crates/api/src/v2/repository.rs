@@ -4,11 +4,10 @@ use std::sync::Arc;
 
 use axum::Json;
 use axum::extract::State;
-use axum::response::Response;
 use serde::Deserialize;
 use serde_json::json;
 
-use super::{answer, error_response};
+use super::V2Error;
 use crate::extract::{body_rejection, parse_json};
 use crate::{ApiError, AppState};
 
@@ -29,11 +28,9 @@ pub struct IndexRequest {
 pub async fn repository_index(
     State(s): State<Arc<AppState>>,
     body: Result<axum::body::Bytes, axum::extract::rejection::BytesRejection>,
-) -> Response {
-    match body {
-        Ok(body) => answer(index(&s, &body).await),
-        Err(r) => error_response(body_rejection(r)),
-    }
+) -> Result<Json<Vec<serde_json::Value>>, V2Error> {
+    let body = body.map_err(body_rejection)?;
+    Ok(index(&s, &body).await?)
 }
 
 async fn index(s: &AppState, body: &[u8]) -> Result<Json<Vec<serde_json::Value>>, ApiError> {
