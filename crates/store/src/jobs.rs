@@ -325,27 +325,23 @@ impl Store {
     /// Gives a running job back to the queue at once, not counting this attempt (the worker is
     /// stopping and the job checkpointed).
     pub async fn release(&self, lease: &Lease) -> Result<JobRow> {
-        sql("UPDATE jobs SET status = 'queued',
-                 attempts = CASE WHEN attempts > 0 THEN attempts - 1 ELSE 0 END,
-                 lease_owner = NULL, lease_until_ms = NULL
-             WHERE id = ? AND lease_owner = ? AND status = 'running' RETURNING *")
-        .bind(lease.job_id)
-        .bind(lease.owner.as_str())
-        .fetch_optional(&self.db)
-        .await?
-        .ok_or(StoreError::LeaseLost {
-            job_id: lease.job_id,
-        })
+        self.requeue(lease, Duration::ZERO, None).await
     }
 
     /// Puts a job that failed for a reason not its own (the database, the worker's thread) back
     /// in the queue, due after `delay`, without spending the attempt: infrastructure faults are
     /// retried, never counted.
     pub async fn retry_later(&self, lease: &Lease, delay: Duration, error: &str) -> Result<JobRow> {
+        self.requeue(lease, delay, Some(error)).await
+    }
+
+    /// Back to the queue under the lease, due after `delay`, the attempt given back; `error`
+    /// (if any) becomes its `last_error`.
+    async fn requeue(&self, lease: &Lease, delay: Duration, error: Option<&str>) -> Result<JobRow> {
         sql(format!(
             "UPDATE jobs SET status = 'queued',
                  attempts = CASE WHEN attempts > 0 THEN attempts - 1 ELSE 0 END,
-                 last_error = ?1, run_after_ms = {NOW_MS} + ?2,
+                 last_error = COALESCE(?1, last_error), run_after_ms = {NOW_MS} + ?2,
                  lease_owner = NULL, lease_until_ms = NULL
              WHERE id = ?3 AND lease_owner = ?4 AND status = 'running' RETURNING *"
         ))
