@@ -166,7 +166,8 @@ impl Draws {
 struct Fleet<'a> {
     dir: &'a Path,
     db: String,
-    api: Proc,
+    /// `None` only between a kill and the restart.
+    api: Option<Proc>,
     addr: SocketAddr,
     workers: Vec<Proc>,
 }
@@ -178,7 +179,7 @@ impl Fleet<'_> {
         Fleet {
             dir,
             db,
-            api,
+            api: Some(api),
             addr,
             workers,
         }
@@ -193,8 +194,9 @@ impl Fleet<'_> {
         Proc(worker_process_with(dir, &["--db", db]).0)
     }
 
-    /// Strikes worker `k` (or the API) with `fault`; the database is the server's to restart.
-    fn strike(&mut self, fault: Fault, k: usize) {
+    /// Strikes worker `k`, the API process or the database with `fault`; false for a database
+    /// restart where there is no server to restart (one SQLite file).
+    fn strike(&mut self, fault: Fault, k: usize, server: Option<&Server>) -> bool {
         match fault {
             Fault::KillWorker => self.workers[k] = Fleet::worker(self.dir, &self.db),
             Fault::FreezeWorker => {
@@ -203,17 +205,17 @@ impl Fleet<'_> {
                 signal(&self.workers[k], "-CONT");
             }
             Fault::KillApi => {
-                drop(std::mem::replace(&mut self.api, Proc(stand_in())));
-                (self.api, self.addr) = Fleet::api(self.dir, &self.db);
+                self.api = None;
+                let (api, addr) = Fleet::api(self.dir, &self.db);
+                (self.api, self.addr) = (Some(api), addr);
             }
-            Fault::RestartDatabase => {}
+            Fault::RestartDatabase => match server {
+                Some(db) => db.restart_immediately(),
+                None => return false,
+            },
         }
+        true
     }
-}
-
-/// A process to hold the API's place for the moment between killing it and its restart.
-fn stand_in() -> std::process::Child {
-    Command::new("sleep").arg("60").spawn().unwrap()
 }
 
 fn finished(addr: SocketAddr, ids: &[i64]) -> bool {
@@ -267,12 +269,9 @@ fn night(dir: &Path, db: String, server: Option<&Server>) {
         }
         std::thread::sleep(Duration::from_millis(300 + draws.below(900)));
         let k = draws.below(WORKERS as u64) as usize;
-        match (fault, server) {
-            (Fault::RestartDatabase, None) => continue,
-            (Fault::RestartDatabase, Some(db)) => db.restart_immediately(),
-            _ => fleet.strike(fault, k),
+        if fleet.strike(fault, k, server) {
+            struck.push(fault);
         }
-        struck.push(fault);
     }
     while !finished(fleet.addr, &ids) {
         assert!(t.elapsed() < Duration::from_secs(300), "jobs still running");

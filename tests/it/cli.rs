@@ -7,6 +7,24 @@ fn cptrl() -> Command {
     Command::new(env!("CARGO_BIN_EXE_cptrl"))
 }
 
+/// Runs `cptrl args` with `input` on its stdin; returns what it did.
+fn with_stdin(args: &[&str], input: &str) -> std::process::Output {
+    let mut child = cptrl()
+        .args(args)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(input.as_bytes())
+        .unwrap();
+    child.wait_with_output().unwrap()
+}
+
 /// Runs `cmd`, asserting success (with its stderr on failure), and returns its stdout.
 #[track_caller]
 fn succeed(cmd: &mut Command) -> Vec<u8> {
@@ -74,14 +92,7 @@ fn bad_arguments_exit_non_zero_with_a_message() {
 #[test]
 fn orca_replay_reads_states_and_prints_velocities() {
     let case = r#"{"agents": [{"position": [0, 0], "velocity": [0, 0], "pref_velocity": [3, 4], "radius_m": 0.3, "max_speed_mps": 1}]}"#;
-    let mut child = cptrl()
-        .args(["orca", "replay"])
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    writeln!(child.stdin.take().unwrap(), "{case}\n{case}").unwrap();
-    let out = child.wait_with_output().unwrap();
+    let out = with_stdin(&["orca", "replay"], &format!("{case}\n{case}\n"));
     assert!(out.status.success());
     let lines: Vec<serde_json::Value> = String::from_utf8(out.stdout)
         .unwrap()
@@ -139,44 +150,22 @@ fn tempdir() -> std::path::PathBuf {
 
 #[test]
 fn risk_reports_measures_of_piped_samples() {
-    let mut child = cptrl()
-        .args(["risk", "--measure", "cvar:0.25"])
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    write!(child.stdin.take().unwrap(), "3\n-1\n4\n1\n-5\n9\n2\n6\n").unwrap();
-    let out = child.wait_with_output().unwrap();
+    let out = with_stdin(
+        &["risk", "--measure", "cvar:0.25"],
+        "3\n-1\n4\n1\n-5\n9\n2\n6\n",
+    );
     assert!(out.status.success());
     let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     // Hand-worked: the lowest quarter of (−5, −1, 1, 2, 3, 4, 6, 9) is (−5, −1).
     assert_eq!(r["measure"]["value"], -3.0);
     assert_eq!(r["mean"]["mean"], 2.375);
 
-    let mut child = cptrl()
-        .arg("risk")
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    write!(
-        child.stdin.take().unwrap(),
-        r#"{{"samples": [100, -100], "reference": 0}}"#
-    )
-    .unwrap();
-    let r: serde_json::Value =
-        serde_json::from_slice(&child.wait_with_output().unwrap().stdout).unwrap();
+    let out = with_stdin(&["risk"], r#"{"samples": [100, -100], "reference": 0}"#);
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     // Tversky & Kahneman (1992): (100, ½; −100, ½) ≈ −34.5743.
     assert!((r["measure"]["value"].as_f64().unwrap() + 34.5743).abs() < 5e-4);
 
-    let mut child = cptrl()
-        .arg("risk")
-        .stdin(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    write!(child.stdin.take().unwrap(), "1\nnot-a-number\n").unwrap();
-    let out = child.wait_with_output().unwrap();
+    let out = with_stdin(&["risk"], "1\nnot-a-number\n");
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("line 2"));
 }

@@ -12,6 +12,7 @@ use serde_json::json;
 use cptrl_learn::eval::EvalConfig;
 use cptrl_learn::train::stage2::Stage2Config;
 
+use crate::roles::episodes;
 use crate::service::{TOKEN, request, scratch};
 
 /// Starts `cptrl serve` on a free loopback port over `dir` (one worker, 2 s leases); returns
@@ -256,18 +257,7 @@ fn a_sigkilled_server_loses_no_committed_episodes() {
         assert!(t.elapsed() < Duration::from_secs(300));
         std::thread::sleep(Duration::from_millis(50));
     }
-    let episodes = |job_id: i64| {
-        let e = job(addr, job_id)["result"]["evaluation"].as_i64().unwrap();
-        request(
-            addr,
-            "GET",
-            &format!("/v1/evaluations/{e}/episodes"),
-            &[],
-            b"",
-        )
-        .json()
-    };
-    let (resumed, fresh) = (episodes(id), episodes(again));
+    let (resumed, fresh) = (episodes(addr, id), episodes(addr, again));
     assert_eq!(resumed.as_array().unwrap().len(), 1500);
     assert_eq!(resumed, fresh);
     child.kill().unwrap();
