@@ -188,6 +188,13 @@ pub(super) fn exchange(
     Ok((status, answer))
 }
 
+/// The `p`-quantile of `sorted` (the nearest rank); `None` when it is empty.
+pub(super) fn quantile(sorted: &[f64], p: f64) -> Option<f64> {
+    sorted
+        .get(((sorted.len() as f64 - 1.0) * p).round() as usize)
+        .copied()
+}
+
 /// A process's resident set (MiB), from `/proc/PID/status`; `None` where it cannot be read.
 pub(super) fn rss_mb(pid: u32) -> Option<f64> {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
@@ -260,10 +267,7 @@ fn load(
         errors += e;
     }
     lat.sort_by(f64::total_cmp);
-    let q = |p: f64| {
-        lat.get(((lat.len() as f64 - 1.0) * p).round() as usize)
-            .copied()
-    };
+    let q = |p: f64| quantile(&lat, p);
     Ok(serde_json::json!({
         "clients": clients,
         "requests": lat.len(),

@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 
-use super::bench_act::{Request, exchange, request, rss_mb};
+use super::bench_act::{Request, exchange, quantile, request, rss_mb};
 use cptrl_policy::{EngineKind, Policy};
 
 pub struct SoakBench<'a> {
@@ -174,10 +174,7 @@ fn sample(
     };
     load.latencies_ms.sort_by(f64::total_cmp);
     let lat = &load.latencies_ms;
-    let q = |p: f64| {
-        lat.get(((lat.len() as f64 - 1.0) * p).round() as usize)
-            .copied()
-    };
+    let q = |p: f64| quantile(lat, p);
     Ok(serde_json::json!({
         "minute": minute,
         "act_requests": lat.len(),
